@@ -1,0 +1,41 @@
+"""The attitude-control component: observers + controller + filter behind one ``step``.
+
+Configured once (parameters, nominal vehicle); its changing numbers live in preallocated
+records (``state``, ``inputs``, ``outputs``) that the runner owns and may copy, reset or
+snapshot. ``step()`` reads ``inputs``, writes ``outputs`` and allocates nothing: it calls
+the compiled ``flightsw.laws.law_step``, the same function the offline loop calls.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, law_step, reset_state
+from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
+from link.vehicle import VehicleData, vehicle_record
+
+
+class AttitudeController:
+    """Inputs, state and outputs: see ``flightsw.laws`` (fields and units)."""
+
+    def __init__(self, vehicle: VehicleData, params: ParameterSet):
+        self._veh = vehicle_record(vehicle)          # nominal onboard model data
+        self._p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
+        self.state = np.zeros(1, dtype=LAW_STATE_DTYPE)
+        self.inputs = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
+        self.outputs = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
+        self.params = params
+        write_law_record(params, self._p)
+        # Record views handed to the compiled law, made once.
+        self._args = (self._p[0], self._veh[0], self.state[0], self.inputs[0], self.outputs[0])
+
+    def set_param(self, name: str, value: float) -> None:
+        """Change one parameter (checked; raises ParameterError). Call between ticks."""
+        self.params.set(name, value)
+        write_law_record(self.params, self._p)
+
+    def reset(self) -> None:
+        reset_state(self._args[2], self._args[3])
+
+    def step(self) -> None:
+        law_step(*self._args)

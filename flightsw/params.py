@@ -1,0 +1,133 @@
+"""The parameter table of the attitude control law (paper Tables 1-2) and the morph settings.
+
+Each parameter is declared once with its default, unit, minimum and maximum; names are at
+most 16 characters so that they travel unchanged as MAVLink parameters. ``ParameterSet``
+checks every value on load and on every change and refuses NaN, infinities, unknown
+names and out-of-range values with the name of the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from link.errors import ParameterError
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: float
+    unit: str
+    minimum: float
+    maximum: float
+    doc: str
+
+
+# Variant exponents (paper Section 4): the three controllers differ in r1, r2 only.
+VARIANTS = {
+    "fixed-time": (5.0 / 9.0, 9.0 / 5.0),
+    "finite-time": (5.0 / 9.0, 5.0 / 9.0),
+    "backstepping": (1.0, 1.0),
+}
+
+PARAMS: tuple[ParamSpec, ...] = (
+    # Controller, Table 1 (Eqs. 44-45).
+    ParamSpec("CTL_A1", 10.0, "1/s^(1-r1)", 0.0, 1e3, "alpha loop gain a1 on sig(s1)^r1"),
+    ParamSpec("CTL_C1", 10.0, "1/s^(1-r2)", 0.0, 1e3, "alpha loop gain c1 on sig(s1)^r2"),
+    ParamSpec("CTL_B1", 0.002, "rad/s", 0.0, 10.0, "alpha loop switching gain b1"),
+    ParamSpec("CTL_A2", 20.0, "1/s^(1-r1)", 0.0, 1e3, "pitch-rate loop gain a2"),
+    ParamSpec("CTL_C2", 20.0, "1/s^(1-r2)", 0.0, 1e3, "pitch-rate loop gain c2"),
+    ParamSpec("CTL_B2", 0.002, "rad/s^2", 0.0, 10.0, "pitch-rate loop switching gain b2"),
+    ParamSpec("CTL_R1", 5.0 / 9.0, "1", 0.1, 1.0, "exponent r1 (< 1)"),
+    ParamSpec("CTL_R2", 9.0 / 5.0, "1", 0.1, 3.0, "exponent r2 (> 1 for fixed time)"),
+    ParamSpec("CTL_TAU", 0.08, "s", 1e-3, 10.0, "nonlinear first-order filter constant tau (Eq. 32)"),
+    # Observer, Table 2 (Eqs. 38-41).
+    ParamSpec("DOB_K1", 4.0, "1", 1e-3, 1e3, "alpha observer kappa1"),
+    ParamSpec("DOB_K2", 4.0, "1", 1e-3, 1e3, "alpha observer kappa2"),
+    ParamSpec("DOB_EPS1", 0.015, "1", 1e-4, 1.0, "alpha observer error amplification eps1"),
+    ParamSpec("DOB_A1", 0.8, "1", 0.5001, 0.9999, "alpha observer exponent a1 in (0.5, 1)"),
+    ParamSpec("DOB_B1", 1.4, "1", 1.0001, 1.4999, "alpha observer exponent b1 in (1, 1.5)"),
+    ParamSpec("DOB_K3", 4.0, "1", 1e-3, 1e3, "pitch-rate observer kappa3"),
+    ParamSpec("DOB_K4", 4.0, "1", 1e-3, 1e3, "pitch-rate observer kappa4"),
+    ParamSpec("DOB_EPS2", 0.015, "1", 1e-4, 1.0, "pitch-rate observer eps2"),
+    ParamSpec("DOB_A2", 0.8, "1", 0.5001, 0.9999, "pitch-rate observer exponent a2"),
+    ParamSpec("DOB_B2", 1.4, "1", 1.0001, 1.4999, "pitch-rate observer exponent b2"),
+    # Guards of the law.
+    ParamSpec("CTL_G1_MIN", 1.0, "1/s^2", 1e-3, 1e3, "smallest pitch authority g1 the law divides by"),
+    ParamSpec("CTL_DLT_LIM", 20.0, "deg", 1.0, 1e4, "elevator command limit applied by the law"),
+    # Morph manager.
+    ParamSpec("MRPH_TS", 8.0, "s", 0.5, 100.0, "morph duration Ts of chi = t / Ts"),
+    ParamSpec("MRPH_ENABLE", 1.0, "bool", 0.0, 1.0, "1: run the morph schedule; 0: hold the wings"),
+)
+SPECS = {p.name: p for p in PARAMS}
+assert all(len(p.name) <= 16 for p in PARAMS)
+
+
+class ParameterSet:
+    """Checked values of the parameter table; ``set`` refuses bad values by name."""
+
+    def __init__(self, overrides: dict[str, float] | None = None):
+        self._values = {p.name: p.default for p in PARAMS}
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    def check(self, name: str, value: float) -> float:
+        spec = SPECS.get(name)
+        if spec is None:
+            raise ParameterError(name, "unknown parameter")
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ParameterError(name, f"expected a number, got {value!r}") from None
+        if not math.isfinite(value):
+            raise ParameterError(name, f"value {value} is not finite")
+        if not spec.minimum <= value <= spec.maximum:
+            raise ParameterError(name, f"value {value} {spec.unit} outside [{spec.minimum}, {spec.maximum}]")
+        return value
+
+    def set(self, name: str, value: float) -> None:
+        self._values[name] = self.check(name, value)
+
+    def __getitem__(self, name: str) -> float:
+        return self._values[name]
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self._values)
+
+    @classmethod
+    def for_variant(cls, variant: str, overrides: dict[str, float] | None = None) -> "ParameterSet":
+        if variant not in VARIANTS:
+            raise ParameterError("controller", f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
+        r1, r2 = VARIANTS[variant]
+        merged = {"CTL_R1": r1, "CTL_R2": r2}
+        merged.update(overrides or {})
+        return cls(merged)
+
+
+# The record the compiled law reads (flightsw.laws).
+LAW_PARAMS_DTYPE = np.dtype([
+    ("a1", "f8"), ("c1", "f8"), ("b1", "f8"), ("a2", "f8"), ("c2", "f8"), ("b2", "f8"),
+    ("r1", "f8"), ("r2", "f8"), ("tau", "f8"),
+    ("k1", "f8"), ("k2", "f8"), ("eps1", "f8"), ("a1o", "f8"), ("b1o", "f8"),
+    ("k3", "f8"), ("k4", "f8"), ("eps2", "f8"), ("a2o", "f8"), ("b2o", "f8"),
+    ("g1_min", "f8"), ("delta_limit", "f8"),
+])
+
+_RECORD_MAP = {
+    "a1": "CTL_A1", "c1": "CTL_C1", "b1": "CTL_B1", "a2": "CTL_A2", "c2": "CTL_C2", "b2": "CTL_B2",
+    "r1": "CTL_R1", "r2": "CTL_R2", "tau": "CTL_TAU",
+    "k1": "DOB_K1", "k2": "DOB_K2", "eps1": "DOB_EPS1", "a1o": "DOB_A1", "b1o": "DOB_B1",
+    "k3": "DOB_K3", "k4": "DOB_K4", "eps2": "DOB_EPS2", "a2o": "DOB_A2", "b2o": "DOB_B2",
+    "g1_min": "CTL_G1_MIN",
+}
+
+
+def write_law_record(params: ParameterSet, rec: np.ndarray) -> None:
+    """Copy the law's parameters into its (preallocated) record, in SI units."""
+    r = rec[0]
+    for field, name in _RECORD_MAP.items():
+        r[field] = params[name]
+    r["delta_limit"] = math.radians(params["CTL_DLT_LIM"])

@@ -1,0 +1,78 @@
+"""Sensor models of the plant: bias, white noise and quantization per channel.
+
+Resolutions are those the CAN frames carry (link/data/hmw.dbc), so an offline realistic
+run and a two-process flight see the same numbers. Noise comes from numba's generator,
+seeded per run (``seed_noise``), so runs are reproducible.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from link.can_db import signal_resolution
+from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV
+
+# Measured channels, in this order.
+M_ALPHA, M_V, M_OMEGA, M_THETA, M_DELTA, M_CHI1, M_CHI2 = range(7)
+N_MEAS = 7
+MEAS_NAMES = ("alpha_rad", "v_m_s", "omega_z_rad_s", "theta_rad", "delta_rad", "chi_left", "chi_right")
+_STATE_OF = np.array([IALPHA, IV, IOMEGA, ITHETA, IDELTA, ICHI1, ICHI2])
+
+SENSOR_DTYPE = np.dtype([
+    ("noise", "f8", (N_MEAS,)),       # 1-sigma white noise, SI units
+    ("bias", "f8", (N_MEAS,)),
+    ("resolution", "f8", (N_MEAS,)),  # 0: no quantization
+])
+
+# Default noise (1 sigma), project choices documented in docs/model.md.
+DEFAULT_NOISE = {
+    "alpha_rad": math.radians(0.005),     # flush air data alpha
+    "v_m_s": 0.5,
+    "omega_z_rad_s": math.radians(0.01),  # tactical-grade gyro at 1 kHz
+    "theta_rad": math.radians(0.002),
+    "delta_rad": math.radians(0.005),     # servo position pick-off
+    "chi_left": 1e-4,
+    "chi_right": 1e-4,
+}
+
+
+def can_resolutions() -> np.ndarray:
+    """One LSB of each measured channel as carried on the bus, SI units."""
+    deg = math.pi / 180.0
+    return np.array([
+        signal_resolution("PLANT_AIR_DATA", "alpha") * deg,
+        signal_resolution("PLANT_AIR_DATA", "airspeed"),
+        signal_resolution("PLANT_INERTIAL", "omega_z") * deg,
+        signal_resolution("PLANT_INERTIAL", "theta") * deg,
+        signal_resolution("PLANT_ACTUATORS", "delta") * deg,
+        signal_resolution("PLANT_ACTUATORS", "chi_left"),
+        signal_resolution("PLANT_ACTUATORS", "chi_right"),
+    ])
+
+
+def sensor_record(realistic: bool, noise_scale: float = 1.0) -> np.ndarray:
+    """Ideal sensors (exact) or the realistic set (CAN resolutions and default noise)."""
+    rec = np.zeros(1, dtype=SENSOR_DTYPE)
+    if realistic:
+        rec[0]["resolution"] = can_resolutions()
+        rec[0]["noise"] = noise_scale * np.array([DEFAULT_NOISE[n] for n in MEAS_NAMES])
+    return rec
+
+
+@njit(cache=True)
+def seed_noise(seed):
+    np.random.seed(seed)
+
+
+@njit(cache=True)
+def measure(x, cfg, out):
+    """Fill ``out`` (N_MEAS) with the measured value of each channel."""
+    for i in range(N_MEAS):
+        y = x[_STATE_OF[i]] + cfg.bias[i]
+        if cfg.noise[i] > 0.0:
+            y += cfg.noise[i] * np.random.standard_normal()
+        r = cfg.resolution[i]
+        if r > 0.0:
+            y = r * math.floor(y / r + 0.5)
+        out[i] = y

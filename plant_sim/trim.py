@@ -1,0 +1,56 @@
+"""Trim of the truth model: the elevator that zeroes omega_z' at a flight condition."""
+
+import math
+
+import numpy as np
+
+from plant_sim.dynamics import (AUX_NAMES, IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV,
+                                N_AUX, N_STATE, PLANT_DTYPE, derivatives)
+
+
+def _ideal_cfg(chi: float) -> np.ndarray:
+    cfg = np.zeros(1, dtype=PLANT_DTYPE)
+    c = cfg[0]
+    c["servo"] = 0
+    c["wing_tau"], c["wing_rate_limit"] = 1.0, 1.0
+    c["chi_max_left"] = c["chi_max_right"] = 1.0
+    c["delta_limit"], c["delta_rate_limit"] = math.pi, 100.0
+    return cfg
+
+
+def trim_point(veh_rec: np.ndarray, v_m_s: float, alpha_rad: float, chi: float,
+               gamma_rad: float = 0.0) -> dict:
+    """Elevator for omega_z' = 0 at (V, alpha, chi), wings at rest, flight-path angle gamma.
+
+    Returns the deflection and the residual accelerations (alpha' shows how far lift is
+    from balancing weight at this chi). Raises ValueError if no trim within +-45 deg.
+    """
+    cfg = _ideal_cfg(chi)
+    x = np.zeros(N_STATE)
+    x[IV], x[IALPHA], x[ITHETA], x[IOMEGA] = v_m_s, alpha_rad, alpha_rad + gamma_rad, 0.0
+    x[ICHI1] = x[ICHI2] = chi
+    dx = np.zeros(N_STATE)
+    aux = np.zeros(N_AUX)
+
+    def omega_dot(delta: float) -> float:
+        x[IDELTA] = delta
+        derivatives(x, 0.0, delta, chi, chi, veh_rec[0], cfg[0], dx, aux)
+        return dx[IOMEGA]
+
+    lo, hi = -math.radians(45.0), math.radians(45.0)
+    f_lo, f_hi = omega_dot(lo), omega_dot(hi)
+    if f_lo * f_hi > 0.0:
+        raise ValueError(f"no elevator trim within +-45 deg at alpha={math.degrees(alpha_rad):.2f} deg, chi={chi}")
+    for _ in range(80):  # bisection: the moment is monotonic in delta over +-45 deg
+        mid = 0.5 * (lo + hi)
+        f_mid = omega_dot(mid)
+        if (f_mid > 0.0) == (f_lo > 0.0):
+            lo, f_lo = mid, f_mid
+        else:
+            hi = mid
+    delta = 0.5 * (lo + hi)
+    omega_dot(delta)
+    out = {"delta_rad": delta, "alpha_dot_rad_s": float(dx[IALPHA]), "v_dot_m_s2": float(dx[IV]),
+           "omega_dot_rad_s2": float(dx[IOMEGA])}
+    out.update({name: float(aux[i]) for i, name in enumerate(AUX_NAMES)})
+    return out

@@ -1,0 +1,145 @@
+"""The control law: formulas by hand, variants, guards, observers, allocation-free step."""
+
+import gc
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from flightsw.control import AttitudeController
+from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, filter_rate, sig
+from flightsw.onboard_model import onboard_terms
+from flightsw.params import PARAMS, ParameterSet
+from link.errors import ParameterError
+from link.vehicle import load_vehicle, vehicle_record
+
+VEH = load_vehicle()
+
+
+def _controller(variant="fixed-time"):
+    c = AttitudeController(VEH, ParameterSet.for_variant(variant))
+    i = c.inputs[0]
+    i["alpha"], i["omega"], i["theta"], i["v"] = math.radians(6), 0.05, math.radians(5), 2400.0
+    i["delta"], i["chi1"], i["chi2"] = math.radians(6), 0.3, 0.3
+    i["alpha_c"], i["alpha_c_dot"], i["dt"] = math.radians(5), 0.08, 1e-3
+    return c
+
+
+def test_sig():
+    assert sig(8.0, 1 / 3) == pytest.approx(2.0)
+    assert sig(-8.0, 1 / 3) == pytest.approx(-2.0)
+    assert sig(0.0, 0.5) == 0.0
+    assert sig(-3.0, 1.0) == -3.0
+
+
+def test_filter_reduces_to_first_order_lag_for_r_equal_1():
+    assert filter_rate(0.2, 0.08, 1.0, 1.0) == pytest.approx(-2 * 0.2 / 0.08)
+    assert filter_rate(0.2, 0.08, 5 / 9, 9 / 5) == pytest.approx(-(0.2 ** (5 / 9) + 0.2 ** 1.8) / 0.08)
+
+
+@pytest.mark.parametrize("variant, r1, r2", [("fixed-time", 5 / 9, 9 / 5), ("finite-time", 5 / 9, 5 / 9),
+                                            ("backstepping", 1.0, 1.0)])
+def test_first_step_matches_eqs_44_45(variant, r1, r2):
+    c = _controller(variant)
+    c.step()
+    i, o, p = c.inputs[0], c.outputs[0], c.params
+    f_a, f_w, g1 = onboard_terms(vehicle_record(VEH)[0], i["v"], i["alpha"], i["theta"], i["omega"],
+                                 i["delta"], i["chi1"], i["chi2"])
+    s1 = i["alpha"] - i["alpha_c"]
+    wzc = -(f_a - i["alpha_c_dot"] + p["CTL_A1"] * sig(s1, r1) + p["CTL_C1"] * sig(s1, r2) + 0.0
+            + p["CTL_B1"] * np.sign(s1))
+    # first step: the filter starts at its input, so omega_zd = omega_zc and omega_zd' = 0
+    s2 = i["omega"] - wzc
+    delta = -(f_w - 0.0 + p["CTL_A2"] * sig(s2, r1) + p["CTL_C2"] * sig(s2, r2) + s1 + 0.0
+              + p["CTL_B2"] * np.sign(s2)) / g1
+    delta = max(-math.radians(20), min(math.radians(20), delta))
+    assert o["omega_zc"] == pytest.approx(wzc)
+    assert o["s2"] == pytest.approx(s2)
+    assert o["delta_cmd"] == pytest.approx(delta)
+    assert o["g1"] == pytest.approx(g1) and 25 < g1 < 35
+    assert o["fault"] == FAULT_NONE
+
+
+def test_filter_state_follows_eq_32_between_steps():
+    c = _controller()
+    c.step()
+    wzd0 = c.state[0]["omega_zd"]
+    c.inputs[0]["alpha"] += 0.01      # virtual control moves; filter lags it
+    c.step()
+    o = c.outputs[0]
+    assert o["omega_zd"] == pytest.approx(wzd0)
+    assert o["omega_zd_dot"] == pytest.approx(filter_rate(wzd0 - o["omega_zc"], 0.08, 5 / 9, 9 / 5))
+    assert c.state[0]["omega_zd"] == pytest.approx(wzd0 + 1e-3 * o["omega_zd_dot"])
+
+
+def test_observer_recovers_a_known_disturbance():
+    """alpha' = omega + f_alpha + d with d = 0.5 rad/s and omega' = g1 delta + f_omega - 1.2:
+    integrate the true channels next to the law and check d_hat after 1 s."""
+    c = _controller()
+    rec = vehicle_record(VEH)[0]
+    i = c.inputs[0]
+    i["dt"] = 1e-4
+    alpha, omega, delta = i["alpha"], i["omega"], i["delta"]
+    for _ in range(10000):
+        i["alpha"], i["omega"], i["delta"] = alpha, omega, delta
+        c.step()
+        f_a, f_w, g1 = onboard_terms(rec, 2400.0, alpha, i["theta"], omega, delta, 0.3, 0.3)
+        alpha += 1e-4 * (omega + f_a + 0.5)
+        omega += 1e-4 * (g1 * delta + f_w - 1.2)
+        delta = c.outputs[0]["delta_cmd"]
+    assert c.outputs[0]["d_alpha_hat"] == pytest.approx(0.5, rel=1e-3)
+    assert c.outputs[0]["d_omega_hat"] == pytest.approx(-1.2, rel=1e-3)
+
+
+def test_low_authority_gives_safe_output_and_reset():
+    c = _controller()
+    c.step()
+    last = c.outputs[0]["delta_cmd"]
+    c.inputs[0]["v"] = 1.0          # dynamic pressure ~ 0: no authority
+    c.step()
+    assert c.outputs[0]["fault"] == FAULT_LOW_G1
+    assert c.outputs[0]["delta_cmd"] == last
+    assert c.state[0]["initialized"] == 0
+
+
+def test_non_finite_input_is_never_propagated():
+    c = _controller()
+    c.step()
+    last = c.outputs[0]["delta_cmd"]
+    c.inputs[0]["alpha"] = float("nan")
+    c.step()
+    assert c.outputs[0]["fault"] == FAULT_NON_FINITE
+    assert c.outputs[0]["delta_cmd"] == last
+    c.inputs[0]["alpha"] = math.radians(6)
+    c.step()
+    assert c.outputs[0]["fault"] == FAULT_NONE
+    assert all(math.isfinite(c.state[0][f]) for f in ("alpha_hat", "d_alpha_hat", "omega_hat", "omega_zd"))
+
+
+def test_parameters_are_checked():
+    ps = ParameterSet()
+    assert ps["CTL_TAU"] == 0.08 and ps["DOB_EPS1"] == 0.015
+    for name, value, words in [("CTL_A1", float("nan"), "not finite"), ("CTL_TAU", -1.0, "outside"),
+                               ("NO_SUCH", 1.0, "unknown"), ("DOB_A1", 0.4, "outside")]:
+        with pytest.raises(ParameterError, match=words):
+            ps.set(name, value)
+    with pytest.raises(ParameterError, match="variant"):
+        ParameterSet.for_variant("pid")
+    assert all(len(p.name) <= 16 and p.minimum <= p.default <= p.maximum for p in PARAMS)
+
+
+def test_step_allocates_nothing():
+    c = _controller()
+    for _ in range(1000):
+        c.step()
+    gc.collect()
+    tracemalloc.start()
+    c.step()
+    before = tracemalloc.take_snapshot()
+    for _ in range(20000):
+        c.step()
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
+    assert grown < 4096, f"{grown} bytes retained over 20000 steps"

@@ -1,0 +1,120 @@
+"""The offline closed loop: the plant's RK4 truth model and the flight software's law in one
+compiled loop.
+
+This module only composes: it calls ``plant_sim.dynamics.rk4_step``, ``plant_sim.sensors.
+measure`` and ``flightsw.laws.law_step`` (the same functions the two processes call), with
+the sampling of the chosen mode:
+- ideal: the law runs at every integration step (10 kHz), sees the exact states, and its
+  command is applied at once; the elevator follows the command exactly;
+- realistic: the law runs every ``ctrl_div`` steps (1 kHz) on quantized, noisy samples,
+  its command goes out one control period later (zero-order hold), and the second-order
+  elevator servo with its limits and the rate-limited wing drives act on the truth.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from flightsw.guidance import alpha_reference, morph_command
+from flightsw.laws import law_step
+from flightsw.onboard_model import onboard_terms
+from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2,
+                                IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step)
+from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS,
+                               measure)
+
+LOG_CHANNELS = (
+    "t_s", "alpha_rad", "alpha_ref_rad", "delta_rad", "delta_cmd_rad", "omega_z_rad_s",
+    "theta_rad", "v_m_s", "chi_left", "chi_right", "d_alpha_rad_s", "d_alpha_hat_rad_s",
+    "d_omega_rad_s2", "d_omega_hat_rad_s2", "f_sx_n", "f_sy_n", "m_sg_n_m", "m_sd_n_m",
+    "elev_tv_cum_rad", "omega_zc_rad_s", "omega_zd_rad_s", "fault",
+)
+(L_T, L_ALPHA, L_ALPHA_REF, L_DELTA, L_DELTA_CMD, L_OMEGA, L_THETA, L_V, L_CHI1, L_CHI2,
+ L_DA, L_DA_HAT, L_DW, L_DW_HAT, L_FSX, L_FSY, L_MSG, L_MSD, L_TV, L_WZC, L_WZD,
+ L_FAULT) = range(len(LOG_CHANNELS))
+N_LOG = len(LOG_CHANNELS)
+
+DIVERGED_ALPHA_RAD = 1.0   # |alpha| beyond 57 deg: the vehicle is lost
+
+
+@njit(cache=True)
+def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh_nom,
+             veh_true, plant_cfg, sens_cfg, morph_ts, morph_enabled, log, log_div):
+    """Fly ``n_steps`` integration steps of ``dt`` from t = 0; log every ``log_div`` steps.
+
+    Returns the number of steps flown (less than n_steps if the vehicle was lost or the
+    state became non-finite). All arrays and records are preallocated by the caller.
+    """
+    work = np.empty((WORK_ROWS, WORK_COLS))
+    aux = np.empty(N_AUX)
+    dx = np.empty(N_STATE)
+    meas = np.empty(N_MEAS)
+    x0 = np.empty(N_STATE)
+    delta_applied = x[IDELTA]
+    delta_pending = x[IDELTA]
+    chi_cmd = 0.0
+    tv = 0.0
+    delta_prev = x[IDELTA]
+    row = 0
+    for k in range(n_steps):
+        t = k * dt
+        if k % ctrl_div == 0:
+            measure(x, sens_cfg, meas)
+            law_in.alpha = meas[M_ALPHA]
+            law_in.v = meas[M_V]
+            law_in.omega = meas[M_OMEGA]
+            law_in.theta = meas[M_THETA]
+            law_in.delta = meas[M_DELTA]
+            law_in.chi1 = meas[M_CHI1]
+            law_in.chi2 = meas[M_CHI2]
+            a_c, a_c_dot = alpha_reference(t)
+            law_in.alpha_c = a_c
+            law_in.alpha_c_dot = a_c_dot
+            law_in.dt = ctrl_div * dt
+            law_step(law_p, veh_nom, law_s, law_in, law_out)
+            chi_cmd = morph_command(t, morph_ts, morph_enabled)
+            if delay == 1:
+                delta_applied = delta_pending
+                delta_pending = law_out.delta_cmd
+            else:
+                delta_applied = law_out.delta_cmd
+        log_now = k % log_div == 0 and row < log.shape[0]
+        if log_now:
+            for i in range(N_STATE):
+                x0[i] = x[i]
+        rk4_step(x, t, dt, delta_applied, chi_cmd, chi_cmd, veh_true, plant_cfg, work, aux, dx)
+        if log_now:
+            delta = aux[A_DELTA]
+            f_alpha, f_omega, g1 = onboard_terms(veh_nom, x0[IV], x0[IALPHA], x0[ITHETA],
+                                                 x0[IOMEGA], delta, x0[ICHI1], x0[ICHI2])
+            log[row, L_T] = t
+            log[row, L_ALPHA] = x0[IALPHA]
+            log[row, L_ALPHA_REF] = alpha_reference(t)[0]
+            log[row, L_DELTA] = delta
+            log[row, L_DELTA_CMD] = delta_applied
+            log[row, L_OMEGA] = x0[IOMEGA]
+            log[row, L_THETA] = x0[ITHETA]
+            log[row, L_V] = x0[IV]
+            log[row, L_CHI1] = x0[ICHI1]
+            log[row, L_CHI2] = x0[ICHI2]
+            # Lumped disturbances as the observer sees them: the true derivative minus the
+            # onboard nominal model's prediction at the true state.
+            log[row, L_DA] = dx[IALPHA] - x0[IOMEGA] - f_alpha
+            log[row, L_DA_HAT] = law_out.d_alpha_hat
+            log[row, L_DW] = dx[IOMEGA] - g1 * delta - f_omega
+            log[row, L_DW_HAT] = law_out.d_omega_hat
+            log[row, L_FSX] = aux[A_FSX]
+            log[row, L_FSY] = aux[A_FSY]
+            log[row, L_MSG] = aux[A_MSG]
+            log[row, L_MSD] = aux[A_MSD]
+            log[row, L_TV] = tv
+            log[row, L_WZC] = law_out.omega_zc
+            log[row, L_WZD] = law_out.omega_zd
+            log[row, L_FAULT] = law_out.fault
+            row += 1
+        tv += abs(x[IDELTA] - delta_prev)
+        delta_prev = x[IDELTA]
+        if not (abs(x[IALPHA]) < DIVERGED_ALPHA_RAD and math.isfinite(x[IV] + x[IOMEGA] + x[ITHETA])):
+            return k + 1
+    return n_steps

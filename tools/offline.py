@@ -1,0 +1,134 @@
+"""One offline run: set up the records of plant and law for a scenario case, fly it in the
+compiled closed loop, and compute the metrics of the paper's claims."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
+from flightsw.params import ParameterSet, LAW_PARAMS_DTYPE, write_law_record
+from link.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2, DURATION_S, STEP_S
+from link.vehicle import VehicleData, load_vehicle, vehicle_record
+from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_STATE, PLANT_DTYPE
+from plant_sim.sensors import seed_noise, sensor_record
+from plant_sim.trim import trim_point
+from tools import closed_loop as cl
+from tools.metrics import compute_metrics
+
+CONTROL_RATE_REALISTIC_HZ = 1000.0
+LOG_RATE_HZ = 1000.0
+IDEAL_DELTA_LIMIT_DEG = 1e4   # the ideal law is not limited, as in the paper
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that defines one run; the same spec always gives the same result."""
+
+    scenario: int
+    case: str
+    controller: str
+    uncertainty: float
+    alpha0_deg: float = 5.0
+    ts_s: float = 8.0
+    chi1: float = 1.0
+    disturbance: bool = True
+    realistic: bool = False
+    duration_s: float = DURATION_S
+    step_s: float = STEP_S
+    control_rate_hz: float = CONTROL_RATE_REALISTIC_HZ
+    seed: int = 1
+    params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
+
+
+@dataclass
+class RunResult:
+    spec: RunSpec
+    metrics: dict
+    log: np.ndarray          # (rows, N_LOG) at LOG_RATE_HZ
+    steps_flown: int
+    wall_s: float
+    params: dict
+
+    def to_json(self) -> dict:
+        return {"case": self.spec.case, "controller": self.spec.controller,
+                "uncertainty": self.spec.uncertainty, "params": self.params,
+                "inputs": {k: v for k, v in asdict(self.spec).items() if k != "params"},
+                "metrics": self.metrics}
+
+
+def initial_state(veh: VehicleData, veh_nom_rec: np.ndarray, alpha0_deg: float) -> np.ndarray:
+    """V0, alpha0, theta0 = alpha0 (level flight), omega = 0, elevator at nominal trim."""
+    x = np.zeros(N_STATE)
+    a0 = math.radians(alpha0_deg)
+    x[IV], x[IALPHA], x[ITHETA], x[IOMEGA] = veh.velocity0_m_s, a0, a0, 0.0
+    x[IDELTA] = trim_point(veh_nom_rec, veh.velocity0_m_s, a0, 0.0)["delta_rad"]
+    x[ICHI1] = x[ICHI2] = 0.0
+    return x
+
+
+def plant_config(veh: VehicleData, spec: RunSpec) -> np.ndarray:
+    cfg = np.zeros(1, dtype=PLANT_DTYPE)
+    c = cfg[0]
+    c["d_alpha_amp"] = D_ALPHA_AMP_RAD_S if spec.disturbance else 0.0
+    c["d_omega_amp"] = D_OMEGA_AMP_RAD_S2 if spec.disturbance else 0.0
+    c["servo"] = 1 if spec.realistic else 0
+    c["servo_wn"], c["servo_zeta"] = veh.elevator_wn_rad_s, veh.elevator_zeta
+    c["delta_limit"] = veh.elevator_limit_rad if spec.realistic else math.pi
+    c["delta_rate_limit"] = veh.elevator_rate_limit_rad_s if spec.realistic else 1e6
+    c["wing_tau"] = veh.wing_tau_s
+    c["wing_rate_limit"] = veh.wing_rate_limit_per_s if spec.realistic else 1e6
+    c["chi_max_left"] = 1.0
+    c["chi_max_right"] = spec.chi1   # Scenario 5: asymmetry as the right panel's travel limit
+    return cfg
+
+
+def law_parameters(spec: RunSpec) -> ParameterSet:
+    overrides = {"MRPH_TS": spec.ts_s}
+    if not spec.realistic:
+        overrides["CTL_DLT_LIM"] = IDEAL_DELTA_LIMIT_DEG
+    overrides.update(spec.params)
+    return ParameterSet.for_variant(spec.controller, overrides)
+
+
+def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
+    veh = veh or load_vehicle()
+    veh_nom = vehicle_record(veh)
+    veh_true = vehicle_record(veh, aero_scale=1.0 + spec.uncertainty)
+    params = law_parameters(spec)
+    law_p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
+    write_law_record(params, law_p)
+    law_s = np.zeros(1, dtype=LAW_STATE_DTYPE)
+    law_in = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
+    law_out = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
+    x = initial_state(veh, veh_nom, spec.alpha0_deg)
+    law_s[0]["last_good_delta"] = x[IDELTA]
+    cfg = plant_config(veh, spec)
+    sens = sensor_record(spec.realistic)
+    n_steps = int(round(spec.duration_s / spec.step_s))
+    ctrl_div = max(1, int(round(1.0 / (spec.control_rate_hz * spec.step_s)))) if spec.realistic else 1
+    log_div = max(1, int(round(1.0 / (LOG_RATE_HZ * spec.step_s))))
+    log = np.full((n_steps // log_div + 1, cl.N_LOG), np.nan)
+    seed_noise(spec.seed)
+    t0 = time.perf_counter()
+    flown = cl.simulate(x, spec.step_s, n_steps, ctrl_div, 1 if spec.realistic else 0,
+                        law_p[0], law_s[0], law_in[0], law_out[0], veh_nom[0], veh_true[0],
+                        cfg[0], sens[0], params["MRPH_TS"], int(params["MRPH_ENABLE"]),
+                        log, log_div)
+    wall = time.perf_counter() - t0
+    rows = int(np.count_nonzero(np.isfinite(log[:, cl.L_T])))
+    log = log[:rows]
+    metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s)
+    return RunResult(spec=spec, metrics=metrics, log=log, steps_flown=flown, wall_s=wall,
+                     params=params.as_dict())
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) the closed loop before timing or forking workers."""
+    run(RunSpec(scenario=0, case="warm-up", controller="fixed-time", uncertainty=0.0,
+                duration_s=0.01))
+    run(RunSpec(scenario=0, case="warm-up", controller="fixed-time", uncertainty=0.0,
+                duration_s=0.01, realistic=True))
