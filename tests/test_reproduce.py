@@ -122,3 +122,16 @@ def test_help_explains_itself():
     proc = subprocess.run([sys.executable, "-m", "tools.cli", "reproduce", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0
     assert "--realistic" in proc.stdout and "Figures" in proc.stdout
+
+
+def test_servo_override_needs_realistic(capsys):
+    assert main(["reproduce", "--scenario", "2", "--servo-wn", "300"]) == 2
+    assert "--servo-wn" in capsys.readouterr().err
+
+
+def test_faster_servo_is_applied():
+    slow = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True))
+    fast = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True,
+                       servo_wn_rad_s=300.0, servo_rate_deg_s=400.0))
+    assert slow.metrics["lost"] and not fast.metrics["lost"]
+    assert fast.metrics["rms_err_deg"] < 0.2

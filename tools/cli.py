@@ -63,8 +63,11 @@ def cmd_reproduce(args) -> int:
     from tools.reproduce import reproduce
 
     out = Path(args.out) if args.out else _timestamp_dir("reproduce-")
+    servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
+    if servo and not args.realistic:
+        raise HmwError("--servo-wn/--servo-rate: only with --realistic (the ideal elevator has no servo)")
     res = reproduce(args.scenario, args.realistic, out, args.jobs, progress=not args.quiet,
-                    duration_s=args.duration, figures=not args.no_figures)
+                    duration_s=args.duration, figures=not args.no_figures, servo=servo)
     print(f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
           f"{'settle':>7} {'tv':>9} {'max_elev':>8}")
     for sid, runs in res["scenarios"].items():
@@ -108,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", metavar="DIR", help="output folder (default: runs/reproduce-<timestamp>/)")
     r.add_argument("--jobs", type=_positive_int, default=None, help="worker processes (default: one per CPU)")
     r.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per run (default: 10, as the paper)")
+    r.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                   help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
+    r.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
+                   help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)

@@ -41,6 +41,8 @@ class RunSpec:
     step_s: float = STEP_S
     control_rate_hz: float = CONTROL_RATE_REALISTIC_HZ
     seed: int = 1
+    servo_wn_rad_s: float | None = None       # realistic: override the vehicle's servo
+    servo_rate_deg_s: float | None = None
     params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
 
 
@@ -76,9 +78,11 @@ def plant_config(veh: VehicleData, spec: RunSpec) -> np.ndarray:
     c["d_alpha_amp"] = D_ALPHA_AMP_RAD_S if spec.disturbance else 0.0
     c["d_omega_amp"] = D_OMEGA_AMP_RAD_S2 if spec.disturbance else 0.0
     c["servo"] = 1 if spec.realistic else 0
-    c["servo_wn"], c["servo_zeta"] = veh.elevator_wn_rad_s, veh.elevator_zeta
+    c["servo_wn"] = spec.servo_wn_rad_s or veh.elevator_wn_rad_s
+    c["servo_zeta"] = veh.elevator_zeta
     c["delta_limit"] = veh.elevator_limit_rad if spec.realistic else math.pi
-    c["delta_rate_limit"] = veh.elevator_rate_limit_rad_s if spec.realistic else 1e6
+    rate = math.radians(spec.servo_rate_deg_s) if spec.servo_rate_deg_s else veh.elevator_rate_limit_rad_s
+    c["delta_rate_limit"] = rate if spec.realistic else 1e6
     c["wing_tau"] = veh.wing_tau_s
     c["wing_rate_limit"] = veh.wing_rate_limit_per_s if spec.realistic else 1e6
     c["chi_max_left"] = 1.0

@@ -23,7 +23,7 @@ METRIC_COLUMNS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per
 
 
 def build_specs(scenario_ids: list[int], realistic: bool, duration_s: float | None = None,
-                scenario_file: str | None = None) -> list[RunSpec]:
+                scenario_file: str | None = None, servo: dict | None = None) -> list[RunSpec]:
     table = load_scenarios(scenario_file)
     specs = []
     for sid in scenario_ids:
@@ -32,6 +32,7 @@ def build_specs(scenario_ids: list[int], realistic: bool, duration_s: float | No
             for controller in sc.controllers:
                 for u in sc.uncertainty_signs:
                     extra = {"duration_s": duration_s} if duration_s else {}
+                    extra.update(servo or {})
                     specs.append(RunSpec(scenario=sid, case=case.name, controller=controller,
                                          uncertainty=u, alpha0_deg=case.alpha0_deg, ts_s=case.ts_s,
                                          chi1=case.chi1, disturbance=sc.disturbance,
@@ -100,9 +101,10 @@ def write_report(path: Path, results: dict) -> None:
 
 
 def reproduce(scenario_ids: list[int], realistic: bool, out_dir: Path, jobs: int,
-              progress: bool = True, duration_s: float | None = None, figures: bool = True) -> dict:
+              progress: bool = True, duration_s: float | None = None, figures: bool = True,
+              servo: dict | None = None) -> dict:
     t_start = time.perf_counter()
-    specs = build_specs(scenario_ids, realistic, duration_s)
+    specs = build_specs(scenario_ids, realistic, duration_s, servo=servo)
     scenarios, logs, wall = run_all(specs, jobs, progress)
     results = {"schema": 1, "realistic": realistic, "wall_s": round(wall, 3), "runs": len(specs),
                "jobs": jobs, "scenarios": scenarios, "claims": evaluate_claims(scenarios)}
