@@ -44,7 +44,8 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
     """Fly ``n_steps`` integration steps of ``dt`` from t = 0; log every ``log_div`` steps.
 
     Returns the number of steps flown (less than n_steps if the vehicle was lost or the
-    state became non-finite). All arrays and records are preallocated by the caller.
+    state became non-finite). Records, the state and the log come from the caller; the
+    integrator's scratch arrays are made once per run, before the first step.
     """
     work = np.empty((WORK_ROWS, WORK_COLS))
     aux = np.empty(N_AUX)
