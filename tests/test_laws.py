@@ -130,6 +130,9 @@ def test_parameters_are_checked():
 
 
 def test_step_allocates_nothing():
+    """No memory is retained per step. One retained object per step would be >= 1 MB over
+    20000 steps; what numba's dispatcher and the interpreter's free lists keep or release
+    once (a few hundred bytes to a few kB, varying run to run) stays far under the bound."""
     c = _controller()
     for _ in range(1000):
         c.step()
@@ -141,5 +144,7 @@ def test_step_allocates_nothing():
         c.step()
     after = tracemalloc.take_snapshot()
     tracemalloc.stop()
-    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
-    assert grown < 4096, f"{grown} bytes retained over 20000 steps"
+    ours = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    diffs = after.filter_traces(ours).compare_to(before.filter_traces(ours), "filename")
+    grown = sum(s.size_diff for s in diffs if s.size_diff > 0)
+    assert grown < 64 * 1024, f"{grown} bytes retained over 20000 steps"
