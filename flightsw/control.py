@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, law_step, reset_state
+from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, law_step_arrays,
+                          reset_state)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.vehicle import VehicleData, vehicle_record
 
@@ -26,8 +27,10 @@ class AttitudeController:
         self.outputs = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
         self.params = params
         write_law_record(params, self._p)
-        # Record views handed to the compiled law, made once.
-        self._args = (self._p[0], self._veh[0], self.state[0], self.inputs[0], self.outputs[0])
+        # The inputs as a float64 vector (fields in flightsw.laws.INPUT_INDEX order): the
+        # cheapest way to write them from Python.
+        self.input_vector = self.inputs.view(np.float64)
+        self._args = (self._p, self._veh, self.state, self.inputs, self.outputs)
 
     def set_param(self, name: str, value: float) -> None:
         """Change one parameter (checked; raises ParameterError). Call between ticks."""
@@ -35,7 +38,7 @@ class AttitudeController:
         write_law_record(self.params, self._p)
 
     def reset(self) -> None:
-        reset_state(self._args[2], self._args[3])
+        reset_state(self.state[0], self.inputs[0])
 
     def step(self) -> None:
-        law_step(*self._args)
+        law_step_arrays(*self._args)

@@ -1,7 +1,9 @@
 """The attitude control law: fixed-time disturbance observers (Eqs. 38-41), the
 backstepping controller (Eqs. 44-45) and the nonlinear first-order filter (Eq. 32).
 
-Pure arithmetic on preallocated records: ``law_step(params, veh, state, inp, out)`` reads
+Compiled with numba's numpy error model: a division by zero gives inf or nan, never an
+exception, and the non-finite guard turns it into the safe output. Pure arithmetic on
+preallocated records: ``law_step(params, veh, state, inp, out)`` reads
 the inputs, updates the state in place and writes the outputs; it allocates nothing, does
 no I/O, reads no clock and logs nothing. Compiled with numba so that the offline runner,
 the flight software process and the Monte Carlo campaigns all call this one function.
@@ -43,7 +45,7 @@ LAW_OUTPUTS_DTYPE = np.dtype([
 FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sig(x, r):
     """sig(x)^r = |x|^r sign(x)."""
     if x > 0.0:
@@ -53,12 +55,12 @@ def sig(x, r):
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def observer_rates(e_scaled, kappa_a, kappa_b, eps, a_o, b_o):
     """Innovation terms of Eqs. 38-41 for one channel, e_scaled = (y - y_hat) / eps:
     returns (kappa_a phi_a(e), (kappa_b / eps) phi_b(e))."""
@@ -67,13 +69,13 @@ def observer_rates(e_scaled, kappa_a, kappa_b, eps, a_o, b_o):
     return kappa_a * phi_a, kappa_b / eps * phi_b
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def filter_rate(y1, tau, r1, r2):
     """Nonlinear first-order filter, Eq. 32: omega_zd' for y1 = omega_zd - omega_zc."""
     return -(sig(y1, r1) + sig(y1, r2)) / tau
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def reset_state(state, inp):
     """(Re-)initialise the law at the measured state: observers at the measurement with
     zero disturbance estimates; the filter output is set on the next step."""
@@ -85,7 +87,7 @@ def reset_state(state, inp):
     state.initialized = 0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def law_step(p, veh, state, inp, out):
     """One step of observer + controller + filter (see module docstring)."""
     if state.initialized == 0:
@@ -158,3 +160,15 @@ def law_step(p, veh, state, inp, out):
     out.f_alpha = f_alpha
     out.f_omega = f_omega
     out.g1 = g1
+
+
+@njit(cache=True, error_model="numpy")
+def law_step_arrays(p, veh, state, inp, out):
+    """``law_step`` on the one-element record arrays themselves: called from Python, numba
+    types arrays faster than record scalars (1.5 us against 6 us a call)."""
+    law_step(p[0], veh[0], state[0], inp[0], out[0])
+
+
+# Index of each input field in the input record viewed as float64 (every field is f8).
+INPUT_INDEX = {name: i for i, name in enumerate(LAW_INPUTS_DTYPE.names)}
+assert all(LAW_INPUTS_DTYPE[n] == np.float64 for n in LAW_INPUTS_DTYPE.names)

@@ -20,7 +20,7 @@ from numba import njit
 from link.aero import aero_forces, elevator_moment_slope, wing_centroid_x
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def onboard_terms(veh, v_m_s, alpha, theta, omega, delta, chi1, chi2):
     """Returns (f_alpha [rad/s], f_omega [rad/s^2], g1 [1/s^2]) of Eq. 28.
 

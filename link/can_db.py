@@ -17,3 +17,8 @@ def database() -> cantools.database.can.Database:
 def signal_resolution(frame: str, signal: str) -> float:
     """Scale (one LSB, in the signal's unit) of a signal of the DBC."""
     return float(database().get_message_by_name(frame).get_signal_by_name(signal).scale)
+
+
+def cycle_time_s(frame: str) -> float:
+    """The frame's GenMsgCycleTime, in seconds."""
+    return database().get_message_by_name(frame).cycle_time * 1e-3

@@ -100,3 +100,22 @@ def load_scenarios(path: str | Path | None = None) -> dict[int, Scenario]:
     if not out:
         raise DataFileError(src, "scenario", "no scenario defined")
     return out
+
+
+def resolve_case(scenario_id: int, case: str | None) -> tuple[Scenario, Case]:
+    """The scenario and one of its cases: by 1-based index or name (default: the first).
+    Raises HmwError naming --scenario or --case."""
+    from link.errors import HmwError
+
+    scenarios = load_scenarios()
+    if scenario_id not in scenarios:
+        raise HmwError(f"--scenario: no scenario {scenario_id} (the paper has {sorted(scenarios)})")
+    sc = scenarios[scenario_id]
+    if case is None:
+        return sc, sc.cases[0]
+    names = [c.name for c in sc.cases]
+    if case.isdigit() and 1 <= int(case) <= len(sc.cases):
+        return sc, sc.cases[int(case) - 1]
+    if case in names:
+        return sc, sc.cases[names.index(case)]
+    raise HmwError(f"--case: scenario {scenario_id} has cases 1-{len(names)} ({', '.join(names)}), got {case!r}")

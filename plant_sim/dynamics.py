@@ -150,6 +150,15 @@ def derivatives(x, t, delta_cmd, chi1_cmd, chi2_cmd, veh, cfg, dx, aux):
     aux[A_CHI2] = chi2
 
 
+LOST_ALPHA_RAD = 1.0   # |alpha| beyond 57 deg: the vehicle is lost
+
+
+@njit(cache=True)
+def vehicle_lost(x):
+    """True when |alpha| left the envelope or the state is no longer finite."""
+    return not (abs(x[IALPHA]) < LOST_ALPHA_RAD and math.isfinite(x[IV] + x[IOMEGA] + x[ITHETA]))
+
+
 # Workspace of rk4_step: rows k1..k4, stage state, stage auxiliaries; wide enough for both.
 WORK_ROWS = 6
 WORK_COLS = max(N_STATE, N_AUX)

@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from link.can_db import signal_resolution
+from link.can_db import cycle_time_s, signal_resolution
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV
 
 # Measured channels, in this order.
@@ -23,7 +23,12 @@ SENSOR_DTYPE = np.dtype([
     ("noise", "f8", (N_MEAS,)),       # 1-sigma white noise, SI units
     ("bias", "f8", (N_MEAS,)),
     ("resolution", "f8", (N_MEAS,)),  # 0: no quantization
+    ("divider", "i8", (N_MEAS,)),     # sampled every `divider` control ticks (<= 1: every tick)
 ])
+
+# The frame that carries each measured channel: its cycle time is the sensor's rate.
+FRAME_OF = ("PLANT_AIR_DATA", "PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_INERTIAL",
+            "PLANT_ACTUATORS", "PLANT_ACTUATORS", "PLANT_ACTUATORS")
 
 # Default noise (1 sigma), project choices documented in docs/model.md.
 DEFAULT_NOISE = {
@@ -51,12 +56,22 @@ def can_resolutions() -> np.ndarray:
     ])
 
 
-def sensor_record(realistic: bool, noise_scale: float = 1.0) -> np.ndarray:
-    """Ideal sensors (exact) or the realistic set (CAN resolutions and default noise)."""
+def sample_dividers(control_rate_hz: float) -> np.ndarray:
+    """Control ticks between two samples of each channel: its frame's cycle time in the DBC
+    over the control period (at least 1)."""
+    return np.array([max(1, int(round(cycle_time_s(f) * control_rate_hz))) for f in FRAME_OF])
+
+
+def sensor_record(realistic: bool, noise_scale: float = 1.0,
+                  control_rate_hz: float = 1000.0) -> np.ndarray:
+    """Ideal sensors (exact, every tick) or the realistic set (CAN resolutions, default
+    noise, each channel at its frame's rate)."""
     rec = np.zeros(1, dtype=SENSOR_DTYPE)
+    rec[0]["divider"] = 1
     if realistic:
         rec[0]["resolution"] = can_resolutions()
         rec[0]["noise"] = noise_scale * np.array([DEFAULT_NOISE[n] for n in MEAS_NAMES])
+        rec[0]["divider"] = sample_dividers(control_rate_hz)
     return rec
 
 
@@ -66,9 +81,18 @@ def seed_noise(seed):
 
 
 @njit(cache=True)
-def measure(x, cfg, out):
-    """Fill ``out`` (N_MEAS) with the measured value of each channel."""
+def sampled(cfg, i, tick):
+    """True when channel i takes a new sample at control tick ``tick``."""
+    return cfg.divider[i] <= 1 or tick % cfg.divider[i] == 0
+
+
+@njit(cache=True)
+def measure(x, cfg, out, tick):
+    """Update in ``out`` (N_MEAS) the channels sampled at control tick ``tick``; the others
+    hold their last sample (the first call, at tick 0, samples every channel)."""
     for i in range(N_MEAS):
+        if not sampled(cfg, i, tick):
+            continue
         y = x[_STATE_OF[i]] + cfg.bias[i]
         if cfg.noise[i] > 0.0:
             y += cfg.noise[i] * np.random.standard_normal()

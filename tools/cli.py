@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from link.errors import HmwError
+from link.rt import default_cpu
 
 EXIT_USAGE = 2
 
@@ -90,6 +91,119 @@ def cmd_trim(args) -> int:
     return 0
 
 
+def _uncertainty(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number between -0.9 and 0.9, got {text!r}") from None
+    if not (math.isfinite(v) and -0.9 <= v <= 0.9):
+        raise argparse.ArgumentTypeError(f"expected a number between -0.9 and 0.9, got {text!r}")
+    return v
+
+
+def _scenario_id(text: str) -> int:
+    ids = _scenario_list(text)
+    if len(ids) != 1:
+        raise argparse.ArgumentTypeError(f"--scenario: one scenario (1-5), got {text!r}")
+    return ids[0]
+
+
+def _rate(text: str) -> float:
+    from link.protocol import period_steps
+
+    v = _positive_float(text)
+    try:
+        period_steps(v)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--rate: ")) from None
+    return v
+
+
+def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
+    """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`."""
+    from link.scenarios import CONTROLLERS
+
+    p.add_argument("--scenario", type=_scenario_id, default=2, help="the paper's scenario 1-5 (default: 2)")
+    p.add_argument("--case", default=None, help="case of the scenario: 1-based index or name, e.g. 'Ts=3' (default: the first)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall clock")
+    p.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate; must divide 10 kHz (default: 1000)")
+    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds (default: 10)")
+    p.add_argument("--no-rt", action="store_true",
+                   help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
+    if node in (None, "plant"):
+        p.add_argument("--uncertainty", type=_uncertainty, default=None, metavar="U",
+                       help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in Scenario 2)")
+        p.add_argument("--seed", type=int, default=1, help="sensor-noise seed (default: 1)")
+        p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                       help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
+        p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
+                       help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
+    if node in (None, "fsw"):
+        p.add_argument("--controller", choices=CONTROLLERS, default="fixed-time", help="control law variant (default: fixed-time)")
+    if node is not None:
+        p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.npz and {node}.json go (default: runs/{node}-<timestamp>/)")
+        p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
+        p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
+        p.add_argument("--hub-port", type=_positive_int, default=54701, help="port of the hub when no interface is configured (default: 54701)")
+        p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+        p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
+
+
+def _rt_priority(args, priority: int) -> int | None:
+    """Real-time scheduling for the realtime mode only: in lockstep the nodes take turns
+    and a SCHED_FIFO node would only take CPU from the hub between them."""
+    return priority if args.mode == "realtime" and not args.no_rt else None
+
+
+def cmd_hub(args) -> int:
+    from link.hub import run_hub
+
+    if args.rt:
+        from link.rt import apply_and_report
+
+        apply_and_report("hub", 75, default_cpu("plant"))
+    return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file)
+
+
+def cmd_plant(args) -> int:
+    from plant_sim.app import PlantSettings, main as plant_main
+
+    return plant_main(PlantSettings(
+        scenario=args.scenario, case=args.case, uncertainty=args.uncertainty, mode=args.mode,
+        rate_hz=args.rate, duration_s=args.duration, seed=args.seed, servo_wn_rad_s=args.servo_wn,
+        servo_rate_deg_s=args.servo_rate, out=Path(args.out) if args.out else _timestamp_dir("plant-"),
+        can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
+        realtime_priority=_rt_priority(args, 70), cpus=default_cpu("plant") if _rt_priority(args, 70) else None,
+        ready_file=args.ready_file, start_file=args.start_file))
+
+
+def cmd_fsw(args) -> int:
+    from flightsw.app import FswSettings, main as fsw_main
+
+    return fsw_main(FswSettings(
+        scenario=args.scenario, case=args.case, controller=args.controller, mode=args.mode,
+        rate_hz=args.rate, duration_s=args.duration, out=Path(args.out) if args.out else _timestamp_dir("fsw-"),
+        can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
+        realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
+        ready_file=args.ready_file, start_file=args.start_file))
+
+
+def cmd_run(args) -> int:
+    from link.scenarios import resolve_case
+    from tools.flight import Flight, FlightSpec, print_summary
+
+    resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
+    out = Path(args.out) if args.out else _timestamp_dir("")
+    spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
+                      uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
+                      duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
+                      servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet)
+    summary = Flight(spec).fly()
+    print_summary(summary, out)
+    return 0 if summary["completed"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hmw", description=(
         "Flight software of a hypersonic morphing waverider (Fang et al. 2024) and its plant "
@@ -123,6 +237,46 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Trim of the vehicle at V0 over chi and alpha, and the control-authority budget.")
     t.add_argument("--vehicle", metavar="FILE", default=None, help="vehicle data file (default: the packaged one)")
     t.set_defaults(func=cmd_trim)
+
+    f = sub.add_parser("run", help="fly one scenario as three processes (hub, plant, flight software) over CAN",
+                       description=(
+                           "Start the hub, the plant simulator and the flight software as three "
+                           "processes, start both nodes on one epoch, wait for the flight, collect the "
+                           "artifacts and print a summary. Writes DIR/summary.json, DIR/can.log (every "
+                           "frame, decodable with link/data/hmw.dbc), DIR/plant.npz, DIR/fsw.npz and each "
+                           "process's log. Exit 0 only if the flight completed. Ctrl-C stops all three."))
+    _flight_args(f, None)
+    f.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/<timestamp>/)")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(func=cmd_run)
+
+    h = sub.add_parser("hub", help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
+                       description=(
+                           "Serve a python-can virtual bus over python-can-remote's WebSocket protocol "
+                           "on 127.0.0.1, with bounded per-client queues; optionally log every frame. "
+                           "Clients: can.Bus(interface='remote', channel='ws://127.0.0.1:PORT/')."))
+    h.add_argument("--port", type=int, default=54701, help="TCP port on 127.0.0.1; 0 picks a free one (default: 54701)")
+    h.add_argument("--channel", default="hmw", help="virtual channel name (default: hmw)")
+    h.add_argument("--log", type=Path, default=None, metavar="FILE", help="write every frame to FILE (python-can .log format)")
+    h.add_argument("--sim-rate", type=_rate, default=None, metavar="HZ",
+                   help="lockstep: stamp the log in simulated time at this control rate (byte-identical reruns)")
+    h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
+    h.add_argument("--rt", action="store_true", help="SCHED_FIFO 75 on the plant's CPU (the hub is on the realtime path)")
+    h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+    h.set_defaults(func=cmd_hub)
+
+    pl = sub.add_parser("plant", help="the plant simulator process on its own",
+                        description="Run the plant simulator node against a CAN bus (the hub by default, or any python-can bus).")
+    _flight_args(pl, "plant")
+    pl.set_defaults(func=cmd_plant)
+
+    fs = sub.add_parser("fsw", help="the flight software process on its own",
+                        description="Run the flight software node against a CAN bus (the hub by default, or any python-can bus).")
+    _flight_args(fs, "fsw")
+    fs.add_argument("--phase-us", type=float, default=250.0, help="realtime: tick phase after the plant's sample (default: 250)")
+    fs.add_argument("--sensor-wait-us", type=float, default=500.0,
+                    help="realtime: how long a tick may wait for its own inertial sample (default: 500)")
+    fs.set_defaults(func=cmd_fsw)
     return p
 
 

@@ -11,7 +11,6 @@ the sampling of the chosen mode:
   elevator servo with its limits and the rate-limited wing drives act on the truth.
 """
 
-import math
 
 import numpy as np
 from numba import njit
@@ -20,7 +19,8 @@ from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import law_step
 from flightsw.onboard_model import onboard_terms
 from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2,
-                                IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step)
+                                IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step,
+                                vehicle_lost)
 from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS,
                                measure)
 
@@ -35,7 +35,6 @@ LOG_CHANNELS = (
  L_FAULT) = range(len(LOG_CHANNELS))
 N_LOG = len(LOG_CHANNELS)
 
-DIVERGED_ALPHA_RAD = 1.0   # |alpha| beyond 57 deg: the vehicle is lost
 
 
 @njit(cache=True)
@@ -61,7 +60,7 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
     for k in range(n_steps):
         t = k * dt
         if k % ctrl_div == 0:
-            measure(x, sens_cfg, meas)
+            measure(x, sens_cfg, meas, k // ctrl_div)
             law_in.alpha = meas[M_ALPHA]
             law_in.v = meas[M_V]
             law_in.omega = meas[M_OMEGA]
@@ -116,6 +115,6 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
             row += 1
         tv += abs(x[IDELTA] - delta_prev)
         delta_prev = x[IDELTA]
-        if not (abs(x[IALPHA]) < DIVERGED_ALPHA_RAD and math.isfinite(x[IV] + x[IOMEGA] + x[ITHETA])):
+        if vehicle_lost(x):
             return k + 1
     return n_steps

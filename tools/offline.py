@@ -3,7 +3,6 @@ compiled closed loop, and compute the metrics of the paper's claims."""
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -11,11 +10,11 @@ import numpy as np
 
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
 from flightsw.params import ParameterSet, LAW_PARAMS_DTYPE, write_law_record
-from link.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2, DURATION_S, STEP_S
+from link.scenarios import DURATION_S, STEP_S
 from link.vehicle import VehicleData, load_vehicle, vehicle_record
-from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_STATE, PLANT_DTYPE
+from plant_sim import setup
+from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
-from plant_sim.trim import trim_point
 from tools import closed_loop as cl
 from tools.metrics import compute_metrics
 
@@ -62,32 +61,9 @@ class RunResult:
                 "metrics": self.metrics}
 
 
-def initial_state(veh: VehicleData, veh_nom_rec: np.ndarray, alpha0_deg: float) -> np.ndarray:
-    """V0, alpha0, theta0 = alpha0 (level flight), omega = 0, elevator at nominal trim."""
-    x = np.zeros(N_STATE)
-    a0 = math.radians(alpha0_deg)
-    x[IV], x[IALPHA], x[ITHETA], x[IOMEGA] = veh.velocity0_m_s, a0, a0, 0.0
-    x[IDELTA] = trim_point(veh_nom_rec, veh.velocity0_m_s, a0, 0.0)["delta_rad"]
-    x[ICHI1] = x[ICHI2] = 0.0
-    return x
-
-
 def plant_config(veh: VehicleData, spec: RunSpec) -> np.ndarray:
-    cfg = np.zeros(1, dtype=PLANT_DTYPE)
-    c = cfg[0]
-    c["d_alpha_amp"] = D_ALPHA_AMP_RAD_S if spec.disturbance else 0.0
-    c["d_omega_amp"] = D_OMEGA_AMP_RAD_S2 if spec.disturbance else 0.0
-    c["servo"] = 1 if spec.realistic else 0
-    c["servo_wn"] = spec.servo_wn_rad_s or veh.elevator_wn_rad_s
-    c["servo_zeta"] = veh.elevator_zeta
-    c["delta_limit"] = veh.elevator_limit_rad if spec.realistic else math.pi
-    rate = math.radians(spec.servo_rate_deg_s) if spec.servo_rate_deg_s else veh.elevator_rate_limit_rad_s
-    c["delta_rate_limit"] = rate if spec.realistic else 1e6
-    c["wing_tau"] = veh.wing_tau_s
-    c["wing_rate_limit"] = veh.wing_rate_limit_per_s if spec.realistic else 1e6
-    c["chi_max_left"] = 1.0
-    c["chi_max_right"] = spec.chi1   # Scenario 5: asymmetry as the right panel's travel limit
-    return cfg
+    return setup.plant_config(veh, spec.realistic, spec.disturbance, spec.chi1,
+                              spec.servo_wn_rad_s, spec.servo_rate_deg_s)
 
 
 def law_parameters(spec: RunSpec) -> ParameterSet:
@@ -108,10 +84,10 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     law_s = np.zeros(1, dtype=LAW_STATE_DTYPE)
     law_in = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
     law_out = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
-    x = initial_state(veh, veh_nom, spec.alpha0_deg)
+    x = setup.initial_state(veh, veh_nom, spec.alpha0_deg)
     law_s[0]["last_good_delta"] = x[IDELTA]
     cfg = plant_config(veh, spec)
-    sens = sensor_record(spec.realistic)
+    sens = sensor_record(spec.realistic, control_rate_hz=spec.control_rate_hz)
     n_steps = int(round(spec.duration_s / spec.step_s))
     ctrl_div = max(1, int(round(1.0 / (spec.control_rate_hz * spec.step_s)))) if spec.realistic else 1
     log_div = max(1, int(round(1.0 / (LOG_RATE_HZ * spec.step_s))))

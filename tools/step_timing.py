@@ -14,7 +14,8 @@ from flightsw.params import ParameterSet
 from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
-from tools.offline import RunSpec, initial_state, plant_config, run, warm_up
+from plant_sim.setup import initial_state
+from tools.offline import RunSpec, plant_config, run, warm_up
 
 
 def _percentiles(fn, n: int = 20000) -> tuple[float, float]:

@@ -1,0 +1,357 @@
+"""The flight software process (`hmw fsw`): executive, rate groups, bus I/O, the law.
+
+Wiring (the one place it is done, ``FswNode._wire``), in call order within a tick:
+  control  every tick   take the newest valid frames, run observers + controller + filter,
+                        limit the elevator command to the vehicle's travel
+  morph    100 Hz       the morph manager's schedule; FSW_MORPH_CMD (both wings)
+  status   10 Hz        FSW_STATUS heartbeat
+  output   every tick   FSW_ELEVATOR_CMD, last, stamped with the sensor tick it answers
+  health   1 Hz         input freshness, worst cycle of the last second
+
+The onboard model sees the wings' measured chi (PLANT_ACTUATORS), never the command.
+Writes ``fsw.npz`` (per tick: what the software knew and did) and ``fsw.json`` (loop and
+frame accounting, events) in its output folder.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightsw.control import AttitudeController
+from flightsw.executive import Executive, RateGroup
+from flightsw.guidance import alpha_reference, morph_command
+from flightsw.laws import FAULT_NONE, INPUT_INDEX
+from flightsw.params import ParameterSet
+from link import protocol as pr
+from link.rt import apply_and_report, default_cpu, freeze_gc
+from link.scenarios import resolve_case
+from link.transport import BusDown, RxTable, TxFrame, open_bus, poll
+from link.vehicle import load_vehicle
+
+RAD = math.pi / 180.0
+
+FSW_CHANNELS = ("tick", "t_s", "sensor_tick", "alpha_meas_rad", "omega_meas_rad_s", "alpha_ref_rad",
+                "delta_cmd_rad", "d_alpha_hat_rad_s", "d_omega_hat_rad_s2", "omega_zc_rad_s",
+                "omega_zd_rad_s", "fault", "chi_cmd", "s2a_us")
+(F_TICK, F_T, F_STICK, F_ALPHA, F_OMEGA, F_ALPHA_REF, F_DELTA_CMD, F_DA_HAT, F_DW_HAT, F_WZC,
+ F_WZD, F_FAULT, F_CHI_CMD, F_S2A) = range(len(FSW_CHANNELS))
+N_FSW = len(FSW_CHANNELS)
+
+(_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
+    INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot"))
+
+HEALTH_STALE_S = 0.05      # an input older than this is reported by the health group
+
+
+@dataclass
+class FswSettings:
+    scenario: int = 2
+    case: str | None = None
+    controller: str = "fixed-time"
+    mode: str = "lockstep"
+    rate_hz: float = pr.DEFAULT_RATE_HZ
+    duration_s: float = 10.0
+    out: Path = Path(".")
+    can_interface: str | None = None
+    can_channel: str | None = None
+    hub_port: int = 54701
+    realtime_priority: int | None = 80
+    cpus: list[int] | None = None
+    phase_us: float = 250.0
+    sensor_wait_us: float = 500.0
+    ready_file: Path | None = None
+    start_file: Path | None = None
+    params: dict | None = None
+
+
+class FswNode:
+    def __init__(self, s: FswSettings, bus=None):
+        self.s = s
+        _, case = resolve_case(s.scenario, s.case)
+        overrides = {"MRPH_TS": case.ts_s, **(s.params or {})}
+        self.params = ParameterSet.for_variant(s.controller, overrides)
+        self.vehicle = load_vehicle()
+        self.ctl = AttitudeController(self.vehicle, self.params)
+        self.delta_limit = self.vehicle.elevator_limit_rad
+        self.period_s = 1.0 / s.rate_hz
+        self.period_ns = round(1e9 / s.rate_hz)
+        self.n_ticks = int(round(s.duration_s * s.rate_hz))
+        self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
+        self._air = self.rx.by_name["PLANT_AIR_DATA"]
+        self._imu = self.rx.by_name["PLANT_INERTIAL"]
+        self._act = self.rx.by_name["PLANT_ACTUATORS"]
+        self._sim = self.rx.by_name["SIM_TICK"]
+        self.tx_elev = TxFrame("FSW_ELEVATOR_CMD")
+        self.tx_morph = TxFrame("FSW_MORPH_CMD")
+        self.tx_status = TxFrame("FSW_STATUS")
+        self.log = np.full((self.n_ticks + 1, N_FSW), np.nan)
+        self.s2a_ns = np.zeros(self.n_ticks + 1, dtype=np.int64)
+        self.n_s2a = 0
+        self.mode = pr.NODE_INIT
+        self.faults = 0
+        self.events: list[dict] = []
+        self.bus = bus
+        self.epoch_ns = 0
+        self.sensor_tick = -1          # unwrapped tick of the newest inertial sample
+        self.t_sensor_ns = 0           # when it arrived
+        self.sensor_waits = 0          # realtime: ticks that waited for their sample
+        self.sensor_misses = 0         # realtime: ticks that ran on an older sample
+        self.chi_cmd = 0.0
+        self.wall_s = 0.0
+        self.inputs_ready = False
+        self.stop_requested = False
+        self.completed = False
+        self.sched: dict = {}
+        self._worst_compute_ns = 0
+        self._stale_reported = False
+        self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
+                              phase_ns=round(s.phase_us * 1e3))
+        self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
+        self._in = self.ctl.input_vector
+        self._in[INPUT_INDEX["dt"]] = self.period_s
+        self.ctl.state[0]["last_good_delta"] = 0.0
+
+    def _wire(self) -> list[RateGroup]:
+        div = lambda frame_s: max(1, round(frame_s * self.s.rate_hz))  # noqa: E731
+        return [
+            RateGroup("control", 1, self.control),
+            RateGroup("morph", div(self.tx_morph.codec.cycle_time_s), self.morph),
+            RateGroup("status", div(self.tx_status.codec.cycle_time_s), self.status),
+            RateGroup("output", 1, self.output),
+            RateGroup("health", div(1.0), self.health),
+        ]
+
+    def event(self, kind: str, text: str, t_s: float | None = None) -> None:
+        self.events.append({"t_s": round(self.exec.tick * self.period_s if t_s is None else t_s, 6),
+                            "kind": kind, "text": text})
+
+    # --- bus input ----------------------------------------------------------------------
+    def _take(self, msg) -> None:
+        f = self.rx.feed(msg)
+        if f is self._imu:
+            k = self.exec.tick if self.sensor_tick < 0 else self.sensor_tick
+            wire = int(f.values[2])
+            self.sensor_tick = k + ((wire - k + pr.TICK_MOD // 2) % pr.TICK_MOD) - pr.TICK_MOD // 2
+            self.t_sensor_ns = time.monotonic_ns()
+
+    def drain(self) -> None:
+        while True:
+            msg = poll(self.bus, 0.0)
+            if msg is None:
+                return
+            self._take(msg)
+
+    def wait_sim_tick(self) -> int | None:
+        """Lockstep: block until SIM_TICK; return the tick it announces."""
+        last_heard = time.monotonic()
+        next_beat = 0.0
+        while not self.stop_requested:
+            msg = poll(self.bus, 0.05)
+            now = time.monotonic()
+            if msg is None:
+                if self.mode == pr.NODE_STANDBY and self.s.start_file is None and now >= next_beat:
+                    self.status(0)
+                    next_beat = now + 0.1
+                if now - last_heard > pr.LOCKSTEP_TIMEOUT_S and self.mode == pr.NODE_RUN:
+                    self.event("plant-silent", f"no SIM_TICK in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                    return None
+                continue
+            last_heard = now
+            self._take(msg)
+            if self._sim.fresh:
+                self._sim.fresh = False
+                self.mode = pr.NODE_RUN
+                wire = int(self._sim.values[0])
+                k = self.exec.ticks
+                return k + ((wire - k) % pr.TICK_MOD)
+        return None
+
+    # --- rate groups --------------------------------------------------------------------
+    def control(self, k: int) -> None:
+        self.drain()
+        if self.s.mode == "realtime" and self.sensor_tick < k:
+            self.sensor_waits += 1
+            t_wait = time.monotonic_ns()
+            t_end = t_wait + round(self.s.sensor_wait_us * 1e3)
+            while self.sensor_tick < k:
+                left = t_end - time.monotonic_ns()
+                if left <= 0:
+                    self.sensor_misses += 1
+                    break
+                msg = poll(self.bus, left * 1e-9)
+                if msg is not None:
+                    self._take(msg)
+            self.exec.io_wait_ns += time.monotonic_ns() - t_wait
+        if not self.inputs_ready:
+            if not (self._air.received and self._imu.received and self._act.received):
+                return                       # no command before every input has been heard
+            self.inputs_ready = True
+        t = k * self.period_s
+        a_c, a_c_dot = alpha_reference(t)
+        air, imu, act = self._air.values, self._imu.values, self._act.values
+        alpha, omega = air[0] * RAD, imu[0] * RAD
+        v = self._in
+        v[_I_ALPHA] = alpha
+        v[_I_V] = air[1]
+        v[_I_OMEGA] = omega
+        v[_I_THETA] = imu[1] * RAD
+        v[_I_DELTA] = act[0] * RAD
+        v[_I_CHI1] = act[1]
+        v[_I_CHI2] = act[2]
+        v[_I_ALPHA_C] = a_c
+        v[_I_ALPHA_C_DOT] = a_c_dot
+        self.ctl.step()
+        out = self.ctl.outputs[0]
+        d, fault = out["delta_cmd"], out["fault"]
+        lim = self.delta_limit
+        d = lim if d > lim else (-lim if d < -lim else d)
+        self.tx_elev.values[0] = d / RAD
+        self.tx_elev.values[1] = pr.wire_tick(max(self.sensor_tick, 0))
+        if fault != FAULT_NONE:
+            self.faults |= 1 << int(fault)
+        row = self.log[min(k, self.log.shape[0] - 1)]
+        row[F_TICK] = k
+        row[F_T] = t
+        row[F_STICK] = self.sensor_tick
+        row[F_ALPHA] = alpha
+        row[F_OMEGA] = omega
+        row[F_ALPHA_REF] = a_c
+        row[F_DELTA_CMD] = d
+        row[F_DA_HAT] = out["d_alpha_hat"]
+        row[F_DW_HAT] = out["d_omega_hat"]
+        row[F_WZC] = out["omega_zc"]
+        row[F_WZD] = out["omega_zd"]
+        row[F_FAULT] = fault
+        row[F_CHI_CMD] = self.chi_cmd
+
+    def morph(self, k: int) -> None:
+        self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
+        v = self.tx_morph.values
+        v[0] = v[1] = self.chi_cmd
+        v[2] = self.params["MRPH_ENABLE"]
+        self.tx_morph.send(self.bus)
+
+    def status(self, k: int) -> None:
+        v = self.tx_status.values
+        v[0] = self.mode
+        v[1] = self.faults & 0xFFFF
+        v[2] = k * self.period_s
+        self.tx_status.send(self.bus)
+
+    def output(self, k: int) -> None:
+        if not self.inputs_ready:
+            return
+        self.tx_elev.send(self.bus)
+        now = time.monotonic_ns()
+        if self.sensor_tick >= 0:
+            if self.s.mode == "realtime":   # from the sample instant on the shared clock
+                s2a = now - (self.epoch_ns + self.sensor_tick * self.period_ns)
+            else:                           # lockstep: from the sample's arrival
+                s2a = now - self.t_sensor_ns
+            self.s2a_ns[self.n_s2a % self.s2a_ns.size] = s2a
+            self.n_s2a += 1
+            self.log[min(k, self.log.shape[0] - 1), F_S2A] = s2a * 1e-3
+
+    def health(self, k: int) -> None:
+        now = time.monotonic()
+        stale = [f.codec.name for f in (self._air, self._imu, self._act)
+                 if f.received and now - f.t_rx > HEALTH_STALE_S and self.s.mode == "realtime"]
+        if stale and not self._stale_reported:
+            self.event("stale-input", ", ".join(stale))
+        self._stale_reported = bool(stale)
+
+    # --- process ------------------------------------------------------------------------
+    def run(self) -> int:
+        s = self.s
+        s.out.mkdir(parents=True, exist_ok=True)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on_signal)
+        self._warm_up()
+        cpus = s.cpus if s.cpus is not None else (default_cpu("fsw") if s.realtime_priority else None)
+        self.sched = apply_and_report("fsw", s.realtime_priority, cpus)
+        t0 = time.monotonic()
+        try:
+            if self.bus is None:
+                self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+            self.mode = pr.NODE_STANDBY
+            epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
+            freeze_gc()
+            if epoch is not None:
+                self.fly(epoch)
+        except BusDown as exc:
+            self.event("bus-down", str(exc))
+        finally:
+            self.wall_s = time.monotonic() - t0
+            if self.stop_requested:
+                self.event("stopped", "stop requested")
+            self.write_outputs()
+            if self.bus is not None:
+                self.bus.shutdown()
+        return 0 if self.completed else 1
+
+    def _warm_up(self) -> None:
+        """Compile (or load) the law before the loop, on a nominal flight condition."""
+        inp = self.ctl.inputs[0]
+        inp["v"] = self.vehicle.velocity0_m_s
+        inp["alpha"] = inp["theta"] = inp["alpha_c"] = math.radians(5.0)
+        self.ctl.step()
+        self.ctl.reset()
+        for name in ("alpha", "theta", "alpha_c", "v"):
+            inp[name] = 0.0
+        inp["dt"] = self.period_s
+
+    def fly(self, epoch_ns: int) -> None:
+        n = self.n_ticks + 1                 # ticks 0..N: the plant's last sample included
+        if self.s.mode == "lockstep":
+            done = self.exec.run_lockstep(self.wait_sim_tick, n)
+        else:
+            if self.s.start_file is None:    # standalone: align on the first inertial sample
+                while self.sensor_tick < 0 and not self.stop_requested:
+                    msg = poll(self.bus, 0.1)
+                    if msg is not None:
+                        self._take(msg)
+                epoch_ns = self.t_sensor_ns - self.sensor_tick * self.period_ns
+                self.exec.tick = self.sensor_tick
+            self.epoch_ns = epoch_ns
+            self.mode = pr.NODE_RUN
+            done = self.exec.run_realtime(epoch_ns, n)
+        self.completed = done
+        self.mode = pr.NODE_DONE if self.completed else self.mode
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.stop_requested = True
+        self.exec.stop()
+
+    def stats(self) -> dict:
+        n = min(self.n_s2a, self.s2a_ns.size)
+        s2a = self.s2a_ns[:n] * 1e-3
+        pct = (lambda q: round(float(np.percentile(s2a, q)), 2) if n else None)
+        return {
+            **self.exec.stats(),
+            "sensor_to_actuator_us": {"p50": pct(50), "p99": pct(99),
+                                      "max": round(float(s2a.max()), 2) if n else None},
+            "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
+            "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
+                       **self.rx.counts()},
+        }
+
+    def write_outputs(self) -> None:
+        rows = min(self.exec.ticks, self.log.shape[0])
+        pr.write_node_outputs(self.s.out, "fsw", {"log": self.log[:rows], "channels": np.array(FSW_CHANNELS)},
+                              {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
+                               "sched": self.sched, "params": self.params.as_dict(), "events": self.events,
+                               **self.stats()}, self.s)
+
+
+def main(settings: FswSettings) -> int:
+    node = FswNode(settings)
+    code = node.run()
+    print(f"hmw fsw: {'completed' if node.completed else 'stopped'} after {node.exec.ticks} ticks; "
+          f"{node.exec.deadline_misses} deadline misses", flush=True)
+    return code

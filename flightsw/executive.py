@@ -1,0 +1,163 @@
+"""The fixed-rate executive: one base tick, rate groups called in a fixed order, and the
+loop's accounting.
+
+Like F Prime's rate groups and PX4's work queue, the executive owns time and the
+components own work: a rate group is a callable run every ``divider`` base ticks, in the
+order of the list it was wired in (flightsw.app wires them, in one place).
+
+Time source:
+- realtime: absolute deadlines ``epoch + k * period + phase`` on the monotonic clock,
+  sleep-then-spin wake-up (link.rt.wait_until). A tick that starts after its successor's
+  deadline is a slip: the skipped deadlines are counted as deadline misses and the loop
+  resumes on the original phase (no drift). A tick whose work ends after the next
+  deadline is an overrun.
+- lockstep: ``wait_tick`` blocks until the plant announces the next tick; the tick is the
+  clock, there are no deadlines to miss, and compute time is still measured.
+
+Tick compute is the time the groups of a tick took, less the time a group declared it
+waited for input (``io_wait_ns``: the control group's wait for its sensor sample).
+
+Accounting, preallocated for ``capacity`` ticks (beyond it the per-tick arrays wrap and
+the histogram keeps counting): wake-up lateness and tick compute per tick, a wake-up
+lateness histogram, ticks, misses and overruns.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from link.rt import DEFAULT_SPIN_NS, wait_until
+
+# Wake-up lateness histogram: 1 us bins to 100 us, then 100 us bins to 10 ms, then overflow.
+HIST_EDGES_US = np.concatenate([np.arange(0, 100, 1.0), np.arange(100, 10_000, 100.0), [np.inf]])
+
+
+@dataclass
+class RateGroup:
+    name: str
+    divider: int                 # runs when tick % divider == 0
+    run: Callable[[int], None]   # called with the tick number
+    calls: int = 0
+    errors: int = 0              # calls that raised (the first is reported through on_error)
+
+
+class Executive:
+    def __init__(self, rate_hz: float, groups: list[RateGroup], capacity: int,
+                 phase_ns: int = 0, spin_ns: int = DEFAULT_SPIN_NS):
+        if any(g.divider < 1 for g in groups):
+            raise ValueError("rate group dividers must be >= 1")
+        self.rate_hz = rate_hz
+        self.period_ns = round(1e9 / rate_hz)
+        self.groups = list(groups)
+        self.phase_ns = phase_ns
+        self.spin_ns = spin_ns
+        self.capacity = max(1, capacity)
+        self.lateness_ns = np.zeros(self.capacity, dtype=np.int64)
+        self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
+        self.hist = np.zeros(HIST_EDGES_US.size - 1, dtype=np.int64)
+        self.ticks = 0
+        self.deadline_misses = 0
+        self.overruns = 0
+        self.tick = 0
+        self.io_wait_ns = 0              # time a group of this tick spent waiting for input
+        self.stop_requested = False
+        self.on_error: Callable[[RateGroup, Exception], None] | None = None
+        self.slow_tick_ns = 0            # test hook: extra busy time injected in one tick
+        self.slow_tick_at = -1
+
+    # --- one tick ---------------------------------------------------------------------
+    def _run_groups(self, k: int) -> None:
+        for g in self.groups:
+            if k % g.divider == 0:
+                try:
+                    g.run(k)
+                except Exception as exc:   # noqa: BLE001 - a fault of one group never stops the loop
+                    if g.errors == 0 and self.on_error is not None:
+                        self.on_error(g, exc)
+                    g.errors += 1
+                g.calls += 1
+        if k == self.slow_tick_at:
+            t_end = time.monotonic_ns() + self.slow_tick_ns
+            while time.monotonic_ns() < t_end:
+                pass
+
+    def _account(self, lateness_ns: int, compute_ns: int) -> None:
+        i = self.ticks % self.capacity
+        self.lateness_ns[i] = lateness_ns
+        self.compute_ns[i] = compute_ns
+        us = lateness_ns * 1e-3
+        b = int(us) if us < 100 else (100 + int((us - 100) // 100) if us < 10_000 else self.hist.size - 1)
+        self.hist[max(0, min(b, self.hist.size - 1))] += 1
+        self.ticks += 1
+
+    # --- loops ------------------------------------------------------------------------
+    def run_realtime(self, epoch_ns: int, n_ticks: int) -> bool:
+        """Tick at epoch + k * period + phase through tick n_ticks - 1, or until stop().
+        True if the loop reached its end (missed deadlines included)."""
+        period = self.period_ns
+        k = 0
+        while k < n_ticks and not self.stop_requested:
+            deadline = epoch_ns + k * period + self.phase_ns
+            woke = wait_until(deadline, self.spin_ns)
+            late = woke - deadline
+            if late >= period:               # slipped: skip the deadlines already past
+                skipped = late // period
+                self.deadline_misses += skipped
+                k += skipped
+                if k >= n_ticks:
+                    break
+                deadline += skipped * period
+                late = woke - deadline
+            self.tick = k
+            self.io_wait_ns = 0
+            self._run_groups(k)
+            done = time.monotonic_ns()
+            if done > deadline + period:
+                self.overruns += 1
+            self._account(late, done - woke - self.io_wait_ns)
+            k += 1
+        return k >= n_ticks and not self.stop_requested
+
+    def run_lockstep(self, wait_tick: Callable[[], int | None], n_ticks: int) -> bool:
+        """Run each tick the plant announces (wait_tick returns it, or None to stop).
+        True if n_ticks ticks ran."""
+        while self.ticks < n_ticks and not self.stop_requested:
+            k = wait_tick()
+            if k is None:
+                break
+            woke = time.monotonic_ns()
+            self.tick = k
+            self.io_wait_ns = 0
+            self._run_groups(k)
+            self._account(0, time.monotonic_ns() - woke - self.io_wait_ns)
+        return self.ticks >= n_ticks and not self.stop_requested
+
+    def stop(self) -> None:
+        self.stop_requested = True
+
+    # --- results ----------------------------------------------------------------------
+    def stats(self) -> dict:
+        n = min(self.ticks, self.capacity)
+        lat = self.lateness_ns[:n] * 1e-3
+        comp = self.compute_ns[:n] * 1e-3
+
+        def pct(a, qs):
+            if a.size == 0:
+                return {k: None for k in qs}
+            return {k: round(float(np.percentile(a, q)), 2) for k, q in qs.items()}
+
+        return {
+            "ticks": self.ticks, "deadline_misses": int(self.deadline_misses), "overruns": int(self.overruns),
+            "wake_lateness_us": {**pct(lat, {"p50": 50, "p99": 99, "p999": 99.9}),
+                                 "max": round(float(lat.max()), 2) if n else None},
+            "tick_compute_us": {**pct(comp, {"p50": 50, "p99": 99}),
+                                "max": round(float(comp.max()), 2) if n else None},
+            "wake_lateness_hist": {"edges_us": [float(e) for e in HIST_EDGES_US[:-1]],
+                                   "counts": [int(c) for c in self.hist]},
+            "groups": {g.name: {"divider": g.divider, "calls": g.calls, "errors": g.errors}
+                       for g in self.groups},
+        }

@@ -1,0 +1,84 @@
+"""Real-time services both nodes use: the scheduling set-up and the wait for a deadline.
+
+``setup_realtime`` asks for SCHED_FIFO, CPU affinity and locked memory, and falls back
+gracefully: each request that fails is reported, none is fatal. ``wait_until`` sleeps to
+a little before an absolute deadline on the monotonic clock, then spins to it (a Linux
+sleep wakes 50-100 us late without a real-time policy; the spin takes the rest).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import time
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+DEFAULT_SPIN_NS = 300_000
+
+
+def setup_realtime(priority: int | None, cpus: list[int] | None, lock_memory: bool) -> dict:
+    """Apply what is asked; return {"policy", "priority", "cpus", "mlock", "notes"}."""
+    notes = []
+    policy, prio = "SCHED_OTHER", 0
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            policy, prio = "SCHED_FIFO", priority
+        except (PermissionError, OSError) as exc:
+            notes.append(f"SCHED_FIFO {priority} refused ({exc.strerror or exc}); default scheduler")
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except OSError as exc:
+            notes.append(f"affinity {cpus} refused ({exc.strerror or exc})")
+    mlock = False
+    if lock_memory:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+                mlock = True
+            else:
+                notes.append(f"mlockall refused ({os.strerror(ctypes.get_errno())})")
+        except OSError as exc:
+            notes.append(f"mlockall unavailable ({exc})")
+    return {"policy": policy, "priority": prio, "cpus": sorted(os.sched_getaffinity(0)),
+            "mlock": mlock, "notes": notes}
+
+
+def freeze_gc() -> None:
+    """After start-up: move every object to the permanent generation, no more collections
+    of it in the loop (the loop itself creates no cycles)."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
+def wait_until(deadline_ns: int, spin_ns: int = DEFAULT_SPIN_NS) -> int:
+    """Return at or just after ``deadline_ns`` (time.monotonic_ns); the wake-up time."""
+    now = time.monotonic_ns()
+    ahead = deadline_ns - now - spin_ns
+    if ahead > 0:
+        time.sleep(ahead * 1e-9)
+    now = time.monotonic_ns()
+    while now < deadline_ns:
+        now = time.monotonic_ns()
+    return now
+
+
+def default_cpu(role: str) -> list[int] | None:
+    """Pin the FSW to the last CPU and the plant to the first, when there are two or more."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    return [cpus[-1]] if role == "fsw" else [cpus[0]]
+
+
+def apply_and_report(node: str, priority: int | None, cpus: list[int] | None) -> dict:
+    """setup_realtime, with one log line saying what the node got (and why not, if not)."""
+    sched = setup_realtime(priority, cpus, priority is not None)
+    notes = "".join(f"; {n}" for n in sched["notes"])
+    print(f"hmw {node}: {sched['policy']} priority {sched['priority']}, cpus {sched['cpus']}, "
+          f"mlock {sched['mlock']}{notes}", flush=True)
+    return sched

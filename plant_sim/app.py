@@ -1,0 +1,312 @@
+"""The plant simulator process (`hmw plant`): the truth model on the bus.
+
+Flies the truth model at 10 kHz (RK4) one control period at a time, with the elevator
+servo, the wing actuators and the sensors of the realistic model (plant_sim.setup,
+plant_sim.sensors), and speaks the bench protocol of ``link.protocol``. Writes, in its
+output folder, ``plant.npz`` (the truth at every control tick) and ``plant.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from link import protocol as pr
+from link.rt import apply_and_report, freeze_gc, wait_until
+from link.scenarios import resolve_case
+from link.transport import BusDown, RxTable, TxFrame, open_bus, poll
+from link.vehicle import load_vehicle, vehicle_record
+from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
+                                N_AUX, N_STATE)
+from plant_sim.plant import Plant
+from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, sampled,
+                               seed_noise, sensor_record)
+from plant_sim.setup import initial_state, plant_config
+
+DEG = 180.0 / math.pi
+PLANT_SPIN_NS = 100_000    # realtime: spin the last 100 us before a tick (the FSW spins 300)
+
+# plant.npz "truth": one row per control tick, at the sample instant t_k
+TRUTH_CHANNELS = (("t_s",) + tuple(f"x_{i}" for i in range(N_STATE)) + tuple(f"dx_{i}" for i in range(N_STATE))
+                  + tuple(f"aux_{i}" for i in range(N_AUX)) + ("elev_tv_cum_rad", "delta_applied_rad",
+                                                               "chi_left_cmd", "chi_right_cmd"))
+TR_T = 0
+TR_X = 1
+TR_DX = TR_X + N_STATE
+TR_AUX = TR_DX + N_STATE
+TR_TV = TR_AUX + N_AUX
+TR_DELTA_APPLIED = TR_TV + 1
+TR_CHI_CMD = TR_TV + 2
+N_TRUTH = len(TRUTH_CHANNELS)
+
+
+@dataclass
+class PlantSettings:
+    scenario: int = 2
+    case: str | None = None
+    uncertainty: float | None = None     # None: the scenario's positive value
+    mode: str = "lockstep"
+    rate_hz: float = pr.DEFAULT_RATE_HZ
+    duration_s: float = 10.0
+    seed: int = 1
+    servo_wn_rad_s: float | None = None
+    servo_rate_deg_s: float | None = None
+    out: Path = Path(".")
+    can_interface: str | None = None
+    can_channel: str | None = None
+    hub_port: int = 54701
+    realtime_priority: int | None = None
+    cpus: list[int] | None = None
+    ready_file: Path | None = None
+    start_file: Path | None = None
+
+
+class PlantNode:
+    def __init__(self, s: PlantSettings):
+        self.s = s
+        sc, case = resolve_case(s.scenario, s.case)
+        self.uncertainty = sc.uncertainty if s.uncertainty is None else s.uncertainty
+        veh = load_vehicle()
+        self.period_steps = pr.period_steps(s.rate_hz)
+        self.dt = pr.PLANT_STEP_S
+        self.n_ticks = int(round(s.duration_s * s.rate_hz))
+        x0 = initial_state(veh, vehicle_record(veh), case.alpha0_deg)
+        cfg = plant_config(veh, True, sc.disturbance, case.chi1, s.servo_wn_rad_s, s.servo_rate_deg_s)
+        self._delta_limit = float(cfg[0]["delta_limit"])
+        self._rate_limit = float(cfg[0]["delta_rate_limit"])
+        self._chi_max = (1.0, case.chi1)
+        self._rho = veh.density_kg_m3
+        self.plant = Plant(veh, self.uncertainty, cfg, sensor_record(True, control_rate_hz=s.rate_hz), x0)
+        self._sens = self.plant._sens[0]
+        self.pending_delta = x0[IDELTA]     # lockstep: the command that acts from the next tick
+        self.truth = np.full((self.n_ticks + 1, N_TRUTH), np.nan)
+        self.tx = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS",
+                                           "SIM_TICK", "PLANT_STATUS")}
+        self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
+        self._elev = self.rx.by_name["FSW_ELEVATOR_CMD"]
+        self._morph = self.rx.by_name["FSW_MORPH_CMD"]
+        self._fsw_status = self.rx.by_name["FSW_STATUS"]
+        self._status_div = max(1, round(self.tx["PLANT_STATUS"].codec.cycle_time_s * s.rate_hz))
+        self.tick = 0
+        self.mode = pr.NODE_INIT
+        self.events: list[dict] = []
+        self.stop_requested = False
+        self.commands_late = 0     # realtime: ticks that started without this tick's command
+        self.bus = None
+        self.sched: dict = {}
+        self.wall_s = 0.0
+        self.loop_wall_s = 0.0
+        self.completed = False
+
+    def event(self, kind: str, text: str) -> None:
+        self.events.append({"t_s": round(self.tick / self.s.rate_hz, 6), "kind": kind, "text": text})
+
+    # --- frames ---------------------------------------------------------------------
+    def send_sensors(self) -> None:
+        p, k, cfg = self.plant, self.tick, self._sens
+        p.measure(k)
+        m = p.meas
+        if sampled(cfg, M_ALPHA, k):
+            f = self.tx["PLANT_AIR_DATA"]
+            f.values[0] = m[M_ALPHA] * DEG
+            f.values[1] = m[M_V]
+            f.values[2] = 0.5 * self._rho * m[M_V] ** 2
+            f.send(self.bus)
+        if sampled(cfg, M_OMEGA, k):
+            f = self.tx["PLANT_INERTIAL"]
+            f.values[0] = m[M_OMEGA] * DEG
+            f.values[1] = m[M_THETA] * DEG
+            f.values[2] = pr.wire_tick(k)
+            f.send(self.bus)
+        if sampled(cfg, M_DELTA, k):
+            f = self.tx["PLANT_ACTUATORS"]
+            f.values[0] = m[M_DELTA] * DEG
+            f.values[1] = m[M_CHI1]
+            f.values[2] = m[M_CHI2]
+            f.values[3] = self._actuator_status()
+            f.send(self.bus)
+        if k % self._status_div == 0:
+            f = self.tx["PLANT_STATUS"]
+            f.values[0] = self.mode
+            f.values[1] = 0
+            f.values[2] = k / self.s.rate_hz
+            f.send(self.bus)
+
+    def _actuator_status(self) -> int:
+        x = self.plant.x
+        bits = 0
+        if abs(x[IDELTA]) >= self._delta_limit - 1e-9:
+            bits |= pr.ACT_ELEVATOR_AT_LIMIT
+        if abs(x[IDELTA_DOT]) >= self._rate_limit - 1e-9:
+            bits |= pr.ACT_ELEVATOR_RATE_LIMITED
+        if x[ICHI1] >= self._chi_max[0] - 1e-9:
+            bits |= pr.ACT_LEFT_AT_LIMIT
+        if x[ICHI2] >= self._chi_max[1] - 1e-9:
+            bits |= pr.ACT_RIGHT_AT_LIMIT
+        return bits
+
+    def _take(self, msg) -> None:
+        f = self.rx.feed(msg)
+        if f is self._morph:
+            self.plant.commands[1] = f.values[0]
+            self.plant.commands[2] = f.values[1]
+
+    def record(self) -> None:
+        p, row = self.plant, self.truth[self.tick]
+        row[TR_T] = self.tick / self.s.rate_hz
+        row[TR_X:TR_X + N_STATE] = p.x
+        row[TR_TV] = p.tv[0]
+        row[TR_CHI_CMD] = p.commands[1]
+        row[TR_CHI_CMD + 1] = p.commands[2]
+
+    def fly_period(self) -> bool:
+        ok = self.plant.advance(self.dt, self.period_steps)
+        row = self.truth[self.tick]
+        row[TR_DX:TR_DX + N_STATE] = self.plant.dx0
+        row[TR_AUX:TR_AUX + N_AUX] = self.plant.aux0
+        row[TR_DELTA_APPLIED] = self.plant.commands[0]
+        if not ok:
+            self.mode = pr.NODE_LOST
+            self.event("vehicle-lost", f"|alpha| left the envelope at t = {self.plant.t:.3f} s")
+        return ok
+
+    # --- the two modes ----------------------------------------------------------------
+    def wait_for_fsw(self) -> bool:
+        """Standalone lockstep (no start file): wait for the FSW's heartbeat."""
+        t_end = time.monotonic() + 60.0
+        while not self.stop_requested and time.monotonic() < t_end:
+            msg = poll(self.bus, 0.05)
+            if msg is not None:
+                self._take(msg)
+                if self._fsw_status.received:
+                    return True
+        return False
+
+    def run_lockstep(self) -> None:
+        self.mode = pr.NODE_RUN
+        while True:
+            self.record()
+            self.send_sensors()
+            f = self.tx["SIM_TICK"]
+            f.values[0] = pr.wire_tick(self.tick)
+            f.send(self.bus)
+            if self.tick >= self.n_ticks:
+                self.completed = True
+                return
+            if not self._await_command():
+                return
+            self.plant.commands[0] = self.pending_delta
+            self.pending_delta = math.radians(self._elev.values[0])
+            if not self.fly_period():
+                return
+            self.tick += 1
+
+    def _await_command(self) -> bool:
+        want = pr.wire_tick(self.tick)
+        last_heard = time.monotonic()
+        while not self.stop_requested:
+            msg = poll(self.bus, 0.05)
+            if msg is None:
+                if time.monotonic() - last_heard > pr.LOCKSTEP_TIMEOUT_S:
+                    self.event("fsw-silent", f"no command for tick {self.tick} in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                    return False
+                continue
+            last_heard = time.monotonic()
+            self._take(msg)
+            if self._elev.fresh:
+                self._elev.fresh = False
+                if int(self._elev.values[1]) == want:
+                    return True
+        return False
+
+    def run_realtime(self, epoch_ns: int) -> None:
+        self.mode = pr.NODE_RUN
+        period_ns = round(1e9 / self.s.rate_hz)
+        while not self.stop_requested:
+            wait_until(epoch_ns + self.tick * period_ns, PLANT_SPIN_NS)
+            while True:                      # newest commands, no waiting
+                msg = poll(self.bus, 0.0)
+                if msg is None:
+                    break
+                self._take(msg)
+            if self._elev.fresh:
+                self._elev.fresh = False
+                self.plant.commands[0] = math.radians(self._elev.values[0])
+                if self.tick and int(self._elev.values[1]) != pr.wire_tick(self.tick - 1):
+                    self.commands_late += 1
+            elif self.tick:
+                self.commands_late += 1
+            self.record()
+            self.send_sensors()
+            if self.tick >= self.n_ticks:
+                self.completed = True
+                return
+            if not self.fly_period():
+                return
+            self.tick += 1
+
+    # --- process ----------------------------------------------------------------------
+    def run(self) -> int:
+        s = self.s
+        s.out.mkdir(parents=True, exist_ok=True)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on_signal)
+        seed_noise(s.seed)
+        self.plant.advance(self.dt, 0)              # compile / load before the loop
+        self.sched = apply_and_report("plant", s.realtime_priority, s.cpus)
+        t0 = time.monotonic()
+        try:
+            self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+            epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
+            freeze_gc()
+            t_loop = time.monotonic()
+            if epoch is None:
+                self.event("stopped", "stopped before the start")
+            elif s.mode == "lockstep":
+                if s.start_file is None and not self.wait_for_fsw():
+                    self.event("fsw-silent", "no FSW heartbeat")
+                else:
+                    self.run_lockstep()
+            else:
+                self.run_realtime(epoch)
+        except BusDown as exc:
+            self.event("bus-down", str(exc))
+        finally:
+            self.wall_s = time.monotonic() - t0
+            self.loop_wall_s = time.monotonic() - t_loop if "t_loop" in locals() else 0.0
+            if self.stop_requested:
+                self.event("stopped", "stop requested")
+            if self.completed:
+                self.mode = pr.NODE_DONE
+            self.write_outputs()
+            if self.bus is not None:
+                self.bus.shutdown()
+        return 0 if self.completed else 1
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.stop_requested = True
+
+    def write_outputs(self) -> None:
+        rows = min(self.tick + 1, self.truth.shape[0])
+        summary = {
+            "completed": self.completed, "ticks": self.tick, "uncertainty": self.uncertainty,
+            "mode": self.s.mode, "wall_s": self.wall_s, "loop_wall_s": self.loop_wall_s, "sched": self.sched,
+            "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
+            "saturated": sum(f.saturated for f in self.tx.values()),
+            "commands_late": self.commands_late, "events": self.events,
+        }
+        pr.write_node_outputs(self.s.out, "plant", {"truth": self.truth[:rows], "channels": np.array(TRUTH_CHANNELS)},
+                              summary, self.s)
+
+
+def main(settings: PlantSettings) -> int:
+    node = PlantNode(settings)
+    code = node.run()
+    print(f"hmw plant: {'completed' if node.completed else 'stopped'} at tick {node.tick}; "
+          f"{len(node.events)} events", flush=True)
+    return code

@@ -1,0 +1,338 @@
+"""`hmw run`: one two-process flight. Starts the hub, the plant and the flight software as
+three processes, starts both nodes on one epoch, waits, collects their artifacts, and
+writes DIR/summary.json.
+
+Process hygiene: every child gets PR_SET_PDEATHSIG (it is killed if this process dies),
+Ctrl-C and SIGTERM stop the nodes with SIGTERM (then SIGKILL after a grace period) and the
+hub last, so its CAN log is flushed after the last frame.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS)
+from flightsw.onboard_model import onboard_terms
+from flightsw.guidance import alpha_reference
+from link.errors import HmwError
+from link.scenarios import resolve_case
+from link.vehicle import load_vehicle, vehicle_record
+from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
+from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA,
+                                ITHETA, IV)
+from tools import closed_loop as cl
+from tools.metrics import compute_metrics
+
+READY_TIMEOUT_S = 180.0     # a cold numba cache compiles for a minute or more
+START_LEAD_S = 0.2
+GRACE_S = 5.0
+SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s", "max_abs_elev_deg")
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class FlightSpec:
+    scenario: int = 2
+    case: str | None = None
+    controller: str = "fixed-time"
+    uncertainty: float | None = None
+    mode: str = "lockstep"
+    rate_hz: float = 1000.0
+    duration_s: float = 10.0
+    out: Path = Path("runs/flight")
+    seed: int = 1
+    servo_wn_rad_s: float | None = None
+    servo_rate_deg_s: float | None = None
+    rt: bool = True
+    quiet: bool = False
+    extra_fsw: list[str] = field(default_factory=list)
+
+
+class Flight:
+    def __init__(self, spec: FlightSpec):
+        self.spec = spec
+        self.out = spec.out
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.stopping = False
+        self.events: list[dict] = []
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        log = open(self.out / f"{name}.log", "w")
+        p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, cwd=os.getcwd())
+        log.close()
+        self.procs[name] = p
+        return p
+
+    def _node_args(self, url: str, name: str) -> list[str]:
+        s = self.spec
+        a = ["--scenario", str(s.scenario), "--mode", s.mode, "--rate", repr(s.rate_hz),
+             "--duration", repr(s.duration_s), "--out", str(self.out),
+             "--can-interface", "remote", "--can-channel", url,
+             "--ready-file", str(self.out / f"{name}.ready"), "--start-file", str(self.out / "start.json")]
+        if s.case is not None:
+            a += ["--case", s.case]
+        if not s.rt:
+            a += ["--no-rt"]
+        return a
+
+    def _wait_files(self, names: list[str], timeout_s: float) -> None:
+        t_end = time.monotonic() + timeout_s
+        while not all((self.out / f"{n}.ready").exists() for n in names):
+            for n, p in self.procs.items():
+                if p.poll() is not None:
+                    raise HmwError(f"{n} exited with {p.returncode} during start-up; see {self.out / (n + '.log')}")
+            if self.stopping:
+                raise HmwError("stopped during start-up")
+            if time.monotonic() > t_end:
+                raise HmwError(f"{', '.join(names)} not ready within {timeout_s:g} s")
+            time.sleep(0.02)
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.stopping = True
+        self.events.append({"t_s": None, "kind": "stop", "text": f"{signal.Signals(signum).name} received"})
+
+    def _terminate(self, names: list[str]) -> None:
+        for n in names:
+            p = self.procs.get(n)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        t_end = time.monotonic() + GRACE_S
+        for n in names:
+            p = self.procs.get(n)
+            if p is None:
+                continue
+            try:
+                p.wait(max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+                self.events.append({"t_s": None, "kind": "killed", "text": f"{n} did not stop in {GRACE_S:g} s"})
+
+    def fly(self) -> dict:
+        s = self.spec
+        self.out.mkdir(parents=True, exist_ok=True)
+        for f in ("start.json", "hub.ready", "plant.ready", "fsw.ready"):
+            (self.out / f).unlink(missing_ok=True)
+        old = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        t0 = time.monotonic()
+        try:
+            hub_args = ["hub", "--port", "0", "--log", str(self.out / "can.log"),
+                        "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
+            if s.mode == "lockstep":
+                hub_args += ["--sim-rate", repr(s.rate_hz)]
+            elif s.rt:
+                hub_args += ["--rt"]
+            self._spawn("hub", hub_args)
+            self._wait_files(["hub"], 30.0)
+            url = json.loads((self.out / "hub.ready").read_text())["url"]
+            plant = ["plant", *self._node_args(url, "plant"), "--seed", str(s.seed)]
+            if s.uncertainty is not None:
+                plant += ["--uncertainty", repr(s.uncertainty)]
+            if s.servo_wn_rad_s:
+                plant += ["--servo-wn", repr(s.servo_wn_rad_s)]
+            if s.servo_rate_deg_s:
+                plant += ["--servo-rate", repr(s.servo_rate_deg_s)]
+            self._spawn("plant", plant)
+            self._spawn("fsw", ["fsw", *self._node_args(url, "fsw"), "--controller", s.controller, *s.extra_fsw])
+            self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
+            epoch = time.monotonic_ns() + round(START_LEAD_S * 1e9)
+            tmp = self.out / "start.tmp"
+            tmp.write_text(json.dumps({"epoch_ns": epoch}))
+            tmp.replace(self.out / "start.json")
+            self._progress(t0)
+        except HmwError as exc:
+            self.events.append({"t_s": None, "kind": "start-failed", "text": str(exc)})
+        finally:
+            self._terminate(["plant", "fsw"])
+            self._terminate(["hub"])
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return self.collect(time.monotonic() - t0)
+
+    def _progress(self, t0: float) -> None:
+        """Wait for both nodes to finish, with a progress bar on the plant's simulated time."""
+        from tqdm import tqdm
+
+        s = self.spec
+        bar = tqdm(total=s.duration_s, unit="sim s", disable=s.quiet, leave=False,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]")
+        t_start = time.monotonic()
+        try:
+            while not self.stopping:
+                done = [self.procs[n].poll() is not None for n in ("plant", "fsw")]
+                if all(done):
+                    break
+                if any(done):    # one node ended: give the other a moment, then stop it
+                    try:
+                        self.procs["fsw" if done[0] else "plant"].wait(2.0)
+                    except subprocess.TimeoutExpired:
+                        pass
+                    break
+                if s.mode == "realtime":
+                    bar.n = min(s.duration_s, max(0.0, time.monotonic() - t_start - START_LEAD_S))
+                else:
+                    bar.n = min(s.duration_s, _lockstep_progress(self.out / "can.log", s.rate_hz))
+                bar.refresh()
+                time.sleep(0.1)
+        finally:
+            bar.close()
+
+    # --- artifacts ----------------------------------------------------------------------
+    def collect(self, wall_s: float) -> dict:
+        s = self.spec
+        read = lambda n: json.loads((self.out / n).read_text()) if (self.out / n).exists() else {}  # noqa: E731
+        plant, fsw, hub = read("plant.json"), read("fsw.json"), read("hub.json")
+        sc, case = resolve_case(s.scenario, s.case)
+        uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
+        metrics = {}
+        lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
+        if (self.out / "plant.npz").exists() and (self.out / "fsw.npz").exists():
+            log = flight_log(self.out / "plant.npz", self.out / "fsw.npz")
+            if len(log):
+                metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
+        completed = bool(plant.get("completed") and fsw.get("completed") and not lost)
+        events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
+        loop_wall = plant.get("loop_wall_s") or 0.0
+        frames_fsw = fsw.get("frames", {})
+        frames_plant = plant.get("frames", {})
+        invalid = sum(frames_fsw.get("invalid", {}).values()) + sum(frames_plant.get("invalid", {}).values())
+        summary = {
+            "schema": 1, "mode": s.mode, "rate_hz": s.rate_hz, "duration_s": s.duration_s,
+            "scenario": s.scenario, "case": s.case, "case_name": case.name, "controller": s.controller,
+            "uncertainty": uncertainty, "completed": completed,
+            "pids": {n: p.pid for n, p in self.procs.items()},
+            "exit_codes": {n: p.returncode for n, p in self.procs.items()},
+            "sched": _sched(fsw.get("sched", {})),
+            "sched_plant": _sched(plant.get("sched", {})),
+            "ticks": fsw.get("ticks", 0),
+            "deadline_misses": fsw.get("deadline_misses", 0),
+            "overruns": fsw.get("overruns", 0),
+            "wake_lateness_us": fsw.get("wake_lateness_us", {}),
+            "tick_compute_us": fsw.get("tick_compute_us", {}),
+            "sensor_to_actuator_us": fsw.get("sensor_to_actuator_us", {}),
+            "real_time_factor": round(s.duration_s / loop_wall, 3) if loop_wall and completed else 0.0,
+            "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
+                       "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
+                       "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
+                       "invalid": invalid, "hub_routed": hub.get("frames", 0), "logged": hub.get("logged", 0)},
+            "commands_late": plant.get("commands_late", 0),
+            "sensor_waits": fsw.get("sensor_waits", 0), "sensor_misses": fsw.get("sensor_misses", 0),
+            "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
+            "events": events,
+            "wall_s": round(wall_s, 3),
+            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
+                                            ("fsw_log", "fsw.npz")) if (self.out / v).exists()},
+        }
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
+        return summary
+
+
+def _sched(d: dict) -> dict:
+    return {k: d.get(k) for k in ("policy", "priority", "cpus", "mlock")}
+
+
+def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
+    """Simulated time reached, from the last line of the hub's log (flushed as it goes)."""
+    try:
+        with open(can_log, "rb") as f:
+            f.seek(max(0, os.path.getsize(can_log) - 200))
+            last = f.read().splitlines()[-1]
+        return float(last.split(b")")[0].lstrip(b"("))
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
+    """The two nodes' logs joined by tick into the offline log layout (tools.closed_loop),
+    so that `hmw run` and `hmw reproduce` compute their metrics with the same code."""
+    truth = np.load(plant_npz)["truth"]
+    fsw = np.load(fsw_npz)["log"]
+    n = min(len(truth), len(fsw))
+    truth = truth[:n]
+    fsw = fsw[:n]
+    keep = np.isfinite(truth[:, TR_DX + IALPHA])        # periods that were flown
+    truth, fsw = truth[keep], fsw[keep]
+    veh_nom = vehicle_record(load_vehicle())[0]
+    log = np.full((len(truth), cl.N_LOG), np.nan)
+    for i, row in enumerate(truth):
+        x = row[TR_X:TR_X + 8]
+        dx = row[TR_DX:TR_DX + 8]
+        aux = row[TR_AUX:TR_AUX + 13]
+        delta = aux[A_DELTA]
+        f_alpha, f_omega, g1 = onboard_terms(veh_nom, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta,
+                                             x[ICHI1], x[ICHI2])
+        t = row[TR_T]
+        out = log[i]
+        out[cl.L_T] = t
+        out[cl.L_ALPHA] = x[IALPHA]
+        out[cl.L_ALPHA_REF] = alpha_reference(t)[0]
+        out[cl.L_DELTA] = delta
+        out[cl.L_DELTA_CMD] = row[TR_DELTA_APPLIED]
+        out[cl.L_OMEGA] = x[IOMEGA]
+        out[cl.L_THETA] = x[ITHETA]
+        out[cl.L_V] = x[IV]
+        out[cl.L_CHI1] = x[ICHI1]
+        out[cl.L_CHI2] = x[ICHI2]
+        out[cl.L_DA] = dx[IALPHA] - x[IOMEGA] - f_alpha
+        out[cl.L_DA_HAT] = fsw[i, F_DA_HAT]
+        out[cl.L_DW] = dx[IOMEGA] - g1 * delta - f_omega
+        out[cl.L_DW_HAT] = fsw[i, F_DW_HAT]
+        out[cl.L_FSX] = aux[A_FSX]
+        out[cl.L_FSY] = aux[A_FSY]
+        out[cl.L_MSG] = aux[A_MSG]
+        out[cl.L_MSD] = aux[A_MSD]
+        out[cl.L_TV] = row[TR_TV]
+        out[cl.L_WZC] = fsw[i, F_WZC]
+        out[cl.L_WZD] = fsw[i, F_WZD]
+        out[cl.L_FAULT] = fsw[i, F_FAULT]
+    return log
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    m = summary["metrics"]
+    fmt = lambda v, spec: format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"  # noqa: E731
+    lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
+    rows = [
+        ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']}, "
+                   f"u = {summary['uncertainty']:+g}, {summary['mode']} at {summary['rate_hz']:g} Hz"),
+        ("result", "completed" if summary["completed"] else "NOT COMPLETED" + (" (vehicle lost)" if m.get("lost") else "")),
+        ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
+                     f"settle {fmt(m.get('settle_s'), '.3f')} s"),
+        ("elevator", f"TV {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s, max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),
+        ("ticks", f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns {summary['overruns']}"),
+        ("wake-up late", f"p50 {fmt(lat.get('p50'), '.1f')}, p99 {fmt(lat.get('p99'), '.1f')}, "
+                         f"p99.9 {fmt(lat.get('p999'), '.1f')}, max {fmt(lat.get('max'), '.1f')} us"),
+        ("tick compute", f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "
+                         f"max {fmt(comp.get('max'), '.1f')} us"),
+        ("sensor->act", f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
+                        f"max {fmt(s2a.get('max'), '.1f')} us"),
+        ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items())),
+        ("real time", f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
+                      f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}"),
+        ("events", "; ".join(f"{e['kind']}" + (f" @{e['t_s']:g}s" if e['t_s'] is not None else "")
+                             for e in summary["events"][:6]) or "none"),
+        ("output", str(out)),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for k, v in rows:
+        print(f"{k:>{width}}  {v}")
