@@ -12,6 +12,7 @@ rolling counters and the counted reasons a frame was rejected.
 
 from __future__ import annotations
 
+import socket
 import time
 from urllib.parse import urlparse
 
@@ -60,7 +61,7 @@ def open_bus(interface: str | None = None, channel: str | None = None, port: int
     while True:
         try:
             bus = can.Bus(**cfg)
-            _unmask(bus)
+            _tune_remote(bus)
             return bus
         except (OSError, can.CanError) as exc:
             if time.monotonic() + delay > deadline:
@@ -69,13 +70,47 @@ def open_bus(interface: str | None = None, channel: str | None = None, port: int
             delay = min(2 * delay, 0.5)
 
 
-def _unmask(bus: can.BusABC) -> None:
-    """Client frames to our own hub on the loopback go unmasked: RFC 6455 masking exists for
-    proxies between browser and server, and python-can-remote masks byte by byte in Python
-    (15 us a frame). The hub's server accepts unmasked frames."""
+def _tune_remote(bus: can.BusABC) -> None:
+    """Two settings of a python-can-remote client socket, for a hub on the loopback:
+    - TCP_NODELAY: the client leaves Nagle's algorithm on, so the second of two frames
+      sent back to back can wait for the first one's (delayed) acknowledgement; a node
+      that sends several frames in a tick groups them with ``Burst`` instead;
+    - no masking: RFC 6455 masking exists for proxies between browser and server, and
+      python-can-remote masks byte by byte in Python (15 us a frame); the hub accepts
+      unmasked frames."""
     ws = getattr(getattr(bus, "remote_protocol", None), "_ws", None)
-    if ws is not None and hasattr(ws, "mask"):
+    if ws is None:
+        return
+    if hasattr(ws, "mask"):
         ws.mask = False
+    sock = getattr(ws, "socket", None)
+    if sock is not None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+class Burst:
+    """Frames sent inside ``with Burst(bus):`` leave in one TCP segment (TCP_CORK) when the
+    bus is a remote hub client: one wake-up of the hub for a tick's frames instead of one
+    per frame. A no-op on any other bus."""
+
+    __slots__ = ("_sock",)
+
+    def __init__(self, bus: can.BusABC):
+        ws = getattr(getattr(bus, "remote_protocol", None), "_ws", None)
+        self._sock = getattr(ws, "socket", None)
+
+    def __enter__(self):
+        if self._sock is not None:
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
+        return self
+
+    def __exit__(self, *exc):
+        if self._sock is not None:
+            try:
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 0)
+            except OSError:
+                pass
+        return False
 
 
 def _bus_errors() -> tuple[type[BaseException], ...]:

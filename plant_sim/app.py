@@ -19,7 +19,7 @@ import numpy as np
 from link import protocol as pr
 from link.rt import apply_and_report, freeze_gc, wait_until
 from link.scenarios import resolve_case
-from link.transport import BusDown, RxTable, TxFrame, open_bus, poll
+from link.transport import Burst, BusDown, RxTable, TxFrame, open_bus, poll
 from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
                                 N_AUX, N_STATE)
@@ -191,10 +191,11 @@ class PlantNode:
         self.mode = pr.NODE_RUN
         while True:
             self.record()
-            self.send_sensors()
-            f = self.tx["SIM_TICK"]
-            f.values[0] = pr.wire_tick(self.tick)
-            f.send(self.bus)
+            with self._burst:
+                self.send_sensors()
+                f = self.tx["SIM_TICK"]
+                f.values[0] = pr.wire_tick(self.tick)
+                f.send(self.bus)
             if self.tick >= self.n_ticks:
                 self.completed = True
                 return
@@ -242,7 +243,8 @@ class PlantNode:
             elif self.tick:
                 self.commands_late += 1
             self.record()
-            self.send_sensors()
+            with self._burst:
+                self.send_sensors()
             if self.tick >= self.n_ticks:
                 self.completed = True
                 return
@@ -262,6 +264,7 @@ class PlantNode:
         t0 = time.monotonic()
         try:
             self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+            self._burst = Burst(self.bus)
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
             t_loop = time.monotonic()

@@ -41,6 +41,11 @@ SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_pe
 
 _PR_SET_PDEATHSIG = 1
 
+# Lockstep placement: hub, plant and FSW take turns, so all three share one CPU (the last).
+# A wake-up on the same CPU is a context switch; across CPUs of a virtual machine it is an
+# inter-processor interrupt, and a hub round trip costs 260 us instead of 150 (docs/timing.md).
+LOCKSTEP_CPUS = {name: (lambda avail: [max(avail)]) for name in ("hub", "plant", "fsw")}
+
 
 def _die_with_parent() -> None:
     try:
@@ -77,8 +82,18 @@ class Flight:
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "w")
+        cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else None
+
+        def child_setup():
+            _die_with_parent()
+            if cpus is not None:
+                try:
+                    os.sched_setaffinity(0, {c for c in cpus(os.sched_getaffinity(0))})
+                except OSError:
+                    pass
+
         p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, cwd=os.getcwd())
+                             stdin=subprocess.DEVNULL, preexec_fn=child_setup, cwd=os.getcwd())
         log.close()
         self.procs[name] = p
         return p
