@@ -14,9 +14,10 @@ $(VENV)/.installed: pyproject.toml
 	@touch $@
 
 run: $(VENV)/.installed
-	$(VENV)/bin/hmw reproduce --scenario all
+	$(VENV)/bin/hmw run --scenario 2 --mode lockstep --servo-wn 600 --servo-rate 2000
 
-reproduce: run
+reproduce: $(VENV)/.installed
+	$(VENV)/bin/hmw reproduce --scenario all
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "make: pytest collected no tests"; exit 1; fi; exit $$rc

@@ -1,0 +1,184 @@
+"""Two-process flights, back to back: hub, plant and flight software as three processes.
+
+Short flights (2 s simulated) with the fast servo of docs/results.md (600 rad/s,
+2000 deg/s), the settings at which the fixed-time law flies; bounds are generous where
+the machine's timing enters, exact where it does not (lockstep).
+"""
+
+import gc
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from flightsw.app import FswNode, FswSettings
+from link.can_db import database
+from link.hub import BoundedVirtualBus
+from link.transport import TxFrame
+from tools.flight import Flight, FlightSpec, flight_log
+from tools.offline import RunSpec, run
+
+FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
+DURATION = 2.0
+
+
+def _fly(out: Path, **kw) -> dict:
+    spec = FlightSpec(out=out, duration_s=DURATION, quiet=True, **FAST_SERVO, **kw)
+    return Flight(spec).fly()
+
+
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory):
+    base = tmp_path_factory.mktemp("lockstep")
+    return base, _fly(base / "a"), _fly(base / "b")
+
+
+def test_lockstep_flight_completes_in_three_processes(lockstep):
+    _, a, _ = lockstep
+    assert a["completed"], a["events"]
+    assert a["exit_codes"] == {"hub": 0, "plant": 0, "fsw": 0}
+    pids = a["pids"]
+    assert len(set(pids.values())) == 3 and os.getpid() not in pids.values()
+    assert a["ticks"] == int(DURATION * 1000) + 1
+    assert a["deadline_misses"] == 0 and a["frames"]["invalid"] == 0 and a["frames"]["dropped"] == 0
+    assert a["real_time_factor"] > 0.3          # generous: the benchmark holds the real figure
+
+
+def test_lockstep_frame_counts_match_the_rates(lockstep):
+    base, a, _ = lockstep
+    n = int(DURATION * 1000)
+    fsw = json.loads((base / "a" / "fsw.json").read_text())["frames"]["per_frame"]
+    assert fsw["PLANT_INERTIAL"] == fsw["PLANT_AIR_DATA"] == fsw["SIM_TICK"] == n + 1
+    assert fsw["PLANT_ACTUATORS"] == n // 4 + 1
+    plant = json.loads((base / "a" / "plant.json").read_text())["frames"]["per_frame"]
+    assert plant["FSW_ELEVATOR_CMD"] == n and plant["FSW_MORPH_CMD"] == n // 10
+    # every frame on the bus is in the log, decodable with the DBC
+    db = database()
+    msgs = list(can.LogReader(str(base / "a" / "can.log")))
+    assert len(msgs) == a["frames"]["hub_routed"] == a["frames"]["tx"]
+    assert all(db.decode_message(m.arbitration_id, m.data) for m in msgs[:2000])
+    assert msgs[-1].timestamp == pytest.approx(DURATION)
+
+
+def test_lockstep_reruns_are_byte_identical(lockstep):
+    base, a, b = lockstep
+    assert (base / "a" / "can.log").read_bytes() == (base / "b" / "can.log").read_bytes()
+    assert a["metrics"] == b["metrics"]
+
+
+def test_lockstep_agrees_with_the_offline_realistic_run(lockstep):
+    _, a, _ = lockstep
+    off = run(RunSpec(scenario=2, case="symmetric", controller="fixed-time", uncertainty=0.2,
+                      realistic=True, duration_s=DURATION, **FAST_SERVO)).metrics
+    assert a["metrics"]["rms_err_deg"] == pytest.approx(off["rms_err_deg"], rel=0.10)
+    assert a["metrics"]["max_abs_err_deg"] == pytest.approx(off["max_abs_err_deg"], rel=0.25)
+
+
+def test_flight_log_joins_the_two_nodes(lockstep):
+    base, _, _ = lockstep
+    log = flight_log(base / "a" / "plant.npz", base / "a" / "fsw.npz")
+    assert log.shape[0] == int(DURATION * 1000)
+    assert np.all(np.isfinite(log))
+
+
+def test_realtime_flight_with_generous_bounds(tmp_path):
+    s = _fly(tmp_path, mode="realtime")
+    assert s["completed"], s["events"]
+    n = int(DURATION * 1000) + 1
+    assert s["ticks"] + s["deadline_misses"] >= n
+    assert s["deadline_misses"] < n // 10
+    assert s["metrics"]["rms_err_deg"] < 0.5
+    assert 0 < s["sensor_to_actuator_us"]["p50"] < 5000
+    assert s["wake_lateness_us"]["p50"] < 500
+    assert s["real_time_factor"] == pytest.approx(1.0, abs=0.2)
+
+
+def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--duration", "60", "--out", str(tmp_path),
+                          "--quiet", "--servo-wn", "600", "--servo-rate", "2000"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    t_end = time.monotonic() + 120
+    while not (tmp_path / "start.json").exists():
+        assert p.poll() is None and time.monotonic() < t_end
+        time.sleep(0.05)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    p.wait(30)
+    assert p.returncode == 1
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert not s["completed"] and 0 < s["ticks"] < 60_000
+    for pid in s["pids"].values():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert len(list(can.LogReader(str(tmp_path / "can.log")))) == s["frames"]["logged"] > 0
+    assert np.load(tmp_path / "plant.npz")["truth"].shape[0] > 0
+
+
+def test_bad_arguments_exit_2(tmp_path):
+    for args in (["--case", "nine"], ["--rate", "3000"], ["--uncertainty", "nan"], ["--scenario", "7"]):
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--out", str(tmp_path), *args],
+                           capture_output=True, text=True)
+        assert r.returncode == 2, args
+        assert args[0] in r.stderr, r.stderr
+
+
+def test_fsw_ticks_allocate_nothing(tmp_path):
+    """In-process ticks over a virtual bus, with the collector off as in flight (so cyclic
+    garbage would show too): no retained growth that scales with the count. The bus is
+    the hub's (python-can's own virtual bus deep-copies each frame, which makes cycles)."""
+    bus = BoundedVirtualBus(channel="t-alloc")
+    plant = BoundedVirtualBus(channel="t-alloc")
+    node = FswNode(FswSettings(out=tmp_path, duration_s=40.0), bus=bus)
+    node._warm_up()
+    sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
+    sensors["PLANT_AIR_DATA"].values[:] = [5.0, 2400.0, 100000.0]
+    sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
+    state = {"k": 0, "stop": 0}
+
+    def wait_tick():
+        k = state["k"]
+        if k >= state["stop"]:
+            return None
+        while plant.recv(0.0) is not None:        # the commands, read and dropped
+            pass
+        sensors["PLANT_INERTIAL"].values[:] = [0.5 * np.sin(k * 1e-3), 5.0, k % 4096]
+        sensors["SIM_TICK"].values[0] = k % 4096
+        for f in sensors.values():
+            f.send(plant)
+        node.drain()
+        state["k"] = k + 1
+        return k
+
+    def ticks(n):
+        state["stop"] = state["k"] + n
+        node.exec.run_lockstep(wait_tick, node.n_ticks + 1)
+
+    try:
+        ticks(1000)
+        gc.collect()
+        gc.disable()
+        tracemalloc.start()
+        grown = []
+        for n in (10_000, 20_000):
+            before = tracemalloc.take_snapshot()
+            ticks(n)
+            after = tracemalloc.take_snapshot()
+            ours = [tracemalloc.Filter(False, tracemalloc.__file__)]
+            diff = after.filter_traces(ours).compare_to(before.filter_traces(ours), "filename")
+            grown.append(sum(d.size_diff for d in diff if d.size_diff > 0))
+        tracemalloc.stop()
+    finally:
+        gc.enable()
+        bus.shutdown()
+        plant.shutdown()
+    assert node.exec.ticks == 31_000 and node.ctl.outputs[0]["fault"] == 0
+    # one retained object per tick would be >= 300 kB over 10 000 ticks
+    assert grown[0] < 64 * 1024 and grown[1] < 64 * 1024, grown

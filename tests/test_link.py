@@ -1,0 +1,176 @@
+"""The interface: DBC conventions, codecs against cantools, frame validation, the bus
+budget, the hub's bounded queues, the loopback-only rule."""
+
+import math
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from link.can_db import bus_load, database, worst_case_bits
+from link.codec import BAD_CHECKSUM, BAD_LENGTH, CounterMonitor, all_codecs, codec
+from link.errors import HmwError
+from link.hub import BoundedVirtualBus, SimClock, stats
+from link.transport import RxTable, TxFrame, bus_config
+
+MESSAGES = sorted(database().messages, key=lambda m: m.frame_id)
+
+
+def test_every_frame_follows_the_conventions():
+    ids = [m.frame_id for m in MESSAGES]
+    assert all(i < 0x800 for i in ids) and len(set(ids)) == len(ids)
+    kinds = {m.name: m.frame_id for m in MESSAGES}
+    # priority: commands before the tick before sensors before status
+    assert max(kinds["FSW_ELEVATOR_CMD"], kinds["FSW_MORPH_CMD"]) < kinds["SIM_TICK"]
+    assert kinds["SIM_TICK"] < min(kinds["PLANT_AIR_DATA"], kinds["PLANT_INERTIAL"], kinds["PLANT_ACTUATORS"])
+    assert max(kinds["PLANT_AIR_DATA"], kinds["PLANT_ACTUATORS"]) < min(kinds["FSW_STATUS"], kinds["PLANT_STATUS"])
+    for m in MESSAGES:
+        assert m.cycle_time and m.cycle_time > 0, m.name
+        names = [s.name for s in m.signals]
+        assert "counter" in names and "checksum" in names, m.name
+        codec(m.name)   # raises if the counter / checksum layout is off
+
+
+def _value_strategy(message, name):
+    s = message.get_signal_by_name(name)
+    raw = st.integers(min_value=round((s.minimum - s.offset) / s.scale),
+                      max_value=round((s.maximum - s.offset) / s.scale))
+    return raw.map(lambda r: r * s.scale + s.offset)
+
+
+@st.composite
+def frames(draw):
+    m = draw(st.sampled_from(MESSAGES))
+    c = codec(m.name)
+    values = [draw(_value_strategy(m, n)) for n in c.signals]
+    jitter = [draw(st.floats(-0.49, 0.49)) * m.get_signal_by_name(n).scale for n in c.signals]
+    return m, c, values, jitter, draw(st.integers(0, 15))
+
+
+@settings(max_examples=600, deadline=None)
+@given(frames())
+def test_codecs_are_byte_identical_to_cantools(frame):
+    m, c, values, jitter, counter = frame
+    # any in-range value, not only exact multiples of the resolution
+    s_min = [m.get_signal_by_name(n).minimum for n in c.signals]
+    s_max = [m.get_signal_by_name(n).maximum for n in c.signals]
+    physical = [min(max(v + j, lo), hi) for v, j, lo, hi in zip(values, jitter, s_min, s_max)]
+    msg = c.new_message()
+    assert c.encode(physical, counter, msg.data)
+    data = {n: v for n, v in zip(c.signals, physical)}
+    data["counter"] = counter
+    data["checksum"] = msg.data[-1]
+    assert bytes(msg.data) == m.encode(data)
+    out = [0.0] * len(c.signals)
+    assert c.decode(msg.data, out) == counter
+    ref = m.decode(bytes(msg.data), decode_choices=False)
+    assert out == pytest.approx([ref[n] for n in c.signals], rel=0, abs=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(MESSAGES), st.binary(min_size=0, max_size=8))
+def test_decoder_rejects_what_it_should_and_never_raises(m, payload):
+    c = codec(m.name)
+    out = [0.0] * len(c.signals)
+    r = c.decode(bytearray(payload), out)
+    if len(payload) != m.length:
+        assert r == BAD_LENGTH
+    elif (sum(payload) + (m.frame_id & 0xFF) + (m.frame_id >> 8) + 1) & 0xFF:
+        assert r == BAD_CHECKSUM
+    else:
+        assert -3 <= r <= 15
+
+
+def test_encoder_saturates_and_reports_bad_values():
+    c = codec("FSW_ELEVATOR_CMD")
+    msg = c.new_message()
+    out = [0.0, 0.0]
+    for bad in (1e9, -1e9, math.nan, math.inf):
+        assert not c.encode([bad, 7], 0, msg.data)
+        assert c.decode(msg.data, out) == 0
+        assert math.isfinite(out[0]) and abs(out[0]) <= 32.767
+
+
+def test_rx_table_counts_every_reason():
+    tx = TxFrame("PLANT_INERTIAL")
+    rx = RxTable(["PLANT_INERTIAL"])
+    bus_a = can.Bus(interface="virtual", channel="t-rx")
+    bus_b = can.Bus(interface="virtual", channel="t-rx")
+    try:
+        for k in range(5):
+            tx.values[:] = [1.0 * k, 2.0, k]
+            tx.send(bus_a)
+        tx.counter = (tx.counter + 3) & 15        # three frames lost
+        tx.send(bus_a)
+        tx.counter = (tx.counter - 1) & 15        # a repeat
+        tx.send(bus_a)
+        bad = can.Message(arbitration_id=0x101, data=bytes(7), is_extended_id=False)
+        bus_a.send(bad)                           # checksum
+        bus_a.send(can.Message(arbitration_id=0x101, data=bytes(3), is_extended_id=False))
+        bus_a.send(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
+        while (msg := bus_b.recv(0.1)) is not None:
+            rx.feed(msg)
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+    f = rx.by_name["PLANT_INERTIAL"]
+    assert f.received == 6 and f.values[0] == pytest.approx(4.0)
+    assert rx.lost() == 3 and rx.repeats() == 1
+    assert rx.invalid["checksum"] == 1 and rx.invalid["length"] == 1 and rx.unknown == 1
+
+
+def test_counter_monitor_wraps():
+    mon = CounterMonitor()
+    for c in [14, 15, 0, 1, 3]:
+        mon.update(c)
+    assert mon.lost == 1 and mon.repeats == 0
+
+
+def test_bus_load_budget_is_under_half_at_1khz():
+    assert worst_case_bits(8) == 135 and worst_case_bits(0) == 55
+    for lockstep in (True, False):
+        assert bus_load(1000.0, lockstep)["load"] <= 0.5
+    assert bus_load(1000.0, True)["load"] > bus_load(1000.0, False)["load"]
+
+
+def test_hub_queue_is_bounded_and_never_blocks_the_sender():
+    before = stats["dropped"]
+    sender = BoundedVirtualBus(channel="t-bounded", rx_queue_size=8)
+    stalled = BoundedVirtualBus(channel="t-bounded", rx_queue_size=8)
+    try:
+        for i in range(20):
+            sender.send(can.Message(arbitration_id=0x10, data=bytes([i]), is_extended_id=False))
+        got = [stalled.recv(0.0).data[0] for _ in range(8)]
+        assert stalled.recv(0.0) is None
+    finally:
+        sender.shutdown()
+        stalled.shutdown()
+    assert got == list(range(12, 20))              # the oldest were dropped
+    assert stats["dropped"] - before == 12
+
+
+def test_sim_clock_stamps_in_simulated_time():
+    clock = SimClock(1000.0)
+    tick, elev = TxFrame("SIM_TICK"), TxFrame("FSW_ELEVATOR_CMD")
+    stamps = []
+    for k in range(4100):                          # across the 12-bit wrap
+        tick.values[0] = k % 4096
+        tick.codec.encode(tick.values, 0, tick.msg.data)
+        stamps.append(clock.stamp(tick.msg))
+        elev.values[:] = [0.0, k % 4096]
+        elev.codec.encode(elev.values, 0, elev.msg.data)
+        clock.stamp(elev.msg)
+    assert stamps[:2] == pytest.approx([0.0, 0.001])
+    assert stamps[4094:4098] == pytest.approx([4.094, 4.095, 4.096, 4.097])
+
+
+def test_only_the_loopback_hub_is_accepted():
+    assert bus_config("remote", "ws://127.0.0.1:1234/")["channel"] == "ws://127.0.0.1:1234/"
+    assert bus_config("socketcan", "vcan0") == {"interface": "socketcan", "channel": "vcan0"}
+    with pytest.raises(HmwError, match="127.0.0.1"):
+        bus_config("remote", "ws://10.0.0.5:54701/")
+
+
+def test_every_frame_has_a_codec():
+    assert set(all_codecs()) == {m.frame_id for m in MESSAGES}
