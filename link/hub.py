@@ -171,16 +171,21 @@ class SimClock:
         return max(t, 0) * self.period
 
 
-def _away_from_hub(tid: int) -> None:
-    """Move the logger thread off the CPUs the hub's own threads run on, when there is
-    another: formatting the log then takes no CPU time from the frames in flight."""
+def _logger_placement(tid: int, move: bool) -> None:
+    """The logger thread never competes with the frames in flight: it runs at the default
+    policy (a real-time hub's threads preempt it), and in lockstep, where the hub shares
+    one CPU with both nodes, it moves to the other CPUs when there are any."""
     try:
-        mine = os.sched_getaffinity(0)
-        others = set(range(os.cpu_count() or 1)) - mine
-        if others:
-            os.sched_setaffinity(tid, others)
+        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
+    if move:
+        try:
+            others = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
+            if others:
+                os.sched_setaffinity(tid, others)
+        except OSError:
+            pass
 
 
 class Hub:
@@ -215,7 +220,7 @@ class Hub:
         """Write the tap's frames in batches every 20 ms; flush each batch."""
         writer = can.CanutilsLogWriter(self._log_path, channel=self.channel) if self._log_path else None
         tap = self._tap.tap
-        _away_from_hub(threading.get_native_id())
+        _logger_placement(threading.get_native_id(), move=self._clock is not None)
         try:
             while True:
                 running = self._running

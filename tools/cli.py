@@ -162,7 +162,7 @@ def cmd_hub(args) -> int:
     if args.rt:
         from link.rt import apply_and_report
 
-        apply_and_report("hub", 75, default_cpu("plant"))
+        apply_and_report("hub", 75, default_cpu("fsw"))
     return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file)
 
 
@@ -261,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--sim-rate", type=_rate, default=None, metavar="HZ",
                    help="lockstep: stamp the log in simulated time at this control rate (byte-identical reruns)")
     h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
-    h.add_argument("--rt", action="store_true", help="SCHED_FIFO 75 on the plant's CPU (the hub is on the realtime path)")
+    h.add_argument("--rt", action="store_true", help="SCHED_FIFO 75, on the FSW's CPU (same-CPU wake-ups are cheaper than cross-CPU ones)")
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     h.set_defaults(func=cmd_hub)
 
