@@ -6,7 +6,9 @@ Wiring (the one place it is done, ``FswNode._wire``), in call order within a tic
   morph    100 Hz       the morph manager's schedule; FSW_MORPH_CMD (both wings)
   status   10 Hz        FSW_STATUS heartbeat
   output   every tick   FSW_ELEVATOR_CMD, last, stamped with the sensor tick it answers
-  health   1 Hz         input freshness, worst cycle of the last second
+  telemetry every tick  MAVLink: at most one message out, two datagrams in (flightsw.telemetry)
+  health   1 Hz         loop load and worst cycle of the last second, input freshness,
+                        telemetry log flush
 
 The onboard model sees the wings' measured chi (PLANT_ACTUATORS), never the command.
 Writes ``fsw.npz`` (per tick: what the software knew and did) and ``fsw.json`` (loop and
@@ -28,6 +30,7 @@ from flightsw.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import FAULT_NONE, INPUT_INDEX
 from flightsw.params import ParameterSet
+from flightsw.telemetry import Telemetry, mavlink
 from link import protocol as pr
 from link.rt import apply_and_report, default_cpu, freeze_gc
 from link.scenarios import resolve_case
@@ -68,6 +71,7 @@ class FswSettings:
     ready_file: Path | None = None
     start_file: Path | None = None
     params: dict | None = None
+    mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
 
 
 class FswNode:
@@ -110,6 +114,11 @@ class FswNode:
         self.sched: dict = {}
         self._worst_compute_ns = 0
         self._stale_reported = False
+        self.telemetry = (Telemetry(self, s.mavlink, s.out / "telemetry.tlog", s.rate_hz)
+                          if s.mavlink != "off" else None)
+        self.loop_load = 0.0            # mean tick compute over the last second / period
+        self.worst_cycle_us = 0.0       # worst tick compute over the last second
+        self._health_from = 0
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
         self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
@@ -119,13 +128,16 @@ class FswNode:
 
     def _wire(self) -> list[RateGroup]:
         div = lambda frame_s: max(1, round(frame_s * self.s.rate_hz))  # noqa: E731
-        return [
+        groups = [
             RateGroup("control", 1, self.control),
             RateGroup("morph", div(self.tx_morph.codec.cycle_time_s), self.morph),
             RateGroup("status", div(self.tx_status.codec.cycle_time_s), self.status),
             RateGroup("output", 1, self.output),
-            RateGroup("health", div(1.0), self.health),
         ]
+        if self.telemetry is not None:
+            groups.append(RateGroup("telemetry", 1, self.telemetry.step))
+        groups.append(RateGroup("health", div(1.0), self.health))
+        return groups
 
     def event(self, kind: str, text: str, t_s: float | None = None) -> None:
         self.events.append({"t_s": round(self.exec.tick * self.period_s if t_s is None else t_s, 6),
@@ -259,12 +271,63 @@ class FswNode:
             self.log[min(k, self.log.shape[0] - 1), F_S2A] = s2a * 1e-3
 
     def health(self, k: int) -> None:
+        n = self.exec.ticks % self.exec.capacity
+        lo = self._health_from
+        if n > lo:
+            window = self.exec.compute_ns[lo:n]
+            self.worst_cycle_us = float(window.max()) * 1e-3
+            self.loop_load = float(window.mean()) / self.period_ns
+        self._health_from = n
+        if self.telemetry is not None:
+            self.telemetry.flush()
         now = time.monotonic()
         stale = [f.codec.name for f in (self._air, self._imu, self._act)
                  if f.received and now - f.t_rx > HEALTH_STALE_S and self.s.mode == "realtime"]
         if stale and not self._stale_reported:
             self.event("stale-input", ", ".join(stale))
         self._stale_reported = bool(stale)
+
+    # --- what telemetry reports ---------------------------------------------------------
+    @property
+    def theta_rad(self) -> float:
+        return self._imu.values[1] * RAD
+
+    @property
+    def omega_rad_s(self) -> float:
+        return self._imu.values[0] * RAD
+
+    @property
+    def delta_meas_rad(self) -> float:
+        return self._act.values[0] * RAD
+
+    @property
+    def chi_meas(self) -> tuple[float, float]:
+        return self._act.values[1], self._act.values[2]
+
+    def named_value(self, i: int) -> float:
+        """NAMED_VALUE_FLOAT i (flightsw.telemetry.NAMED_VALUES): degrees for angles."""
+        row = self.log[min(self.exec.tick, self.log.shape[0] - 1)]
+        return (self._air.values[0], math.degrees(row[F_ALPHA_REF]), row[F_DA_HAT], row[F_DW_HAT],
+                self._act.values[1], self._act.values[2], self.tx_elev.values[0], self.worst_cycle_us)[i]
+
+    def sensor_health_bits(self) -> int:
+        now = time.monotonic()
+        ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
+        bits = 0
+        if ok(self._imu):
+            bits |= mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+        if ok(self._air):
+            bits |= mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+        if ok(self._act):
+            bits |= mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        return bits
+
+    def frames_rejected(self) -> int:
+        return sum(self.rx.invalid.values()) + self.rx.lost() + self.rx.repeats()
+
+    def set_param(self, name: str, value: float) -> None:
+        """Checked (ParameterError if refused); called between ticks, effective at the next."""
+        self.ctl.set_param(name, value)
 
     # --- process ------------------------------------------------------------------------
     def run(self) -> int:
@@ -291,6 +354,8 @@ class FswNode:
             if self.stop_requested:
                 self.event("stopped", "stop requested")
             self.write_outputs()
+            if self.telemetry is not None:
+                self.telemetry.close()
             if self.bus is not None:
                 self.bus.shutdown()
         return 0 if self.completed else 1
@@ -337,6 +402,7 @@ class FswNode:
             "sensor_to_actuator_us": {"p50": pct(50), "p99": pct(99),
                                       "max": round(float(s2a.max()), 2) if n else None},
             "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
+            "telemetry": self.telemetry.counts() if self.telemetry is not None else None,
             "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
                        **self.rx.counts()},
         }

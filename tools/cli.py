@@ -141,6 +141,9 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
                        help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
     if node in (None, "fsw"):
         p.add_argument("--controller", choices=CONTROLLERS, default="fixed-time", help="control law variant (default: fixed-time)")
+        p.add_argument("--mavlink", default="udpout:127.0.0.1:14550", metavar="URL",
+                       help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
+                            "(default: udpout:127.0.0.1:14550, where ground stations listen)")
     if node is not None:
         p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.npz and {node}.json go (default: runs/{node}-<timestamp>/)")
         p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
@@ -186,7 +189,15 @@ def cmd_fsw(args) -> int:
         rate_hz=args.rate, duration_s=args.duration, out=Path(args.out) if args.out else _timestamp_dir("fsw-"),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
-        ready_file=args.ready_file, start_file=args.start_file))
+        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink)))
+
+
+def _mavlink_url(url: str) -> str:
+    if url != "off":
+        from flightsw.telemetry import parse_url
+
+        parse_url(url)      # HmwError naming --mavlink: exit 2
+    return url
 
 
 def cmd_run(args) -> int:
@@ -194,11 +205,13 @@ def cmd_run(args) -> int:
     from tools.flight import Flight, FlightSpec, print_summary
 
     resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
+    _mavlink_url(args.mavlink)
     out = Path(args.out) if args.out else _timestamp_dir("")
     spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
-                      servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet)
+                      servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
+                      extra_fsw=["--mavlink", args.mavlink])
     summary = Flight(spec).fly()
     print_summary(summary, out)
     return 0 if summary["completed"] else 1

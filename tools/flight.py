@@ -255,8 +255,10 @@ class Flight:
             "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
             "events": events,
             "wall_s": round(wall_s, 3),
+            "telemetry": fsw.get("telemetry"),
             "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
-                                            ("fsw_log", "fsw.npz")) if (self.out / v).exists()},
+                                            ("fsw_log", "fsw.npz"), ("tlog", "telemetry.tlog"),
+                                            ("rrd", "flight.rrd")) if (self.out / v).exists()},
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
