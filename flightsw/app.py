@@ -32,6 +32,7 @@ from flightsw.laws import FAULT_NONE, INPUT_INDEX
 from flightsw.params import ParameterSet
 from flightsw.telemetry import Telemetry, mavlink
 from link import protocol as pr
+from link.ring import Ring, ring_name
 from link.rt import apply_and_report, default_cpu, freeze_gc
 from link.scenarios import resolve_case
 from link.transport import BusDown, RxTable, TxFrame, open_bus, poll
@@ -41,9 +42,10 @@ RAD = math.pi / 180.0
 
 FSW_CHANNELS = ("tick", "t_s", "sensor_tick", "alpha_meas_rad", "omega_meas_rad_s", "alpha_ref_rad",
                 "delta_cmd_rad", "d_alpha_hat_rad_s", "d_omega_hat_rad_s2", "omega_zc_rad_s",
-                "omega_zd_rad_s", "fault", "chi_cmd", "s2a_us")
+                "omega_zd_rad_s", "fault", "chi_cmd", "s2a_us", "wake_lateness_us", "tick_compute_us",
+                "wall_s", "mode", "frames_rx", "frames_rejected")
 (F_TICK, F_T, F_STICK, F_ALPHA, F_OMEGA, F_ALPHA_REF, F_DELTA_CMD, F_DA_HAT, F_DW_HAT, F_WZC,
- F_WZD, F_FAULT, F_CHI_CMD, F_S2A) = range(len(FSW_CHANNELS))
+ F_WZD, F_FAULT, F_CHI_CMD, F_S2A, F_LATE, F_COMPUTE, F_WALL, F_MODE, F_RX, F_REJECTED) = range(len(FSW_CHANNELS))
 N_FSW = len(FSW_CHANNELS)
 
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
@@ -94,7 +96,9 @@ class FswNode:
         self.tx_elev = TxFrame("FSW_ELEVATOR_CMD")
         self.tx_morph = TxFrame("FSW_MORPH_CMD")
         self.tx_status = TxFrame("FSW_STATUS")
-        self.log = np.full((self.n_ticks + 1, N_FSW), np.nan)
+        # The per-tick log lives in shared memory: the recorder process reads it (link.ring).
+        self.ring = Ring.create(ring_name(s.out, "fsw"), self.n_ticks + 1, N_FSW)
+        self.log = self.ring.rows
         self.s2a_ns = np.zeros(self.n_ticks + 1, dtype=np.int64)
         self.n_s2a = 0
         self.mode = pr.NODE_INIT
@@ -121,6 +125,7 @@ class FswNode:
         self._health_from = 0
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
+        self.exec.on_tick_done = self._tick_done
         self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
         self._in = self.ctl.input_vector
         self._in[INPUT_INDEX["dt"]] = self.period_s
@@ -287,6 +292,19 @@ class FswNode:
             self.event("stale-input", ", ".join(stale))
         self._stale_reported = bool(stale)
 
+    def _tick_done(self, k: int, late_ns: int, compute_ns: int) -> None:
+        """The executive's accounting of tick k: completes its log row and publishes it."""
+        if k >= self.log.shape[0]:
+            return
+        row = self.log[k]
+        row[F_LATE] = late_ns * 1e-3
+        row[F_COMPUTE] = compute_ns * 1e-3
+        row[F_WALL] = time.time()
+        row[F_MODE] = self.mode
+        row[F_RX] = self.rx.rx
+        row[F_REJECTED] = self.rx.unknown + self.rx.invalid["checksum"] + self.rx.invalid["length"] + self.rx.invalid["range"]
+        self.ring.publish(k + 1)
+
     # --- what telemetry reports ---------------------------------------------------------
     @property
     def theta_rad(self) -> float:
@@ -358,7 +376,13 @@ class FswNode:
                 self.telemetry.close()
             if self.bus is not None:
                 self.bus.shutdown()
+            self._release_ring()
         return 0 if self.completed else 1
+
+    def _release_ring(self) -> None:
+        """Keep the log as a private array (for tests and callers), then free the block."""
+        self.log = np.array(self.log)
+        self.ring.close()
 
     def _warm_up(self) -> None:
         """Compile (or load) the law before the loop, on a nominal flight condition."""

@@ -66,6 +66,7 @@ class Executive:
         self.io_wait_ns = 0              # time a group of this tick spent waiting for input
         self.stop_requested = False
         self.on_error: Callable[[RateGroup, Exception], None] | None = None
+        self.on_tick_done: Callable[[int, int, int], None] | None = None   # (tick, lateness, compute) ns
         self.slow_tick_ns = 0            # test hook: extra busy time injected in one tick
         self.slow_tick_at = -1
 
@@ -86,6 +87,8 @@ class Executive:
                 pass
 
     def _account(self, lateness_ns: int, compute_ns: int) -> None:
+        if self.on_tick_done is not None:
+            self.on_tick_done(self.tick, lateness_ns, compute_ns)
         i = self.ticks % self.capacity
         self.lateness_ns[i] = lateness_ns
         self.compute_ns[i] = compute_ns

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from link import protocol as pr
+from link.ring import Ring, ring_name
 from link.rt import apply_and_report, freeze_gc, wait_until
 from link.scenarios import resolve_case
 from link.transport import Burst, BusDown, RxTable, TxFrame, open_bus, poll
@@ -84,7 +85,10 @@ class PlantNode:
         self.plant = Plant(veh, self.uncertainty, cfg, sensor_record(True, control_rate_hz=s.rate_hz), x0)
         self._sens = self.plant._sens[0]
         self.pending_delta = x0[IDELTA]     # lockstep: the command that acts from the next tick
-        self.truth = np.full((self.n_ticks + 1, N_TRUTH), np.nan)
+        # The truth per tick lives in shared memory: the recorder process reads it (link.ring).
+        s.out.mkdir(parents=True, exist_ok=True)
+        self.ring = Ring.create(ring_name(s.out, "plant"), self.n_ticks + 1, N_TRUTH)
+        self.truth = self.ring.rows
         self.tx = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS",
                                            "SIM_TICK", "PLANT_STATUS")}
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
@@ -170,6 +174,7 @@ class PlantNode:
         row[TR_DX:TR_DX + N_STATE] = self.plant.dx0
         row[TR_AUX:TR_AUX + N_AUX] = self.plant.aux0
         row[TR_DELTA_APPLIED] = self.plant.commands[0]
+        self.ring.publish(self.tick + 1)
         if not ok:
             self.mode = pr.NODE_LOST
             self.event("vehicle-lost", f"|alpha| left the envelope at t = {self.plant.t:.3f} s")
@@ -197,6 +202,7 @@ class PlantNode:
                 f.values[0] = pr.wire_tick(self.tick)
                 f.send(self.bus)
             if self.tick >= self.n_ticks:
+                self.ring.publish(self.tick + 1)
                 self.completed = True
                 return
             if not self._await_command():
@@ -246,6 +252,7 @@ class PlantNode:
             with self._burst:
                 self.send_sensors()
             if self.tick >= self.n_ticks:
+                self.ring.publish(self.tick + 1)
                 self.completed = True
                 return
             if not self.fly_period():
@@ -276,6 +283,7 @@ class PlantNode:
                 else:
                     self.run_lockstep()
             else:
+                t_loop = time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9   # the loop starts at the epoch
                 self.run_realtime(epoch)
         except BusDown as exc:
             self.event("bus-down", str(exc))
@@ -289,6 +297,8 @@ class PlantNode:
             self.write_outputs()
             if self.bus is not None:
                 self.bus.shutdown()
+            self.truth = np.array(self.truth)
+            self.ring.close()
         return 0 if self.completed else 1
 
     def _on_signal(self, signum, _frame) -> None:

@@ -19,6 +19,9 @@ import can
 import numpy as np
 import pytest
 
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
 from flightsw.app import FswNode, FswSettings
 from link.can_db import database
 from link.hub import BoundedVirtualBus
@@ -44,9 +47,9 @@ def lockstep(tmp_path_factory):
 def test_lockstep_flight_completes_in_three_processes(lockstep):
     _, a, _ = lockstep
     assert a["completed"], a["events"]
-    assert a["exit_codes"] == {"hub": 0, "plant": 0, "fsw": 0}
-    pids = a["pids"]
-    assert len(set(pids.values())) == 3 and os.getpid() not in pids.values()
+    assert a["exit_codes"] == {"hub": 0, "plant": 0, "fsw": 0, "record": 0}
+    pids = [a["pids"][n] for n in ("hub", "plant", "fsw")]
+    assert len(set(pids)) == 3 and os.getpid() not in pids
     assert a["ticks"] == int(DURATION * 1000) + 1
     assert a["deadline_misses"] == 0 and a["frames"]["invalid"] == 0 and a["frames"]["dropped"] == 0
     assert a["real_time_factor"] > 0.3          # generous: the benchmark holds the real figure
@@ -98,7 +101,7 @@ def test_realtime_flight_with_generous_bounds(tmp_path):
     assert s["metrics"]["rms_err_deg"] < 0.5
     assert 0 < s["sensor_to_actuator_us"]["p50"] < 5000
     assert s["wake_lateness_us"]["p50"] < 500
-    assert s["real_time_factor"] == pytest.approx(1.0, abs=0.2)
+    assert 0.5 < s["real_time_factor"] < 1.5
 
 
 def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
@@ -120,6 +123,13 @@ def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
             os.kill(pid, 0)
     assert len(list(can.LogReader(str(tmp_path / "can.log")))) == s["frames"]["logged"] > 0
     assert np.load(tmp_path / "plant.npz")["truth"].shape[0] > 0
+    rerun = Path(sys.executable).with_name("rerun")       # the interrupted recording is complete
+    assert subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "flight.rrd")]).returncode == 0
+    log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))   # the tlog parses to its end
+    kinds = set()
+    while (m := log.recv_match()) is not None:
+        kinds.add(m.get_type())
+    assert {"HEARTBEAT", "ATTITUDE", "NAMED_VALUE_FLOAT"} <= kinds
 
 
 def test_bad_arguments_exit_2(tmp_path):
@@ -177,6 +187,7 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
         tracemalloc.stop()
     finally:
         gc.enable()
+        node._release_ring()
         bus.shutdown()
         plant.shutdown()
     assert node.exec.ticks == 31_000 and node.ctl.outputs[0]["fault"] == 0

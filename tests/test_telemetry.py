@@ -39,10 +39,11 @@ class GroundStation(threading.Thread):
         self.chi: list[tuple[float, float]] = []   # (time, chi_l) from NAMED_VALUE_FLOAT
         self.set_at = None
         self.done = threading.Event()
+        self.stop = threading.Event()       # set when the flight is over
 
     def _pump(self, seconds: float, until=None):
         t_end = time.monotonic() + seconds
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end and not self.stop.is_set():
             m = self.conn.recv_match(blocking=True, timeout=0.05)
             if m is None:
                 continue
@@ -84,7 +85,8 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
     spec = FlightSpec(out=tmp_path, duration_s=12.0, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{port}"],
                       **FAST_SERVO)
     summary = Flight(spec).fly()
-    gcs.done.wait(40)
+    gcs.stop.set()
+    gcs.done.wait(10)
     assert summary["completed"], summary["events"]             # the bad sets did not stop the flight
     assert gcs.heartbeat.type == mavutil.mavlink.MAV_TYPE_FIXED_WING
     assert gcs.heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_GENERIC

@@ -200,18 +200,48 @@ def _mavlink_url(url: str) -> str:
     return url
 
 
+def _rerun_mode(values: list[str]) -> list[str]:
+    mode = values[0]
+    if mode not in ("save", "spawn", "connect", "off") or (mode == "connect") != (len(values) == 2) or len(values) > 2:
+        raise HmwError(f"--rerun: expected save, spawn, off or 'connect URL', got {' '.join(values)!r}")
+    if mode == "connect":
+        from urllib.parse import urlparse
+
+        if urlparse(values[1]).hostname not in ("127.0.0.1", "localhost"):
+            raise HmwError(f"--rerun: the viewer must be on 127.0.0.1, got {values[1]!r}")
+    return values
+
+
+def cmd_record(args) -> int:
+    from tools.recorder import main as record_main
+
+    return record_main(args.out, args.mode, args.url, args.ready_file)
+
+
+def cmd_view(args) -> int:
+    import subprocess
+
+    rrd = args.dir / "flight.rrd" if args.dir.is_dir() else args.dir
+    if not rrd.exists():
+        raise HmwError(f"DIR: no recording at {rrd}")
+    viewer = Path(sys.executable).with_name("rerun")
+    return subprocess.call([str(viewer) if viewer.exists() else "rerun", str(rrd)])
+
+
 def cmd_run(args) -> int:
     from link.scenarios import resolve_case
     from tools.flight import Flight, FlightSpec, print_summary
 
     resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
     _mavlink_url(args.mavlink)
+    _rerun_mode(args.rerun)
     out = Path(args.out) if args.out else _timestamp_dir("")
     spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink])
+                      extra_fsw=["--mavlink", args.mavlink], rerun=args.rerun[0],
+                      rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
     print_summary(summary, out)
     return 0 if summary["completed"] else 1
@@ -260,8 +290,24 @@ def build_parser() -> argparse.ArgumentParser:
                            "process's log. Exit 0 only if the flight completed. Ctrl-C stops all three."))
     _flight_args(f, None)
     f.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/<timestamp>/)")
+    f.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
+                   help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
+                        "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_run)
+
+    rc = sub.add_parser("record", help="the flight recorder (started by `hmw run`)",
+                        description="Read the nodes' shared-memory logs of the flight in DIR and write them into one Rerun recording.")
+    rc.add_argument("--out", type=Path, required=True, metavar="DIR", help="the flight's folder")
+    rc.add_argument("--mode", choices=("save", "spawn", "connect"), default="save")
+    rc.add_argument("--url", default=None, help="with --mode connect: the viewer's URL")
+    rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+    rc.set_defaults(func=cmd_record)
+
+    v = sub.add_parser("view", help="open a finished flight's recording in the Rerun viewer",
+                       description="Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer.")
+    v.add_argument("dir", type=Path, metavar="DIR")
+    v.set_defaults(func=cmd_view)
 
     h = sub.add_parser("hub", help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
                        description=(

@@ -45,6 +45,7 @@ _PR_SET_PDEATHSIG = 1
 # A wake-up on the same CPU is a context switch; across CPUs of a virtual machine it is an
 # inter-processor interrupt, and a hub round trip costs 260 us instead of 150 (docs/timing.md).
 LOCKSTEP_CPUS = {name: (lambda avail: [max(avail)]) for name in ("hub", "plant", "fsw")}
+LOCKSTEP_CPUS["record"] = lambda avail: [min(avail)]     # the recorder stays out of their way
 
 
 def _die_with_parent() -> None:
@@ -69,6 +70,8 @@ class FlightSpec:
     servo_rate_deg_s: float | None = None
     rt: bool = True
     quiet: bool = False
+    rerun: str = "save"              # save | spawn | connect | off
+    rerun_url: str | None = None
     extra_fsw: list[str] = field(default_factory=list)
 
 
@@ -146,7 +149,7 @@ class Flight:
     def fly(self) -> dict:
         s = self.spec
         self.out.mkdir(parents=True, exist_ok=True)
-        for f in ("start.json", "hub.ready", "plant.ready", "fsw.ready"):
+        for f in ("start.json", "hub.ready", "plant.ready", "fsw.ready", "record.ready"):
             (self.out / f).unlink(missing_ok=True)
         old = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.monotonic()
@@ -170,6 +173,12 @@ class Flight:
             self._spawn("plant", plant)
             self._spawn("fsw", ["fsw", *self._node_args(url, "fsw"), "--controller", s.controller, *s.extra_fsw])
             self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
+            if s.rerun != "off":
+                rec = ["record", "--out", str(self.out), "--mode", s.rerun, "--ready-file", str(self.out / "record.ready")]
+                if s.rerun_url:
+                    rec += ["--url", s.rerun_url]
+                self._spawn("record", rec)
+                self._wait_files(["record"], 60.0)
             epoch = time.monotonic_ns() + round(START_LEAD_S * 1e9)
             tmp = self.out / "start.tmp"
             tmp.write_text(json.dumps({"epoch_ns": epoch}))
@@ -179,6 +188,7 @@ class Flight:
             self.events.append({"t_s": None, "kind": "start-failed", "text": str(exc)})
         finally:
             self._terminate(["plant", "fsw"])
+            self._terminate(["record"])
             self._terminate(["hub"])
             for sig, h in old.items():
                 signal.signal(sig, h)

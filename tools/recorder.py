@@ -1,0 +1,201 @@
+"""The flight recorder (`hmw record`, started by `hmw run`): both nodes' per-tick logs,
+read from their shared-memory rings (link.ring), into one Rerun recording.
+
+Rerun never runs in a node's process: the FSW and the plant only write a row per tick
+into preallocated shared memory, and this process sends the new rows every 200 ms with
+`send_columns` (one call per entity, with the `sim_time`, `tick` and `wall_time`
+timelines). The recording carries a default blueprint laid out like the paper's figures.
+On SIGTERM (or when both nodes are done) it sends what is left and closes the recording,
+so the file is complete even when the flight was interrupted.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flightsw import app as fsw_app
+from flightsw.onboard_model import onboard_terms
+from link.ring import Ring, ring_name
+from link.vehicle import load_vehicle, vehicle_record
+from plant_sim import app as plant_app
+from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1,
+                                ICHI2, IDELTA, IOMEGA, ITHETA, IV)
+
+APPLICATION_ID = "hmw_flight"
+FLUSH_S = 0.2
+DEG = 180.0 / math.pi
+
+# entity -> (node, column or function of the joined rows)
+FSW_SERIES = {
+    "alpha/measured_deg": lambda f, p: f[:, fsw_app.F_ALPHA] * DEG,
+    "alpha/reference_deg": lambda f, p: f[:, fsw_app.F_ALPHA_REF] * DEG,
+    "elevator/command_deg": lambda f, p: f[:, fsw_app.F_DELTA_CMD] * DEG,
+    "d_alpha/estimate": lambda f, p: f[:, fsw_app.F_DA_HAT],
+    "d_omega/estimate": lambda f, p: f[:, fsw_app.F_DW_HAT],
+    "control/omega_zc_virtual": lambda f, p: f[:, fsw_app.F_WZC],
+    "control/omega_zd_filter": lambda f, p: f[:, fsw_app.F_WZD],
+    "control/fault": lambda f, p: f[:, fsw_app.F_FAULT],
+    "fsw/mode": lambda f, p: f[:, fsw_app.F_MODE],
+    "wings/chi_command": lambda f, p: f[:, fsw_app.F_CHI_CMD],
+    "timing/wake_lateness_us": lambda f, p: f[:, fsw_app.F_LATE],
+    "timing/tick_compute_us": lambda f, p: f[:, fsw_app.F_COMPUTE],
+    "timing/sensor_to_actuator_us": lambda f, p: f[:, fsw_app.F_S2A],
+    "frames/rx": lambda f, p: f[:, fsw_app.F_RX],
+    "frames/rejected": lambda f, p: f[:, fsw_app.F_REJECTED],
+}
+_X, _AUX = plant_app.TR_X, plant_app.TR_AUX
+PLANT_SERIES = {
+    "alpha/truth_deg": lambda p: p[:, _X + IALPHA] * DEG,
+    "truth/omega_z_deg_s": lambda p: p[:, _X + IOMEGA] * DEG,
+    "truth/theta_deg": lambda p: p[:, _X + ITHETA] * DEG,
+    "truth/v_m_s": lambda p: p[:, _X + IV],
+    "elevator/position_deg": lambda p: p[:, _X + IDELTA] * DEG,
+    "wings/chi_left": lambda p: p[:, _X + ICHI1],
+    "wings/chi_right": lambda p: p[:, _X + ICHI2],
+    "forces/F_Sx_N": lambda p: p[:, _AUX + A_FSX],
+    "forces/F_Sy_N": lambda p: p[:, _AUX + A_FSY],
+    "moments/M_SG_Nm": lambda p: p[:, _AUX + A_MSG],
+    "moments/M_SD_Nm": lambda p: p[:, _AUX + A_MSD],
+    "disturbance/d_alpha_injected": lambda p: p[:, _AUX + A_DALPHA],
+    "disturbance/d_omega_injected": lambda p: p[:, _AUX + A_DOMEGA],
+}
+JOINED_SERIES = ("error/alpha_deg", "d_alpha/true", "d_omega/true")
+
+
+def blueprint():
+    import rerun.blueprint as rrb
+
+    ts = lambda name, *paths: rrb.TimeSeriesView(name=name, contents=[f"+ /{p}/**" for p in paths])  # noqa: E731
+    return rrb.Blueprint(
+        rrb.Grid(
+            ts("alpha against alpha_ref (Fig. 3)", "alpha"),
+            ts("tracking error (Fig. 4)", "error"),
+            ts("elevator (Fig. 5)", "elevator"),
+            ts("d_alpha against its estimate (Fig. 6)", "d_alpha"),
+            ts("d_omega against its estimate (Fig. 7)", "d_omega"),
+            ts("chi of each wing", "wings"),
+            ts("F_S", "forces"),
+            ts("M_S", "moments"),
+            ts("timing", "timing"),
+        ),
+        rrb.TimePanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+class Recorder:
+    def __init__(self, out: Path, mode: str, url: str | None = None):
+        import rerun as rr
+
+        self.rr = rr
+        self.out = out
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"hmw-{out.resolve().name}")
+        bp = blueprint()
+        if mode == "save":
+            self.rec.save(out / "flight.rrd", default_blueprint=bp)
+        elif mode == "spawn":
+            self.rec.spawn(default_blueprint=bp)
+        elif mode == "connect":
+            self.rec.connect_grpc(url, default_blueprint=bp)
+        self.rings: dict[str, Ring | None] = {"fsw": None, "plant": None}
+        self.sent = {"fsw": 0, "plant": 0, "joined": 0}
+        self.rows = {"fsw": 0, "plant": 0}
+        self.veh = vehicle_record(load_vehicle())[0]
+        self.stop_requested = False
+
+    def _attach(self) -> None:
+        for node in self.rings:
+            if self.rings[node] is None:
+                try:
+                    self.rings[node] = Ring.attach(ring_name(self.out, node))
+                except FileNotFoundError:
+                    pass
+
+    def _send(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall=None) -> None:
+        rr = self.rr
+        idx = [rr.TimeColumn("tick", sequence=ticks.astype(np.int64)), rr.TimeColumn("sim_time", duration=t)]
+        if wall is not None:
+            idx.append(rr.TimeColumn("wall_time", timestamp=wall))
+        rr.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values), recording=self.rec)
+
+    def flush(self) -> None:
+        self._attach()
+        fsw, plant = self.rings["fsw"], self.rings["plant"]
+        if fsw is not None:
+            n = fsw.published
+            lo = self.sent["fsw"]
+            if n > lo:
+                f = np.array(fsw.rows[lo:n])
+                ticks, t, wall = f[:, fsw_app.F_TICK], f[:, fsw_app.F_T], f[:, fsw_app.F_WALL]
+                for entity, fn in FSW_SERIES.items():
+                    self._send(entity, ticks, t, fn(f, None), wall)
+                self.sent["fsw"] = n
+        if plant is not None:
+            n = plant.published
+            lo = self.sent["plant"]
+            if n > lo:
+                p = np.array(plant.rows[lo:n])
+                ticks = np.arange(lo, n)
+                t = p[:, plant_app.TR_T]
+                for entity, fn in PLANT_SERIES.items():
+                    self._send(entity, ticks, t, fn(p))
+                self.sent["plant"] = n
+        if fsw is not None and plant is not None:       # what needs both: error, true d
+            n = min(self.sent["fsw"], self.sent["plant"])
+            lo = self.sent["joined"]
+            if n > lo:
+                f = np.array(fsw.rows[lo:n])
+                p = np.array(plant.rows[lo:n])
+                ok = np.isfinite(p[:, plant_app.TR_DX + IALPHA])
+                ticks = np.arange(lo, n)[ok]
+                t = p[ok, plant_app.TR_T]
+                err = (p[ok, _X + IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
+                da, dw = self._true_disturbances(p[ok])
+                self._send("error/alpha_deg", ticks, t, err)
+                self._send("d_alpha/true", ticks, t, da)
+                self._send("d_omega/true", ticks, t, dw)
+                self.sent["joined"] = n
+
+    def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lumped disturbances as the observers see them: the true derivative minus
+        the onboard model's prediction at the true state (as tools.flight.flight_log)."""
+        da = np.empty(len(p))
+        dw = np.empty(len(p))
+        for i, row in enumerate(p):
+            x = row[_X:_X + 8]
+            dx = row[plant_app.TR_DX:plant_app.TR_DX + 8]
+            delta = row[_AUX + A_DELTA]
+            f_a, f_w, g1 = onboard_terms(self.veh, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta, x[ICHI1], x[ICHI2])
+            da[i] = dx[IALPHA] - x[IOMEGA] - f_a
+            dw[i] = dx[IOMEGA] - g1 * delta - f_w
+        return da, dw
+
+    def run(self) -> None:
+        while not self.stop_requested:
+            self.flush()
+            time.sleep(FLUSH_S)
+        self.flush()
+        for ring in self.rings.values():
+            if ring is not None:
+                ring.close()
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
+    os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(1 << 20))
+    rec = Recorder(out, mode, url)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: setattr(rec, "stop_requested", True))
+    if ready_file is not None:
+        ready_file.write_text("{}")
+    rec.run()
+    print(f"hmw record: {rec.sent['fsw']} FSW rows, {rec.sent['plant']} plant rows"
+          + (f" -> {out / 'flight.rrd'}" if mode == "save" else ""), flush=True)
+    return 0
