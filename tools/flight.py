@@ -46,6 +46,9 @@ _PR_SET_PDEATHSIG = 1
 # inter-processor interrupt, and a hub round trip costs 260 us instead of 150 (docs/timing.md).
 LOCKSTEP_CPUS = {name: (lambda avail: [max(avail)]) for name in ("hub", "plant", "fsw")}
 LOCKSTEP_CPUS["record"] = lambda avail: [min(avail)]     # the recorder stays out of their way
+# Realtime: the nodes and the hub place themselves (link.rt); the recorder goes to the
+# plant's CPU, away from the flight software's.
+REALTIME_CPUS = {"record": lambda avail: [min(avail)]}
 
 
 def _die_with_parent() -> None:
@@ -85,7 +88,7 @@ class Flight:
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "w")
-        cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else None
+        cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else REALTIME_CPUS.get(name)
 
         def child_setup():
             _die_with_parent()
