@@ -30,7 +30,8 @@ from flightsw.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import FAULT_NONE, INPUT_INDEX
 from flightsw.params import ParameterSet
-from flightsw.telemetry import Telemetry, mavlink
+from flightsw.telemetry import mavlink
+from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, default_cpu, freeze_gc
@@ -43,9 +44,11 @@ RAD = math.pi / 180.0
 FSW_CHANNELS = ("tick", "t_s", "sensor_tick", "alpha_meas_rad", "omega_meas_rad_s", "alpha_ref_rad",
                 "delta_cmd_rad", "d_alpha_hat_rad_s", "d_omega_hat_rad_s2", "omega_zc_rad_s",
                 "omega_zd_rad_s", "fault", "chi_cmd", "s2a_us", "wake_lateness_us", "tick_compute_us",
-                "wall_s", "mode", "frames_rx", "frames_rejected")
+                "wall_s", "mode", "frames_rx", "frames_rejected", "theta_meas_rad", "delta_meas_rad",
+                "chi_left_meas", "chi_right_meas", "sensor_health", "worst_cycle_us", "loop_load")
 (F_TICK, F_T, F_STICK, F_ALPHA, F_OMEGA, F_ALPHA_REF, F_DELTA_CMD, F_DA_HAT, F_DW_HAT, F_WZC,
- F_WZD, F_FAULT, F_CHI_CMD, F_S2A, F_LATE, F_COMPUTE, F_WALL, F_MODE, F_RX, F_REJECTED) = range(len(FSW_CHANNELS))
+ F_WZD, F_FAULT, F_CHI_CMD, F_S2A, F_LATE, F_COMPUTE, F_WALL, F_MODE, F_RX, F_REJECTED, F_THETA,
+ F_DELTA_MEAS, F_CHI_L, F_CHI_R, F_HEALTH, F_WORST, F_LOAD) = range(len(FSW_CHANNELS))
 N_FSW = len(FSW_CHANNELS)
 
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
@@ -118,11 +121,13 @@ class FswNode:
         self.sched: dict = {}
         self._worst_compute_ns = 0
         self._stale_reported = False
-        self.telemetry = (Telemetry(self, s.mavlink, s.out / "telemetry.tlog", s.rate_hz)
+        self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz)
                           if s.mavlink != "off" else None)
         self.loop_load = 0.0            # mean tick compute over the last second / period
         self.worst_cycle_us = 0.0       # worst tick compute over the last second
         self._health_from = 0
+        self._health_bits = 0
+        self.telemetry_counts = None
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
         self.exec.on_tick_done = self._tick_done
@@ -140,7 +145,7 @@ class FswNode:
             RateGroup("output", 1, self.output),
         ]
         if self.telemetry is not None:
-            groups.append(RateGroup("telemetry", 1, self.telemetry.step))
+            groups.append(RateGroup("telemetry", 1, self.telemetry.service))
         groups.append(RateGroup("health", div(1.0), self.health))
         return groups
 
@@ -283,8 +288,7 @@ class FswNode:
             self.worst_cycle_us = float(window.max()) * 1e-3
             self.loop_load = float(window.mean()) / self.period_ns
         self._health_from = n
-        if self.telemetry is not None:
-            self.telemetry.flush()
+        self._health_bits = self.sensor_health_bits()
         now = time.monotonic()
         stale = [f.codec.name for f in (self._air, self._imu, self._act)
                  if f.received and now - f.t_rx > HEALTH_STALE_S and self.s.mode == "realtime"]
@@ -302,32 +306,18 @@ class FswNode:
         row[F_WALL] = time.time()
         row[F_MODE] = self.mode
         row[F_RX] = self.rx.rx
-        row[F_REJECTED] = self.rx.unknown + self.rx.invalid["checksum"] + self.rx.invalid["length"] + self.rx.invalid["range"]
+        row[F_REJECTED] = self.frames_rejected()
+        imu, act = self._imu.values, self._act.values
+        row[F_THETA] = imu[1] * RAD
+        row[F_DELTA_MEAS] = act[0] * RAD
+        row[F_CHI_L] = act[1]
+        row[F_CHI_R] = act[2]
+        row[F_HEALTH] = self._health_bits
+        row[F_WORST] = self.worst_cycle_us
+        row[F_LOAD] = self.loop_load
         self.ring.publish(k + 1)
 
-    # --- what telemetry reports ---------------------------------------------------------
-    @property
-    def theta_rad(self) -> float:
-        return self._imu.values[1] * RAD
-
-    @property
-    def omega_rad_s(self) -> float:
-        return self._imu.values[0] * RAD
-
-    @property
-    def delta_meas_rad(self) -> float:
-        return self._act.values[0] * RAD
-
-    @property
-    def chi_meas(self) -> tuple[float, float]:
-        return self._act.values[1], self._act.values[2]
-
-    def named_value(self, i: int) -> float:
-        """NAMED_VALUE_FLOAT i (flightsw.telemetry.NAMED_VALUES): degrees for angles."""
-        row = self.log[min(self.exec.tick, self.log.shape[0] - 1)]
-        return (self._air.values[0], math.degrees(row[F_ALPHA_REF]), row[F_DA_HAT], row[F_DW_HAT],
-                self._act.values[1], self._act.values[2], self.tx_elev.values[0], self.worst_cycle_us)[i]
-
+    # --- what telemetry reports (through the log ring and flightsw.telemetry_link) -----
     def sensor_health_bits(self) -> int:
         now = time.monotonic()
         ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
@@ -343,7 +333,7 @@ class FswNode:
     def frames_rejected(self) -> int:
         return sum(self.rx.invalid.values()) + self.rx.lost() + self.rx.repeats()
 
-    def set_param(self, name: str, value: float) -> None:
+    def set_param(self, name: str, value: float) -> None:  # noqa: D401
         """Checked (ParameterError if refused); called between ticks, effective at the next."""
         self.ctl.set_param(name, value)
 
@@ -360,6 +350,8 @@ class FswNode:
         try:
             if self.bus is None:
                 self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+            if self.telemetry is not None:
+                self.telemetry.start()
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
@@ -371,9 +363,9 @@ class FswNode:
             self.wall_s = time.monotonic() - t0
             if self.stop_requested:
                 self.event("stopped", "stop requested")
-            self.write_outputs()
             if self.telemetry is not None:
-                self.telemetry.close()
+                self.telemetry_counts = self.telemetry.stop()
+            self.write_outputs()
             if self.bus is not None:
                 self.bus.shutdown()
             self._release_ring()
@@ -426,7 +418,7 @@ class FswNode:
             "sensor_to_actuator_us": {"p50": pct(50), "p99": pct(99),
                                       "max": round(float(s2a.max()), 2) if n else None},
             "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
-            "telemetry": self.telemetry.counts() if self.telemetry is not None else None,
+            "telemetry": self.telemetry_counts,
             "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
                        **self.rx.counts()},
         }

@@ -1,11 +1,13 @@
-"""MAVLink 2 telemetry to a ground station, the PARAM protocol, and the telemetry log.
+"""The telemetry process: MAVLink 2 to a ground station, the PARAM protocol, and the
+telemetry log (`python -m flightsw.telemetry`, started by the flight software).
 
-Runs as the FSW's telemetry rate group, every tick, after the elevator command has gone
-out, with a bounded amount of work per tick: it reads at most two datagrams from the
-ground station and sends at most one message. A slot table made at start-up places the
-periodic messages on distinct ticks of each second (F Prime's telemetry packetizer does
-the same); ticks without a periodic message send one queued message (PARAM_VALUE replies,
-STATUSTEXT events), so that a parameter download never lands in one tick.
+It reads the FSW's per-tick log from shared memory and its mailboxes
+(flightsw.telemetry_link), so that no encoding, socket or file work runs in the control
+process. For each tick the FSW publishes, a slot table made at start-up names the
+periodic message of that tick (the messages are spread over distinct ticks of each
+second, as F Prime's telemetry packetizer does); ticks without one send one queued
+message (PARAM_VALUE replies, STATUSTEXT events). Message rates are therefore per tick of
+flight time, in lockstep as in realtime.
 
 | message | rate |
 |---|---|
@@ -37,7 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
 from link import protocol as pr  # noqa: E402
-from link.errors import HmwError, ParameterError  # noqa: E402
+from link.errors import HmwError  # noqa: E402
 
 DEFAULT_URL = "udpout:127.0.0.1:14550"
 NAMED_VALUES = ("alpha", "alpha_cmd", "dA_hat", "dW_hat", "chi_l", "chi_r", "delta", "cyc_max_us")
@@ -69,7 +71,7 @@ def parse_url(url: str) -> tuple[str, int]:
 
 
 class Telemetry:
-    """The FSW's MAVLink endpoint. ``node`` is the FswNode whose state it reports."""
+    """The MAVLink endpoint. ``node`` is what it reports on: a RingView of the FSW."""
 
     def __init__(self, node, url: str, tlog_path: Path | None, rate_hz: float):
         self.node = node
@@ -108,9 +110,10 @@ class Telemetry:
                 slots[k % n] = kind
         return slots
 
-    # --- the rate group -----------------------------------------------------------------
-    def step(self, k: int) -> None:
-        for _ in range(2):
+    # --- per tick of the FSW -------------------------------------------------------------
+    def poll(self) -> None:
+        """Datagrams from the ground, answers from the FSW, new events."""
+        for _ in range(16):
             try:
                 data, addr = self.sock.recvfrom(2048)
             except (BlockingIOError, InterruptedError):
@@ -118,22 +121,25 @@ class Telemetry:
             except OSError:
                 break
             self._receive(data, addr)
+        for index, accepted, value in self.node.new_acks():
+            if accepted:
+                self.params_set += 1
+            else:
+                self.params_refused += 1
+            if 0 <= index < len(self._param_names):
+                self.queue.append(self._param_value(index, value))
+        for kind, text in self.node.new_events():
+            sev = _SEVERITY.get(kind, mavlink.MAV_SEVERITY_INFO)
+            self.queue.append(self.mav.statustext_encode(sev, text[:50].encode()))
+            self.events_sent += 1
+
+    def step(self, k: int) -> None:
+        """Tick k of the FSW: its periodic message, or one queued message."""
         kind = self.slots[k % len(self.slots)]
         if kind is not None:
             self._send(self._periodic(kind, k))
         elif self.queue:
             self._send(self.queue.popleft())
-        else:
-            self._queue_events()
-
-    def _queue_events(self) -> None:
-        events = self.node.events
-        while self.events_sent < len(events):
-            e = events[self.events_sent]
-            self.events_sent += 1
-            sev = _SEVERITY.get(e["kind"], mavlink.MAV_SEVERITY_INFO)
-            text = f"{e['kind']}: {e['text']}"[:50].encode()
-            self.queue.append(self.mav.statustext_encode(sev, text))
 
     def _periodic(self, kind, k: int):
         n = self.node
@@ -205,24 +211,16 @@ class Telemetry:
             return index
         return None
 
-    def _param_value(self, i: int):
+    def _param_value(self, i: int, value: float | None = None):
         name = self._param_names[i]
-        return self.mav.param_value_encode(name.encode(), float(self.node.params[name]),
-                                           mavlink.MAV_PARAM_TYPE_REAL32, len(self._param_names), i)
+        v = float(self.node.params[name]) if value is None else float(value)
+        return self.mav.param_value_encode(name.encode(), v, mavlink.MAV_PARAM_TYPE_REAL32, len(self._param_names), i)
 
     def _param_set(self, raw_name, value: float) -> None:
+        """Ask the FSW; it checks and applies between ticks and answers (poll -> PARAM_VALUE)."""
         name = (raw_name.decode(errors="replace") if isinstance(raw_name, bytes) else str(raw_name)).rstrip("\x00")
-        try:
-            self.node.set_param(name, float(value))
-        except ParameterError as exc:
-            self.params_refused += 1
-            self.node.event("param-refused", f"{name} = {value!r}: {exc}")
-            if name in self._param_names:
-                self.queue.append(self._param_value(self._param_names.index(name)))
-            return
-        self.params_set += 1
-        self.node.event("param-set", f"{name} = {float(value):g}")
-        self.queue.append(self._param_value(self._param_names.index(name)))
+        index = self._param_names.index(name) if name in self._param_names else -1
+        self.node.request_param_set(index, name, float(value))
 
     # --- end ----------------------------------------------------------------------------
     def flush(self) -> None:
@@ -238,3 +236,125 @@ class Telemetry:
     def counts(self) -> dict:
         return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes,
                 "params_set": self.params_set, "params_refused": self.params_refused}
+
+
+class RingView:
+    """What Telemetry reads of the flight software, from its shared memory."""
+
+    def __init__(self, out: Path, rate_hz: float):
+        from flightsw import app as fa
+        from flightsw import telemetry_link as tl
+        from link.ring import Ring, ring_name
+        from link.vehicle import load_vehicle
+
+        self._fa, self._tl = fa, tl
+        names = tl.mailbox_names(out)
+        self.log = Ring.attach(ring_name(out, "fsw"))
+        self._params = Ring.attach(names["params"])
+        self._cmd = Ring.attach(names["cmd"])
+        self._ack = Ring.attach(names["ack"])
+        self._events = Ring.attach(names["events"])
+        self._acks_seen = 0
+        self._events_seen = 0
+        self.period_s = 1.0 / rate_hz
+        self.delta_limit = load_vehicle().elevator_limit_rad
+        self.row = self.log.rows[0]
+        self._names = [p.name for p in PARAMS]
+
+    def at(self, k: int) -> None:
+        self.row = self.log.rows[k]
+
+    @property
+    def params(self) -> dict[str, float]:
+        return {n: float(self._params.rows[i, 0]) for i, n in enumerate(self._names)}
+
+    # the quantities of Telemetry._periodic
+    def _c(self, name: str) -> float:
+        return float(self.row[getattr(self._fa, name)])
+
+    theta_rad = property(lambda self: self._c("F_THETA"))
+    omega_rad_s = property(lambda self: self._c("F_OMEGA"))
+    delta_meas_rad = property(lambda self: self._c("F_DELTA_MEAS"))
+    chi_meas = property(lambda self: (self._c("F_CHI_L"), self._c("F_CHI_R")))
+    mode = property(lambda self: int(self._c("F_MODE")))
+    loop_load = property(lambda self: self._c("F_LOAD"))
+
+    def sensor_health_bits(self) -> int:
+        return int(self._c("F_HEALTH"))
+
+    def frames_rejected(self) -> int:
+        return int(self._c("F_REJECTED"))
+
+    def named_value(self, i: int) -> float:
+        deg = 180.0 / 3.141592653589793
+        return (self._c("F_ALPHA") * deg, self._c("F_ALPHA_REF") * deg, self._c("F_DA_HAT"), self._c("F_DW_HAT"),
+                self._c("F_CHI_L"), self._c("F_CHI_R"), self._c("F_DELTA_CMD") * deg, self._c("F_WORST"))[i]
+
+    def request_param_set(self, index: int, name: str, value: float) -> None:
+        row = self._cmd.rows[self._cmd.published % self._tl.MAILBOX]
+        row[0] = index
+        row[1] = value
+        self._tl.name_to_row(name, row)
+        self._cmd.publish(self._cmd.published + 1)
+
+    def new_acks(self):
+        while self._acks_seen < self._ack.published:
+            a = self._ack.rows[self._acks_seen % self._tl.MAILBOX]
+            self._acks_seen += 1
+            yield int(a[0]), bool(a[1]), float(a[2])
+
+    def new_events(self):
+        while self._events_seen < self._events.published:
+            _, text = self._tl.text_of_row(self._events.rows[self._events_seen % self._tl.MAILBOX])
+            self._events_seen += 1
+            yield text.split(":", 1)[0], text
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+    import select
+    import signal
+
+    p = argparse.ArgumentParser(prog="python -m flightsw.telemetry", description=__doc__)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--url", default=DEFAULT_URL)
+    p.add_argument("--rate", type=float, default=1000.0)
+    a = p.parse_args(argv)
+    from link.rt import become_background
+
+    become_background()
+    view = RingView(a.out, a.rate)
+    tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    done = 0
+    while True:
+        finishing = bool(stop)
+        n = view.log.published
+        tm.poll()
+        while done < n:
+            view.at(done)
+            tm.step(done)
+            done += 1
+        if finishing:
+            tm.poll()
+            while tm.queue:                  # the last events and answers
+                tm._send(tm.queue.popleft())
+            break
+        try:
+            select.select([tm.sock], [], [], 0.002)
+        except (OSError, ValueError):
+            pass
+        if done and done % 1000 < 3:
+            tm.flush()
+    tm.close()
+    (a.out / "telemetry.json").write_text(json.dumps(tm.counts()))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

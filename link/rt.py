@@ -82,3 +82,30 @@ def apply_and_report(node: str, priority: int | None, cpus: list[int] | None) ->
     print(f"hmw {node}: {sched['policy']} priority {sched['priority']}, cpus {sched['cpus']}, "
           f"mlock {sched['mlock']}{notes}", flush=True)
     return sched
+
+
+def die_with_parent() -> None:
+    """In a child, before exec: have the kernel send SIGTERM if the parent dies
+    (PR_SET_PDEATHSIG), so that no process of a run is ever left behind."""
+    import signal
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).prctl(1, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+def become_background() -> None:
+    """A helper process of a real-time node (telemetry): default policy, off the node's CPU
+    when there is another, so it never takes time from the loop it serves."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    try:
+        mine = os.sched_getaffinity(0)
+        others = set(range(os.cpu_count() or 1)) - mine
+        if others:
+            os.sched_setaffinity(0, others)
+    except OSError:
+        pass

@@ -128,9 +128,14 @@ def test_tlog_has_the_rates_of_the_table(tmp_path):
 
 
 def test_malformed_bytes_are_counted_not_fatal(tmp_path):
-    class Node:     # what Telemetry reads of the FSW, for a standalone check
-        events: list = []
+    class Node:     # what Telemetry reads of the FSW (a RingView in flight), for a standalone check
         params = {p.name: p.default for p in PARAMS}
+
+        def new_acks(self):
+            return ()
+
+        def new_events(self):
+            return ()
     port = _free_port()
     tm = Telemetry(Node(), f"udpout:127.0.0.1:{port}", tmp_path / "t.tlog", 1000.0)
     try:
@@ -138,18 +143,14 @@ def test_malformed_bytes_are_counted_not_fatal(tmp_path):
             for blob in (b"\xfd\x09garbage", os.urandom(300), b"\xfe" * 40):
                 s.sendto(blob, tm.sock.getsockname())
         time.sleep(0.05)
-        free = tm.slots.index(None)        # a tick without a periodic message
-        for _ in range(3):
-            tm.step(free)
+        tm.poll()
         assert tm.received == 0 and tm.bad_bytes > 0
     finally:
         tm.close()
 
 
 def test_slot_table_spreads_the_messages():
-    class Node:
-        events: list = []
-    tm = Telemetry(Node(), f"udpout:127.0.0.1:{_free_port()}", None, 1000.0)
+    tm = Telemetry(object(), f"udpout:127.0.0.1:{_free_port()}", None, 1000.0)
     try:
         used = [s for s in tm.slots if s is not None]
         assert len(used) == 50 + 10 * (1 + len(NAMED_VALUES)) + 3   # one message per tick at most

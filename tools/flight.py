@@ -9,7 +9,6 @@ hub last, so its CAN log is flushed after the last frame.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
@@ -26,6 +25,7 @@ from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNEL
 from flightsw.onboard_model import onboard_terms
 from flightsw.guidance import alpha_reference
 from link.errors import HmwError
+from link.rt import die_with_parent
 from link.scenarios import resolve_case
 from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
@@ -39,7 +39,6 @@ START_LEAD_S = 0.2
 GRACE_S = 5.0
 SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s", "max_abs_elev_deg")
 
-_PR_SET_PDEATHSIG = 1
 
 # Lockstep placement: hub, plant and FSW take turns, so all three share one CPU (the last).
 # A wake-up on the same CPU is a context switch; across CPUs of a virtual machine it is an
@@ -49,13 +48,6 @@ LOCKSTEP_CPUS["record"] = lambda avail: [min(avail)]     # the recorder stays ou
 # Realtime: the nodes and the hub place themselves (link.rt); the recorder goes to the
 # plant's CPU, away from the flight software's.
 REALTIME_CPUS = {"record": lambda avail: [min(avail)]}
-
-
-def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 @dataclass
@@ -91,7 +83,7 @@ class Flight:
         cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else REALTIME_CPUS.get(name)
 
         def child_setup():
-            _die_with_parent()
+            die_with_parent()
             if cpus is not None:
                 try:
                     os.sched_setaffinity(0, {c for c in cpus(os.sched_getaffinity(0))})
