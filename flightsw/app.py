@@ -6,9 +6,9 @@ Wiring (the one place it is done, ``FswNode._wire``), in call order within a tic
   morph    100 Hz       the morph manager's schedule; FSW_MORPH_CMD (both wings)
   status   10 Hz        FSW_STATUS heartbeat
   output   every tick   FSW_ELEVATOR_CMD, last, stamped with the sensor tick it answers
-  telemetry every tick  MAVLink: at most one message out, two datagrams in (flightsw.telemetry)
-  health   1 Hz         loop load and worst cycle of the last second, input freshness,
-                        telemetry log flush
+  telemetry every tick  mailboxes of the telemetry process: parameter requests, events
+                        (flightsw.telemetry_link; MAVLink itself runs in that process)
+  health   1 Hz         loop load and worst cycle of the last second, input freshness
 
 The onboard model sees the wings' measured chi (PLANT_ACTUATORS), never the command.
 Writes ``fsw.npz`` (per tick: what the software knew and did) and ``fsw.json`` (loop and
