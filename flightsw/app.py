@@ -104,7 +104,7 @@ class FswNode:
         self.log = self.ring.rows
         self.s2a_ns = np.zeros(self.n_ticks + 1, dtype=np.int64)
         self.n_s2a = 0
-        self.mode = pr.NODE_INIT
+        self._mode = pr.NODE_INIT
         self.faults = 0
         self.events: list[dict] = []
         self.bus = bus
@@ -131,6 +131,7 @@ class FswNode:
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
         self.exec.on_tick_done = self._tick_done
+        self.exec.on_slip = self._slipped
         self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
         self._in = self.ctl.input_vector
         self._in[INPUT_INDEX["dt"]] = self.period_s
@@ -148,6 +149,20 @@ class FswNode:
             groups.append(RateGroup("telemetry", 1, self.telemetry.service))
         groups.append(RateGroup("health", div(1.0), self.health))
         return groups
+
+    @property
+    def mode(self) -> int:
+        return self._mode
+
+    @mode.setter
+    def mode(self, value: int) -> None:
+        """Every change of mode is an event (and a STATUSTEXT)."""
+        if value != self._mode:
+            self._mode = value
+            self.event("mode", pr.NODE_MODE_NAMES.get(value, str(value)))
+
+    def _slipped(self, k: int, skipped: int) -> None:
+        self.event("slip", f"tick {k}: {skipped} deadline(s) missed")
 
     def event(self, kind: str, text: str, t_s: float | None = None) -> None:
         self.events.append({"t_s": round(self.exec.tick * self.period_s if t_s is None else t_s, 6),

@@ -67,6 +67,7 @@ class Executive:
         self.stop_requested = False
         self.on_error: Callable[[RateGroup, Exception], None] | None = None
         self.on_tick_done: Callable[[int, int, int], None] | None = None   # (tick, lateness, compute) ns
+        self.on_slip: Callable[[int, int], None] | None = None             # (tick, deadlines skipped)
         self.slow_tick_ns = 0            # test hook: extra busy time injected in one tick
         self.slow_tick_at = -1
 
@@ -110,6 +111,8 @@ class Executive:
             if late >= period:               # slipped: skip the deadlines already past
                 skipped = late // period
                 self.deadline_misses += skipped
+                if self.on_slip is not None:
+                    self.on_slip(k, skipped)
                 k += skipped
                 if k >= n_ticks:
                     break
