@@ -22,5 +22,9 @@ reproduce: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q tests; rc=$$?; if [ $$rc -eq 5 ]; then echo "make: pytest collected no tests"; exit 1; fi; exit $$rc
 
+bench: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e ".[test,bench]"
+	$(VENV)/bin/hmw bench --json runs/bench/bench.json
+
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

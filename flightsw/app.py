@@ -5,7 +5,7 @@ Wiring (the one place it is done, ``FswNode._wire``), in call order within a tic
                         limit the elevator command to the vehicle's travel
   morph    100 Hz       the morph manager's schedule; FSW_MORPH_CMD (both wings)
   status   10 Hz        FSW_STATUS heartbeat
-  output   every tick   FSW_ELEVATOR_CMD, last, stamped with the sensor tick it answers
+  output   every tick   FSW_ELEVATOR_CMD, last, stamped with the control tick it answers
   telemetry every tick  mailboxes of the telemetry process: parameter requests, events
                         (flightsw.telemetry_link; MAVLink itself runs in that process)
   health   1 Hz         loop load and worst cycle of the last second, input freshness
@@ -249,7 +249,7 @@ class FswNode:
         lim = self.delta_limit
         d = lim if d > lim else (-lim if d < -lim else d)
         self.tx_elev.values[0] = d / RAD
-        self.tx_elev.values[1] = pr.wire_tick(max(self.sensor_tick, 0))
+        self.tx_elev.values[1] = pr.wire_tick(k)      # the tick it answers (lockstep: the SIM_TICK)
         if fault != FAULT_NONE:
             self.faults |= 1 << int(fault)
         row = self.log[min(k, self.log.shape[0] - 1)]

@@ -228,6 +228,19 @@ def cmd_view(args) -> int:
     return subprocess.call([str(viewer) if viewer.exists() else "rerun", str(rrd)])
 
 
+def cmd_bench(args) -> int:
+    try:
+        import control  # noqa: F401
+        import scipy  # noqa: F401
+    except ImportError as exc:
+        raise HmwError(f"hmw bench needs the bench extra ({exc.name} is missing): "
+                       "pip install -e '.[bench]' or make bench") from None
+    from tools.bench import main as bench_main
+
+    out = Path(args.json) if args.json else _timestamp_dir("bench-") / "bench.json"
+    return bench_main(args.quick, out)
+
+
 def cmd_run(args) -> int:
     from link.scenarios import resolve_case
     from tools.flight import Flight, FlightSpec, print_summary
@@ -303,6 +316,18 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--url", default=None, help="with --mode connect: the viewer's URL")
     rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     rc.set_defaults(func=cmd_record)
+
+    b = sub.add_parser("bench", help="benchmarks against references measured in the same run",
+                       description=(
+                           "Measure the project's figures and their references in one run: control and "
+                           "plant steps against the compiled limit, the offline Scenario 1 against "
+                           "python-control and solve_ivp, codecs against cantools, hub round trip, lockstep "
+                           "real-time factor at 100-2000 Hz, realtime lateness with and without SCHED_FIFO, "
+                           "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
+                           "(default runs/bench-<timestamp>/bench.json). A full run takes about 6 minutes."))
+    b.add_argument("--quick", action="store_true", help="short flights: a smoke run (about 2 minutes), not figures for the docs")
+    b.add_argument("--json", metavar="FILE", default=None, help="where the JSON goes")
+    b.set_defaults(func=cmd_bench)
 
     v = sub.add_parser("view", help="open a finished flight's recording in the Rerun viewer",
                        description="Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer.")

@@ -31,7 +31,8 @@ def _pct(a) -> str:
     return "p50 %.1f p90 %.1f p99 %.1f p99.9 %.1f max %.1f" % (*np.percentile(a, [50, 90, 99, 99.9]), a.max())
 
 
-def probe_loop(ticks: int) -> None:
+def probe_loop(ticks: int) -> np.ndarray:
+    """Wake-up lateness (us) of each tick."""
     print(setup_realtime(80, [max(os.sched_getaffinity(0))], True))
     period = 1_000_000
     t0 = time.monotonic_ns() + 10_000_000
@@ -39,6 +40,7 @@ def probe_loop(ticks: int) -> None:
     for k in range(ticks):
         late[k] = wait_until(t0 + k * period) - (t0 + k * period)
     print(f"wake-up lateness (us) over {ticks} ticks: {_pct(late / 1e3)}; late by a period: {(late > period).sum()}")
+    return late / 1e3
 
 
 def _pin(cpu: int | None) -> None:
@@ -77,21 +79,28 @@ def _peer(role: str, url: str, n: int, cpu: int | None) -> None:
                 bus.recv(5)
                 rtt[i] = (time.perf_counter_ns() - t) / 1e3
             print(f"round trip (us) over {n}: {_pct(rtt)}")
+            print("RTT_JSON " + json.dumps({"p50": float(np.percentile(rtt, 50)), "p99": float(np.percentile(rtt, 99))}))
     finally:
         bus.shutdown()
 
 
-def probe_rtt(cpus: list[int | None], n: int) -> None:
+def probe_rtt(cpus: list[int | None], n: int) -> dict:
+    """Round trips through the hub; returns {"p50", "p99"} in us."""
     with tempfile.TemporaryDirectory() as tmp:
         hub, url = _start_hub(Path(tmp))
         if cpus[0] is not None:
             os.sched_setaffinity(hub.pid, {cpus[0]})
         me = [sys.executable, "-m", "tools.rt_probe", "_peer"]
         pong = subprocess.Popen(me + ["pong", url, str(n), str(cpus[2])])
-        subprocess.run(me + ["ping", url, str(n), str(cpus[1])])
+        ping = subprocess.run(me + ["ping", url, str(n), str(cpus[1])], capture_output=True, text=True)
+        print(ping.stdout.split("RTT_JSON")[0].strip())
         pong.wait(30)
         hub.terminate()
         hub.wait()
+    for line in ping.stdout.splitlines():
+        if line.startswith("RTT_JSON "):
+            return json.loads(line[len("RTT_JSON "):])
+    raise RuntimeError(f"round-trip probe failed: {ping.stderr[-500:]}")
 
 
 def probe_profile(duration: float) -> None:

@@ -1,0 +1,85 @@
+"""The executive holds its rate, counts slips, recovers its phase, runs its rate groups
+at their divided rates and in their order; a realtime flight meets the timing figures
+(generous bounds by default, the issue's figures with --timing=strict)."""
+
+import time
+
+import numpy as np
+import pytest
+
+from flightsw.executive import Executive, RateGroup
+from tools.flight import Flight, FlightSpec
+
+
+def _executive(calls, dividers=(1,), capacity=10_000):
+    groups = [RateGroup(f"g{d}", d, (lambda k, d=d: calls.append((k, d)))) for d in dividers]
+    return Executive(1000.0, groups, capacity=capacity)
+
+
+def test_loop_holds_its_rate(bounds):
+    calls = []
+    ex = _executive(calls)
+    n = 2000
+    epoch = time.monotonic_ns() + 5_000_000
+    assert ex.run_realtime(epoch, n)
+    elapsed = (time.monotonic_ns() - epoch) * 1e-9
+    assert ex.ticks + ex.deadline_misses == n               # every deadline ran or was counted
+    assert abs(elapsed - n * 1e-3) < bounds["loop_elapsed_tol_s"]
+    late = ex.lateness_ns[:ex.ticks] * 1e-3
+    assert np.percentile(late, 99) < bounds["loop_lateness_p99_us"]
+
+
+def test_rate_groups_run_divided_and_in_order():
+    calls = []
+    ex = _executive(calls, dividers=(1, 10, 100))
+    ticks = iter(range(1000))
+    assert ex.run_lockstep(lambda: next(ticks, None), 1000)
+    counts = {d: sum(1 for _, dd in calls if dd == d) for d in (1, 10, 100)}
+    assert counts == {1: 1000, 10: 100, 100: 10}
+    assert all(k % d == 0 for k, d in calls)
+    for k in (0, 100, 500):                                  # within a tick: the wiring order
+        assert [d for kk, d in calls if kk == k] == [1, 10, 100]
+    assert ex.stats()["groups"]["g10"]["calls"] == 100
+
+
+def test_slow_tick_is_a_slip_and_the_phase_recovers(bounds):
+    calls = []
+    ex = _executive(calls)
+    ex.slow_tick_at, ex.slow_tick_ns = 300, 3_500_000        # 3.5 ms of work in tick 300
+    n = 1000
+    epoch = time.monotonic_ns() + 5_000_000
+    assert ex.run_realtime(epoch, n)
+    elapsed = (time.monotonic_ns() - epoch) * 1e-9
+    # tick 300 ends 3.5 ms after its deadline: 301 and 302 are skipped, 303 runs 0.5 ms late
+    assert ex.deadline_misses >= 2 and ex.overruns >= 1
+    assert ex.ticks + ex.deadline_misses == n
+    ran = set(k for k, _ in calls)
+    assert {300, 303} <= ran and not {301, 302} & ran
+    assert abs(elapsed - n * 1e-3) < bounds["loop_elapsed_tol_s"]    # no drift: the original grid
+    after = ex.lateness_ns[ex.ticks - 500:ex.ticks] * 1e-3
+    assert np.median(after) < bounds["recovered_lateness_us"]
+
+
+def test_group_that_raises_is_counted_and_the_loop_goes_on():
+    errors = []
+    boom = RateGroup("boom", 2, lambda k: 1 / 0)
+    ex = Executive(1000.0, [boom], capacity=100)
+    ex.on_error = lambda g, exc: errors.append((g.name, type(exc).__name__))
+    ticks = iter(range(100))
+    assert ex.run_lockstep(lambda: next(ticks, None), 100)
+    assert boom.errors == 50 and errors == [("boom", "ZeroDivisionError")]
+
+
+def test_realtime_flight_timing(bounds, tmp_path):
+    """The issue's realtime figures (strict), or bounds no healthy machine misses."""
+    d = bounds["flight_s"]
+    s = Flight(FlightSpec(out=tmp_path, mode="realtime", duration_s=d, quiet=True, servo_wn_rad_s=600.0,
+                          servo_rate_deg_s=2000.0)).fly()
+    assert s["completed"], s["events"]
+    assert s["ticks"] + s["deadline_misses"] >= int(d * 1000) + 1
+    assert s["deadline_misses"] <= bounds["misses_per_s"] * d
+    assert s["wake_lateness_us"]["p999"] <= bounds["lateness_p999_us"]
+    assert 0 < s["sensor_to_actuator_us"]["p99"] <= bounds["s2a_p99_us"]
+    assert s["tick_compute_us"]["p99"] <= bounds["compute_p99_us"]
+    if bounds["level"] == "strict":
+        assert s["sched"]["policy"] == "SCHED_FIFO"

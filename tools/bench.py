@@ -1,0 +1,245 @@
+"""`hmw bench`: the project's figures against references measured in the same run.
+
+Each row: the project's figure, the reference's figure, and their ratio (project /
+reference). The JSON has one entry per row: {"name", "unit", "project", "reference_name",
+"reference", "ratio"}. `--quick` shortens every flight (for a smoke run, not for the docs).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from flightsw.control import AttitudeController
+from flightsw.laws import law_step
+from flightsw.params import ParameterSet
+from link.vehicle import load_vehicle, vehicle_record
+from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step
+from plant_sim.plant import Plant
+from plant_sim.sensors import sensor_record
+from plant_sim.setup import initial_state
+from tools.offline import RunSpec, plant_config, run, warm_up
+
+FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
+
+
+@njit(cache=True)
+def _law_loop(p, veh, s, i, o, n):
+    for _ in range(n):
+        law_step(p[0], veh[0], s[0], i[0], o[0])
+
+
+@njit(cache=True)
+def _plant_loop(x, t, dt, veh, cfg, work, aux, dx, n):
+    for k in range(n):
+        rk4_step(x, t + k * dt, dt, x[IDELTA], 0.0, 0.0, veh, cfg, work, aux, dx)
+
+
+def _per_call(fn, n: int) -> np.ndarray:
+    ts = np.empty(n)
+    clock = time.perf_counter_ns
+    for k in range(n):
+        t0 = clock()
+        fn()
+        ts[k] = clock() - t0
+    return ts / 1e3
+
+
+def _row(name, unit, project, reference_name, reference, note=""):
+    ratio = project / reference if reference not in (None, 0) and project is not None else None
+    return {"name": name, "unit": unit, "project": project, "reference_name": reference_name,
+            "reference": reference, "ratio": ratio, "note": note}
+
+
+# --- 1, 2: one step against the compute limit ---------------------------------------------
+def bench_steps(n: int) -> list[dict]:
+    veh = load_vehicle()
+    ctrl = AttitudeController(veh, ParameterSet.for_variant("fixed-time"))
+    i = ctrl.inputs[0]
+    i["alpha"], i["omega"], i["theta"], i["v"], i["delta"], i["dt"] = 0.09, 0.01, 0.09, 2400.0, 0.1, 1e-3
+    i["alpha_c"] = 0.087
+    for _ in range(1000):
+        ctrl.step()
+    calls = _per_call(ctrl.step, n)
+    args = (ctrl._p, ctrl._veh, ctrl.state, ctrl.inputs, ctrl.outputs)
+    _law_loop(*args, 10)
+    limit = min(_timed(lambda: _law_loop(*args, n)) for _ in range(5)) / n * 1e6
+    rows = [_row("control_step", "us", float(np.median(calls)), "compute limit (same law in a compiled loop)", limit,
+                 f"p99 {np.percentile(calls, 99):.2f} us"),
+            _row("control_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit)]
+    spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2)
+    plant = Plant(veh, 0.2, plant_config(veh, spec), sensor_record(False), initial_state(veh, vehicle_record(veh), 5.0))
+    for _ in range(1000):
+        plant.step(1e-4)
+    calls = _per_call(lambda: plant.step(1e-4), n)
+    x = initial_state(veh, vehicle_record(veh), 5.0)
+    work, aux, dx = np.zeros((WORK_ROWS, WORK_COLS)), np.zeros(N_AUX), np.zeros(N_STATE)
+    vr, cfg = vehicle_record(veh, 1.2), plant_config(veh, spec)
+    _plant_loop(x, 0.0, 1e-4, vr[0], cfg[0], work, aux, dx, 10)
+    limit = min(_timed(lambda: _plant_loop(x, 0.0, 1e-4, vr[0], cfg[0], work, aux, dx, n)) for _ in range(5)) / n * 1e6
+    rows += [_row("plant_step", "us", float(np.median(calls)), "compute limit (RK4 step in a compiled loop)", limit,
+                  f"p99 {np.percentile(calls, 99):.2f} us"),
+             _row("plant_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit)]
+    return rows
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# --- 4: codecs against cantools ------------------------------------------------------------
+def bench_codecs(n: int) -> list[dict]:
+    from link.can_db import database
+    from link.codec import codec
+
+    rows = []
+    enc_p = enc_c = dec_p = dec_c = 0.0
+    db = database()
+    for name, values in (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
+                         ("FSW_ELEVATOR_CMD", [6.2, 17])):
+        c = codec(name)
+        m = db.get_message_by_name(name)
+        msg = c.new_message()
+        out = [0.0] * len(c.signals)
+        c.encode(values, 3, msg.data)
+        d = {k: v for k, v in zip(c.signals, values)} | {"counter": 3, "checksum": msg.data[-1]}
+        data = bytes(msg.data)
+        enc_p += min(_timed(lambda: [c.encode(values, 3, msg.data) for _ in range(n)]) for _ in range(3)) / n
+        enc_c += min(_timed(lambda: [m.encode(d) for _ in range(n)]) for _ in range(3)) / n
+        dec_p += min(_timed(lambda: [c.decode(msg.data, out) for _ in range(n)]) for _ in range(3)) / n
+        dec_c += min(_timed(lambda: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
+    k = 1e6 / 3
+    rows.append(_row("encode_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
+                     "mean of air data, inertial, elevator command; ours includes counter and checksum"))
+    rows.append(_row("decode_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
+                     "ours checks length, checksum and range"))
+    return rows
+
+
+# --- 5-8: flights --------------------------------------------------------------------------
+def _fly(out: Path, **kw) -> dict:
+    from tools.flight import Flight, FlightSpec
+
+    return Flight(FlightSpec(out=out, quiet=True, **FAST_SERVO, **kw)).fly()
+
+
+def bench_flights(quick: bool, work: Path) -> list[dict]:
+    from tools.rt_probe import probe_rtt
+
+    rows = []
+    rtt = probe_rtt([None, None, None], 500 if quick else 2000)
+    rows.append(_row("hub_rtt_p50", "us", rtt["p50"], "control period", 1000.0, "one frame each way, two processes"))
+    rows.append(_row("hub_rtt_p99", "us", rtt["p99"], "control period", 1000.0))
+    d_ls = 2.0 if quick else 10.0
+    for rate in (100, 250, 500, 1000, 2000):
+        s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
+        rows.append(_row(f"lockstep_rtf_{rate}hz" if rate != 1000 else "lockstep_rtf_1khz", "sim s / wall s",
+                         s["real_time_factor"], "real time", 1.0, f"{d_ls:g} s flight, completed={s['completed']}"))
+    d_rt = 5.0 if quick else 60.0
+    for fifo in (True, False):
+        s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
+        lat = s["wake_lateness_us"]
+        tag = "fifo" if fifo else "other"
+        rows.append(_row(f"realtime_lateness_p999_{tag}", "us", lat["p999"], "control period", 1000.0,
+                         f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
+                         f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
+                         f"compute p99 {s['tick_compute_us']['p99']} us"))
+        rows.append(_row(f"realtime_misses_{tag}", "ticks", float(s["deadline_misses"]), "ticks flown",
+                         float(s["ticks"])))
+    d_tm = 5.0 if quick else 20.0
+    on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
+    off = _fly(work / "telemetry-off", mode="realtime", duration_s=d_tm, extra_fsw=["--mavlink", "off"], rerun="off")
+    rows.append(_row("telemetry_cost_p99", "us", on["tick_compute_us"]["p99"], "tick compute p99 without telemetry and recording",
+                     off["tick_compute_us"]["p99"], f"realtime {d_tm:g} s each"))
+    durations = (1.0, 2.0, 4.0) if quick else (2.5, 5.0, 10.0)
+    walls = []
+    for d in durations:
+        s = _fly(work / f"scale-{d:g}", duration_s=d)
+        walls.append(d / s["real_time_factor"] if s["real_time_factor"] else math.nan)
+    slope, icpt = np.polyfit(durations, walls, 1)
+    rows.append(_row("lockstep_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
+                     f"durations {durations}: loop wall {[round(w, 2) for w in walls]} s, intercept {icpt:.3f} s"))
+    return rows
+
+
+def bench_offline_scaling() -> list[dict]:
+    durations = (10.0, 20.0, 40.0)
+    walls = [min(run(RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0,
+                             disturbance=False, duration_s=d)).wall_s for _ in range(2)) for d in durations]
+    slope, icpt = np.polyfit(durations, walls, 1)
+    return [_row("offline_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
+                 f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
+                 f"intercept {icpt * 1e3:.1f} ms")]
+
+
+def machine() -> str:
+    import os
+
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.system()} {platform.release()}, {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}"
+
+
+def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    warm_up()
+    n = 5000 if quick else 20000
+    stages = [("steps", lambda: bench_steps(n)), ("codecs", lambda: bench_codecs(n)),
+              ("offline", bench_offline_scaling), ("comparison", lambda: bench_reference_solvers(quick))]
+    work = Path(tempfile.mkdtemp(prefix="hmw-bench-"))
+    stages.append(("flights", lambda: bench_flights(quick, work)))
+    rows: list[dict] = []
+    t0 = time.time()
+    for name, fn in tqdm(stages, desc="hmw bench", unit="stage", disable=not progress):
+        rows += fn()
+    result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
+              "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def bench_reference_solvers(quick: bool) -> list[dict]:
+    """Row 3: Scenario 1 offline against python-control and scipy's solve_ivp."""
+    from tools.reference_loop import compare
+
+    return compare(quick)
+
+
+def print_table(result: dict) -> None:
+    fmt = lambda v: "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    print(f"\n{result['command']}  ({result['machine']}, {result['date']}, {result['wall_s']} s)")
+    print(f"{'row':<30} {'unit':<15} {'project':>10} {'reference':>10} {'ratio':>8}  reference")
+    for r in result["rows"]:
+        print(f"{r['name']:<30} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
+              f"{fmt(r['ratio']):>8}  {r['reference_name']}")
+
+
+def main(quick: bool, json_path: Path | None) -> int:
+    result = run_bench(quick, json_path)
+    print_table(result)
+    if json_path is not None:
+        print(f"-> {json_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main("--quick" in sys.argv, None))
