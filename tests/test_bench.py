@@ -1,0 +1,25 @@
+"""hmw bench: rows have the documented shape, and the cheap stages measure real work."""
+
+import math
+
+from tools.bench import _row, bench_codecs, bench_steps
+
+REQUIRED = {"name", "unit", "project", "reference_name", "reference", "ratio"}
+
+
+def test_row_ratio_is_project_over_reference():
+    r = _row("x", "us", 3.0, "ref", 1.5)
+    assert REQUIRED <= set(r) and r["ratio"] == 2.0
+    assert _row("x", "us", 3.0, "ref", None)["ratio"] is None
+
+
+def test_step_and_codec_rows():
+    rows = {r["name"]: r for r in bench_steps(500) + bench_codecs(300)}
+    for name in ("control_step", "plant_step", "encode_vs_cantools", "decode_vs_cantools"):
+        r = rows[name]
+        assert REQUIRED <= set(r)
+        assert r["project"] > 0 and r["reference"] > 0
+        assert math.isclose(r["ratio"], r["project"] / r["reference"])
+    # the compiled limit is below the call from Python, which pays numba's dispatch
+    assert rows["control_step"]["reference"] < rows["control_step"]["project"]
+    assert rows["plant_step"]["reference"] < rows["plant_step"]["project"]
