@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "python-control and solve_ivp, codecs against cantools, hub round trip, lockstep "
                            "real-time factor at 100-2000 Hz, realtime lateness with and without SCHED_FIFO, "
                            "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
-                           "(default runs/bench-<timestamp>/bench.json). A full run takes about 6 minutes."))
+                           "(default runs/bench-<timestamp>/bench.json). A full run takes about 7 minutes."))
     b.add_argument("--quick", action="store_true", help="short flights: a smoke run (about 2 minutes), not figures for the docs")
     b.add_argument("--json", metavar="FILE", default=None, help="where the JSON goes")
     b.set_defaults(func=cmd_bench)
