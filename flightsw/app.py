@@ -77,13 +77,14 @@ class FswSettings:
     start_file: Path | None = None
     params: dict | None = None
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
+    dispersion: dict | None = None              # a campaign run's (ts_s: the morph duration)
 
 
 class FswNode:
     def __init__(self, s: FswSettings, bus=None):
         self.s = s
         _, case = resolve_case(s.scenario, s.case)
-        overrides = {"MRPH_TS": case.ts_s, **(s.params or {})}
+        overrides = {"MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s), **(s.params or {})}
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)

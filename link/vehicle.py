@@ -205,12 +205,15 @@ VEHICLE_DTYPE = np.dtype(
 )
 
 
-def vehicle_record(v: VehicleData, aero_scale: float = 1.0) -> np.ndarray:
+def vehicle_record(v: VehicleData, aero_scale: float | tuple[float, float, float] = 1.0) -> np.ndarray:
     """Pack the vehicle into a one-element record array.
 
-    ``aero_scale`` multiplies every aerodynamic coefficient: 1 + u for an aerodynamic
-    uncertainty u (the paper's +-20 % and +-40 %). Only the plant uses it.
+    ``aero_scale`` multiplies the aerodynamic coefficients: 1 + u for an aerodynamic
+    uncertainty u (the paper's +-20 % and +-40 %), or one factor per coefficient group
+    (lift, drag, pitching moment) for the dispersion campaigns. Only the plant uses it.
     """
+    scales = (aero_scale,) * 3 if isinstance(aero_scale, (int, float)) else tuple(aero_scale)
+    group = {"cl": scales[0], "cd": scales[1], "mz": scales[2]}
     rec = np.zeros(1, dtype=VEHICLE_DTYPE)
     r = rec[0]
     r["rho"], r["g"], r["m"], r["j_f"] = v.density_kg_m3, v.gravity_m_s2, v.mass_kg, v.fuselage_inertia_kg_m2
@@ -218,5 +221,5 @@ def vehicle_record(v: VehicleData, aero_scale: float = 1.0) -> np.ndarray:
     r["m_wing"], r["sx_stowed"], r["sx_travel"] = v.wing_mass_kg, v.wing_x_stowed_m, v.wing_x_travel_m
     for name, field in (("cl_alpha", "cl_a"), ("cl_delta", "cl_d"), ("cd_alpha", "cd_a"),
                         ("cd_delta", "cd_d"), ("mz_alpha", "mz_a"), ("mz_delta", "mz_d")):
-        r[field] = aero_scale * getattr(v, name)
+        r[field] = group[field[:2]] * getattr(v, name)
     return rec

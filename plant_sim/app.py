@@ -27,7 +27,7 @@ from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
 from plant_sim.plant import Plant
 from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, sampled,
                                seed_noise, sensor_record)
-from plant_sim.setup import initial_state, plant_config
+from plant_sim.setup import aero_scales, disperse_plant, disperse_sensors, initial_state, plant_config
 
 DEG = 180.0 / math.pi
 PLANT_SPIN_NS = 100_000    # realtime: spin the last 100 us before a tick (the FSW spins 300)
@@ -65,6 +65,7 @@ class PlantSettings:
     cpus: list[int] | None = None
     ready_file: Path | None = None
     start_file: Path | None = None
+    dispersion: dict | None = None       # a campaign run's dispersions (plant_sim.setup)
 
 
 class PlantNode:
@@ -76,13 +77,18 @@ class PlantNode:
         self.period_steps = pr.period_steps(s.rate_hz)
         self.dt = pr.PLANT_STEP_S
         self.n_ticks = int(round(s.duration_s * s.rate_hz))
-        x0 = initial_state(veh, vehicle_record(veh), case.alpha0_deg)
-        cfg = plant_config(veh, True, sc.disturbance, case.chi1, s.servo_wn_rad_s, s.servo_rate_deg_s)
+        d = s.dispersion or {}
+        alpha0, chi1 = d.get("alpha0_deg", case.alpha0_deg), d.get("chi1", case.chi1)
+        x0 = initial_state(veh, vehicle_record(veh), alpha0)
+        cfg = plant_config(veh, True, sc.disturbance, chi1, s.servo_wn_rad_s, s.servo_rate_deg_s)
+        disperse_plant(cfg, d)
         self._delta_limit = float(cfg[0]["delta_limit"])
         self._rate_limit = float(cfg[0]["delta_rate_limit"])
-        self._chi_max = (1.0, case.chi1)
+        self._chi_max = (1.0, chi1)
         self._rho = veh.density_kg_m3
-        self.plant = Plant(veh, self.uncertainty, cfg, sensor_record(True, control_rate_hz=s.rate_hz), x0)
+        sens = sensor_record(True, control_rate_hz=s.rate_hz)
+        disperse_sensors(sens, d)
+        self.plant = Plant(veh, aero_scales(d, self.uncertainty), cfg, sens, x0)
         self._sens = self.plant._sens[0]
         self.pending_delta = x0[IDELTA]     # lockstep: the command that acts from the next tick
         # The truth per tick lives in shared memory: the recorder process reads it (link.ring).

@@ -39,9 +39,11 @@ class Plant:
     chi_right_cmd]; aux: forces and moments at the start of the last step; meas: the
     last measurement (plant_sim.sensors.MEAS_NAMES)."""
 
-    def __init__(self, vehicle: VehicleData, uncertainty: float, config: np.ndarray,
+    def __init__(self, vehicle: VehicleData, uncertainty: float | tuple, config: np.ndarray,
                  sensors: np.ndarray, x0: np.ndarray):
-        self._veh = vehicle_record(vehicle, aero_scale=1.0 + uncertainty)
+        # uncertainty u: every coefficient times 1 + u; or the (lift, drag, moment) factors
+        scale = 1.0 + uncertainty if isinstance(uncertainty, (int, float)) else uncertainty
+        self._veh = vehicle_record(vehicle, aero_scale=scale)
         self._cfg = config
         self._sens = sensors
         self.x = np.array(x0, dtype=float)

@@ -44,3 +44,35 @@ def plant_config(veh: VehicleData, realistic: bool, disturbance: bool, chi1: flo
     c["chi_max_left"] = 1.0
     c["chi_max_right"] = chi1
     return cfg
+
+
+# The dispersions a campaign draws (tools.campaign), as the plant applies them.
+DISPERSION_FIELDS = ("aero_lift", "aero_drag", "aero_moment", "d_alpha_scale", "d_omega_scale", "d_phase_rad",
+                     "noise_scale", "alpha_bias_deg", "omega_bias_deg_s", "delta_limit_deg")
+
+
+def disperse_plant(cfg: np.ndarray, d: dict) -> None:
+    """Disturbance amplitudes and phase, and (realistic) elevator travel, from a dispersion
+    dict; absent keys change nothing."""
+    c = cfg[0]
+    c["d_alpha_amp"] *= d.get("d_alpha_scale", 1.0)
+    c["d_omega_amp"] *= d.get("d_omega_scale", 1.0)
+    c["d_phase"] = d.get("d_phase_rad", 0.0)
+    if d.get("delta_limit_deg") is not None and c["servo"] == 1:
+        c["delta_limit"] = math.radians(d["delta_limit_deg"])
+
+
+def disperse_sensors(sens: np.ndarray, d: dict) -> None:
+    """Noise scale and the alpha and pitch-rate biases, from a dispersion dict."""
+    from plant_sim.sensors import M_ALPHA, M_OMEGA
+
+    sens[0]["noise"] *= d.get("noise_scale", 1.0)
+    sens[0]["bias"][M_ALPHA] = math.radians(d.get("alpha_bias_deg", 0.0))
+    sens[0]["bias"][M_OMEGA] = math.radians(d.get("omega_bias_deg_s", 0.0))
+
+
+def aero_scales(d: dict, uncertainty: float) -> tuple[float, float, float]:
+    """(lift, drag, moment) factors: the dispersion's, else 1 + uncertainty for all."""
+    if "aero_lift" in d:
+        return (1.0 + d["aero_lift"], 1.0 + d["aero_drag"], 1.0 + d["aero_moment"])
+    return (1.0 + uncertainty,) * 3

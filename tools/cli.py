@@ -151,12 +151,26 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
         p.add_argument("--hub-port", type=_positive_int, default=54701, help="port of the hub when no interface is configured (default: 54701)")
         p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
         p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
+        p.add_argument("--dispersion", type=_dispersion_file, default=None, metavar="FILE",
+                       help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)")
 
 
 def _rt_priority(args, priority: int) -> int | None:
     """Real-time scheduling for the realtime mode only: in lockstep the nodes take turns
     and a SCHED_FIFO node would only take CPU from the hub between them."""
     return priority if args.mode == "realtime" and not args.no_rt else None
+
+
+def _dispersion_file(text: str) -> dict:
+    import json
+
+    try:
+        d = json.loads(Path(text).read_text())
+    except (OSError, ValueError) as exc:
+        raise argparse.ArgumentTypeError(f"cannot read {text!r}: {exc}") from None
+    if not isinstance(d, dict):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a JSON object")
+    return d
 
 
 def cmd_hub(args) -> int:
@@ -178,7 +192,7 @@ def cmd_plant(args) -> int:
         servo_rate_deg_s=args.servo_rate, out=Path(args.out) if args.out else _timestamp_dir("plant-"),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 70), cpus=default_cpu("plant") if _rt_priority(args, 70) else None,
-        ready_file=args.ready_file, start_file=args.start_file))
+        ready_file=args.ready_file, start_file=args.start_file, dispersion=args.dispersion))
 
 
 def cmd_fsw(args) -> int:
@@ -189,7 +203,8 @@ def cmd_fsw(args) -> int:
         rate_hz=args.rate, duration_s=args.duration, out=Path(args.out) if args.out else _timestamp_dir("fsw-"),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
-        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink)))
+        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink),
+        dispersion=args.dispersion))
 
 
 def _mavlink_url(url: str) -> str:
@@ -241,6 +256,27 @@ def cmd_bench(args) -> int:
     return bench_main(args.quick, out)
 
 
+def cmd_campaign(args) -> int:
+    from tools.campaign import campaign, load_config, write_outputs, write_report
+
+    if args.scheduler is not None and args.workers is not None:
+        raise HmwError("--workers: not with --scheduler (the cluster has its own workers)")
+    table = load_config(args.config)
+    out = Path(args.out) if args.out else _timestamp_dir("campaign-")
+    res = campaign(args.runs, args.seed, args.workers, args.scheduler, args.controller, table, args.duration,
+                   progress=not args.quiet)
+    command = " ".join(["hmw campaign", *sys.argv[2:]])
+    s = write_outputs(res, out, args.seed, command)
+    write_report(res, s, out)
+    t = res["timing"]
+    print(f"\n{s['runs']} runs, {s['lost']} lost, {s['errors']} raised; {t['workers']} workers, "
+          f"{t['runs_per_s']:.2f} runs/s ({t['wall_s']:.1f} s)")
+    for k, p in s["percentiles"].items():
+        print(f"  {k:<20} p50 {p['p50']}  p90 {p['p90']}  p99 {p['p99']}")
+    print(f"-> {out}")
+    return 0
+
+
 def cmd_run(args) -> int:
     from link.scenarios import resolve_case
     from tools.flight import Flight, FlightSpec, print_summary
@@ -249,11 +285,17 @@ def cmd_run(args) -> int:
     _mavlink_url(args.mavlink)
     _rerun_mode(args.rerun)
     out = Path(args.out) if args.out else _timestamp_dir("")
+    extra_plant: list[str] = []
+    extra_fsw: list[str] = []
+    if args.campaign is not None:                   # re-fly run N of a campaign
+        from tools.campaign import refly_args
+
+        args, extra_plant, extra_fsw = refly_args(args, out)
     spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink], rerun=args.rerun[0],
+                      extra_fsw=["--mavlink", args.mavlink, *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
     print_summary(summary, out)
@@ -303,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "process's log. Exit 0 only if the flight completed. Ctrl-C stops all three."))
     _flight_args(f, None)
     f.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/<timestamp>/)")
+    f.add_argument("--campaign", type=Path, default=None, metavar="DIR",
+                   help="re-fly one run of a campaign (DIR of `hmw campaign`) as a two-process flight; with --run")
+    f.add_argument("--run", type=int, default=None, metavar="N", help="with --campaign: the run's index")
     f.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
                         "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
@@ -316,6 +361,21 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--url", default=None, help="with --mode connect: the viewer's URL")
     rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     rc.set_defaults(func=cmd_record)
+
+    c = sub.add_parser("campaign", help="Monte Carlo dispersion campaign of the offline realistic loop, on Dask",
+                       description=("Fly N dispersed runs (tools/campaign.py lists the dispersions and their "
+                                    "ranges) on an embedded Dask LocalCluster or an existing scheduler, and write "
+                                    "DIR/runs.parquet and DIR/summary.json. Run i depends only on (seed, i)."))
+    c.add_argument("--runs", type=_positive_int, required=True, metavar="N")
+    c.add_argument("--seed", type=int, default=1)
+    c.add_argument("--workers", type=_positive_int, default=None, help="LocalCluster workers (default: one per CPU)")
+    c.add_argument("--scheduler", default=None, metavar="tcp://127.0.0.1:8786", help="an existing Dask scheduler")
+    c.add_argument("--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time")
+    c.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    c.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds per run (default: 10)")
+    c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_campaign)
 
     b = sub.add_parser("bench", help="benchmarks against references measured in the same run",
                        description=(

@@ -68,6 +68,7 @@ class FlightSpec:
     rerun: str = "save"              # save | spawn | connect | off
     rerun_url: str | None = None
     extra_fsw: list[str] = field(default_factory=list)
+    extra_plant: list[str] = field(default_factory=list)
 
 
 class Flight:
@@ -165,7 +166,7 @@ class Flight:
                 plant += ["--servo-wn", repr(s.servo_wn_rad_s)]
             if s.servo_rate_deg_s:
                 plant += ["--servo-rate", repr(s.servo_rate_deg_s)]
-            self._spawn("plant", plant)
+            self._spawn("plant", [*plant, *s.extra_plant])
             self._spawn("fsw", ["fsw", *self._node_args(url, "fsw"), "--controller", s.controller, *s.extra_fsw])
             self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
             if s.rerun != "off":

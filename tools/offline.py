@@ -43,6 +43,15 @@ class RunSpec:
     servo_wn_rad_s: float | None = None       # realistic: override the vehicle's servo
     servo_rate_deg_s: float | None = None
     params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
+    # Dispersions (tools.campaign); the defaults fly the paper's scenario as written.
+    aero_scales: tuple | None = None          # (lift, drag, moment) factors, instead of 1 + uncertainty
+    d_alpha_scale: float = 1.0                # on the amplitude of Eq. 64
+    d_omega_scale: float = 1.0                # on the amplitude of Eq. 65
+    d_phase_rad: float = 0.0
+    noise_scale: float = 1.0                  # realistic sensor noise
+    alpha_bias_deg: float = 0.0
+    omega_bias_deg_s: float = 0.0
+    delta_limit_deg: float | None = None      # realistic: elevator travel, instead of the vehicle's
 
 
 @dataclass
@@ -62,8 +71,20 @@ class RunResult:
 
 
 def plant_config(veh: VehicleData, spec: RunSpec) -> np.ndarray:
-    return setup.plant_config(veh, spec.realistic, spec.disturbance, spec.chi1,
-                              spec.servo_wn_rad_s, spec.servo_rate_deg_s)
+    cfg = setup.plant_config(veh, spec.realistic, spec.disturbance, spec.chi1,
+                             spec.servo_wn_rad_s, spec.servo_rate_deg_s)
+    setup.disperse_plant(cfg, dispersion_of(spec))
+    return cfg
+
+
+def dispersion_of(spec: RunSpec) -> dict:
+    """The spec's dispersions as plant_sim.setup.apply_dispersion takes them."""
+    d = {k: getattr(spec, k) for k in ("d_alpha_scale", "d_omega_scale", "d_phase_rad", "noise_scale",
+                                       "alpha_bias_deg", "omega_bias_deg_s", "delta_limit_deg")}
+    if spec.aero_scales is not None:
+        d.update(aero_lift=spec.aero_scales[0] - 1, aero_drag=spec.aero_scales[1] - 1,
+                 aero_moment=spec.aero_scales[2] - 1)
+    return d
 
 
 def law_parameters(spec: RunSpec) -> ParameterSet:
@@ -77,7 +98,7 @@ def law_parameters(spec: RunSpec) -> ParameterSet:
 def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     veh = veh or load_vehicle()
     veh_nom = vehicle_record(veh)
-    veh_true = vehicle_record(veh, aero_scale=1.0 + spec.uncertainty)
+    veh_true = vehicle_record(veh, aero_scale=spec.aero_scales or 1.0 + spec.uncertainty)
     params = law_parameters(spec)
     law_p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
     write_law_record(params, law_p)
@@ -88,6 +109,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     law_s[0]["last_good_delta"] = x[IDELTA]
     cfg = plant_config(veh, spec)
     sens = sensor_record(spec.realistic, control_rate_hz=spec.control_rate_hz)
+    setup.disperse_sensors(sens, dispersion_of(spec))
     n_steps = int(round(spec.duration_s / spec.step_s))
     ctrl_div = max(1, int(round(1.0 / (spec.control_rate_hz * spec.step_s)))) if spec.realistic else 1
     log_div = max(1, int(round(1.0 / (LOG_RATE_HZ * spec.step_s))))

@@ -1,0 +1,59 @@
+"""Dispersion campaigns on Dask: reproducible across worker counts, failures captured,
+outputs written, bad configuration refused."""
+
+import json
+import subprocess
+import sys
+
+import pyarrow.parquet as pq
+import pytest
+
+from link.errors import DataFileError
+from tools.campaign import DISPERSIONS, campaign, draw, load_config, write_outputs, write_report
+
+
+def test_run_depends_only_on_seed_and_index():
+    table = load_config(None)
+    a, b, c = draw(table, 3, 5, "fixed-time", 10.0), draw(table, 3, 5, "fixed-time", 10.0), draw(table, 3, 6, "fixed-time", 10.0)
+    assert a == b and a != c
+    assert 0.0 <= a.alpha0_deg <= 10.0 and 3.0 <= a.ts_s <= 10.0 and a.control_rate_hz in (500.0, 1000.0, 2000.0)
+    assert all(0.6 <= s <= 1.4 for s in a.aero_scales)
+
+
+def test_same_results_on_one_and_two_workers(tmp_path):
+    table = load_config(None)
+    one = campaign(8, 11, 1, None, "fixed-time", table, 1.0, progress=False)
+    two = campaign(8, 11, 2, None, "fixed-time", table, 1.0, progress=False)
+    assert one["timing"]["workers"] == 1 and two["timing"]["workers"] == 2
+    assert one["rows"] == two["rows"]
+    assert [r["run"] for r in two["rows"]] == list(range(8))
+    s = write_outputs(two, tmp_path, 11, "test")
+    write_report(two, s, tmp_path)
+    assert pq.read_table(tmp_path / "runs.parquet").to_pylist() == two["rows"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["runs"] == 8 and set(summary["rank_correlation"]) <= set(DISPERSIONS)
+    assert (tmp_path / "report.md").exists() and (tmp_path / "figures" / "scatter.png").exists()
+
+
+def test_a_failing_run_is_captured_and_the_campaign_goes_on(tmp_path):
+    cfg = tmp_path / "bad-ts.toml"
+    cfg.write_text("[dispersion.ts_s]\nlow = 0.1\nhigh = 0.2\n")   # below the morph law's 0.5 s
+    res = campaign(4, 1, 2, None, "fixed-time", load_config(cfg), 1.0, progress=False)
+    assert len(res["rows"]) == 4
+    assert all("MRPH_TS" in r["error"] for r in res["rows"])
+    assert all(0.1 <= r["ts_s"] <= 0.2 for r in res["rows"])      # the inputs are kept
+
+
+@pytest.mark.parametrize("text, field", [
+    ("[dispersion.no_such]\nvalue = 1.0\n", "dispersion.no_such"),
+    ("[dispersion.chi1]\nlow = 1.0\nhigh = 0.5\n", "dispersion.chi1.low"),
+    ("[dispersion.alpha0_deg]\nlow = 'a'\nhigh = 2\n", "dispersion.alpha0_deg"),
+])
+def test_bad_configuration_is_refused(tmp_path, text, field):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text)
+    with pytest.raises(DataFileError, match=field.replace(".", r"\.")):
+        load_config(cfg)
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", "--runs", "2", "--config", str(cfg),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and field in r.stderr
