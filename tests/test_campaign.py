@@ -57,3 +57,17 @@ def test_bad_configuration_is_refused(tmp_path, text, field):
     r = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", "--runs", "2", "--config", str(cfg),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and field in r.stderr
+
+
+def test_a_run_is_reflown_as_a_two_process_flight(tmp_path):
+    res = campaign(2, 5, 1, None, "fixed-time", load_config(None), 2.0, progress=False)
+    write_outputs(res, tmp_path / "c", 5, "test")
+    out = tmp_path / "flight"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--campaign", str(tmp_path / "c"), "--run", "1",
+                        "--out", str(out), "--quiet", "--rerun", "off", "--mavlink", "off"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    offline = res["rows"][1]
+    assert s["rate_hz"] == offline["control_rate_hz"] and s["duration_s"] == offline["duration_s"]
+    assert s["metrics"]["rms_err_deg"] == pytest.approx(offline["rms_err_deg"], rel=0.10)
