@@ -18,9 +18,10 @@ frame accounting, events) in its output folder.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +29,13 @@ import numpy as np
 from flightsw.control import AttitudeController
 from flightsw.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
+from flightsw.onboard_model import onboard_trim
 from flightsw.laws import FAULT_NONE, INPUT_INDEX
 from flightsw.params import ParameterSet
 from flightsw.telemetry import mavlink
 from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
+from link.faults import for_node
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, default_cpu, freeze_gc
 from link.scenarios import resolve_case
@@ -78,6 +81,10 @@ class FswSettings:
     params: dict | None = None
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
     dispersion: dict | None = None              # a campaign run's (ts_s: the morph duration)
+    inject: list[str] = field(default_factory=list)   # link.faults specs (the FSW's share)
+    stale_periods: int = 3          # an input older than this many of its frame's periods is stale
+    failsafe_s: float = 0.010       # stale this long -> FAILSAFE
+    recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
 
 
 class FswNode:
@@ -132,6 +139,18 @@ class FswNode:
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
         self.exec.on_tick_done = self._tick_done
+        # watchdog limits, in ticks: a few of each input frame's own periods
+        self._stale_limits = [(f, s.stale_periods * max(1, round(f.codec.cycle_time_s * s.rate_hz)))
+                              for f in (self._air, self._imu, self._act)]
+        self._failsafe_ticks = max(1, round(s.failsafe_s * s.rate_hz))
+        self._stale_since = 0
+        self._fresh_ticks = 0
+        self._kill_tick = None
+        for f in for_node(s.inject, "fsw"):
+            if f.kind == "kill":
+                self._kill_tick = round(f.t_s * s.rate_hz)
+            elif f.kind == "slow_tick":
+                self.exec.slow_tick_at, self.exec.slow_tick_ns = round(f.t_s * s.rate_hz), round(f.value * 1e9)
         self.exec.on_slip = self._slipped
         self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
         self._in = self.ctl.input_vector
@@ -172,6 +191,8 @@ class FswNode:
     # --- bus input ----------------------------------------------------------------------
     def _take(self, msg) -> None:
         f = self.rx.feed(msg)
+        if f is not None:
+            f.rx_tick = self.exec.tick
         if f is self._imu:
             k = self.exec.tick if self.sensor_tick < 0 else self.sensor_tick
             wire = int(f.values[2])
@@ -230,6 +251,9 @@ class FswNode:
             if not (self._air.received and self._imu.received and self._act.received):
                 return                       # no command before every input has been heard
             self.inputs_ready = True
+        self._fault_tick(k)
+        if self._watchdog(k):
+            return                           # FAILSAFE: the command is the trim, set there
         t = k * self.period_s
         a_c, a_c_dot = alpha_reference(t)
         air, imu, act = self._air.values, self._imu.values, self._act.values
@@ -268,10 +292,58 @@ class FswNode:
         row[F_FAULT] = fault
         row[F_CHI_CMD] = self.chi_cmd
 
+    def _watchdog(self, k: int) -> bool:
+        """Input staleness: stale -> DEGRADED (last valid values held, the observers coast
+        on them); stale for failsafe_s -> FAILSAFE (elevator to the trim of the present
+        flight condition, wings held, law re-initialised); every input fresh for
+        recover_ticks -> RUN. Returns True while in FAILSAFE."""
+        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit]
+        if stale:
+            self._fresh_ticks = 0
+            if self.mode == pr.NODE_RUN:
+                self._stale_since = k
+                self.mode = pr.NODE_DEGRADED
+                self.event("stale-input", ", ".join(stale))
+            elif self.mode == pr.NODE_DEGRADED and k - self._stale_since >= self._failsafe_ticks:
+                self.mode = pr.NODE_FAILSAFE
+                self.event("failsafe", f"{', '.join(stale)} stale for {(k - self._stale_since) * self.period_s * 1e3:.0f} ms")
+        else:
+            self._fresh_ticks += 1
+            if self.mode == pr.NODE_DEGRADED:
+                self.mode = pr.NODE_RUN
+                self.event("recovered", "inputs fresh again before failsafe")
+            elif self.mode == pr.NODE_FAILSAFE and self._fresh_ticks >= self.s.recover_ticks:
+                self.ctl.reset()
+                self.mode = pr.NODE_RUN
+                self.event("recovered", f"inputs fresh for {self._fresh_ticks} ticks: law re-initialised")
+        if self.mode != pr.NODE_FAILSAFE:
+            return False
+        air, imu, act = self._air.values, self._imu.values, self._act.values
+        trim = onboard_trim(self.ctl._veh[0], air[1], air[0] * RAD, imu[1] * RAD, act[1], act[2], act[0] * RAD)
+        lim = self.delta_limit
+        trim = lim if trim > lim else (-lim if trim < -lim else trim)
+        self.tx_elev.values[0] = trim / RAD
+        self.tx_elev.values[1] = pr.wire_tick(k)
+        row = self.log[min(k, self.log.shape[0] - 1)]
+        row[F_TICK], row[F_T], row[F_DELTA_CMD] = k, k * self.period_s, trim
+        row[F_ALPHA], row[F_OMEGA], row[F_ALPHA_REF] = air[0] * RAD, imu[0] * RAD, alpha_reference(k * self.period_s)[0]
+        return True
+
+    def _fault_tick(self, k: int) -> None:
+        """The FSW's share of --inject: its own death."""
+        if self._kill_tick is not None and k >= self._kill_tick:
+            self.event("fault", "injected fsw:kill")
+            self.write_outputs()
+            os.kill(os.getpid(), signal.SIGKILL)
+
     def morph(self, k: int) -> None:
-        self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
+        if self.mode == pr.NODE_FAILSAFE:       # wings held where they are
+            chi = self._act.values[1], self._act.values[2]
+        else:
+            self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
+            chi = self.chi_cmd, self.chi_cmd
         v = self.tx_morph.values
-        v[0] = v[1] = self.chi_cmd
+        v[0], v[1] = chi
         v[2] = self.params["MRPH_ENABLE"]
         self.tx_morph.send(self.bus)
 
@@ -305,12 +377,7 @@ class FswNode:
             self.loop_load = float(window.mean()) / self.period_ns
         self._health_from = n
         self._health_bits = self.sensor_health_bits()
-        now = time.monotonic()
-        stale = [f.codec.name for f in (self._air, self._imu, self._act)
-                 if f.received and now - f.t_rx > HEALTH_STALE_S and self.s.mode == "realtime"]
-        if stale and not self._stale_reported:
-            self.event("stale-input", ", ".join(stale))
-        self._stale_reported = bool(stale)
+
 
     def _tick_done(self, k: int, late_ns: int, compute_ns: int) -> None:
         """The executive's accounting of tick k: completes its log row and publishes it."""
@@ -399,6 +466,7 @@ class FswNode:
         inp["alpha"] = inp["theta"] = inp["alpha_c"] = math.radians(5.0)
         self.ctl.step()
         self.ctl.reset()
+        onboard_trim(self.ctl._veh[0], inp["v"], inp["alpha"], inp["theta"], 0.0, 0.0, 0.0)   # the failsafe's
         for name in ("alpha", "theta", "alpha_c", "v"):
             inp[name] = 0.0
         inp["dt"] = self.period_s

@@ -49,3 +49,17 @@ def onboard_terms(veh, v_m_s, alpha, theta, omega, delta, chi1, chi2):
     f_sy = c1 * omega_dot
     f_alpha = (-lift + m * g * math.cos(theta - alpha) + f_sx * sa + f_sy * ca) / (m * v_m_s)
     return f_alpha, f_omega, g1
+
+
+@njit(cache=True, error_model="numpy")
+def onboard_trim(veh, v_m_s, alpha, theta, chi1, chi2, delta0):
+    """The elevator deflection that zeroes the onboard model's pitch acceleration at this
+    flight condition (omega = 0): delta = -f_omega(delta) / g1, iterated from delta0 (the
+    square and cube terms of f_omega in delta are small). The failsafe command."""
+    delta = delta0
+    for _ in range(6):
+        f_alpha, f_omega, g1 = onboard_terms(veh, v_m_s, alpha, theta, 0.0, delta, chi1, chi2)
+        if not g1 > 0.0:
+            return delta0
+        delta = -f_omega / g1
+    return delta

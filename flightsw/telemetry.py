@@ -48,7 +48,8 @@ _TLOG_HEADER = struct.Struct(">Q")
 # FSW mode -> HEARTBEAT system_status
 _SYSTEM_STATUS = {pr.NODE_INIT: mavlink.MAV_STATE_BOOT, pr.NODE_STANDBY: mavlink.MAV_STATE_STANDBY,
                   pr.NODE_RUN: mavlink.MAV_STATE_ACTIVE, pr.NODE_DONE: mavlink.MAV_STATE_STANDBY,
-                  pr.NODE_FAILSAFE: mavlink.MAV_STATE_CRITICAL, pr.NODE_LOST: mavlink.MAV_STATE_EMERGENCY}
+                  pr.NODE_FAILSAFE: mavlink.MAV_STATE_CRITICAL, pr.NODE_LOST: mavlink.MAV_STATE_EMERGENCY,
+                  pr.NODE_DEGRADED: mavlink.MAV_STATE_ACTIVE}
 # event kind -> STATUSTEXT severity
 _SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.MAV_SEVERITY_CRITICAL,
              "plant-silent": mavlink.MAV_SEVERITY_CRITICAL, "group-error": mavlink.MAV_SEVERITY_ERROR,
@@ -177,8 +178,12 @@ class Telemetry:
 
     # --- from the ground ----------------------------------------------------------------
     def _receive(self, data: bytes, addr) -> None:
+        # A datagram is parsed on its own: a fresh parser each time, so garbage in one
+        # datagram (a stray start byte with a long length) cannot swallow the next.
+        parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        parser.robust_parsing = True
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = parser.parse_buffer(data) or []
         except Exception:   # noqa: BLE001 - pymavlink raises MAVError and others on bad bytes
             self.bad_bytes += len(data)
             return

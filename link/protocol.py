@@ -23,9 +23,10 @@ TICK_MOD = 4096                # ticks are 12-bit on the wire
 LOCKSTEP_TIMEOUT_S = 5.0       # wall-clock watchdog on the other node in lockstep
 
 # Status frame `mode` values
-NODE_INIT, NODE_STANDBY, NODE_RUN, NODE_DONE, NODE_FAILSAFE, NODE_LOST = 0, 1, 2, 3, 4, 5
+NODE_INIT, NODE_STANDBY, NODE_RUN, NODE_DONE, NODE_FAILSAFE, NODE_LOST, NODE_DEGRADED = 0, 1, 2, 3, 4, 5, 6
 NODE_MODE_NAMES = {NODE_INIT: "init", NODE_STANDBY: "standby", NODE_RUN: "run",
-                   NODE_DONE: "done", NODE_FAILSAFE: "failsafe", NODE_LOST: "vehicle-lost"}
+                   NODE_DONE: "done", NODE_FAILSAFE: "failsafe", NODE_LOST: "vehicle-lost",
+                   NODE_DEGRADED: "degraded"}
 
 # PLANT_ACTUATORS `status` bits
 ACT_ELEVATOR_AT_LIMIT, ACT_ELEVATOR_RATE_LIMITED, ACT_LEFT_AT_LIMIT, ACT_RIGHT_AT_LIMIT = 1, 2, 4, 8

@@ -139,9 +139,12 @@ class TxFrame:
         self.sent = 0
         self.saturated = 0
 
-    def send(self, bus: can.BusABC) -> None:
+    def send(self, bus: can.BusABC, corrupt: bool = False) -> None:
+        """Encode and send; ``corrupt`` flips the first byte after encoding (fault injection)."""
         if not self.codec.encode(self.values, self.counter, self.msg.data):
             self.saturated += 1
+        if corrupt:
+            self.msg.data[0] ^= 0xFF
         self.counter = (self.counter + 1) & 15
         try:
             bus.send(self.msg)
@@ -153,7 +156,7 @@ class TxFrame:
 class RxFrame:
     """The newest valid copy of one received frame."""
 
-    __slots__ = ("codec", "values", "monitor", "received", "fresh", "t_rx")
+    __slots__ = ("codec", "values", "monitor", "received", "fresh", "t_rx", "rx_tick")
 
     def __init__(self, name: str):
         self.codec = codec(name)
@@ -162,6 +165,7 @@ class RxFrame:
         self.received = 0      # valid frames
         self.fresh = False     # set on each valid frame; the consumer clears it
         self.t_rx = 0.0        # time.monotonic() of the last valid frame
+        self.rx_tick = -1      # the receiver's tick of the last valid frame (set by the node)
 
 
 class RxTable:

@@ -9,14 +9,16 @@ output folder, ``plant.npz`` (the truth at every control tick) and ``plant.json`
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from link import protocol as pr
+from link.faults import for_node
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, freeze_gc, wait_until
 from link.scenarios import resolve_case
@@ -66,6 +68,68 @@ class PlantSettings:
     ready_file: Path | None = None
     start_file: Path | None = None
     dispersion: dict | None = None       # a campaign run's dispersions (plant_sim.setup)
+    inject: list[str] = field(default_factory=list)   # link.faults specs
+    fsw_hold_s: float = 0.1              # realtime: FSW silent this long -> hold, then safe state
+    fsw_safe_s: float = 0.3
+
+
+class PlantFaults:
+    """The plant's share of `--inject` (link.faults), applied tick by tick."""
+
+    def __init__(self, node: "PlantNode", specs: list[str], seed: int):
+        self.node = node
+        self.faults = for_node(specs, "plant")
+        self.rng = np.random.default_rng([seed, 0xFA17])
+        self.active: set[str] = set()
+        self.held: dict[str, float] = {}
+        self.drop = self.corrupt = 0.0
+        self.dropped = self.corrupted = 0
+
+    def tick(self, t_s: float) -> None:
+        for f in self.faults:
+            key = f"{f.target}:{f.kind}"
+            if key in self.active or t_s + 1e-9 < f.t_s:
+                continue
+            self.active.add(key)
+            self.node.event("fault", f"injected {f.spec}")
+            p = self.node.plant
+            if f.kind == "kill":
+                self.node.write_outputs()          # the records so far, then the death
+                os.kill(os.getpid(), signal.SIGKILL)
+            elif key == "bus:drop":
+                self.drop = f.value
+            elif key == "bus:corrupt":
+                self.corrupt = f.value
+            elif key == "elevator:jam":
+                p._cfg[0]["delta_rate_limit"] = 0.0
+                p.x[IDELTA_DOT] = 0.0
+            elif f.kind == "stuck" and f.target.startswith("sensor."):
+                self.held[f.target] = p.meas[M_ALPHA if f.target == "sensor.alpha" else M_OMEGA]
+            elif f.kind == "noise":
+                self.held[f"{f.target}:noise"] = f.value
+        if "wing.left:stuck" in self.active:
+            self.node.plant.commands[1] = self.node.plant.x[ICHI1]
+        if "wing.right:stuck" in self.active:
+            self.node.plant.commands[2] = self.node.plant.x[ICHI2]
+
+    def sensors(self, m: np.ndarray) -> None:
+        """Stuck or noisy channels, after the sensor model."""
+        for target, channel in (("sensor.alpha", M_ALPHA), ("sensor.omega_z", M_OMEGA)):
+            if target in self.held:
+                m[channel] = self.held[target]
+            sigma = self.held.get(f"{target}:noise")
+            if sigma:
+                m[channel] += sigma * self.rng.standard_normal()
+
+    def send(self, frame: TxFrame, bus) -> None:
+        """A sensor frame through the bus faults: dropped, corrupted, or sent."""
+        if self.drop and self.rng.random() < self.drop:
+            frame.counter = (frame.counter + 1) & 15      # the sender counted it: a gap
+            self.dropped += 1
+            return
+        bad = bool(self.corrupt) and self.rng.random() < self.corrupt
+        self.corrupted += bad
+        frame.send(bus, corrupt=bad)
 
 
 class PlantNode:
@@ -91,6 +155,9 @@ class PlantNode:
         self.plant = Plant(veh, aero_scales(d, self.uncertainty), cfg, sens, x0)
         self._sens = self.plant._sens[0]
         self.pending_delta = x0[IDELTA]     # lockstep: the command that acts from the next tick
+        self._trim_delta = x0[IDELTA]
+        self._last_command_tick = 0
+        self._fsw_silent = 0
         # The truth per tick lives in shared memory: the recorder process reads it (link.ring).
         s.out.mkdir(parents=True, exist_ok=True)
         self.ring = Ring.create(ring_name(s.out, "plant"), self.n_ticks + 1, N_TRUTH)
@@ -104,6 +171,7 @@ class PlantNode:
         self._status_div = max(1, round(self.tx["PLANT_STATUS"].codec.cycle_time_s * s.rate_hz))
         self.tick = 0
         self.mode = pr.NODE_INIT
+        self.faults = PlantFaults(self, s.inject, s.seed)
         self.events: list[dict] = []
         self.stop_requested = False
         self.commands_late = 0     # realtime: ticks that started without this tick's command
@@ -121,25 +189,27 @@ class PlantNode:
         p, k, cfg = self.plant, self.tick, self._sens
         p.measure(k)
         m = p.meas
+        faults = self.faults
+        faults.sensors(m)
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
             f.values[0] = m[M_ALPHA] * DEG
             f.values[1] = m[M_V]
             f.values[2] = 0.5 * self._rho * m[M_V] ** 2
-            f.send(self.bus)
+            faults.send(f, self.bus)
         if sampled(cfg, M_OMEGA, k):
             f = self.tx["PLANT_INERTIAL"]
             f.values[0] = m[M_OMEGA] * DEG
             f.values[1] = m[M_THETA] * DEG
             f.values[2] = pr.wire_tick(k)
-            f.send(self.bus)
+            faults.send(f, self.bus)
         if sampled(cfg, M_DELTA, k):
             f = self.tx["PLANT_ACTUATORS"]
             f.values[0] = m[M_DELTA] * DEG
             f.values[1] = m[M_CHI1]
             f.values[2] = m[M_CHI2]
             f.values[3] = self._actuator_status()
-            f.send(self.bus)
+            faults.send(f, self.bus)
         if k % self._status_div == 0:
             f = self.tx["PLANT_STATUS"]
             f.values[0] = self.mode
@@ -201,6 +271,7 @@ class PlantNode:
     def run_lockstep(self) -> None:
         self.mode = pr.NODE_RUN
         while True:
+            self.faults.tick(self.tick / self.s.rate_hz)
             self.record()
             with self._burst:
                 self.send_sensors()
@@ -250,10 +321,16 @@ class PlantNode:
             if self._elev.fresh:
                 self._elev.fresh = False
                 self.plant.commands[0] = math.radians(self._elev.values[0])
+                self._last_command_tick = self.tick
+                if self._fsw_silent:
+                    self._fsw_silent = 0
+                    self.event("fsw-back", "commands again")
                 if self.tick and int(self._elev.values[1]) != pr.wire_tick(self.tick - 1):
                     self.commands_late += 1
             elif self.tick:
                 self.commands_late += 1
+                self._watch_fsw()
+            self.faults.tick(self.tick / self.s.rate_hz)
             self.record()
             with self._burst:
                 self.send_sensors()
@@ -264,6 +341,22 @@ class PlantNode:
             if not self.fly_period():
                 return
             self.tick += 1
+
+    def _watch_fsw(self) -> None:
+        """Realtime: the FSW silent for fsw_hold_s -> hold the last command (event); for
+        fsw_safe_s -> the elevator goes to its own safe state, the trim it started at."""
+        silent_s = (self.tick - self._last_command_tick) / self.s.rate_hz
+        if self._fsw_silent == 0 and silent_s >= self.s.fsw_hold_s:
+            self._fsw_silent = 1
+            self.event("fsw-silent", f"no command for {silent_s * 1e3:.0f} ms: holding the last one")
+        elif self._fsw_silent == 1 and silent_s >= self.s.fsw_safe_s:
+            self._fsw_silent = 2
+            self.plant.commands[0] = self._trim_delta
+            self.event("actuator-safe", f"no command for {silent_s * 1e3:.0f} ms: elevator to trim "
+                                        f"{math.degrees(self._trim_delta):.2f} deg, wings held")
+        if self._fsw_silent == 2:
+            self.plant.commands[1] = self.plant.x[ICHI1]
+            self.plant.commands[2] = self.plant.x[ICHI2]
 
     # --- process ----------------------------------------------------------------------
     def run(self) -> int:
@@ -318,6 +411,7 @@ class PlantNode:
             "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
             "saturated": sum(f.saturated for f in self.tx.values()),
             "commands_late": self.commands_late, "events": self.events,
+            "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted},
         }
         pr.write_node_outputs(self.s.out, "plant", {"truth": self.truth[:rows], "channels": np.array(TRUTH_CHANNELS)},
                               summary, self.s)

@@ -131,6 +131,9 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds (default: 10)")
     p.add_argument("--no-rt", action="store_true",
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
+    p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
+                   help="inject a fault, repeatable: TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, "
+                        "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/faults.py)")
     if node in (None, "plant"):
         p.add_argument("--uncertainty", type=_uncertainty, default=None, metavar="U",
                        help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in Scenario 2)")
@@ -159,6 +162,16 @@ def _rt_priority(args, priority: int) -> int | None:
     """Real-time scheduling for the realtime mode only: in lockstep the nodes take turns
     and a SCHED_FIFO node would only take CPU from the hub between them."""
     return priority if args.mode == "realtime" and not args.no_rt else None
+
+
+def _fault_spec(text: str) -> str:
+    from link.faults import parse_fault
+
+    try:
+        parse_fault(text)
+    except HmwError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--inject ")) from None
+    return text
 
 
 def _dispersion_file(text: str) -> dict:
@@ -192,7 +205,8 @@ def cmd_plant(args) -> int:
         servo_rate_deg_s=args.servo_rate, out=Path(args.out) if args.out else _timestamp_dir("plant-"),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 70), cpus=default_cpu("plant") if _rt_priority(args, 70) else None,
-        ready_file=args.ready_file, start_file=args.start_file, dispersion=args.dispersion))
+        ready_file=args.ready_file, start_file=args.start_file, dispersion=args.dispersion,
+        inject=args.inject))
 
 
 def cmd_fsw(args) -> int:
@@ -204,7 +218,7 @@ def cmd_fsw(args) -> int:
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
         ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink),
-        dispersion=args.dispersion))
+        dispersion=args.dispersion, inject=args.inject))
 
 
 def _mavlink_url(url: str) -> str:
@@ -290,12 +304,15 @@ def cmd_run(args) -> int:
     if args.campaign is not None:                   # re-fly run N of a campaign
         from tools.campaign import refly_args
 
-        args, extra_plant, extra_fsw = refly_args(args, out)
+        args, more_plant, more_fsw = refly_args(args, out)
+        extra_plant += more_plant
+        extra_fsw += more_fsw
     spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
                       extra_fsw=["--mavlink", args.mavlink, *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
+                      inject=args.inject,
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
     print_summary(summary, out)

@@ -69,6 +69,7 @@ class FlightSpec:
     rerun_url: str | None = None
     extra_fsw: list[str] = field(default_factory=list)
     extra_plant: list[str] = field(default_factory=list)
+    inject: list[str] = field(default_factory=list)     # link.faults specs, to both nodes
 
 
 class Flight:
@@ -107,6 +108,8 @@ class Flight:
             a += ["--case", s.case]
         if not s.rt:
             a += ["--no-rt"]
+        for spec in s.inject:
+            a += ["--inject", spec]
         return a
 
     def _wait_files(self, names: list[str], timeout_s: float) -> None:
@@ -218,6 +221,19 @@ class Flight:
         finally:
             bar.close()
 
+    def _reason(self, plant: dict, fsw: dict, lost: bool) -> str:
+        """One line: why the flight did not complete."""
+        for n in ("plant", "fsw", "hub"):
+            p = self.procs.get(n)
+            if p is not None and p.returncode is not None and p.returncode < 0:
+                return f"the {n} process died ({signal.Signals(-p.returncode).name})"
+        if lost:
+            return "vehicle lost: |alpha| left the envelope"
+        for e in fsw.get("events", []) + plant.get("events", []) + self.events:
+            if e["kind"] in ("plant-silent", "fsw-silent", "bus-down", "start-failed", "stop", "stopped"):
+                return f"{e['kind']}: {e['text']}"
+        return "a node did not complete (see its log)"
+
     # --- artifacts ----------------------------------------------------------------------
     def collect(self, wall_s: float) -> dict:
         s = self.spec
@@ -232,6 +248,7 @@ class Flight:
             if len(log):
                 metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
         completed = bool(plant.get("completed") and fsw.get("completed") and not lost)
+        reason = None if completed else self._reason(plant, fsw, lost)
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
         loop_wall = plant.get("loop_wall_s") or 0.0
         frames_fsw = fsw.get("frames", {})
@@ -240,7 +257,7 @@ class Flight:
         summary = {
             "schema": 1, "mode": s.mode, "rate_hz": s.rate_hz, "duration_s": s.duration_s,
             "scenario": s.scenario, "case": s.case, "case_name": case.name, "controller": s.controller,
-            "uncertainty": uncertainty, "completed": completed,
+            "uncertainty": uncertainty, "completed": completed, "reason": reason,
             "pids": {n: p.pid for n, p in self.procs.items()},
             "exit_codes": {n: p.returncode for n, p in self.procs.items()},
             "sched": _sched(fsw.get("sched", {})),
@@ -338,7 +355,7 @@ def print_summary(summary: dict, out: Path) -> None:
     rows = [
         ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']}, "
                    f"u = {summary['uncertainty']:+g}, {summary['mode']} at {summary['rate_hz']:g} Hz"),
-        ("result", "completed" if summary["completed"] else "NOT COMPLETED" + (" (vehicle lost)" if m.get("lost") else "")),
+        ("result", "completed" if summary["completed"] else f"NOT COMPLETED: {summary.get('reason')}"),
         ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
                      f"settle {fmt(m.get('settle_s'), '.3f')} s"),
         ("elevator", f"TV {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s, max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),

@@ -1,0 +1,84 @@
+"""Fault injection specs (`hmw run --inject SPEC`, repeatable), shared by both nodes.
+
+Grammar: ``TARGET:FAULT[=VALUE][@TIME]``, TIME in simulated seconds (``3s`` or ``3``;
+default 0), VALUE a number with an optional unit (``%`` for probabilities, ``ms``).
+
+| spec | who | effect |
+|---|---|---|
+| ``sensor.alpha:stuck@3s`` | plant | the alpha measurement holds its value from t = 3 s |
+| ``sensor.omega_z:stuck@3s`` | plant | likewise the pitch rate |
+| ``sensor.omega_z:noise=0.01@2s`` | plant | extra white noise, rad/s (rad for alpha), from t = 2 s |
+| ``sensor.alpha:noise=0.001@2s`` | plant | likewise on alpha |
+| ``bus:drop=5%`` | plant | each sensor frame is not sent with this probability |
+| ``bus:corrupt=1%`` | plant | each sensor frame goes out with one byte flipped |
+| ``elevator:jam@5s`` | plant | the elevator servo freezes where it is |
+| ``wing.right:stuck@2s``, ``wing.left:stuck@2s`` | plant | that wing's actuator holds its position |
+| ``plant:kill@5s`` | plant | the plant process dies (SIGKILL to itself) |
+| ``fsw:kill@5s`` | FSW | the flight software process dies |
+| ``timing:slow_tick=3ms@6s`` | FSW | one tick takes 3 ms longer |
+
+Random faults draw from a generator seeded by the run's seed, so a lockstep run with
+faults is as reproducible as one without.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from link.errors import HmwError
+
+FAULTS = {
+    ("sensor.alpha", "stuck"): "plant", ("sensor.omega_z", "stuck"): "plant",
+    ("sensor.alpha", "noise"): "plant", ("sensor.omega_z", "noise"): "plant",
+    ("bus", "drop"): "plant", ("bus", "corrupt"): "plant",
+    ("elevator", "jam"): "plant", ("wing.right", "stuck"): "plant", ("wing.left", "stuck"): "plant",
+    ("plant", "kill"): "plant", ("fsw", "kill"): "fsw", ("timing", "slow_tick"): "fsw",
+}
+NEEDS_VALUE = {"noise", "drop", "corrupt", "slow_tick"}
+_SPEC = re.compile(r"^(?P<target>[a-z_.]+):(?P<fault>[a-z_]+)(=(?P<value>[-+0-9.eE]+)(?P<unit>%|ms|s)?)?"
+                   r"(@(?P<time>[0-9.eE+]+)s?)?$")
+
+
+@dataclass(frozen=True)
+class Fault:
+    target: str
+    kind: str
+    value: float | None
+    t_s: float
+    node: str
+    spec: str
+
+
+def parse_fault(spec: str) -> Fault:
+    """One --inject spec; HmwError saying what was expected."""
+    expected = ("expected TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, bus:drop=5%, "
+                "timing:slow_tick=3ms@6s; faults: " + ", ".join(sorted(f"{t}:{f}" for t, f in FAULTS)))
+    m = _SPEC.match(spec.strip())
+    if not m:
+        raise HmwError(f"--inject {spec!r}: {expected}")
+    target, kind = m["target"], m["fault"]
+    if (target, kind) not in FAULTS:
+        raise HmwError(f"--inject {spec!r}: no fault {target}:{kind}; {expected}")
+    value = None
+    if m["value"] is not None:
+        try:
+            value = float(m["value"])
+        except ValueError:
+            raise HmwError(f"--inject {spec!r}: bad value {m['value']!r}") from None
+        if m["unit"] == "%":
+            if not 0.0 <= value <= 100.0:
+                raise HmwError(f"--inject {spec!r}: a probability is 0-100 %")
+            value /= 100.0
+        elif m["unit"] == "ms":
+            value /= 1000.0
+    if (kind in NEEDS_VALUE) != (value is not None):
+        raise HmwError(f"--inject {spec!r}: {kind} {'needs' if kind in NEEDS_VALUE else 'takes no'} =VALUE")
+    if kind in ("drop", "corrupt") and m["unit"] != "%":
+        raise HmwError(f"--inject {spec!r}: {kind} takes a percentage, e.g. {kind}=5%")
+    t_s = float(m["time"]) if m["time"] else 0.0
+    return Fault(target, kind, value, t_s, FAULTS[(target, kind)], spec)
+
+
+def for_node(specs: list[str], node: str) -> list[Fault]:
+    return [f for f in (parse_fault(s) for s in specs) if f.node == node]

@@ -1,0 +1,138 @@
+"""Faults and bad input: the vehicle keeps flying or fails safe, nothing crashes, the
+records stay valid, and every fault is counted or recorded."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from flightsw.params import PARAMS  # noqa: E402
+from flightsw.telemetry import Telemetry  # noqa: E402
+from link.errors import HmwError  # noqa: E402
+from link.faults import parse_fault  # noqa: E402
+from link.transport import RxTable  # noqa: E402
+from tools.flight import Flight, FlightSpec  # noqa: E402
+
+FAST = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0, "quiet": True}
+
+
+def _fly(out: Path, *inject: str, **kw) -> dict:
+    return Flight(FlightSpec(out=out, inject=list(inject), **FAST, **kw)).fly()
+
+
+def _events(s: dict, kind: str) -> list[dict]:
+    return [e for e in s["events"] if e["kind"] == kind]
+
+
+def test_fault_specs_are_parsed_and_checked():
+    f = parse_fault("bus:drop=5%")
+    assert (f.target, f.kind, f.value, f.t_s, f.node) == ("bus", "drop", 0.05, 0.0, "plant")
+    assert parse_fault("timing:slow_tick=3ms@6s").value == pytest.approx(0.003)
+    assert parse_fault("plant:kill@5s").t_s == 5.0
+    for bad in ("bus:drop", "bus:drop=5", "sensor.beta:stuck", "elevator:jam=3", "nonsense", "bus:drop=150%"):
+        with pytest.raises(HmwError, match="--inject"):
+            parse_fault(bad)
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--inject", "wing.up:stuck@1s"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "expected TARGET:FAULT" in r.stderr
+
+
+def test_plant_death_is_detected_and_fails_safe_within_20_ms(tmp_path):
+    s = _fly(tmp_path, "plant:kill@1.5s", mode="realtime", duration_s=3.0)
+    assert not s["completed"] and "plant process died" in s["reason"]
+    failsafe = _events(s, "failsafe")
+    assert failsafe and failsafe[0]["t_s"] - 1.5 <= 0.020, s["events"]
+    assert s["exit_codes"]["fsw"] == 0                       # the FSW kept its loop to the end
+    assert subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify",
+                           str(tmp_path / "flight.rrd")]).returncode == 0
+    log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
+    texts = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+    assert any(t.startswith("failsafe") for t in texts)
+
+
+def test_five_percent_frame_loss_keeps_tracking(tmp_path):
+    clean = _fly(tmp_path / "clean", duration_s=4.0)
+    lossy = _fly(tmp_path / "lossy", "bus:drop=5%", duration_s=4.0)
+    assert lossy["completed"] and not _events(lossy, "failsafe")
+    plant = json.loads((tmp_path / "lossy" / "plant.json").read_text())
+    sensor_frames = 4001 * 2 + 1001     # 4 s: air data and inertial at 1 kHz, actuators at 250 Hz
+    assert plant["faults"]["dropped"] == pytest.approx(0.05 * sensor_frames, rel=0.25)
+    assert lossy["frames"]["dropped"] >= plant["faults"]["dropped"]          # the FSW saw the gaps
+    assert lossy["metrics"]["max_abs_err_deg"] <= 2 * clean["metrics"]["max_abs_err_deg"]
+
+
+def test_corrupt_frames_are_counted_and_ignored(tmp_path):
+    s = _fly(tmp_path, "bus:corrupt=1%", duration_s=2.0)
+    assert s["completed"] and s["frames"]["invalid"] > 20
+    fsw = json.loads((tmp_path / "fsw.json").read_text())
+    assert fsw["frames"]["invalid"]["checksum"] > 20
+
+
+def test_fsw_death_puts_the_plant_actuators_in_their_safe_state(tmp_path):
+    s = _fly(tmp_path, "fsw:kill@1s", mode="realtime", duration_s=2.0)
+    assert not s["completed"] and "fsw process died" in s["reason"]
+    kinds = [e["kind"] for e in s["events"]]
+    assert "fsw-silent" in kinds and "actuator-safe" in kinds
+    hold = _events(s, "fsw-silent")[0]["t_s"]
+    assert 1.05 < hold < 1.2                                  # the plant's 0.1 s hold
+
+
+def test_slow_tick_is_a_recorded_slip(tmp_path):
+    s = _fly(tmp_path, "timing:slow_tick=3ms@1s", mode="realtime", duration_s=2.0)
+    assert s["completed"]
+    assert any(abs(e["t_s"] - 1.0) < 0.01 for e in _events(s, "slip")), s["events"]
+
+
+def test_random_frames_never_crash_the_receiver():
+    rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
+    rng = np.random.default_rng(1)
+    ids = rng.choice([0x20, 0x100, 0x101, 0x110, 0x701, 0x7FF, 0x123], size=100_000)
+    lengths = rng.integers(0, 9, size=100_000)
+    payload = rng.integers(0, 256, size=(100_000, 8), dtype=np.uint8)
+    for i in range(100_000):
+        rx.feed(can.Message(arbitration_id=int(ids[i]), data=payload[i, :lengths[i]].tobytes(),
+                            is_extended_id=False, check=False))
+    c = rx.counts()
+    assert c["rx"] == 100_000
+    assert c["unknown"] + sum(c["invalid"].values()) + sum(c["per_frame"].values()) + c["repeats"] == 100_000
+    assert c["invalid"]["length"] > 50_000 and c["invalid"]["checksum"] > 5_000
+
+
+def test_random_mavlink_bytes_never_crash_telemetry(tmp_path):
+    class Node:
+        params = {p.name: p.default for p in PARAMS}
+        requests: list = []
+
+        def new_acks(self):
+            return ()
+
+        def new_events(self):
+            return ()
+
+        def request_param_set(self, index, name, value):
+            self.requests.append((index, name, value))
+
+    tm = Telemetry(Node(), "udpout:127.0.0.1:9", tmp_path / "t.tlog", 1000.0)
+    rng = np.random.default_rng(2)
+    good = [tm.mav.param_set_encode(1, 1, b"CTL_TAU", float("nan"), 9).pack(tm.mav),
+            tm.mav.param_request_list_encode(1, 1).pack(tm.mav)]
+    try:
+        for i in range(10_000):
+            blob = bytes(rng.integers(0, 256, size=int(rng.integers(1, 280)), dtype=np.uint8))
+            if i % 100 == 0:
+                blob = good[i // 100 % 2]
+            tm._receive(blob, ("127.0.0.1", 5555))
+    finally:
+        tm.close()
+    assert tm.bad_bytes > 0 and len(Node.requests) >= 40 and tm.received >= 90
