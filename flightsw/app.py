@@ -57,7 +57,8 @@ N_FSW = len(FSW_CHANNELS)
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
     INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot"))
 
-HEALTH_STALE_S = 0.05      # an input older than this is reported by the health group
+HEALTH_STALE_S = 0.05
+TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id      # an input older than this is reported by the health group
 
 
 @dataclass
@@ -135,6 +136,8 @@ class FswNode:
         self.worst_cycle_us = 0.0       # worst tick compute over the last second
         self._health_from = 0
         self._health_bits = 0
+        self._backward_seen: dict[str, int] = {}
+        self._two_senders: set[str] = set()
         self.telemetry_counts = None
         self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
                               phase_ns=round(s.phase_us * 1e3))
@@ -368,7 +371,17 @@ class FswNode:
             self.n_s2a += 1
             self.log[min(k, self.log.shape[0] - 1), F_S2A] = s2a * 1e-3
 
+    def _check_senders(self) -> None:
+        """Two senders on one id: many backward counter steps within the last second."""
+        for f in self.rx.frames.values():
+            new = f.monitor.backward - self._backward_seen.get(f.codec.name, 0)
+            self._backward_seen[f.codec.name] = f.monitor.backward
+            if new >= TWO_SENDERS_PER_S and f.codec.name not in self._two_senders:
+                self._two_senders.add(f.codec.name)
+                self.event("two-senders", f"{f.codec.name}: {new} backward counter steps in 1 s")
+
     def health(self, k: int) -> None:
+        self._check_senders()
         n = self.exec.ticks % self.exec.capacity
         lo = self._health_from
         if n > lo:

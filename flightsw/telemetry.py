@@ -191,7 +191,7 @@ class Telemetry:
             self.gcs = addr
         for m in msgs:
             t = m.get_type()
-            if t == "BAD_DATA":
+            if t == "BAD_DATA" or t.startswith("UNKNOWN"):   # bad CRC, or an id we do not know
                 self.bad_bytes += len(getattr(m, "data", b"")) or 1
                 continue
             self.received += 1

@@ -155,14 +155,17 @@ class FrameCodec:
 
 
 class CounterMonitor:
-    """Rolling-counter check of one received frame: counts repeats and frames lost."""
+    """Rolling-counter check of one received frame: counts repeats and frames lost, and
+    backward steps (a step of more than half the counter's range), which a single sender
+    never makes and two senders on one id make about every other frame."""
 
-    __slots__ = ("last", "repeats", "lost")
+    __slots__ = ("last", "repeats", "lost", "backward")
 
     def __init__(self):
         self.last = -1
         self.repeats = 0
         self.lost = 0
+        self.backward = 0
 
     def update(self, counter: int) -> bool:
         """Record a received counter; False if it repeats the previous one."""
@@ -173,6 +176,9 @@ class CounterMonitor:
         if step == 0:
             self.repeats += 1
             return False
+        if step > 8:
+            self.backward += 1
+            return True
         self.lost += step - 1
         return True
 

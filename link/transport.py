@@ -211,6 +211,7 @@ class RxTable:
     def counts(self) -> dict:
         return {"rx": self.rx, "unknown": self.unknown, "lost": self.lost(),
                 "repeats": self.repeats(), "invalid": dict(self.invalid),
+                "backward": sum(f.monitor.backward for f in self.frames.values()),
                 "per_frame": {f.codec.name: f.received for f in self.frames.values()}}
 
 

@@ -174,3 +174,16 @@ def test_only_the_loopback_hub_is_accepted():
 
 def test_every_frame_has_a_codec():
     assert set(all_codecs()) == {m.frame_id for m in MESSAGES}
+
+
+def test_two_senders_on_one_id_show_as_backward_steps():
+    one, two = CounterMonitor(), CounterMonitor()
+    for k in range(40):
+        one.update(k & 15)
+    a, b = 0, 9                                   # two senders, interleaved, out of phase
+    for _ in range(20):
+        two.update(a & 15)
+        two.update(b & 15)
+        a, b = a + 1, b + 1
+    assert one.backward == 0 and one.lost == 0
+    assert two.backward >= 19

@@ -5,6 +5,8 @@ import socket
 import threading
 import time
 
+import numpy as np
+
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -140,7 +142,9 @@ def test_malformed_bytes_are_counted_not_fatal(tmp_path):
     tm = Telemetry(Node(), f"udpout:127.0.0.1:{port}", tmp_path / "t.tlog", 1000.0)
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for blob in (b"\xfd\x09garbage", os.urandom(300), b"\xfe" * 40):
+            rng = np.random.default_rng(3)
+            blobs = [b"\xfd\x09garbage", b"\xfe" * 40] + [bytes(rng.integers(0, 256, 300, dtype="uint8")) for _ in range(20)]
+            for blob in blobs:
                 s.sendto(blob, tm.sock.getsockname())
         time.sleep(0.05)
         tm.poll()
