@@ -90,6 +90,7 @@ class Telemetry:
         self.bad_bytes = 0
         self.params_set = 0
         self.params_refused = 0
+        self.errors = 0
         self._t0 = time.monotonic()
         self._names = [n.encode() for n in NAMED_VALUES]
         self._param_names = [p.name for p in PARAMS]
@@ -239,7 +240,7 @@ class Telemetry:
         self.sock.close()
 
     def counts(self) -> dict:
-        return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes,
+        return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes, "errors": self.errors,
                 "params_set": self.params_set, "params_refused": self.params_refused}
 
 
@@ -341,7 +342,13 @@ def main(argv=None) -> int:
         tm.poll()
         while done < n:
             view.at(done)
-            tm.step(done)
+            if view.row[view._fa.F_TICK] == view.row[view._fa.F_TICK]:   # a tick that ran (a missed one is NaN)
+                try:
+                    tm.step(done)
+                except Exception as exc:   # noqa: BLE001 - one bad row never ends the telemetry
+                    tm.errors += 1
+                    if tm.errors == 1:
+                        print(f"telemetry: tick {done}: {type(exc).__name__}: {exc}", flush=True)
             done += 1
         if finishing:
             tm.poll()

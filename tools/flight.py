@@ -310,6 +310,10 @@ def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
     n = min(len(truth), len(fsw))
     truth = truth[:n]
     fsw = fsw[:n]
+    fsw = np.array(fsw)
+    for i in range(1, len(fsw)):                        # a missed tick: the FSW's last outputs hold
+        if not np.isfinite(fsw[i, 0]):
+            fsw[i] = fsw[i - 1]
     keep = np.isfinite(truth[:, TR_DX + IALPHA])        # periods that were flown
     truth, fsw = truth[keep], fsw[keep]
     veh_nom = vehicle_record(load_vehicle())[0]

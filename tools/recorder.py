@@ -132,9 +132,11 @@ class Recorder:
             lo = self.sent["fsw"]
             if n > lo:
                 f = np.array(fsw.rows[lo:n])
+                f = f[np.isfinite(f[:, fsw_app.F_TICK])]          # a missed deadline leaves its row empty
                 ticks, t, wall = f[:, fsw_app.F_TICK], f[:, fsw_app.F_T], f[:, fsw_app.F_WALL]
-                for entity, fn in FSW_SERIES.items():
-                    self._send(entity, ticks, t, fn(f, None), wall)
+                if len(f):
+                    for entity, fn in FSW_SERIES.items():
+                        self._send(entity, ticks, t, fn(f, None), wall)
                 self.sent["fsw"] = n
         if plant is not None:
             n = plant.published
@@ -152,14 +154,15 @@ class Recorder:
             if n > lo:
                 f = np.array(fsw.rows[lo:n])
                 p = np.array(plant.rows[lo:n])
-                ok = np.isfinite(p[:, plant_app.TR_DX + IALPHA])
+                ok = np.isfinite(p[:, plant_app.TR_DX + IALPHA]) & np.isfinite(f[:, fsw_app.F_ALPHA_REF])
                 ticks = np.arange(lo, n)[ok]
                 t = p[ok, plant_app.TR_T]
                 err = (p[ok, _X + IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
                 da, dw = self._true_disturbances(p[ok])
-                self._send("error/alpha_deg", ticks, t, err)
-                self._send("d_alpha/true", ticks, t, da)
-                self._send("d_omega/true", ticks, t, dw)
+                if len(ticks):
+                    self._send("error/alpha_deg", ticks, t, err)
+                    self._send("d_alpha/true", ticks, t, da)
+                    self._send("d_omega/true", ticks, t, dw)
                 self.sent["joined"] = n
 
     def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
