@@ -129,13 +129,13 @@ class FswNode:
         self.completed = False
         self.sched: dict = {}
         self._worst_compute_ns = 0
-        self._stale_reported = False
         self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz)
                           if s.mavlink != "off" else None)
         self.loop_load = 0.0            # mean tick compute over the last second / period
         self.worst_cycle_us = 0.0       # worst tick compute over the last second
         self._health_from = 0
         self._health_bits = 0
+        self._rejected = 0
         self._backward_seen: dict[str, int] = {}
         self._two_senders: set[str] = set()
         self.telemetry_counts = None
@@ -300,7 +300,11 @@ class FswNode:
         on them); stale for failsafe_s -> FAILSAFE (elevator to the trim of the present
         flight condition, wings held, law re-initialised); every input fresh for
         recover_ticks -> RUN. Returns True while in FAILSAFE."""
-        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit]
+        any_stale = False
+        for f, limit in self._stale_limits:          # no list per tick: names only when stale
+            if k - f.rx_tick > limit:
+                any_stale = True
+        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
         if stale:
             self._fresh_ticks = 0
             if self.mode == pr.NODE_RUN:
@@ -390,6 +394,7 @@ class FswNode:
             self.loop_load = float(window.mean()) / self.period_ns
         self._health_from = n
         self._health_bits = self.sensor_health_bits()
+        self._rejected = self.frames_rejected()
 
 
     def _tick_done(self, k: int, late_ns: int, compute_ns: int) -> None:
@@ -402,7 +407,7 @@ class FswNode:
         row[F_WALL] = time.time()
         row[F_MODE] = self.mode
         row[F_RX] = self.rx.rx
-        row[F_REJECTED] = self.frames_rejected()
+        row[F_REJECTED] = self._rejected          # counted once a second by the health group
         imu, act = self._imu.values, self._act.values
         row[F_THETA] = imu[1] * RAD
         row[F_DELTA_MEAS] = act[0] * RAD

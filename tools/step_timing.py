@@ -5,7 +5,6 @@
 (`hmw bench`, issue 5, will take this over.)
 """
 
-import time
 
 import numpy as np
 
@@ -15,17 +14,13 @@ from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
+from tools.bench import _per_call
 from tools.offline import RunSpec, plant_config, run, warm_up
 
 
 def _percentiles(fn, n: int = 20000) -> tuple[float, float]:
-    ts = np.empty(n)
-    clock = time.perf_counter_ns
-    for k in range(n):
-        t0 = clock()
-        fn()
-        ts[k] = clock() - t0
-    return float(np.median(ts)) / 1e3, float(np.percentile(ts, 99)) / 1e3
+    ts = _per_call(fn, n)
+    return float(np.median(ts)), float(np.percentile(ts, 99))
 
 
 def main() -> None:
