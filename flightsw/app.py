@@ -39,7 +39,7 @@ from link.faults import for_node
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, default_cpu, freeze_gc
 from link.scenarios import resolve_case
-from link.transport import BusDown, RxTable, TxFrame, open_bus, poll
+from link.transport import BusDown, NodeBus, RxTable, TxFrame, poll
 from link.vehicle import load_vehicle
 
 RAD = math.pi / 180.0
@@ -116,7 +116,7 @@ class FswNode:
         self._mode = pr.NODE_INIT
         self.faults = 0
         self.events: list[dict] = []
-        self.bus = bus
+        self.bus = NodeBus(bus, on_change=self._bus_change) if bus is not None else None
         self.epoch_ns = 0
         self.sensor_tick = -1          # unwrapped tick of the newest inertial sample
         self.t_sensor_ns = 0           # when it arrived
@@ -191,6 +191,11 @@ class FswNode:
         self.events.append({"t_s": round(self.exec.tick * self.period_s if t_s is None else t_s, 6),
                             "kind": kind, "text": text})
 
+    def _bus_change(self, kind: str, text: str) -> None:
+        """The bus went away or came back (link.transport.NodeBus): an event either way; in
+        realtime the staleness watchdog does the rest (degraded, failsafe, recovered)."""
+        self.event("bus-down" if kind == "down" else "bus-up", text)
+
     # --- bus input ----------------------------------------------------------------------
     def _take(self, msg) -> None:
         f = self.rx.feed(msg)
@@ -210,18 +215,25 @@ class FswNode:
             self._take(msg)
 
     def wait_sim_tick(self) -> int | None:
-        """Lockstep: block until SIM_TICK; return the tick it announces."""
+        """Lockstep: block until SIM_TICK; return the tick it announces. After a
+        reconnection the last tick's frames go again (NodeBus.resend_if_reconnected)."""
         last_heard = time.monotonic()
         next_beat = 0.0
+        bus = self.bus
         while not self.stop_requested:
-            msg = poll(self.bus, 0.05)
+            bus.resend_if_reconnected()
+            msg = poll(bus, 0.05)
             now = time.monotonic()
             if msg is None:
                 if self.mode == pr.NODE_STANDBY and self.s.start_file is None and now >= next_beat:
                     self.status(0)
                     next_beat = now + 0.1
                 if now - last_heard > pr.LOCKSTEP_TIMEOUT_S and self.mode == pr.NODE_RUN:
-                    self.event("plant-silent", f"no SIM_TICK in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                    if not bus.up:
+                        self.event("bus-lost", f"the bus did not come back within {pr.LOCKSTEP_TIMEOUT_S:g} s "
+                                               f"({bus.attempts} attempts; {bus.last_error})")
+                    else:
+                        self.event("plant-silent", f"no SIM_TICK in {pr.LOCKSTEP_TIMEOUT_S:g} s")
                     return None
                 continue
             last_heard = now
@@ -231,13 +243,14 @@ class FswNode:
                 self.mode = pr.NODE_RUN
                 wire = int(self._sim.values[0])
                 k = self.exec.ticks
+                bus.mark()                     # this tick's frames are the burst to resend
                 return k + ((wire - k) % pr.TICK_MOD)
         return None
 
     # --- rate groups --------------------------------------------------------------------
     def control(self, k: int) -> None:
         self.drain()
-        if self.s.mode == "realtime" and self.sensor_tick < k:
+        if self.s.mode == "realtime" and self.sensor_tick < k and self.bus.up:
             self.sensor_waits += 1
             t_wait = time.monotonic_ns()
             t_end = t_wait + round(self.s.sensor_wait_us * 1e3)
@@ -450,7 +463,7 @@ class FswNode:
         t0 = time.monotonic()
         try:
             if self.bus is None:
-                self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+                self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
             if self.telemetry is not None:
                 self.telemetry.start()
             self.mode = pr.NODE_STANDBY
@@ -459,7 +472,7 @@ class FswNode:
             if epoch is not None:
                 self.fly(epoch)
         except BusDown as exc:
-            self.event("bus-down", str(exc))
+            self.event("bus-lost", str(exc))
         finally:
             self.wall_s = time.monotonic() - t0
             if self.stop_requested:
@@ -523,6 +536,7 @@ class FswNode:
             "telemetry": self.telemetry_counts,
             "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
                        **self.rx.counts()},
+            "bus": self.bus.counts() if self.bus is not None else None,
         }
 
     def write_outputs(self) -> None:

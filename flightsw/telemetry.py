@@ -51,7 +51,7 @@ _SYSTEM_STATUS = {pr.NODE_INIT: mavlink.MAV_STATE_BOOT, pr.NODE_STANDBY: mavlink
                   pr.NODE_FAILSAFE: mavlink.MAV_STATE_CRITICAL, pr.NODE_LOST: mavlink.MAV_STATE_EMERGENCY,
                   pr.NODE_DEGRADED: mavlink.MAV_STATE_ACTIVE}
 # event kind -> STATUSTEXT severity
-_SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.MAV_SEVERITY_CRITICAL,
+_SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.MAV_SEVERITY_WARNING, "bus-lost": mavlink.MAV_SEVERITY_CRITICAL,
              "plant-silent": mavlink.MAV_SEVERITY_CRITICAL, "group-error": mavlink.MAV_SEVERITY_ERROR,
              "param-refused": mavlink.MAV_SEVERITY_WARNING, "stale-input": mavlink.MAV_SEVERITY_WARNING}
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE

@@ -16,6 +16,12 @@ default 0), VALUE a number with an optional unit (``%`` for probabilities, ``ms`
 | ``plant:kill@5s`` | plant | the plant process dies (SIGKILL to itself) |
 | ``fsw:kill@5s`` | FSW | the flight software process dies |
 | ``timing:slow_tick=3ms@6s`` | FSW | one tick takes 3 ms longer |
+| ``hub:restart@4s`` | flight | the hub is stopped (SIGTERM: its log flushed) and started again on its port |
+| ``hub:kill@4s`` | flight | the hub dies (SIGKILL: its unflushed log is lost) and is started again |
+
+``flight`` faults are carried out by `hmw run`, which supervises the hub: it restarts a
+hub that dies for any reason, injected or not, and both nodes reconnect with back-off
+(link.transport.NodeBus).
 
 Random faults draw from a generator seeded by the run's seed, so a lockstep run with
 faults is as reproducible as one without.
@@ -34,6 +40,7 @@ FAULTS = {
     ("bus", "drop"): "plant", ("bus", "corrupt"): "plant",
     ("elevator", "jam"): "plant", ("wing.right", "stuck"): "plant", ("wing.left", "stuck"): "plant",
     ("plant", "kill"): "plant", ("fsw", "kill"): "fsw", ("timing", "slow_tick"): "fsw",
+    ("hub", "restart"): "flight", ("hub", "kill"): "flight",
 }
 NEEDS_VALUE = {"noise", "drop", "corrupt", "slow_tick"}
 _SPEC = re.compile(r"^(?P<target>[a-z_.]+):(?P<fault>[a-z_]+)(=(?P<value>[-+0-9.eE]+)(?P<unit>%|ms|s)?)?"

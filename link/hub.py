@@ -29,6 +29,7 @@ import os
 import queue
 import select
 import signal
+import socket
 import sys
 import threading
 import time
@@ -148,12 +149,12 @@ class SimClock:
     elevator command answering tick k moves it to t_k+1 (the plant flies that period
     next, and its following frames are samples of t_k+1)."""
 
-    def __init__(self, rate_hz: float):
+    def __init__(self, rate_hz: float, start_tick: int = 0):
         self.period = 1.0 / rate_hz
         self._tick = codec("SIM_TICK")
         self._elev = codec("FSW_ELEVATOR_CMD")
         self._values = [0.0] * max(len(self._tick.signals), len(self._elev.signals))
-        self._ticks = 0       # unwrapped tick of the bus's present time
+        self._ticks = start_tick   # unwrapped tick of the bus's present time (a restarted hub: near the last one logged)
 
     def _unwrap(self, wire: int) -> int:
         return self._ticks + ((wire - self._ticks + 2048) % 4096) - 2048
@@ -193,7 +194,7 @@ class Hub:
 
     def __init__(self, port: int = DEFAULT_PORT, channel: str = DEFAULT_CHANNEL,
                  log_path: Path | None = None, sim_rate_hz: float | None = None,
-                 queue_size: int = DEFAULT_QUEUE):
+                 queue_size: int = DEFAULT_QUEUE, append: bool = False, sim_start_s: float = 0.0):
         from can_remote.server import RemoteServer   # import here: it configures logging
         # Short GIL switch interval: a reader thread woken by a frame must not wait 5 ms
         # (the default) for the logger thread to let go of the interpreter.
@@ -207,7 +208,8 @@ class Hub:
         self._server.RequestHandlerClass = _handler_class()
         self.port = self._server.server_port
         self._log_path = log_path
-        self._clock = SimClock(sim_rate_hz) if sim_rate_hz else None
+        self._clock = SimClock(sim_rate_hz, round(sim_start_s * sim_rate_hz)) if sim_rate_hz else None
+        self._append = append
         self._running = True
         self.logged = 0
         self._log_thread = threading.Thread(target=self._log_loop, name="hub-log", daemon=True)
@@ -218,7 +220,8 @@ class Hub:
 
     def _log_loop(self) -> None:
         """Write the tap's frames in batches every 20 ms; flush each batch."""
-        writer = can.CanutilsLogWriter(self._log_path, channel=self.channel) if self._log_path else None
+        writer = (can.CanutilsLogWriter(self._log_path, channel=self.channel, append=self._append)
+                  if self._log_path else None)
         tap = self._tap.tap
         _logger_placement(threading.get_native_id(), move=self._clock is not None)
         try:
@@ -254,14 +257,23 @@ class Hub:
             self._tap.shutdown()
 
     def stop(self) -> None:
+        """Stop serving: the clients' connections are closed at once (a restart is seen by
+        the nodes now, not when this process has finished exiting), then the server."""
         self._running = False
+        for proto in list(getattr(self._server, "clients", ())):
+            try:
+                proto._ws.socket.shutdown(socket.SHUT_RDWR)
+            except (OSError, AttributeError):
+                pass
         threading.Thread(target=self._server.shutdown, daemon=True).start()
 
 
 def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,
-            stats_path: Path | None, ready_file: Path | None) -> int:
+            stats_path: Path | None, ready_file: Path | None, append: bool = False,
+            sim_start_s: float = 0.0) -> int:
     """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats."""
-    hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz)
+    hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz,
+              append=append, sim_start_s=sim_start_s)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: hub.stop())
     print(f"hmw hub: serving {hub.url} (python-can-remote, virtual channel {channel!r})", flush=True)

@@ -5,6 +5,10 @@ A node opens its bus from python-can's ordinary configuration: ``--can-interface
 ``CAN_CHANNEL`` environment, else the hub on 127.0.0.1 (``hmw hub``). A remote hub
 anywhere but the loopback address is refused: the project never sends traffic elsewhere.
 
+``NodeBus`` is the bus a node flies on: when the bus goes away (the hub dies or restarts)
+it reopens it with back-off from a helper thread, so the loop never waits on a
+connection, and counts what was lost meanwhile.
+
 ``TxFrame`` and ``RxTable`` do the per-frame work of a tick from preallocated state: one
 reused ``can.Message`` per transmitted frame, one value list per received frame, the
 rolling counters and the counted reasons a frame was rejected.
@@ -13,6 +17,7 @@ rolling counters and the counted reasons a frame was rejected.
 from __future__ import annotations
 
 import socket
+import threading
 import time
 from urllib.parse import urlparse
 
@@ -21,6 +26,7 @@ import can
 from link.codec import DECODE_ERRORS, CounterMonitor, codec
 from link.errors import HmwError
 from link.hub import DEFAULT_PORT, LOOPBACK
+from link.rt import become_background
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
 
@@ -60,14 +66,18 @@ def open_bus(interface: str | None = None, channel: str | None = None, port: int
     delay = 0.02
     while True:
         try:
-            bus = can.Bus(**cfg)
-            _tune_remote(bus)
-            return bus
-        except (OSError, can.CanError) as exc:
+            return _connect(cfg)
+        except BUS_ERRORS as exc:
             if time.monotonic() + delay > deadline:
                 raise BusDown(f"cannot open CAN bus {cfg['interface']}:{cfg['channel']}: {exc}") from None
             time.sleep(delay)
             delay = min(2 * delay, 0.5)
+
+
+def _connect(cfg: dict) -> can.BusABC:
+    bus = can.Bus(**cfg)
+    _tune_remote(bus)
+    return bus
 
 
 def _tune_remote(bus: can.BusABC) -> None:
@@ -91,17 +101,23 @@ def _tune_remote(bus: can.BusABC) -> None:
 class Burst:
     """Frames sent inside ``with Burst(bus):`` leave in one TCP segment (TCP_CORK) when the
     bus is a remote hub client: one wake-up of the hub for a tick's frames instead of one
-    per frame. A no-op on any other bus."""
+    per frame. A no-op on any other bus. Takes a NodeBus (its present socket) or a bus."""
 
-    __slots__ = ("_sock",)
+    __slots__ = ("_bus", "_sock")
 
-    def __init__(self, bus: can.BusABC):
-        ws = getattr(getattr(bus, "remote_protocol", None), "_ws", None)
-        self._sock = getattr(ws, "socket", None)
+    def __init__(self, bus):
+        self._bus = bus
+        self._sock = None
 
     def __enter__(self):
-        if self._sock is not None:
-            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
+        bus = self._bus
+        sock = bus.sock if isinstance(bus, NodeBus) else _socket_of(bus)
+        self._sock = sock
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_CORK, 1)
+            except OSError:
+                self._sock = None
         return self
 
     def __exit__(self, *exc):
@@ -124,6 +140,221 @@ def _bus_errors() -> tuple[type[BaseException], ...]:
 
 
 BUS_ERRORS = _bus_errors()   # what a bus may raise when it goes away
+BURST_MAX = 16               # frames one node sends in a tick, at most
+RESEND_S = 0.05              # lockstep, after a reconnection: the last burst again this often
+
+
+class NodeBus:
+    """The bus a node flies on, reopened with back-off when it goes away.
+
+    Only the loop's thread uses it. A send or receive that finds the bus gone closes it
+    (an ``on_change("down", why)`` call) and starts a helper thread, at the default
+    scheduling policy, that reopens it with exponential back-off (``backoff_s``: first
+    delay, cap). The loop adopts the new bus at its next send or receive
+    (``on_change("up", why)``), so it never waits on a connection: while the bus is down a
+    send counts the frame in ``tx_lost`` and returns, and a receive returns None (after
+    waiting up to its timeout for the reconnection, as a receive on a quiet bus would).
+
+    Lockstep needs more than reconnection: a frame lost with the hub would stall both
+    nodes. A node marks the start of each burst (``mark``); after a reconnection
+    ``resend_if_reconnected`` sends that burst's frames again, unchanged, counters
+    included, until the node's next burst, so a receiver that had them counts a repeat and
+    ignores it, and one that had not takes them as new.
+    """
+
+    def __init__(self, bus: can.BusABC, cfg: dict | None = None, backoff_s: tuple[float, float] = (0.01, 0.05),
+                 on_change=None):
+        self.bus = bus
+        self.cfg = cfg                     # None: a bus given by the caller, never reopened
+        self.backoff_s = backoff_s
+        self.on_change = on_change or (lambda kind, text: None)
+        self.up = True
+        self.generation = 0                # +1 per reconnection
+        self.outages = 0
+        self.tx_lost = 0                   # frames not sent because the bus was down
+        self.attempts = 0                  # connection attempts of the current outage
+        self.last_error = ""
+        self.down_since = 0.0              # time.monotonic() when it went down
+        self.history: list[tuple[float, float]] = []   # (down, up) monotonic times, first 16
+        self._pending: can.BusABC | None = None
+        self._ready = threading.Event()
+        self._closing = False
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        if cfg is not None:
+            self._thread = threading.Thread(target=self._reconnector, name="bus-reconnect", daemon=True)
+            self._thread.start()
+        self._burst: list[can.Message | None] = [None] * BURST_MAX
+        self._burst_n = 0
+        self._burst_gen = 0
+        self._last_resend = 0.0
+        self.resends = 0                   # bursts sent again after a reconnection
+        self.sock = _socket_of(bus)
+
+    @classmethod
+    def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
+             on_change=None, connect_timeout_s: float = 10.0) -> "NodeBus":
+        cfg = bus_config(interface, channel, port)
+        return cls(open_bus(interface, channel, port, connect_timeout_s), cfg, on_change=on_change)
+
+    # --- the loop's side ------------------------------------------------------------------
+    def send(self, msg: can.Message) -> bool:
+        """Send one frame; False (counted) if the bus is down."""
+        if self._pending is not None:
+            self._adopt()
+        if self._burst_n < BURST_MAX:
+            self._burst[self._burst_n] = msg
+            self._burst_n += 1
+        if not self.up:
+            self.tx_lost += 1
+            return False
+        try:
+            self.bus.send(msg)
+        except BUS_ERRORS as exc:
+            self._down(f"sending: {exc}")
+            self.tx_lost += 1
+            return False
+        return True
+
+    def recv(self, timeout: float | None) -> can.Message | None:
+        if self._pending is not None:
+            self._adopt()
+        if not self.up:
+            if timeout and self._ready.wait(timeout):
+                self._adopt()
+            return None
+        try:
+            return self.bus.recv(timeout)
+        except BUS_ERRORS as exc:
+            self._down(f"receiving: {exc}")
+            return None
+
+    def mark(self) -> None:
+        """A burst starts: the frames sent from here on are the ones a reconnection resends."""
+        self._burst_n = 0
+        self._burst_gen = self.generation
+
+    def resend_if_reconnected(self) -> bool:
+        """After a reconnection, until the next ``mark``: the last burst's frames again,
+        unchanged, every ``RESEND_S`` (the peer may reconnect after this node did, and a
+        frame sent before it is back reaches nobody)."""
+        if self._pending is not None:
+            self._adopt()
+        if not self.up or self.generation == self._burst_gen:
+            return False
+        now = time.monotonic()
+        if now - self._last_resend < RESEND_S:
+            return False
+        self._last_resend = now
+        self.resends += 1
+        for i in range(self._burst_n):
+            try:
+                self.bus.send(self._burst[i])
+            except BUS_ERRORS as exc:
+                self._down(f"sending: {exc}")
+                return False
+        return True
+
+    def counts(self) -> dict:
+        return {"outages": self.outages, "reconnects": self.generation, "tx_lost": self.tx_lost,
+                "resends": self.resends,
+                "down_s": round(sum(up - down for down, up in self.history if up), 4),
+                "up": self.up, "history_monotonic_s": [list(h) for h in self.history]}
+
+    def shutdown(self) -> None:
+        self._closing = True
+        self._ready.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        for bus in (self.bus, self._pending):
+            if bus is not None:
+                _close_quietly(bus, graceful=True)
+
+    # --- going down and coming back ---------------------------------------------------------
+    def _down(self, why: str) -> None:
+        self.up = False
+        self.outages += 1
+        self.down_since = time.monotonic()
+        self.attempts = 0
+        self.last_error = why
+        _close_quietly(self.bus, graceful=False)
+        self.sock = None
+        if len(self.history) < 16:
+            self.history.append((self.down_since, 0.0))
+        if self.cfg is None:
+            self.on_change("down", f"{why}; the bus was given, not opened: no reconnection")
+            return
+        self.on_change("down", f"{why}; reconnecting")
+        self._ready.clear()
+        self._wake.set()
+
+    def _reconnector(self) -> None:
+        """The helper thread, started with the bus (a thread started later, in a process
+        that has locked its memory, faults in and locks a whole stack in the loop's time)."""
+        become_background()
+        while True:
+            self._wake.wait()
+            if self._closing:
+                return
+            self._wake.clear()
+            self._reconnect()
+
+    def _reconnect(self) -> None:
+        delay, cap = self.backoff_s
+        while not self._closing:
+            time.sleep(delay)
+            if self._closing:
+                return
+            self.attempts += 1
+            try:
+                self._pending = _connect(self.cfg)
+            except BUS_ERRORS as exc:
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                delay = min(2 * delay, cap)
+                continue
+            self._ready.set()
+            return
+
+    def _adopt(self) -> None:
+        bus, self._pending = self._pending, None
+        if self._closing:
+            _close_quietly(bus, graceful=True)
+            return
+        self._ready.clear()
+        self.bus = bus
+        self.sock = _socket_of(bus)
+        self.up = True
+        self.generation += 1
+        now = time.monotonic()
+        if self.history and self.history[-1][1] == 0.0:
+            self.history[-1] = (self.history[-1][0], now)
+        self.on_change("up", f"reconnected after {(now - self.down_since) * 1e3:.0f} ms, "
+                             f"{self.attempts} attempt(s), {self.tx_lost} frames lost so far")
+
+
+def _socket_of(bus: can.BusABC):
+    ws = getattr(getattr(bus, "remote_protocol", None), "_ws", None)
+    return getattr(ws, "socket", None)
+
+
+def _close_quietly(bus: can.BusABC, graceful: bool) -> None:
+    """Close a bus that may already be gone. A remote bus whose hub died is closed at its
+    socket (its own shutdown waits for a closing handshake nobody will answer)."""
+    sock = _socket_of(bus)
+    if sock is not None and not graceful:
+        try:
+            sock.close()
+        except OSError:
+            pass
+        bus._is_shutdown = True            # python-can's flag: no "not shut down" warning
+        return
+    try:
+        bus.shutdown()
+    except Exception:                      # noqa: BLE001 - closing a dead bus must not raise
+        if sock is not None:
+            sock.close()
+        bus._is_shutdown = True
 
 
 class TxFrame:
@@ -147,10 +378,11 @@ class TxFrame:
             self.msg.data[0] ^= 0xFF
         self.counter = (self.counter + 1) & 15
         try:
-            bus.send(self.msg)
+            ok = bus.send(self.msg)
         except BUS_ERRORS as exc:
             raise BusDown(f"sending {self.codec.name}: {exc}") from None
-        self.sent += 1
+        if ok is not False:           # a NodeBus says False when the bus is down (counted there)
+            self.sent += 1
 
 
 class RxFrame:

@@ -22,7 +22,7 @@ from link.faults import for_node
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, freeze_gc, wait_until
 from link.scenarios import resolve_case
-from link.transport import Burst, BusDown, RxTable, TxFrame, open_bus, poll
+from link.transport import Burst, BusDown, NodeBus, RxTable, TxFrame, poll
 from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
                                 N_AUX, N_STATE)
@@ -184,6 +184,9 @@ class PlantNode:
     def event(self, kind: str, text: str) -> None:
         self.events.append({"t_s": round(self.tick / self.s.rate_hz, 6), "kind": kind, "text": text})
 
+    def _bus_change(self, kind: str, text: str) -> None:
+        self.event("bus-down" if kind == "down" else "bus-up", text)
+
     # --- frames ---------------------------------------------------------------------
     def send_sensors(self) -> None:
         p, k, cfg = self.plant, self.tick, self._sens
@@ -273,6 +276,7 @@ class PlantNode:
         while True:
             self.faults.tick(self.tick / self.s.rate_hz)
             self.record()
+            self.bus.mark()                  # the frames a reconnection resends
             with self._burst:
                 self.send_sensors()
                 f = self.tx["SIM_TICK"]
@@ -293,11 +297,17 @@ class PlantNode:
     def _await_command(self) -> bool:
         want = pr.wire_tick(self.tick)
         last_heard = time.monotonic()
+        bus = self.bus
         while not self.stop_requested:
-            msg = poll(self.bus, 0.05)
+            bus.resend_if_reconnected()
+            msg = poll(bus, 0.05)
             if msg is None:
                 if time.monotonic() - last_heard > pr.LOCKSTEP_TIMEOUT_S:
-                    self.event("fsw-silent", f"no command for tick {self.tick} in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                    if not bus.up:
+                        self.event("bus-lost", f"the bus did not come back within {pr.LOCKSTEP_TIMEOUT_S:g} s "
+                                               f"({bus.attempts} attempts; {bus.last_error})")
+                    else:
+                        self.event("fsw-silent", f"no command for tick {self.tick} in {pr.LOCKSTEP_TIMEOUT_S:g} s")
                     return False
                 continue
             last_heard = time.monotonic()
@@ -369,7 +379,7 @@ class PlantNode:
         self.sched = apply_and_report("plant", s.realtime_priority, s.cpus)
         t0 = time.monotonic()
         try:
-            self.bus = open_bus(s.can_interface, s.can_channel, s.hub_port)
+            self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
             self._burst = Burst(self.bus)
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
@@ -385,7 +395,7 @@ class PlantNode:
                 t_loop = time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9   # the loop starts at the epoch
                 self.run_realtime(epoch)
         except BusDown as exc:
-            self.event("bus-down", str(exc))
+            self.event("bus-lost", str(exc))
         finally:
             self.wall_s = time.monotonic() - t0
             self.loop_wall_s = time.monotonic() - t_loop if "t_loop" in locals() else 0.0
@@ -409,6 +419,7 @@ class PlantNode:
             "completed": self.completed, "ticks": self.tick, "uncertainty": self.uncertainty,
             "mode": self.s.mode, "wall_s": self.wall_s, "loop_wall_s": self.loop_wall_s, "sched": self.sched,
             "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
+            "bus": self.bus.counts() if self.bus is not None else None,
             "saturated": sum(f.saturated for f in self.tx.values()),
             "commands_late": self.commands_late, "events": self.events,
             "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted},

@@ -32,6 +32,26 @@ def _events(s: dict, kind: str) -> list[dict]:
     return [e for e in s["events"] if e["kind"] == kind]
 
 
+def _records_valid(out: Path) -> list[str]:
+    """The flight's records are complete: the recording verifies, the tlog parses to its
+    end; the STATUSTEXTs it carries."""
+    assert subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify",
+                           str(out / "flight.rrd")], capture_output=True).returncode == 0
+    log = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
+    texts = []
+    while (m := log.recv_match()) is not None:
+        if m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+    assert log.mav.total_receive_errors == 0
+    return texts
+
+
+@pytest.fixture(scope="module")
+def clean4(tmp_path_factory) -> tuple[dict, Path]:
+    out = tmp_path_factory.mktemp("clean4")
+    return _fly(out, duration_s=4.0), out
+
+
 def test_fault_specs_are_parsed_and_checked():
     f = parse_fault("bus:drop=5%")
     assert (f.target, f.kind, f.value, f.t_s, f.node) == ("bus", "drop", 0.05, 0.0, "plant")
@@ -61,8 +81,8 @@ def test_plant_death_is_detected_and_fails_safe_within_20_ms(tmp_path):
     assert any(t.startswith("failsafe") for t in texts)
 
 
-def test_five_percent_frame_loss_keeps_tracking(tmp_path):
-    clean = _fly(tmp_path / "clean", duration_s=4.0)
+def test_five_percent_frame_loss_keeps_tracking(tmp_path, clean4):
+    clean = clean4[0]
     lossy = _fly(tmp_path / "lossy", "bus:drop=5%", duration_s=4.0)
     assert lossy["completed"] and not _events(lossy, "failsafe")
     plant = json.loads((tmp_path / "lossy" / "plant.json").read_text())
@@ -77,6 +97,39 @@ def test_corrupt_frames_are_counted_and_ignored(tmp_path):
     assert s["completed"] and s["frames"]["invalid"] > 20
     fsw = json.loads((tmp_path / "fsw.json").read_text())
     assert fsw["frames"]["invalid"]["checksum"] > 20
+
+
+def test_hub_restart_in_lockstep_resumes_on_the_same_trajectory(tmp_path, clean4):
+    """The hub stops at 2.5 s (past the 12-bit tick's half range, so the new hub's clock
+    has to start where the old one was) and comes back; the simulated clock waits, the
+    nodes resend their last frames, and the flight is the clean one, to the bit."""
+    s = _fly(tmp_path, "hub:restart@2.5s", duration_s=4.0)
+    assert s["completed"], s["reason"]
+    (restart,) = s["bus"]["hub_restarts"]
+    assert restart["kind"] == "restart" and restart["exit_code"] == 0
+    assert 0 < restart["resumed_s"] < 2.0                       # target 1 s; CI machines are noisy
+    for node in ("fsw", "plant"):
+        assert s["bus"][node]["outages"] == 1 and s["bus"][node]["reconnects"] == 1
+    clean_truth = np.load(clean4[1] / "plant.npz")["truth"]
+    assert np.array_equal(np.load(tmp_path / "plant.npz")["truth"], clean_truth, equal_nan=True)
+    stamps = [m.timestamp for m in can.LogReader(tmp_path / "can.log") if m.arbitration_id == 0x020]
+    assert len(stamps) >= 4001 and stamps == sorted(stamps) and stamps[-1] == pytest.approx(4.0)
+    texts = _records_valid(tmp_path)
+    assert any(t.startswith("bus-up") for t in texts)
+
+
+def test_hub_death_in_realtime_fails_safe_and_recovers(tmp_path):
+    s = _fly(tmp_path, "hub:kill@1s", mode="realtime", duration_s=2.5)
+    assert s["completed"], s["reason"]
+    (restart,) = s["bus"]["hub_restarts"]
+    assert restart["kind"] == "kill" and restart["exit_code"] == -9
+    assert 0 < restart["resumed_s"] < 2.0
+    assert s["bus"]["tx_lost_bus_down"] > 0                   # sent while the bus was down, counted
+    failsafe, recovered = _events(s, "failsafe"), _events(s, "recovered")
+    assert failsafe and 1.0 < failsafe[0]["t_s"] < 1.1
+    assert recovered and recovered[-1]["t_s"] > failsafe[0]["t_s"]
+    assert s["exit_codes"]["fsw"] == 0 and s["exit_codes"]["plant"] == 0
+    _records_valid(tmp_path)
 
 
 def test_fsw_death_puts_the_plant_actuators_in_their_safe_state(tmp_path):

@@ -2,6 +2,7 @@
 budget, the hub's bounded queues, the loopback-only rule."""
 
 import math
+import time
 
 import can
 import pytest
@@ -187,3 +188,47 @@ def test_two_senders_on_one_id_show_as_backward_steps():
         a, b = a + 1, b + 1
     assert one.backward == 0 and one.lost == 0
     assert two.backward >= 19
+
+
+def test_node_bus_reconnects_with_backoff_and_resends_its_last_burst():
+    import socket
+    import threading
+
+    from link.hub import Hub
+    from link.transport import NodeBus, bus_config
+
+    with socket.socket() as probe:                 # a port nothing listens on, yet
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    gone = can.Bus(interface="virtual", channel="nodebus-gone")
+    gone.shutdown()                                # the bus the node had has gone away
+    seen = []
+    nb = NodeBus(gone, bus_config("remote", f"ws://127.0.0.1:{port}/"), backoff_s=(0.01, 0.04),
+                 on_change=lambda kind, text: seen.append(kind))
+    frame = can.Message(arbitration_id=0x101, data=b"\x01\x02", is_extended_id=False)
+    nb.mark()
+    assert nb.send(frame) is False and not nb.up and nb.tx_lost == 1 and seen == ["down"]
+    time.sleep(0.3)
+    assert 3 <= nb.attempts <= 12                  # 10, 20, 40, 40 ... ms: backing off
+    assert nb.recv(0.01) is None and not nb.resend_if_reconnected()
+    hub = Hub(port=port)
+    threading.Thread(target=hub.serve, daemon=True).start()
+    peer = can.Bus(interface="remote", channel=hub.url)
+    try:
+        t_end = time.monotonic() + 5.0
+        while not nb.up and time.monotonic() < t_end:
+            nb.recv(0.05)
+        assert nb.up and nb.generation == 1 and seen == ["down", "up"]
+        assert nb.history[0][1] > nb.history[0][0]
+        assert nb.resend_if_reconnected()          # the frame lost with the old bus goes again
+        got = peer.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x101 and bytes(got.data) == b"\x01\x02"
+        assert not nb.resend_if_reconnected()      # not again within RESEND_S
+        nb.mark()
+        time.sleep(0.06)
+        assert not nb.resend_if_reconnected()      # a new burst: nothing to resend
+        assert nb.send(frame) and nb.counts()["tx_lost"] == 1
+    finally:
+        peer.shutdown()
+        nb.shutdown()
+        hub.stop()

@@ -193,7 +193,8 @@ def cmd_hub(args) -> int:
         from link.rt import apply_and_report
 
         apply_and_report("hub", 75, default_cpu("fsw"))
-    return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file)
+    return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
+                   append=args.append, sim_start_s=args.sim_start)
 
 
 def cmd_plant(args) -> int:
@@ -421,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--log", type=Path, default=None, metavar="FILE", help="write every frame to FILE (python-can .log format)")
     h.add_argument("--sim-rate", type=_rate, default=None, metavar="HZ",
                    help="lockstep: stamp the log in simulated time at this control rate (byte-identical reruns)")
+    h.add_argument("--append", action="store_true", help="append to the --log file instead of replacing it (a restarted hub)")
+    h.add_argument("--sim-start", type=float, default=0.0, metavar="S",
+                   help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)")
     h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
     h.add_argument("--rt", action="store_true", help="SCHED_FIFO 75, on the FSW's CPU (same-CPU wake-ups are cheaper than cross-CPU ones)")
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)

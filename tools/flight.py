@@ -25,6 +25,8 @@ from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNEL
 from flightsw.onboard_model import onboard_terms
 from flightsw.guidance import alpha_reference
 from link.errors import HmwError
+from link.faults import for_node
+from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 from link.scenarios import resolve_case
 from link.vehicle import load_vehicle, vehicle_record
@@ -79,9 +81,16 @@ class Flight:
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
         self.events: list[dict] = []
+        self.hub_faults = for_node(spec.inject, "flight")    # hub:restart, hub:kill (carried out here)
+        self.hub_restarts: list[dict] = []
+        self._hub_args: list[str] = []
+        self._hub_port = 0
+        self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}   # counts of the hubs before this one
+        self._epoch_ns = 0
+        self._plant_ring: Ring | None = None
 
-    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        log = open(self.out / f"{name}.log", "w")
+    def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
+        log = open(self.out / f"{name}.log", "a" if append_log else "w")
         cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else REALTIME_CPUS.get(name)
 
         def child_setup():
@@ -159,9 +168,11 @@ class Flight:
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
                 hub_args += ["--rt"]
+            self._hub_args = hub_args
             self._spawn("hub", hub_args)
             self._wait_files(["hub"], 30.0)
-            url = json.loads((self.out / "hub.ready").read_text())["url"]
+            ready = json.loads((self.out / "hub.ready").read_text())
+            url, self._hub_port = ready["url"], ready["port"]
             plant = ["plant", *self._node_args(url, "plant"), "--seed", str(s.seed)]
             if s.uncertainty is not None:
                 plant += ["--uncertainty", repr(s.uncertainty)]
@@ -179,6 +190,7 @@ class Flight:
                 self._spawn("record", rec)
                 self._wait_files(["record"], 60.0)
             epoch = time.monotonic_ns() + round(START_LEAD_S * 1e9)
+            self._epoch_ns = epoch
             tmp = self.out / "start.tmp"
             tmp.write_text(json.dumps({"epoch_ns": epoch}))
             tmp.replace(self.out / "start.json")
@@ -194,13 +206,14 @@ class Flight:
         return self.collect(time.monotonic() - t0)
 
     def _progress(self, t0: float) -> None:
-        """Wait for both nodes to finish, with a progress bar on the plant's simulated time."""
+        """Wait for both nodes to finish, with a progress bar on the plant's simulated time;
+        supervise the hub meanwhile (restart it when it dies or a hub fault is due)."""
         from tqdm import tqdm
 
         s = self.spec
         bar = tqdm(total=s.duration_s, unit="sim s", disable=s.quiet, leave=False,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]")
-        t_start = time.monotonic()
+        pending = sorted(self.hub_faults, key=lambda f: f.t_s)
         try:
             while not self.stopping:
                 done = [self.procs[n].poll() is not None for n in ("plant", "fsw")]
@@ -212,14 +225,68 @@ class Flight:
                     except subprocess.TimeoutExpired:
                         pass
                     break
-                if s.mode == "realtime":
-                    bar.n = min(s.duration_s, max(0.0, time.monotonic() - t_start - START_LEAD_S))
-                else:
-                    bar.n = min(s.duration_s, _lockstep_progress(self.out / "can.log", s.rate_hz))
+                t_sim = self._sim_time()
+                if pending and t_sim + 1e-9 >= pending[0].t_s:
+                    f = pending.pop(0)
+                    self._restart_hub(f.kind, t_sim, f"injected {f.spec}")
+                elif self.procs["hub"].poll() is not None:
+                    self._restart_hub("died", t_sim, f"the hub exited with {self.procs['hub'].returncode}")
+                bar.n = min(s.duration_s, max(0.0, t_sim))
                 bar.refresh()
-                time.sleep(0.1)
+                time.sleep(0.01 if pending else 0.1)
         finally:
             bar.close()
+            if self._plant_ring is not None:
+                self._plant_ring.close()
+                self._plant_ring = None
+
+    def _sim_time(self) -> float:
+        """The flight's simulated time: the wall clock since the epoch in realtime; in
+        lockstep the plant's published truth rows (its shared-memory ring), else the hub's log."""
+        if self.spec.mode == "realtime":
+            return (time.monotonic_ns() - self._epoch_ns) * 1e-9
+        if self._plant_ring is None:
+            try:
+                self._plant_ring = Ring.attach(ring_name(self.out, "plant"))
+            except (FileNotFoundError, ValueError):
+                return _lockstep_progress(self.out / "can.log", self.spec.rate_hz)
+        return max(0, self._plant_ring.published - 1) / self.spec.rate_hz
+
+    def _restart_hub(self, kind: str, t_sim: float, why: str) -> None:
+        """Stop (restart: SIGTERM, its log flushed; kill: SIGKILL) or bury the hub, and start
+        a new one on the same port, appending to the same log; both nodes reconnect."""
+        old = self.procs["hub"]
+        t_stop = time.monotonic()
+        if old.poll() is None:
+            old.send_signal(signal.SIGKILL if kind == "kill" else signal.SIGTERM)
+            try:
+                old.wait(GRACE_S)
+            except subprocess.TimeoutExpired:
+                old.kill()
+                old.wait()
+        stats = self.out / "hub.json"
+        if stats.exists():
+            for k, v in json.loads(stats.read_text()).items():
+                self._hub_prior[k] = self._hub_prior.get(k, 0) + v
+            stats.unlink()
+        (self.out / "hub.ready").unlink(missing_ok=True)
+        args = [a for a in self._hub_args]
+        args[args.index("--port") + 1] = str(self._hub_port)
+        args.append("--append")
+        if self.spec.mode == "lockstep":
+            args += ["--sim-start", repr(self._sim_time())]
+        self._spawn("hub", args, append_log=True)
+        record = {"t_s": round(t_sim, 3), "kind": kind, "why": why, "exit_code": old.returncode,
+                  "stop_monotonic_s": t_stop, "ready_monotonic_s": None}
+        try:
+            self._wait_files(["hub"], 30.0)
+            record["ready_monotonic_s"] = time.monotonic()
+            text = f"{why}: hub exited with {old.returncode}, back on port {self._hub_port} after " \
+                   f"{(record['ready_monotonic_s'] - t_stop) * 1e3:.0f} ms"
+        except HmwError as exc:
+            text = f"{why}: the hub did not come back: {exc}"
+        self.hub_restarts.append(record)
+        self.events.append({"t_s": round(t_sim, 3), "kind": "hub-restart", "text": text})
 
     def _reason(self, plant: dict, fsw: dict, lost: bool) -> str:
         """One line: why the flight did not complete."""
@@ -230,7 +297,7 @@ class Flight:
         if lost:
             return "vehicle lost: |alpha| left the envelope"
         for e in fsw.get("events", []) + plant.get("events", []) + self.events:
-            if e["kind"] in ("plant-silent", "fsw-silent", "bus-down", "start-failed", "stop", "stopped"):
+            if e["kind"] in ("plant-silent", "fsw-silent", "bus-lost", "start-failed", "stop", "stopped"):
                 return f"{e['kind']}: {e['text']}"
         return "a node did not complete (see its log)"
 
@@ -239,6 +306,7 @@ class Flight:
         s = self.spec
         read = lambda n: json.loads((self.out / n).read_text()) if (self.out / n).exists() else {}  # noqa: E731
         plant, fsw, hub = read("plant.json"), read("fsw.json"), read("hub.json")
+        hub = {k: v + hub.get(k, 0) for k, v in self._hub_prior.items()}    # every hub of the flight
         sc, case = resolve_case(s.scenario, s.case)
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
         metrics = {}
@@ -277,6 +345,9 @@ class Flight:
             "sensor_waits": fsw.get("sensor_waits", 0), "sensor_misses": fsw.get("sensor_misses", 0),
             "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
             "events": events,
+            "bus": {"fsw": fsw.get("bus"), "plant": plant.get("bus"),
+                    "tx_lost_bus_down": sum((n.get("bus") or {}).get("tx_lost", 0) for n in (fsw, plant)),
+                    "hub_restarts": self._restart_report(fsw, plant)},
             "wall_s": round(wall_s, 3),
             "telemetry": fsw.get("telemetry"),
             "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
@@ -285,6 +356,23 @@ class Flight:
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
+
+
+    def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
+        """Per hub restart: when the new hub was ready, and when each node was back on it
+        (wall seconds after the old hub was stopped; the monotonic clock is system-wide)."""
+        report = []
+        for r in self.hub_restarts:
+            t0 = r["stop_monotonic_s"]
+            row = {"t_s": r["t_s"], "kind": r["kind"], "why": r["why"], "exit_code": r["exit_code"],
+                   "hub_ready_s": round(r["ready_monotonic_s"] - t0, 4) if r["ready_monotonic_s"] else None}
+            for name, node in (("fsw", fsw), ("plant", plant)):
+                ups = [up for down, up in (node.get("bus") or {}).get("history_monotonic_s", []) if up and up > t0]
+                row[f"{name}_back_s"] = round(min(ups) - t0, 4) if ups else None
+            backs = [row["fsw_back_s"], row["plant_back_s"]]
+            row["resumed_s"] = max(backs) if None not in backs else None
+            report.append(row)
+        return report
 
 
 def _sched(d: dict) -> dict:
