@@ -86,6 +86,7 @@ class FswSettings:
     stale_periods: int = 3          # an input older than this many of its frame's periods is stale
     failsafe_s: float = 0.010       # stale this long -> FAILSAFE
     recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
+    stuck_samples: int = 25         # alpha bit-identical in this many air-data frames in a row -> stuck
 
 
 class FswNode:
@@ -149,6 +150,9 @@ class FswNode:
         self._stale_since = 0
         self._fresh_ticks = 0
         self._kill_tick = None
+        self._alpha_last = math.nan     # the flatline monitor of the alpha sensor
+        self._alpha_repeats = 0
+        self.alpha_stuck = False        # latched for the flight
         for f in for_node(s.inject, "fsw"):
             if f.kind == "kill":
                 self._kill_tick = round(f.t_s * s.rate_hz)
@@ -201,11 +205,28 @@ class FswNode:
         f = self.rx.feed(msg)
         if f is not None:
             f.rx_tick = self.exec.tick
-        if f is self._imu:
+        if f is self._air:
+            self._flatline(f.values[0])
+        elif f is self._imu:
             k = self.exec.tick if self.sensor_tick < 0 else self.sensor_tick
             wire = int(f.values[2])
             self.sensor_tick = k + ((wire - k + pr.TICK_MOD // 2) % pr.TICK_MOD) - pr.TICK_MOD // 2
             self.t_sensor_ns = time.monotonic_ns()
+
+    def _flatline(self, alpha_deg: float) -> None:
+        """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
+        is five bus LSBs (0.001 deg), so two samples in a row agree with a probability of
+        about 0.06, and 25 in a row practically never (1e-30; 1e-24 at half the noise). A
+        stuck one repeats every time: latched for the flight (see _watchdog)."""
+        if alpha_deg == self._alpha_last:
+            self._alpha_repeats += 1
+            if not self.alpha_stuck and 0 < self.s.stuck_samples <= self._alpha_repeats + 1:
+                self.alpha_stuck = True
+                self.event("sensor-stuck", f"alpha {alpha_deg:.3f} deg in {self._alpha_repeats + 1} "
+                                           f"air-data frames in a row")
+        else:
+            self._alpha_repeats = 0
+        self._alpha_last = alpha_deg
 
     def drain(self) -> None:
         while True:
@@ -240,7 +261,8 @@ class FswNode:
             self._take(msg)
             if self._sim.fresh:
                 self._sim.fresh = False
-                self.mode = pr.NODE_RUN
+                if self.mode == pr.NODE_STANDBY:
+                    self.mode = pr.NODE_RUN      # the first tick; later ones leave the mode to the watchdog
                 wire = int(self._sim.values[0])
                 k = self.exec.ticks
                 bus.mark()                     # this tick's frames are the burst to resend
@@ -312,13 +334,18 @@ class FswNode:
         """Input staleness: stale -> DEGRADED (last valid values held, the observers coast
         on them); stale for failsafe_s -> FAILSAFE (elevator to the trim of the present
         flight condition, wings held, law re-initialised); every input fresh for
-        recover_ticks -> RUN. Returns True while in FAILSAFE."""
+        recover_ticks -> RUN. A stuck alpha sensor (_flatline) is FAILSAFE for the rest of
+        the flight. Returns True while in FAILSAFE."""
         any_stale = False
         for f, limit in self._stale_limits:          # no list per tick: names only when stale
             if k - f.rx_tick > limit:
                 any_stale = True
         stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
-        if stale:
+        if self.alpha_stuck:                         # no alpha to fly on: fail safe, latched
+            if self.mode != pr.NODE_FAILSAFE:
+                self.mode = pr.NODE_FAILSAFE
+                self.event("failsafe", "alpha sensor stuck (latched)")
+        elif stale:
             self._fresh_ticks = 0
             if self.mode == pr.NODE_RUN:
                 self._stale_since = k
@@ -438,7 +465,7 @@ class FswNode:
         bits = 0
         if ok(self._imu):
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
-        if ok(self._air):
+        if ok(self._air) and not self.alpha_stuck:
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
         if ok(self._act):
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS

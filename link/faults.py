@@ -29,6 +29,7 @@ faults is as reproducible as one without.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -79,11 +80,20 @@ def parse_fault(spec: str) -> Fault:
             value /= 100.0
         elif m["unit"] == "ms":
             value /= 1000.0
+    if value is not None and not math.isfinite(value):
+        raise HmwError(f"--inject {spec!r}: the value must be a finite number")
+    if value is not None and kind in ("noise", "slow_tick") and value <= 0.0:
+        raise HmwError(f"--inject {spec!r}: {kind} must be larger than 0")
     if (kind in NEEDS_VALUE) != (value is not None):
         raise HmwError(f"--inject {spec!r}: {kind} {'needs' if kind in NEEDS_VALUE else 'takes no'} =VALUE")
     if kind in ("drop", "corrupt") and m["unit"] != "%":
         raise HmwError(f"--inject {spec!r}: {kind} takes a percentage, e.g. {kind}=5%")
-    t_s = float(m["time"]) if m["time"] else 0.0
+    try:
+        t_s = float(m["time"]) if m["time"] else 0.0
+    except ValueError:
+        raise HmwError(f"--inject {spec!r}: bad time {m['time']!r}; expected seconds, e.g. @3s") from None
+    if not math.isfinite(t_s):
+        raise HmwError(f"--inject {spec!r}: the time must be a finite number of seconds")
     return Fault(target, kind, value, t_s, FAULTS[(target, kind)], spec)
 
 

@@ -64,11 +64,18 @@ def load_scenarios(path: str | Path | None = None) -> dict[int, Scenario]:
         raise DataFileError(str(path), "(file)", "no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise DataFileError(src, "(syntax)", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise DataFileError(src, "(encoding)", f"not UTF-8 text: {exc}") from None
     if doc.get("schema") != 1:
         raise DataFileError(src, "schema", f"expected 1, got {doc.get('schema')!r}")
     out: dict[int, Scenario] = {}
-    for i, sc in enumerate(doc.get("scenario", [])):
+    scenarios = doc.get("scenario", [])
+    if not isinstance(scenarios, list):
+        raise DataFileError(src, "scenario", "expected an array of tables [[scenario]]")
+    for i, sc in enumerate(scenarios):
         where = f"scenario[{i}]"
+        if not isinstance(sc, dict):
+            raise DataFileError(src, where, f"expected a table, got {sc!r}")
         for key in ("id", "title", "controllers", "uncertainty", "disturbance", "cases"):
             if key not in sc:
                 raise DataFileError(src, f"{where}.{key}", "field is missing")
@@ -81,8 +88,12 @@ def load_scenarios(path: str | Path | None = None) -> dict[int, Scenario]:
         if not isinstance(sc["disturbance"], bool):
             raise DataFileError(src, f"{where}.disturbance", "expected true or false")
         cases = []
+        if not isinstance(sc["cases"], list):
+            raise DataFileError(src, f"{where}.cases", "expected an array of tables")
         for j, c in enumerate(sc["cases"]):
             cw = f"{where}.cases[{j}]"
+            if not isinstance(c, dict):
+                raise DataFileError(src, cw, f"expected a table, got {c!r}")
             for key in ("name", "alpha0_deg", "ts_s", "chi1"):
                 if key not in c:
                     raise DataFileError(src, f"{cw}.{key}", "field is missing")

@@ -156,6 +156,8 @@ def load_vehicle(path: str | Path | None = None) -> VehicleData:
         raise DataFileError(str(path), "(file)", "no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise DataFileError(source, "(syntax)", str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise DataFileError(source, "(encoding)", f"not UTF-8 text: {exc}") from None
     if doc.get("schema") != 1:
         raise DataFileError(source, "schema", f"expected 1, got {doc.get('schema')!r}")
     s = {k: _scalar(doc, sec, k, source) for (sec, k) in _SCALARS}

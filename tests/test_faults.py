@@ -57,7 +57,9 @@ def test_fault_specs_are_parsed_and_checked():
     assert (f.target, f.kind, f.value, f.t_s, f.node) == ("bus", "drop", 0.05, 0.0, "plant")
     assert parse_fault("timing:slow_tick=3ms@6s").value == pytest.approx(0.003)
     assert parse_fault("plant:kill@5s").t_s == 5.0
-    for bad in ("bus:drop", "bus:drop=5", "sensor.beta:stuck", "elevator:jam=3", "nonsense", "bus:drop=150%"):
+    for bad in ("bus:drop", "bus:drop=5", "sensor.beta:stuck", "elevator:jam=3", "nonsense", "bus:drop=150%",
+                "plant:kill@2+", "plant:kill@1e999s", "sensor.alpha:noise=1e999", "sensor.alpha:noise=-1",
+                "timing:slow_tick=0ms@1s"):
         with pytest.raises(HmwError, match="--inject"):
             parse_fault(bad)
     r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--inject", "wing.up:stuck@1s"],
@@ -132,6 +134,20 @@ def test_hub_death_in_realtime_fails_safe_and_recovers(tmp_path):
     _records_valid(tmp_path)
 
 
+def test_stuck_alpha_sensor_is_detected_and_fails_safe(tmp_path, clean4):
+    """The frames of a stuck sensor stay valid; the flatline monitor catches it. Without the
+    monitor the law flies on the frozen value and the error grows past 20 deg."""
+    assert not _events(clean4[0], "sensor-stuck")                  # no false alarm on a live sensor
+    s = _fly(tmp_path / "on", "sensor.alpha:stuck@2s", duration_s=4.0)
+    stuck, failsafe = _events(s, "sensor-stuck"), _events(s, "failsafe")
+    assert stuck and 2.0 < stuck[0]["t_s"] <= 2.03 and failsafe and failsafe[0]["t_s"] <= 2.031
+    assert not _events(s, "recovered")                              # latched for the flight
+    off = _fly(tmp_path / "off", "sensor.alpha:stuck@2s", duration_s=4.0, extra_fsw=["--stuck-samples", "0"])
+    assert not _events(off, "sensor-stuck")
+    assert off["metrics"]["max_abs_err_deg"] > 20.0
+    assert s["metrics"]["max_abs_err_deg"] < 0.5 * off["metrics"]["max_abs_err_deg"]
+
+
 def test_fsw_death_puts_the_plant_actuators_in_their_safe_state(tmp_path):
     s = _fly(tmp_path, "fsw:kill@1s", mode="realtime", duration_s=2.0)
     assert not s["completed"] and "fsw process died" in s["reason"]
@@ -160,6 +176,19 @@ def test_random_frames_never_crash_the_receiver():
     assert c["rx"] == 100_000
     assert c["unknown"] + sum(c["invalid"].values()) + sum(c["per_frame"].values()) + c["repeats"] == 100_000
     assert c["invalid"]["length"] > 50_000 and c["invalid"]["checksum"] > 5_000
+
+
+def test_coverage_guided_fuzzing_finds_no_crash(tmp_path):
+    """A short atheris run of every target (the long one is `hmw fuzz`, docs/reliability.md):
+    every input executed, coverage gained beyond the seeds, no crash."""
+    from tools.fuzz import TARGETS, fuzz_target
+
+    for target in TARGETS:
+        runs = 300 if target == "files" else 3000
+        r = fuzz_target(target, tmp_path, runs=runs, seconds=120)
+        assert r["crashes"] == 0 and r["exit_code"] == 0, (target, Path(r["log"]).read_text()[-3000:])
+        assert r["execs"] == runs and r["coverage"] and r["coverage"] > 10, r
+        assert r["corpus"] > 1, r
 
 
 def test_random_mavlink_bytes_never_crash_telemetry(tmp_path):

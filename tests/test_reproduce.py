@@ -94,6 +94,12 @@ def test_scenario_table_checks_fields(tmp_path):
                    'uncertainty = 0.2\ndisturbance = true\ncases = []\n')
     with pytest.raises(DataFileError, match=r"scenario\[0\]\.controllers"):
         load_scenarios(bad)
+    for text, field in (('scenario = 3\n', r"scenario: expected an array"),      # found by hmw fuzz
+                        ('[[scenario]]\nid = 1\ntitle = "x"\ncontrollers = ["fixed-time"]\nuncertainty = 0.2\n'
+                         'disturbance = true\ncases = [1]\n', r"scenario\[0\]\.cases\[0\]: expected a table")):
+        bad.write_text("schema = 1\n" + text)
+        with pytest.raises(DataFileError, match=field):
+            load_scenarios(bad)
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -51,3 +51,6 @@ def test_syntax_error_and_missing_file(tmp_path):
         load_vehicle(bad)
     with pytest.raises(DataFileError, match="no such file"):
         load_vehicle(tmp_path / "absent.toml")
+    bad.write_bytes(b"\x1f\x8b schema = 1\n")            # found by hmw fuzz: not UTF-8 at all
+    with pytest.raises(DataFileError, match="encoding"):
+        load_vehicle(bad)

@@ -6,6 +6,7 @@ Bad arguments and bad data files end with a message naming the field and exit co
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -36,14 +37,21 @@ def _scenario_list(text: str) -> list[int]:
     return ids
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+def _int_at_least(lowest: int, words: str):
+    """An argparse type: a whole number >= lowest."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}") from None
+        if v < lowest:
+            raise argparse.ArgumentTypeError(f"expected {words}, got {v}")
+        return v
+    return parse
+
+
+_positive_int = _int_at_least(1, "a positive integer")
+_non_negative_int = _int_at_least(0, "a whole number, 0 or more")
 
 
 def _positive_float(text: str) -> float:
@@ -147,6 +155,9 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
         p.add_argument("--mavlink", default="udpout:127.0.0.1:14550", metavar="URL",
                        help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
                             "(default: udpout:127.0.0.1:14550, where ground stations listen)")
+        p.add_argument("--stuck-samples", type=_non_negative_int, default=25, metavar="N",
+                       help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
+                            "latched (default: 25; 0 turns the check off)")
     if node is not None:
         p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.npz and {node}.json go (default: runs/{node}-<timestamp>/)")
         p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
@@ -219,7 +230,7 @@ def cmd_fsw(args) -> int:
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
         ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink),
-        dispersion=args.dispersion, inject=args.inject))
+        dispersion=args.dispersion, inject=args.inject, stuck_samples=args.stuck_samples))
 
 
 def _mavlink_url(url: str) -> str:
@@ -271,6 +282,22 @@ def cmd_bench(args) -> int:
     return bench_main(args.quick, out)
 
 
+def cmd_fuzz(args) -> int:
+    try:
+        import atheris  # noqa: F401
+    except ImportError:
+        raise HmwError("hmw fuzz needs atheris (the test extra): pip install -e '.[test]'") from None
+    from tools.fuzz import TARGETS, print_table, run_fuzz
+
+    targets = args.target or list(TARGETS)
+    out = Path(args.out) if args.out else Path("runs/fuzz")
+    rows = run_fuzz(targets, out, args.runs, args.seconds, quiet=args.quiet)
+    print_table(rows)
+    (out / "fuzz.json").write_text(json.dumps(rows, indent=1))
+    print(f"-> {out / 'fuzz.json'}")
+    return 1 if any(r["crashes"] for r in rows) else 0
+
+
 def cmd_campaign(args) -> int:
     from tools.campaign import campaign, load_config, write_outputs, write_report
 
@@ -312,7 +339,7 @@ def cmd_run(args) -> int:
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink, *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
+                      extra_fsw=["--mavlink", args.mavlink, "--stuck-samples", str(args.stuck_samples), *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
                       inject=args.inject,
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
@@ -394,6 +421,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_campaign)
+
+    fz = sub.add_parser("fuzz", help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
+                        description=(
+                            "Fuzz what the software reads from outside, one target per process under atheris "
+                            "(libFuzzer), with coverage from the project's code and the parsers it calls: CAN "
+                            "frames into both nodes' frame tables, MAVLink datagrams into the telemetry receiver and "
+                            "the parameter checks, vehicle and scenario files, --inject specs. A crash is any "
+                            "exception but the project's own refusal; its input is kept as DIR/TARGET/crash-*. "
+                            "Corpora are kept in DIR/TARGET/corpus, so runs build on each other. Exit 1 on a crash."))
+    fz.add_argument("--target", action="append", choices=("frames", "mavlink", "files", "faults"), default=None,
+                    help="a target, repeatable (default: all four)")
+    fz.add_argument("--runs", type=_positive_int, default=100_000, help="inputs per target (default: 100000)")
+    fz.add_argument("--seconds", type=_positive_float, default=600.0, help="time limit per target (default: 600)")
+    fz.add_argument("--out", metavar="DIR", default=None, help="corpora, crashes and fuzz.json (default: runs/fuzz)")
+    fz.add_argument("--quiet", action="store_true", help="no progress bar")
+    fz.set_defaults(func=cmd_fuzz)
 
     b = sub.add_parser("bench", help="benchmarks against references measured in the same run",
                        description=(
