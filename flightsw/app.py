@@ -48,10 +48,13 @@ FSW_CHANNELS = ("tick", "t_s", "sensor_tick", "alpha_meas_rad", "omega_meas_rad_
                 "delta_cmd_rad", "d_alpha_hat_rad_s", "d_omega_hat_rad_s2", "omega_zc_rad_s",
                 "omega_zd_rad_s", "fault", "chi_cmd", "s2a_us", "wake_lateness_us", "tick_compute_us",
                 "wall_s", "mode", "frames_rx", "frames_rejected", "theta_meas_rad", "delta_meas_rad",
-                "chi_left_meas", "chi_right_meas", "sensor_health", "worst_cycle_us", "loop_load")
+                "chi_left_meas", "chi_right_meas", "sensor_health", "worst_cycle_us", "loop_load",
+                "rx_checksum", "rx_length", "rx_range", "rx_lost", "rx_repeats", "rx_unknown", "rx_backward")
 (F_TICK, F_T, F_STICK, F_ALPHA, F_OMEGA, F_ALPHA_REF, F_DELTA_CMD, F_DA_HAT, F_DW_HAT, F_WZC,
  F_WZD, F_FAULT, F_CHI_CMD, F_S2A, F_LATE, F_COMPUTE, F_WALL, F_MODE, F_RX, F_REJECTED, F_THETA,
- F_DELTA_MEAS, F_CHI_L, F_CHI_R, F_HEALTH, F_WORST, F_LOAD) = range(len(FSW_CHANNELS))
+ F_DELTA_MEAS, F_CHI_L, F_CHI_R, F_HEALTH, F_WORST, F_LOAD, F_RX_CHECKSUM, F_RX_LENGTH, F_RX_RANGE,
+ F_RX_LOST, F_RX_REPEATS, F_RX_UNKNOWN, F_RX_BACKWARD) = range(len(FSW_CHANNELS))
+RX_REASONS = ("checksum", "length", "range", "lost", "repeats", "unknown", "backward")   # F_RX_CHECKSUM...
 N_FSW = len(FSW_CHANNELS)
 
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
@@ -137,6 +140,7 @@ class FswNode:
         self._health_from = 0
         self._health_bits = 0
         self._rejected = 0
+        self._reasons = [0] * len(RX_REASONS)     # frames refused, by reason (health group, 1 Hz)
         self._backward_seen: dict[str, int] = {}
         self._two_senders: set[str] = set()
         self.telemetry_counts = None
@@ -435,6 +439,10 @@ class FswNode:
         self._health_from = n
         self._health_bits = self.sensor_health_bits()
         self._rejected = self.frames_rejected()
+        r, rx = self._reasons, self.rx
+        r[0], r[1], r[2] = rx.invalid["checksum"], rx.invalid["length"], rx.invalid["range"]
+        r[3], r[4], r[5] = rx.lost(), rx.repeats(), rx.unknown
+        r[6] = sum(f.monitor.backward for f in rx.frames.values())
 
 
     def _tick_done(self, k: int, late_ns: int, compute_ns: int) -> None:
@@ -456,6 +464,9 @@ class FswNode:
         row[F_HEALTH] = self._health_bits
         row[F_WORST] = self.worst_cycle_us
         row[F_LOAD] = self.loop_load
+        r = self._reasons
+        row[F_RX_CHECKSUM], row[F_RX_LENGTH], row[F_RX_RANGE] = r[0], r[1], r[2]
+        row[F_RX_LOST], row[F_RX_REPEATS], row[F_RX_UNKNOWN], row[F_RX_BACKWARD] = r[3], r[4], r[5], r[6]
         self.ring.publish(k + 1)
 
     # --- what telemetry reports (through the log ring and flightsw.telemetry_link) -----

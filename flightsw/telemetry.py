@@ -17,6 +17,7 @@ flight time, in lockstep as in realtime.
 | ATTITUDE (pitch = theta, pitch rate) | 50 Hz |
 | SERVO_OUTPUT_RAW (elevator, both wings, as 1500 +- 500 us over their travel) | 10 Hz |
 | NAMED_VALUE_FLOAT alpha, alpha_cmd, dA_hat, dW_hat, chi_l, chi_r, delta, cyc_max_us | 10 Hz each |
+| NAMED_VALUE_INT rx_cksum, rx_length, rx_range, rx_lost, rx_repeat, rx_unknown, rx_2send (frames refused, by reason; rx_2send: backward counter steps, the sign of two senders) | 1 Hz each |
 | STATUSTEXT | one per event |
 
 Every message sent and received is also written to ``telemetry.tlog``: an 8-byte
@@ -43,6 +44,8 @@ from link.errors import HmwError  # noqa: E402
 
 DEFAULT_URL = "udpout:127.0.0.1:14550"
 NAMED_VALUES = ("alpha", "alpha_cmd", "dA_hat", "dW_hat", "chi_l", "chi_r", "delta", "cyc_max_us")
+# NAMED_VALUE_INT, 1 Hz each: frames the FSW refused, by reason (flightsw.app RX_REASONS)
+RX_COUNTERS = ("rx_cksum", "rx_length", "rx_range", "rx_lost", "rx_repeat", "rx_unknown", "rx_2send")
 _TLOG_HEADER = struct.Struct(">Q")
 
 # FSW mode -> HEARTBEAT system_status
@@ -93,6 +96,7 @@ class Telemetry:
         self.errors = 0
         self._t0 = time.monotonic()
         self._names = [n.encode() for n in NAMED_VALUES]
+        self._counter_names = [n.encode() for n in RX_COUNTERS]
         self._param_names = [p.name for p in PARAMS]
         self.slots = self._slot_table(int(round(rate_hz)))
 
@@ -101,7 +105,7 @@ class Telemetry:
         """For each tick of a second, the periodic message it sends (or None)."""
         slots: list = [None] * n
         want = [("attitude", 50)] + [("servo", 10)] + [(("nvf", i), 10) for i in range(len(NAMED_VALUES))] + \
-               [("heartbeat", 1), ("sys_status", 1), ("system_time", 1)]
+               [("heartbeat", 1), ("sys_status", 1), ("system_time", 1)] + [(("nvi", i), 1) for i in range(len(RX_COUNTERS))]
         for kind, hz in want:
             hz = min(hz, n)
             step = n // hz
@@ -165,6 +169,8 @@ class Telemetry:
         if kind == "system_time":
             return self.mav.system_time_encode(int(time.time() * 1e6), int((time.monotonic() - self._t0) * 1e3))
         i = kind[1]
+        if kind[0] == "nvi":
+            return self.mav.named_value_int_encode(ms, self._counter_names[i], n.rx_reason(i) & 0x7FFFFFFF)
         return self.mav.named_value_float_encode(ms, self._names[i], float(n.named_value(i)))
 
     def _send(self, msg) -> None:
@@ -290,6 +296,9 @@ class RingView:
 
     def frames_rejected(self) -> int:
         return int(self._c("F_REJECTED"))
+
+    def rx_reason(self, i: int) -> int:
+        return int(self.row[self._fa.F_RX_CHECKSUM + i])
 
     def named_value(self, i: int) -> float:
         deg = 180.0 / 3.141592653589793

@@ -98,7 +98,11 @@ def test_corrupt_frames_are_counted_and_ignored(tmp_path):
     s = _fly(tmp_path, "bus:corrupt=1%", duration_s=2.0)
     assert s["completed"] and s["frames"]["invalid"] > 20
     fsw = json.loads((tmp_path / "fsw.json").read_text())
-    assert fsw["frames"]["invalid"]["checksum"] > 20
+    bad = fsw["frames"]["invalid"]["checksum"]
+    assert bad > 20 and s["frames"]["reasons"]["fsw"]["checksum"] == bad      # by reason in summary.json
+    log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
+    told = [m.value for m in iter(lambda: log.recv_match(type="NAMED_VALUE_INT"), None) if m.name == "rx_cksum"]
+    assert told == sorted(told) and 0.5 * bad <= told[-1] <= bad             # and in telemetry (1 Hz)
 
 
 def test_hub_restart_in_lockstep_resumes_on_the_same_trajectory(tmp_path, clean4):

@@ -13,7 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
-from flightsw.telemetry import NAMED_VALUES, Telemetry, parse_url  # noqa: E402
+from flightsw.telemetry import NAMED_VALUES, RX_COUNTERS, Telemetry, parse_url  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 from tools.flight import Flight, FlightSpec  # noqa: E402
 
@@ -119,13 +119,15 @@ def test_tlog_has_the_rates_of_the_table(tmp_path):
     while (m := log.recv_match()) is not None:
         counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
         stamps.append(m._timestamp)
-        if m.get_type() == "NAMED_VALUE_FLOAT":
+        if m.get_type() in ("NAMED_VALUE_FLOAT", "NAMED_VALUE_INT"):
             names[m.name] = names.get(m.name, 0) + 1
     ticks_s = duration + 1e-3                                  # ticks 0..N
     for kind, hz in (("ATTITUDE", 50), ("SERVO_OUTPUT_RAW", 10), ("HEARTBEAT", 1), ("SYS_STATUS", 1),
                      ("SYSTEM_TIME", 1)):
         assert abs(counts.get(kind, 0) - hz * ticks_s) <= 1 + 0.02 * hz * ticks_s, (kind, counts)
-    assert set(names) == set(NAMED_VALUES) and all(abs(n - 10 * ticks_s) <= 1 for n in names.values())
+    assert set(names) == set(NAMED_VALUES) | set(RX_COUNTERS)
+    assert all(abs(names[n] - 10 * ticks_s) <= 1 for n in NAMED_VALUES)
+    assert all(abs(names[n] - ticks_s) <= 1 for n in RX_COUNTERS)
     assert stamps == sorted(stamps) and stamps[0] > 1.6e9     # UNIX seconds, in order
 
 
@@ -157,7 +159,7 @@ def test_slot_table_spreads_the_messages():
     tm = Telemetry(object(), f"udpout:127.0.0.1:{_free_port()}", None, 1000.0)
     try:
         used = [s for s in tm.slots if s is not None]
-        assert len(used) == 50 + 10 * (1 + len(NAMED_VALUES)) + 3   # one message per tick at most
+        assert len(used) == 50 + 10 * (1 + len(NAMED_VALUES)) + 3 + len(RX_COUNTERS)   # one message per tick at most
         assert sum(1 for s in tm.slots if s == "attitude") == 50
     finally:
         tm.close()

@@ -340,7 +340,8 @@ class Flight:
             "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
                        "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
                        "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
-                       "invalid": invalid, "hub_routed": hub.get("frames", 0), "logged": hub.get("logged", 0)},
+                       "invalid": invalid, "hub_routed": hub.get("frames", 0), "logged": hub.get("logged", 0),
+                       "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)}},
             "commands_late": plant.get("commands_late", 0),
             "sensor_waits": fsw.get("sensor_waits", 0), "sensor_misses": fsw.get("sensor_misses", 0),
             "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
@@ -373,6 +374,12 @@ class Flight:
             row["resumed_s"] = max(backs) if None not in backs else None
             report.append(row)
         return report
+
+
+def _reasons(frames: dict) -> dict:
+    """A node's refused frames, by reason (link.transport.RxTable.counts)."""
+    return {**{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
+            **{k: frames.get(k, 0) for k in ("lost", "repeats", "unknown", "backward")}}
 
 
 def _sched(d: dict) -> dict:
