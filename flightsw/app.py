@@ -30,7 +30,7 @@ from flightsw.control import AttitudeController
 from flightsw.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.onboard_model import onboard_trim
-from flightsw.laws import FAULT_NONE, INPUT_INDEX
+from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, INPUT_INDEX
 from flightsw.params import ParameterSet
 from flightsw.telemetry import mavlink
 from flightsw.telemetry_link import TelemetryLink
@@ -60,8 +60,9 @@ N_FSW = len(FSW_CHANNELS)
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT) = (
     INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot"))
 
-HEALTH_STALE_S = 0.05
-TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id      # an input older than this is reported by the health group
+HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
+LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}
+TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id
 
 
 @dataclass
@@ -154,6 +155,8 @@ class FswNode:
         self._stale_since = 0
         self._fresh_ticks = 0
         self._kill_tick = None
+        self._law_fault = FAULT_NONE
+        self.law_fault_ticks = 0        # ticks whose command came from a law guard
         self._alpha_last = math.nan     # the flatline monitor of the alpha sensor
         self._alpha_repeats = 0
         self.alpha_stuck = False        # latched for the flight
@@ -317,8 +320,16 @@ class FswNode:
         d = lim if d > lim else (-lim if d < -lim else d)
         self.tx_elev.values[0] = d / RAD
         self.tx_elev.values[1] = pr.wire_tick(k)      # the tick it answers (lockstep: the SIM_TICK)
+        if fault != self._law_fault:                 # an event on each change, not each tick
+            self._law_fault = fault
+            if fault != FAULT_NONE:
+                self.faults |= 1 << int(fault)
+                self.event("law-fault", f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, "
+                                        f"law state re-initialised")
+            else:
+                self.event("law-ok", "the law computes again")
         if fault != FAULT_NONE:
-            self.faults |= 1 << int(fault)
+            self.law_fault_ticks += 1
         row = self.log[min(k, self.log.shape[0] - 1)]
         row[F_TICK] = k
         row[F_T] = t
@@ -571,6 +582,7 @@ class FswNode:
             "sensor_to_actuator_us": {"p50": pct(50), "p99": pct(99),
                                       "max": round(float(s2a.max()), 2) if n else None},
             "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
+            "law_fault_ticks": self.law_fault_ticks,
             "telemetry": self.telemetry_counts,
             "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
                        **self.rx.counts()},

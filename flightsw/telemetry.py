@@ -56,7 +56,9 @@ _SYSTEM_STATUS = {pr.NODE_INIT: mavlink.MAV_STATE_BOOT, pr.NODE_STANDBY: mavlink
 # event kind -> STATUSTEXT severity
 _SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.MAV_SEVERITY_WARNING, "bus-lost": mavlink.MAV_SEVERITY_CRITICAL,
              "plant-silent": mavlink.MAV_SEVERITY_CRITICAL, "group-error": mavlink.MAV_SEVERITY_ERROR,
-             "param-refused": mavlink.MAV_SEVERITY_WARNING, "stale-input": mavlink.MAV_SEVERITY_WARNING}
+             "param-refused": mavlink.MAV_SEVERITY_WARNING, "stale-input": mavlink.MAV_SEVERITY_WARNING,
+             "failsafe": mavlink.MAV_SEVERITY_CRITICAL, "sensor-stuck": mavlink.MAV_SEVERITY_CRITICAL,
+             "law-fault": mavlink.MAV_SEVERITY_ERROR}
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
 

@@ -22,7 +22,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from flightsw.app import FswNode, FswSettings
+from flightsw.app import F_DELTA_CMD, F_FAULT, FswNode, FswSettings
 from link.can_db import database
 from link.hub import BoundedVirtualBus
 from link.transport import TxFrame
@@ -140,6 +140,25 @@ def test_bad_arguments_exit_2(tmp_path):
         assert args[0] in r.stderr, r.stderr
 
 
+def _plant_stand_in(node, plant, sensors, state, inputs):
+    """A lockstep plant in the test's process: each tick drops the FSW's commands, sets the
+    sensor frames (``inputs(k)``), sends them and SIM_TICK(k), until tick ``state["stop"]``."""
+    def wait_tick():
+        k = state["k"]
+        if k >= state["stop"]:
+            return None
+        while plant.recv(0.0) is not None:        # the commands, read and dropped
+            pass
+        inputs(k)
+        sensors["SIM_TICK"].values[0] = k % 4096
+        for f in sensors.values():
+            f.send(plant)
+        node.drain()
+        state["k"] = k + 1
+        return k
+    return wait_tick
+
+
 def test_fsw_ticks_allocate_nothing(tmp_path):
     """In-process ticks over a virtual bus, with the collector off as in flight (so cyclic
     garbage would show too): no retained growth that scales with the count. The bus is
@@ -153,19 +172,10 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
     sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
     state = {"k": 0, "stop": 0}
 
-    def wait_tick():
-        k = state["k"]
-        if k >= state["stop"]:
-            return None
-        while plant.recv(0.0) is not None:        # the commands, read and dropped
-            pass
+    def inputs(k):
         sensors["PLANT_INERTIAL"].values[:] = [0.5 * np.sin(k * 1e-3), 5.0, k % 4096]
-        sensors["SIM_TICK"].values[0] = k % 4096
-        for f in sensors.values():
-            f.send(plant)
-        node.drain()
-        state["k"] = k + 1
-        return k
+
+    wait_tick = _plant_stand_in(node, plant, sensors, state, inputs)
 
     def ticks(n):
         state["stop"] = state["k"] + n
@@ -193,3 +203,37 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
     assert node.exec.ticks == 31_000 and node.ctl.outputs[0]["fault"] == 0
     # one retained object per tick would be >= 300 kB over 10 000 ticks
     assert grown[0] < 64 * 1024 and grown[1] < 64 * 1024, grown
+
+
+def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
+    """Airspeed near zero makes g1 vanish: the law holds its last good command, says so
+    once (an event, not one per tick), re-initialises, and computes again when the
+    airspeed is back."""
+    bus = BoundedVirtualBus(channel="t-guard")
+    plant = BoundedVirtualBus(channel="t-guard")
+    node = FswNode(FswSettings(out=tmp_path, duration_s=1.0), bus=bus)
+    node._warm_up()
+    sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
+    sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
+    state = {"k": 0, "stop": 400}
+
+    def inputs(k):
+        v = 0.2 if 100 <= k < 200 else 2400.0          # 100 ticks without pitch authority
+        sensors["PLANT_AIR_DATA"].values[:] = [5.0 + 0.05 * np.sin(k * 5e-2), v, 0.5 * 0.02 * v * v]
+        sensors["PLANT_INERTIAL"].values[:] = [0.0, 5.0, k % 4096]
+
+    wait_tick = _plant_stand_in(node, plant, sensors, state, inputs)
+
+    try:
+        node.exec.run_lockstep(wait_tick, 400)
+    finally:
+        node._release_ring()
+        bus.shutdown()
+        plant.shutdown()
+    kinds = [(e["kind"], round(e["t_s"], 3)) for e in node.events if e["kind"].startswith("law-")]
+    assert kinds == [("law-fault", 0.1), ("law-ok", 0.2)], node.events
+    assert node.law_fault_ticks == 100
+    cmd, fault = node.log[:400, F_DELTA_CMD], node.log[:400, F_FAULT]
+    assert np.all(fault[100:200] != 0) and np.all(fault[200:400] == 0) and np.all(fault[:100] == 0)
+    assert np.all(cmd[100:200] == cmd[99])            # the last good command, held
+    assert np.isfinite(cmd).all()
