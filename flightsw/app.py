@@ -245,26 +245,27 @@ class FswNode:
     def wait_sim_tick(self) -> int | None:
         """Lockstep: block until SIM_TICK; return the tick it announces. After a
         reconnection the last tick's frames go again (NodeBus.resend_if_reconnected)."""
-        last_heard = time.monotonic()
+        watch = pr.LockstepWatch(self.bus)
         next_beat = 0.0
         bus = self.bus
         while not self.stop_requested:
             bus.resend_if_reconnected()
             msg = poll(bus, 0.05)
-            now = time.monotonic()
             if msg is None:
-                if self.mode == pr.NODE_STANDBY and self.s.start_file is None and now >= next_beat:
-                    self.status(0)
-                    next_beat = now + 0.1
-                if now - last_heard > pr.LOCKSTEP_TIMEOUT_S and self.mode == pr.NODE_RUN:
-                    if not bus.up:
-                        self.event("bus-lost", f"the bus did not come back within {pr.LOCKSTEP_TIMEOUT_S:g} s "
-                                               f"({bus.attempts} attempts; {bus.last_error})")
-                    else:
-                        self.event("plant-silent", f"no SIM_TICK in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                if self.mode == pr.NODE_STANDBY:
+                    now = time.monotonic()
+                    if self.s.start_file is None and now >= next_beat:
+                        self.status(0)
+                        next_beat = now + 0.1
+                    continue
+                lapse = watch.expired("plant")
+                if lapse is not None:        # the plant (or the bus) is gone: fail safe and stop
+                    self.event(*lapse)
+                    self.mode = pr.NODE_FAILSAFE
+                    self.event("failsafe", f"lockstep: {lapse[0]}")
                     return None
                 continue
-            last_heard = now
+            watch.heard()
             self._take(msg)
             if self._sim.fresh:
                 self._sim.fresh = False

@@ -20,7 +20,8 @@ MODES = ("lockstep", "realtime")
 DEFAULT_RATE_HZ = 1000.0
 PLANT_STEP_S = 1e-4            # the truth model's RK4 step (10 kHz)
 TICK_MOD = 4096                # ticks are 12-bit on the wire
-LOCKSTEP_TIMEOUT_S = 5.0       # wall-clock watchdog on the other node in lockstep
+LOCKSTEP_TIMEOUT_S = 2.0       # lockstep, wall clock: the other node silent this long (bus up) -> stop
+LOCKSTEP_BUS_TIMEOUT_S = 5.0   # lockstep, wall clock: the bus down this long -> stop
 
 # Status frame `mode` values
 NODE_INIT, NODE_STANDBY, NODE_RUN, NODE_DONE, NODE_FAILSAFE, NODE_LOST, NODE_DEGRADED = 0, 1, 2, 3, 4, 5, 6
@@ -78,3 +79,34 @@ def write_node_outputs(out: Path, node: str, arrays: dict, summary: dict, settin
     summary = {**summary, "settings": {k: (str(v) if isinstance(v, Path) else v)
                                        for k, v in asdict(settings).items()}}
     (out / f"{node}.json").write_text(json.dumps(summary, indent=1))
+
+
+class LockstepWatch:
+    """Lockstep's watchdog on the other node, on the monotonic wall clock: the simulated
+    clock stops with the other node, so a watchdog on it would never fire. ``expired``
+    names what went wrong: the other node silent for LOCKSTEP_TIMEOUT_S while the bus is
+    up, or the bus (a link.transport.NodeBus) down for LOCKSTEP_BUS_TIMEOUT_S. A
+    reconnection starts the silence over (the other node resends its last frames)."""
+
+    __slots__ = ("bus", "last", "gen")
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.last = time.monotonic()
+        self.gen = bus.generation
+
+    def heard(self) -> None:
+        self.last = time.monotonic()
+
+    def expired(self, peer: str) -> tuple[str, str] | None:
+        """None, or (event kind, text)."""
+        bus, now = self.bus, time.monotonic()
+        if bus.generation != self.gen:
+            self.gen, self.last = bus.generation, now
+        if not bus.up:
+            if now - bus.down_since > LOCKSTEP_BUS_TIMEOUT_S:
+                return "bus-lost", (f"the bus did not come back within {LOCKSTEP_BUS_TIMEOUT_S:g} s "
+                                    f"({bus.attempts} attempts; {bus.last_error})")
+        elif now - self.last > LOCKSTEP_TIMEOUT_S:
+            return f"{peer}-silent", f"nothing from the {peer} for {LOCKSTEP_TIMEOUT_S:g} s (wall clock)"
+        return None

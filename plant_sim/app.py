@@ -296,21 +296,18 @@ class PlantNode:
 
     def _await_command(self) -> bool:
         want = pr.wire_tick(self.tick)
-        last_heard = time.monotonic()
+        watch = pr.LockstepWatch(self.bus)
         bus = self.bus
         while not self.stop_requested:
             bus.resend_if_reconnected()
             msg = poll(bus, 0.05)
             if msg is None:
-                if time.monotonic() - last_heard > pr.LOCKSTEP_TIMEOUT_S:
-                    if not bus.up:
-                        self.event("bus-lost", f"the bus did not come back within {pr.LOCKSTEP_TIMEOUT_S:g} s "
-                                               f"({bus.attempts} attempts; {bus.last_error})")
-                    else:
-                        self.event("fsw-silent", f"no command for tick {self.tick} in {pr.LOCKSTEP_TIMEOUT_S:g} s")
+                lapse = watch.expired("fsw")
+                if lapse is not None:
+                    self.event(lapse[0], f"tick {self.tick}: {lapse[1]}")
                     return False
                 continue
-            last_heard = time.monotonic()
+            watch.heard()
             self._take(msg)
             if self._elev.fresh:
                 self._elev.fresh = False

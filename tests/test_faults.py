@@ -83,6 +83,17 @@ def test_plant_death_is_detected_and_fails_safe_within_20_ms(tmp_path):
     assert any(t.startswith("failsafe") for t in texts)
 
 
+def test_plant_death_in_lockstep_is_seen_on_the_wall_clock(tmp_path):
+    """The simulated clock stops with the plant; the FSW's wall-clock watchdog sees it,
+    fails safe and ends its loop itself (exit 1, not the launcher's SIGTERM)."""
+    s = _fly(tmp_path, "plant:kill@1s", duration_s=2.0)
+    assert not s["completed"] and "plant process died" in s["reason"]
+    silent, failsafe = _events(s, "plant-silent"), _events(s, "failsafe")
+    assert silent and failsafe and "wall clock" in silent[0]["text"]
+    assert s["exit_codes"]["fsw"] == 1
+    assert any(t.startswith("failsafe") for t in _records_valid(tmp_path))
+
+
 def test_five_percent_frame_loss_keeps_tracking(tmp_path, clean4):
     clean = clean4[0]
     lossy = _fly(tmp_path / "lossy", "bus:drop=5%", duration_s=4.0)

@@ -26,6 +26,7 @@ from flightsw.onboard_model import onboard_terms
 from flightsw.guidance import alpha_reference
 from link.errors import HmwError
 from link.faults import for_node
+from link.protocol import LOCKSTEP_TIMEOUT_S
 from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 from link.scenarios import resolve_case
@@ -219,9 +220,9 @@ class Flight:
                 done = [self.procs[n].poll() is not None for n in ("plant", "fsw")]
                 if all(done):
                     break
-                if any(done):    # one node ended: give the other a moment, then stop it
+                if any(done):    # one node ended: give the other time to see it, then stop it
                     try:
-                        self.procs["fsw" if done[0] else "plant"].wait(2.0)
+                        self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + 1.0)
                     except subprocess.TimeoutExpired:
                         pass
                     break
