@@ -17,6 +17,7 @@ rolling counters and the counted reasons a frame was rejected.
 from __future__ import annotations
 
 import socket
+import sys
 import threading
 import time
 from urllib.parse import urlparse
@@ -142,6 +143,7 @@ def _bus_errors() -> tuple[type[BaseException], ...]:
 BUS_ERRORS = _bus_errors()   # what a bus may raise when it goes away
 BURST_MAX = 16               # frames one node sends in a tick, at most
 RESEND_S = 0.05              # lockstep, after a reconnection: the last burst again this often
+GIL_SWITCH_S = 2e-4          # the GIL switch interval of a node with a reconnection helper
 
 
 class NodeBus:
@@ -182,6 +184,9 @@ class NodeBus:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         if cfg is not None:
+            # The helper runs Python (the WebSocket handshake) while the loop ticks: a short
+            # GIL switch interval bounds the loop's wait for the interpreter (default 5 ms).
+            sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
             self._thread = threading.Thread(target=self._reconnector, name="bus-reconnect", daemon=True)
             self._thread.start()
         self._burst: list[can.Message | None] = [None] * BURST_MAX
