@@ -27,8 +27,8 @@ from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
                                 N_AUX, N_STATE)
 from plant_sim.plant import Plant
-from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, sampled,
-                               seed_noise, sensor_record)
+from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, MEAS_NAMES,
+                               N_MEAS, sampled, seed_noise, sensor_record)
 from plant_sim.setup import aero_scales, disperse_plant, disperse_sensors, initial_state, plant_config
 
 DEG = 180.0 / math.pi
@@ -37,7 +37,8 @@ PLANT_SPIN_NS = 100_000    # realtime: spin the last 100 us before a tick (the F
 # plant.npz "truth": one row per control tick, at the sample instant t_k
 TRUTH_CHANNELS = (("t_s",) + tuple(f"x_{i}" for i in range(N_STATE)) + tuple(f"dx_{i}" for i in range(N_STATE))
                   + tuple(f"aux_{i}" for i in range(N_AUX)) + ("elev_tv_cum_rad", "delta_applied_rad",
-                                                               "chi_left_cmd", "chi_right_cmd"))
+                                                               "chi_left_cmd", "chi_right_cmd")
+                  + tuple(f"raw_{n}" for n in MEAS_NAMES) + tuple(f"sent_{n}" for n in MEAS_NAMES))
 TR_T = 0
 TR_X = 1
 TR_DX = TR_X + N_STATE
@@ -45,6 +46,8 @@ TR_AUX = TR_DX + N_STATE
 TR_TV = TR_AUX + N_AUX
 TR_DELTA_APPLIED = TR_TV + 1
 TR_CHI_CMD = TR_TV + 2
+TR_RAW = TR_CHI_CMD + 2            # each sensor's sample before quantization (SI units)
+TR_SENT = TR_RAW + N_MEAS          # ... and as put on the bus: quantized, injected faults in
 N_TRUTH = len(TRUTH_CHANNELS)
 
 
@@ -194,6 +197,9 @@ class PlantNode:
         m = p.meas
         faults = self.faults
         faults.sensors(m)
+        row = self.truth[k]
+        row[TR_RAW:TR_RAW + N_MEAS] = p.meas_raw
+        row[TR_SENT:TR_SENT + N_MEAS] = m
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
             f.values[0] = m[M_ALPHA] * DEG

@@ -53,6 +53,7 @@ class Plant:
         self.aux = np.zeros(N_AUX)
         self.dx = np.zeros(N_STATE)
         self.meas = np.zeros(N_MEAS)
+        self.meas_raw = np.zeros(N_MEAS)     # the same samples before quantization
         self._work = np.zeros((WORK_ROWS, WORK_COLS))
         self.aux0 = np.zeros(N_AUX)     # at the start of the last period
         self.dx0 = np.zeros(N_STATE)
@@ -73,4 +74,4 @@ class Plant:
         return flown == n
 
     def measure(self, tick: int) -> None:
-        measure(self.x, self._sens[0], self.meas, tick)
+        measure(self.x, self._sens[0], self.meas, self.meas_raw, tick)

@@ -87,15 +87,18 @@ def sampled(cfg, i, tick):
 
 
 @njit(cache=True)
-def measure(x, cfg, out, tick):
-    """Update in ``out`` (N_MEAS) the channels sampled at control tick ``tick``; the others
-    hold their last sample (the first call, at tick 0, samples every channel)."""
+def measure(x, cfg, out, raw, tick):
+    """Update in ``out`` (N_MEAS) the channels sampled at control tick ``tick``, and in
+    ``raw`` the same samples before quantization (bias and noise in, the bus's resolution
+    not yet); the others hold their last sample (the first call, at tick 0, samples
+    every channel)."""
     for i in range(N_MEAS):
         if not sampled(cfg, i, tick):
             continue
         y = x[_STATE_OF[i]] + cfg.bias[i]
         if cfg.noise[i] > 0.0:
             y += cfg.noise[i] * np.random.standard_normal()
+        raw[i] = y
         r = cfg.resolution[i]
         if r > 0.0:
             y = r * math.floor(y / r + 0.5)

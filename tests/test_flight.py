@@ -55,6 +55,22 @@ def test_lockstep_flight_completes_in_three_processes(lockstep):
     assert a["real_time_factor"] > 0.3          # generous: the benchmark holds the real figure
 
 
+def test_plant_logs_each_sample_before_and_after_quantization(lockstep):
+    """plant.npz holds every sensor's sample before quantization and as sent: the first is
+    the truth plus the sensor's noise, the second that rounded to the frame's LSB."""
+    from plant_sim.app import TR_RAW, TR_SENT, TR_X
+    from plant_sim.dynamics import IALPHA
+    from plant_sim.sensors import DEFAULT_NOISE, can_resolutions
+
+    base, _, _ = lockstep
+    truth = np.load(base / "a" / "plant.npz")["truth"]
+    raw, sent = truth[:, TR_RAW], truth[:, TR_SENT]             # alpha, sampled every tick at 1 kHz
+    sigma = DEFAULT_NOISE["alpha_rad"]
+    assert np.std(raw - truth[:, TR_X + IALPHA]) == pytest.approx(sigma, rel=0.1)
+    lsb = can_resolutions()[0]
+    assert np.all(np.abs(sent - raw) <= lsb / 2 + 1e-12) and np.any(sent != raw)
+
+
 def test_lockstep_frame_counts_match_the_rates(lockstep):
     base, a, _ = lockstep
     n = int(DURATION * 1000)

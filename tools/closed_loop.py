@@ -50,6 +50,7 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
     aux = np.empty(N_AUX)
     dx = np.empty(N_STATE)
     meas = np.empty(N_MEAS)
+    meas_raw = np.empty(N_MEAS)
     x0 = np.empty(N_STATE)
     delta_applied = x[IDELTA]
     delta_pending = x[IDELTA]
@@ -60,7 +61,7 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
     for k in range(n_steps):
         t = k * dt
         if k % ctrl_div == 0:
-            measure(x, sens_cfg, meas, k // ctrl_div)
+            measure(x, sens_cfg, meas, meas_raw, k // ctrl_div)
             law_in.alpha = meas[M_ALPHA]
             law_in.v = meas[M_V]
             law_in.omega = meas[M_OMEGA]

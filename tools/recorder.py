@@ -52,6 +52,8 @@ FSW_SERIES = {
 _X, _AUX = plant_app.TR_X, plant_app.TR_AUX
 PLANT_SERIES = {
     "alpha/truth_deg": lambda p: p[:, _X + IALPHA] * DEG,
+    "alpha/sensor_raw_deg": lambda p: p[:, plant_app.TR_RAW] * DEG,     # before quantization
+    "alpha/sensor_sent_deg": lambda p: p[:, plant_app.TR_SENT] * DEG,   # as put on the bus
     "truth/omega_z_deg_s": lambda p: p[:, _X + IOMEGA] * DEG,
     "truth/theta_deg": lambda p: p[:, _X + ITHETA] * DEG,
     "truth/v_m_s": lambda p: p[:, _X + IV],
