@@ -232,3 +232,42 @@ def test_node_bus_reconnects_with_backoff_and_resends_its_last_burst():
         peer.shutdown()
         nb.shutdown()
         hub.stop()
+
+
+def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
+    """A lockstep node stops with a clear message: the other node silent with the bus up,
+    or the bus not back within its time; a reconnection starts the silence over."""
+    import socket
+
+    from link import protocol as pr
+    from link.transport import NodeBus, bus_config
+
+    monkeypatch.setattr(pr, "LOCKSTEP_TIMEOUT_S", 0.1)
+    monkeypatch.setattr(pr, "LOCKSTEP_BUS_TIMEOUT_S", 0.2)
+    quiet = can.Bus(interface="virtual", channel="watch-quiet")
+    up = NodeBus(quiet)
+    watch = pr.LockstepWatch(up)
+    assert watch.expired("plant") is None
+    time.sleep(0.12)
+    kind, text = watch.expired("plant")
+    assert kind == "plant-silent" and "nothing from the plant for 0.1 s" in text
+    watch.heard()
+    assert watch.expired("plant") is None
+    up.shutdown()
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    gone = can.Bus(interface="virtual", channel="watch-gone")
+    gone.shutdown()
+    down = NodeBus(gone, bus_config("remote", f"ws://127.0.0.1:{port}/"), backoff_s=(0.01, 0.02))
+    try:
+        watch = pr.LockstepWatch(down)
+        down.recv(0.0)                              # finds the bus gone
+        time.sleep(0.15)
+        assert watch.expired("fsw") is None         # down, but not for long yet (and not "silent")
+        time.sleep(0.1)
+        kind, text = watch.expired("fsw")
+        assert kind == "bus-lost" and "did not come back within 0.2 s" in text and "attempts" in text
+    finally:
+        down.shutdown()
