@@ -170,6 +170,7 @@ def test_fsw_death_puts_the_plant_actuators_in_their_safe_state(tmp_path):
     assert "fsw-silent" in kinds and "actuator-safe" in kinds
     hold = _events(s, "fsw-silent")[0]["t_s"]
     assert 1.05 < hold < 1.2                                  # the plant's 0.1 s hold
+    _records_valid(tmp_path)                                  # the telemetry process closed its log
 
 
 def test_slow_tick_is_a_recorded_slip(tmp_path):
