@@ -541,13 +541,16 @@ class FswNode:
         self.ring.close()
 
     def _warm_up(self) -> None:
-        """Compile (or load) the law before the loop, on a nominal flight condition."""
+        """Compile (or load) every compiled function the loop calls before the loop: the law
+        on a nominal flight condition, the failsafe's trim, guidance."""
         inp = self.ctl.inputs[0]
         inp["v"] = self.vehicle.velocity0_m_s
         inp["alpha"] = inp["theta"] = inp["alpha_c"] = math.radians(5.0)
         self.ctl.step()
         self.ctl.reset()
         onboard_trim(self.ctl._veh[0], inp["v"], inp["alpha"], inp["theta"], 0.0, 0.0, 0.0)   # the failsafe's
+        alpha_reference(0.0)          # and guidance's: a first call in the loop loads it from the
+        morph_command(0.0, 1.0, 1)    # cache, 2-4 ms, and missed deadlines at every start
         for name in ("alpha", "theta", "alpha_c", "v"):
             inp[name] = 0.0
         inp["dt"] = self.period_s

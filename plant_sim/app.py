@@ -377,8 +377,10 @@ class PlantNode:
         s.out.mkdir(parents=True, exist_ok=True)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        seed_noise(s.seed)
-        self.plant.advance(self.dt, 0)              # compile / load before the loop
+        self.plant.advance(self.dt, 0)              # compile / load before the loop, everything
+        self.plant.measure(0)                       # a tick calls (a first call in the loop loads
+        sampled(self._sens, M_ALPHA, 0)             # from the cache: milliseconds)
+        seed_noise(s.seed)                          # after the warm-up's noise draws
         self.sched = apply_and_report("plant", s.realtime_priority, s.cpus)
         t0 = time.monotonic()
         try:
