@@ -377,10 +377,7 @@ class PlantNode:
         s.out.mkdir(parents=True, exist_ok=True)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        self.plant.advance(self.dt, 0)              # compile / load before the loop, everything
-        self.plant.measure(0)                       # a tick calls (a first call in the loop loads
-        sampled(self._sens, M_ALPHA, 0)             # from the cache: milliseconds)
-        seed_noise(s.seed)                          # after the warm-up's noise draws
+        self.warm_up()
         self.sched = apply_and_report("plant", s.realtime_priority, s.cpus)
         t0 = time.monotonic()
         try:
@@ -414,6 +411,14 @@ class PlantNode:
             self.truth = np.array(self.truth)
             self.ring.close()
         return 0 if self.completed else 1
+
+    def warm_up(self) -> None:
+        """Compile (or load) every compiled function a tick calls, before the loop: a first
+        call in the loop loads it from numba's cache, milliseconds. The noise is seeded after."""
+        self.plant.advance(self.dt, 0)
+        self.plant.measure(0)
+        sampled(self._sens, M_ALPHA, 0)
+        seed_noise(self.s.seed)
 
     def _on_signal(self, signum, _frame) -> None:
         self.stop_requested = True

@@ -253,3 +253,13 @@ def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
     assert np.all(fault[100:200] != 0) and np.all(fault[200:400] == 0) and np.all(fault[:100] == 0)
     assert np.all(cmd[100:200] == cmd[99])            # the last good command, held
     assert np.isfinite(cmd).all()
+
+
+def test_warm_up_leaves_nothing_to_load_in_the_loop(tmp_path):
+    """A compiled function first called inside the loop is loaded from numba's cache there,
+    milliseconds of one tick: after the warm-up no tick of either node may load one. In a
+    fresh interpreter (this one has called them all by now): tests/warm_check.py."""
+    r = subprocess.run([sys.executable, "-m", "tests.warm_check", str(tmp_path)], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "no compiled function first called in 300 ticks" in r.stdout
