@@ -150,9 +150,9 @@ class NodeBus:
     """The bus a node flies on, reopened with back-off when it goes away.
 
     Only the loop's thread uses it. A send or receive that finds the bus gone closes it
-    (an ``on_change("down", why)`` call) and starts a helper thread, at the default
-    scheduling policy, that reopens it with exponential back-off (``backoff_s``: first
-    delay, cap). The loop adopts the new bus at its next send or receive
+    (an ``on_change("down", why)`` call) and wakes a helper thread, started with the bus
+    at the default scheduling policy, that reopens it with exponential back-off
+    (``backoff_s``: first delay, cap). The loop adopts the new bus at its next send or receive
     (``on_change("up", why)``), so it never waits on a connection: while the bus is down a
     send counts the frame in ``tx_lost`` and returns, and a receive returns None (after
     waiting up to its timeout for the reconnection, as a receive on a quiet bus would).
@@ -182,6 +182,12 @@ class NodeBus:
         self._ready = threading.Event()
         self._closing = False
         self._wake = threading.Event()
+        self._burst: list[can.Message | None] = [None] * BURST_MAX
+        self._burst_n = 0
+        self._burst_gen = 0
+        self._last_resend = 0.0
+        self.resends = 0                   # bursts sent again after a reconnection
+        self.sock = _socket_of(bus)
         self._thread: threading.Thread | None = None
         if cfg is not None:
             # The helper runs Python (the WebSocket handshake) while the loop ticks: a short
@@ -189,12 +195,6 @@ class NodeBus:
             sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
             self._thread = threading.Thread(target=self._reconnector, name="bus-reconnect", daemon=True)
             self._thread.start()
-        self._burst: list[can.Message | None] = [None] * BURST_MAX
-        self._burst_n = 0
-        self._burst_gen = 0
-        self._last_resend = 0.0
-        self.resends = 0                   # bursts sent again after a reconnection
-        self.sock = _socket_of(bus)
 
     @classmethod
     def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,

@@ -89,6 +89,7 @@ class Flight:
         self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}   # counts of the hubs before this one
         self._epoch_ns = 0
         self._plant_ring: Ring | None = None
+        self._hub_counts_lost = 0     # hubs that died without writing their counts
 
     def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "a" if append_log else "w")
@@ -215,6 +216,7 @@ class Flight:
         bar = tqdm(total=s.duration_s, unit="sim s", disable=s.quiet, leave=False,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]")
         pending = sorted(self.hub_faults, key=lambda f: f.t_s)
+        next_draw = 0.0
         try:
             while not self.stopping:
                 done = [self.procs[n].poll() is not None for n in ("plant", "fsw")]
@@ -232,8 +234,11 @@ class Flight:
                     self._restart_hub(f.kind, t_sim, f"injected {f.spec}")
                 elif self.procs["hub"].poll() is not None:
                     self._restart_hub("died", t_sim, f"the hub exited with {self.procs['hub'].returncode}")
-                bar.n = min(s.duration_s, max(0.0, t_sim))
-                bar.refresh()
+                now = time.monotonic()
+                if now >= next_draw:                 # the bar at 10 Hz, whatever the polling rate
+                    bar.n = min(s.duration_s, max(0.0, t_sim))
+                    bar.refresh()
+                    next_draw = now + 0.1
                 time.sleep(0.01 if pending else 0.1)
         finally:
             bar.close()
@@ -270,8 +275,10 @@ class Flight:
             for k, v in json.loads(stats.read_text()).items():
                 self._hub_prior[k] = self._hub_prior.get(k, 0) + v
             stats.unlink()
+        else:                     # killed: its counts died with it (its log lines are in can.log)
+            self._hub_counts_lost += 1
         (self.out / "hub.ready").unlink(missing_ok=True)
-        args = [a for a in self._hub_args]
+        args = list(self._hub_args)
         args[args.index("--port") + 1] = str(self._hub_port)
         args.append("--append")
         if self.spec.mode == "lockstep":
@@ -349,7 +356,8 @@ class Flight:
             "events": events,
             "bus": {"fsw": fsw.get("bus"), "plant": plant.get("bus"),
                     "tx_lost_bus_down": sum((n.get("bus") or {}).get("tx_lost", 0) for n in (fsw, plant)),
-                    "hub_restarts": self._restart_report(fsw, plant)},
+                    "hub_restarts": self._restart_report(fsw, plant),
+                    "hub_counts_lost": self._hub_counts_lost},
             "wall_s": round(wall_s, 3),
             "telemetry": fsw.get("telemetry"),
             "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
@@ -466,7 +474,11 @@ def print_summary(summary: dict, out: Path) -> None:
                          f"max {fmt(comp.get('max'), '.1f')} us"),
         ("sensor->act", f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
                         f"max {fmt(s2a.get('max'), '.1f')} us"),
-        ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items())),
+        ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items() if k != "reasons")),
+        *([("hub", "; ".join(f"{r['kind']} @{r['t_s']:g}s, both nodes back after "
+                              f"{fmt(r['resumed_s'], '.3f')} s" for r in summary["bus"]["hub_restarts"])
+                   + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down")]
+          if summary["bus"]["hub_restarts"] else []),
         ("real time", f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
                       f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}"),
         ("events", "; ".join(f"{e['kind']}" + (f" @{e['t_s']:g}s" if e['t_s'] is not None else "")
