@@ -223,7 +223,7 @@ class FswNode:
     def _flatline(self, alpha_deg: float) -> None:
         """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
         is five bus LSBs (0.001 deg), so two samples in a row agree with a probability of
-        about 0.06, and 25 in a row practically never (1e-30; 1e-24 at half the noise). A
+        about 0.06, and 25 in a row practically never (1e-30; 2e-23 at half the noise). A
         stuck one repeats every time: latched for the flight (see _watchdog)."""
         if alpha_deg == self._alpha_last:
             self._alpha_repeats += 1
