@@ -143,7 +143,7 @@ def test_hub_death_in_realtime_fails_safe_and_recovers(tmp_path):
     assert 0 < restart["resumed_s"] < 2.0
     assert s["bus"]["tx_lost_bus_down"] > 0                   # sent while the bus was down, counted
     failsafe, recovered = _events(s, "failsafe"), _events(s, "recovered")
-    assert failsafe and 1.0 < failsafe[0]["t_s"] < 1.1
+    assert failsafe and 0.0 < failsafe[0]["t_s"] - restart["t_s"] < 0.1    # sim seconds after the kill
     assert recovered and recovered[-1]["t_s"] > failsafe[0]["t_s"]
     assert s["exit_codes"]["fsw"] == 0 and s["exit_codes"]["plant"] == 0
     _records_valid(tmp_path)
