@@ -247,10 +247,8 @@ class FswNode:
         reconnection the last tick's frames go again (NodeBus.resend_if_reconnected)."""
         watch = pr.LockstepWatch(self.bus)
         next_beat = 0.0
-        bus = self.bus
         while not self.stop_requested:
-            bus.resend_if_reconnected()
-            msg = poll(bus, 0.05)
+            msg = watch.recv(0.05)
             if msg is None:
                 if self.mode == pr.NODE_STANDBY:
                     now = time.monotonic()
@@ -265,7 +263,6 @@ class FswNode:
                     self.event("failsafe", f"lockstep: {lapse[0]}")
                     return None
                 continue
-            watch.heard()
             self._take(msg)
             if self._sim.fresh:
                 self._sim.fresh = False
@@ -273,7 +270,7 @@ class FswNode:
                     self.mode = pr.NODE_RUN      # the first tick; later ones leave the mode to the watchdog
                 wire = int(self._sim.values[0])
                 k = self.exec.ticks
-                bus.mark()                     # this tick's frames are the burst to resend
+                self.bus.mark()                # this tick's frames are the burst to resend
                 return k + ((wire - k) % pr.TICK_MOD)
         return None
 

@@ -86,7 +86,8 @@ class LockstepWatch:
     clock stops with the other node, so a watchdog on it would never fire. ``expired``
     names what went wrong: the other node silent for LOCKSTEP_TIMEOUT_S while the bus is
     up, or the bus (a link.transport.NodeBus) down for LOCKSTEP_BUS_TIMEOUT_S. A
-    reconnection starts the silence over (the other node resends its last frames)."""
+    reconnection starts the silence over (the other node resends its last frames).
+    Frames are taken through ``recv``."""
 
     __slots__ = ("bus", "last", "gen")
 
@@ -95,8 +96,15 @@ class LockstepWatch:
         self.last = time.monotonic()
         self.gen = bus.generation
 
-    def heard(self) -> None:
-        self.last = time.monotonic()
+    def recv(self, timeout: float):
+        """The next frame from the other node, or None: the last burst again first if the
+        bus was reopened (NodeBus.resend_if_reconnected); a frame counts as heard."""
+        bus = self.bus
+        bus.resend_if_reconnected()
+        msg = bus.recv(timeout)
+        if msg is not None:
+            self.last = time.monotonic()
+        return msg
 
     def expired(self, peer: str) -> tuple[str, str] | None:
         """None, or (event kind, text)."""

@@ -303,17 +303,14 @@ class PlantNode:
     def _await_command(self) -> bool:
         want = pr.wire_tick(self.tick)
         watch = pr.LockstepWatch(self.bus)
-        bus = self.bus
         while not self.stop_requested:
-            bus.resend_if_reconnected()
-            msg = poll(bus, 0.05)
+            msg = watch.recv(0.05)
             if msg is None:
                 lapse = watch.expired("fsw")
                 if lapse is not None:
                     self.event(lapse[0], f"tick {self.tick}: {lapse[1]}")
                     return False
                 continue
-            watch.heard()
             self._take(msg)
             if self._elev.fresh:
                 self._elev.fresh = False

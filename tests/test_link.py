@@ -251,8 +251,11 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
     time.sleep(0.12)
     kind, text = watch.expired("plant")
     assert kind == "plant-silent" and "nothing from the plant for 0.1 s" in text
-    watch.heard()
-    assert watch.expired("plant") is None
+    other = can.Bus(interface="virtual", channel="watch-quiet")
+    other.send(can.Message(arbitration_id=0x020, data=b"\x00\x00\x00", is_extended_id=False))
+    assert watch.recv(0.5) is not None               # a frame from the other node ...
+    assert watch.expired("plant") is None            # ... starts the silence over
+    other.shutdown()
     up.shutdown()
 
     with socket.socket() as probe:
