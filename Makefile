@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	@touch $@
 
 run: $(VENV)/.installed
-	$(VENV)/bin/hmw run --scenario 2 --mode lockstep --servo-wn 600 --servo-rate 2000
+	$(VENV)/bin/hmw run --scenario 2 --mode lockstep
 
 reproduce: $(VENV)/.installed
 	$(VENV)/bin/hmw reproduce --scenario all

@@ -31,7 +31,7 @@ from flightsw.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.onboard_model import onboard_trim
 from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, INPUT_INDEX
-from flightsw.params import ParameterSet
+from flightsw.params import LAW_MODES, ParameterSet
 from flightsw.telemetry import mavlink
 from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
@@ -91,13 +91,15 @@ class FswSettings:
     failsafe_s: float = 0.010       # stale this long -> FAILSAFE
     recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
     stuck_samples: int = 25         # alpha bit-identical in this many air-data frames in a row -> stuck
+    law: str = "flight"             # flight | paper (CTL_MODE)
 
 
 class FswNode:
     def __init__(self, s: FswSettings, bus=None):
         self.s = s
         _, case = resolve_case(s.scenario, s.case)
-        overrides = {"MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s), **(s.params or {})}
+        overrides = {"MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s), "CTL_MODE": LAW_MODES[s.law],
+                     **(s.params or {})}
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)

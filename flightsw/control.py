@@ -3,15 +3,16 @@
 Configured once (parameters, nominal vehicle); its changing numbers live in preallocated
 records (``state``, ``inputs``, ``outputs``) that the runner owns and may copy, reset or
 snapshot. ``step()`` reads ``inputs``, writes ``outputs`` and allocates nothing: it calls
-the compiled ``flightsw.laws.law_step``, the same function the offline loop calls.
+the compiled ``flightsw.laws.control_step`` (the paper's law or the flight law, by
+CTL_MODE), the same function the offline loop calls.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, law_step_arrays,
-                          reset_state)
+from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
+                          control_step_arrays)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.vehicle import VehicleData, vehicle_record
 
@@ -20,13 +21,14 @@ class AttitudeController:
     """Inputs, state and outputs: see ``flightsw.laws`` (fields and units)."""
 
     def __init__(self, vehicle: VehicleData, params: ParameterSet):
+        self._vehicle = vehicle
         self._veh = vehicle_record(vehicle)          # nominal onboard model data
         self._p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
         self.state = np.zeros(1, dtype=LAW_STATE_DTYPE)
         self.inputs = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
         self.outputs = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
         self.params = params
-        write_law_record(params, self._p)
+        write_law_record(params, self._p, vehicle)
         # The inputs as a float64 vector (fields in flightsw.laws.INPUT_INDEX order): the
         # cheapest way to write them from Python.
         self.input_vector = self.inputs.view(np.float64)
@@ -35,10 +37,11 @@ class AttitudeController:
     def set_param(self, name: str, value: float) -> None:
         """Change one parameter (checked; raises ParameterError). Call between ticks."""
         self.params.set(name, value)
-        write_law_record(self.params, self._p)
+        write_law_record(self.params, self._p, self._vehicle)
 
     def reset(self) -> None:
-        reset_state(self.state[0], self.inputs[0])
+        """Re-initialise the law from the present inputs (bumpless for the flight law)."""
+        control_reset(self._p[0], self.state[0], self.inputs[0])
 
     def step(self) -> None:
-        law_step_arrays(*self._args)
+        control_step_arrays(*self._args)

@@ -32,14 +32,23 @@ LAW_INPUTS_DTYPE = np.dtype([
     ("alpha", "f8"), ("omega", "f8"), ("theta", "f8"), ("v", "f8"), ("delta", "f8"),
     ("chi1", "f8"), ("chi2", "f8"), ("alpha_c", "f8"), ("alpha_c_dot", "f8"), ("dt", "f8"),
 ])
+N_DELAY_SLOTS = 4   # the flight law's elevator command history (FLT_DELAY_TK <= 4)
 LAW_STATE_DTYPE = np.dtype([
     ("alpha_hat", "f8"), ("d_alpha_hat", "f8"), ("omega_hat", "f8"), ("d_omega_hat", "f8"),
     ("omega_zd", "f8"), ("initialized", "i8"), ("last_good_delta", "f8"),
+    # Flight law only: command filter of the pitch rate (omega_zd above and its rate),
+    # the onboard servo model (deflection and rate), compensating signals, command history.
+    ("omega_zd_dot", "f8"), ("srv_delta", "f8"), ("srv_rate", "f8"), ("xi1", "f8"), ("xi2", "f8"),
+    ("delta_f", "f8"), ("delta_f_dot", "f8"), ("r_alpha_hat", "f8"), ("r_omega_hat", "f8"),
+    ("cmd_hist", "f8", (N_DELAY_SLOTS,)),
 ])
 LAW_OUTPUTS_DTYPE = np.dtype([
     ("delta_cmd", "f8"), ("omega_zc", "f8"), ("omega_zd", "f8"), ("omega_zd_dot", "f8"),
     ("s1", "f8"), ("s2", "f8"), ("d_alpha_hat", "f8"), ("d_omega_hat", "f8"),
     ("f_alpha", "f8"), ("f_omega", "f8"), ("g1", "f8"), ("fault", "i8"),
+    # Flight law only (0 in the paper law): compensating signals, the servo model's
+    # predicted deflection, the unlimited command.
+    ("xi1", "f8"), ("xi2", "f8"), ("delta_model", "f8"), ("delta_demand", "f8"),
 ])
 
 FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
@@ -172,3 +181,261 @@ def law_step_arrays(p, veh, state, inp, out):
 # Index of each input field in the input record viewed as float64 (every field is f8).
 INPUT_INDEX = {name: i for i, name in enumerate(LAW_INPUTS_DTYPE.names)}
 assert all(LAW_INPUTS_DTYPE[n] == np.float64 for n in LAW_INPUTS_DTYPE.names)
+
+
+# ---------------------------------------------------------------------------------------
+# The flight law (CTL_MODE = 1, docs/control.md "Flight law"): the paper's observers,
+# backstepping and command filter, made to fly the vehicle's elevator servo.
+# ---------------------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy")
+def capped_sig(x, r):
+    """sig(x)^r outside |x| < 1, x inside: continuous, slope 1 at zero (for the observers'
+    scaled errors, whose layer is |y - y_hat| < eps)."""
+    if x > 1.0:
+        return x ** r
+    if x < -1.0:
+        return -((-x) ** r)
+    return x
+
+
+@njit(cache=True, error_model="numpy")
+def observer3_rates(e, w, eps, a, b):
+    """Innovation terms of the flight law's observer for one channel, e = (y - y_hat) / eps:
+    the paper's uniform powers a, 2a - 1 (and b, 2b - 1) extended by one order (3a - 2,
+    3b - 2) for the disturbance's rate, each term linear inside |e| < 1. Inside the layer
+    the observer is linear with a triple pole at -w: gains 3w, 3w^2, w^3.
+    Returns (y_hat' term, d_hat' term, r_hat' term)."""
+    p1 = 0.5 * (capped_sig(e, a) + capped_sig(e, b))
+    p2 = 0.5 * (capped_sig(e, 2.0 * a - 1.0) + capped_sig(e, 2.0 * b - 1.0))
+    p3 = 0.5 * (capped_sig(e, 3.0 * a - 2.0) + capped_sig(e, 3.0 * b - 2.0))
+    return 3.0 * w * eps * p1, 3.0 * w * w * eps * p2, w * w * w * eps * p3
+
+
+@njit(cache=True, error_model="numpy")
+def homogeneous(v, k, layer, r1, r2, w1):
+    """The flight law's a sig(v)^r1 + c sig(v)^r2: k v inside |v| <= layer; outside,
+    k layer (w1 z^r1 + (1 - w1) z^r2) sign(v) with z = |v| / layer, w1 = a / (a + c).
+    Continuous at the layer; linear gain k there (the budgeted bandwidth)."""
+    z = v / layer
+    if z > 1.0:
+        return k * layer * (w1 * z ** r1 + (1.0 - w1) * z ** r2)
+    if z < -1.0:
+        return -k * layer * (w1 * (-z) ** r1 + (1.0 - w1) * (-z) ** r2)
+    return k * v
+
+
+@njit(cache=True, error_model="numpy")
+def saturate(x):
+    """sign(x) with a boundary layer: x inside |x| < 1."""
+    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+@njit(cache=True, error_model="numpy")
+def clip(x, limit):
+    return limit if x > limit else (-limit if x < -limit else x)
+
+
+@njit(cache=True, error_model="numpy")
+def second_order_limited(q, q_dot, target, wn, zeta, rate_limit, dt):
+    """One step of dt of Farrell's magnitude-free command filter
+    q'' = 2 zeta wn (S_R(wn / (2 zeta) (target - q)) - q'), with S_R the rate limit: the
+    form of the elevator servo itself (plant_sim.dynamics). Integrated in sub-steps of at
+    most 0.2 ms (semi-implicit Euler). Returns (q, q_dot)."""
+    n = int(dt / 2e-4) + 1
+    if n > 50:
+        n = 50
+    h = dt / n
+    for _ in range(n):
+        rate_cmd = clip(wn / (2.0 * zeta) * (target - q), rate_limit)
+        q_dot += h * 2.0 * zeta * wn * (rate_cmd - q_dot)
+        q += h * q_dot
+    return q, q_dot
+
+
+@njit(cache=True, error_model="numpy")
+def tracking_filter(q, q_dot, target, wn, magnitude_limit, rate_limit, dt):
+    """One step of dt of a type-2 command filter: q' = S_R(q_dot + 2 wn e), q_dot' = wn^2 e,
+    e = S_M(target) - q (critically damped; tracks a ramp without lag, so in the linear
+    range it adds no delay to the loop), with magnitude limit S_M and rate limit S_R.
+    q_dot is the smooth estimate of the command's derivative; while the rate limit acts
+    it is held inside the limit (no wind-up). Returns (q, q_dot)."""
+    e = clip(target, magnitude_limit) - q
+    rate = q_dot + 2.0 * wn * e
+    if rate > rate_limit or rate < -rate_limit:
+        rate = clip(rate, rate_limit)
+    else:
+        q_dot += dt * wn * wn * e
+    q_dot = clip(q_dot, rate_limit)
+    return q + dt * rate, q_dot
+
+
+@njit(cache=True, error_model="numpy")
+def flight_reset(p, state, inp):
+    """Bumpless (re-)start from the measured state and the deflection the actuator holds:
+    observers at the measurement; the pitch-rate command filter at the measured rate; the
+    servo model and the command history at the measured deflection; the compensating
+    signals at the present errors, so the compensated errors v1 = v2 = 0; the pitch
+    disturbance estimate at the value that makes the first command the held deflection
+    (d_omega_hat is set on the first step, when f_omega and g1 are known)."""
+    state.alpha_hat = inp.alpha
+    state.omega_hat = inp.omega
+    state.d_alpha_hat = 0.0
+    state.d_omega_hat = 0.0
+    state.r_alpha_hat = 0.0
+    state.r_omega_hat = 0.0
+    state.omega_zd = inp.omega
+    state.omega_zd_dot = 0.0
+    state.srv_delta = inp.delta
+    state.srv_rate = 0.0
+    for i in range(N_DELAY_SLOTS):
+        state.cmd_hist[i] = inp.delta
+    state.delta_f = inp.delta
+    state.delta_f_dot = 0.0
+    state.xi1 = inp.alpha - inp.alpha_c
+    state.xi2 = 0.0
+    state.last_good_delta = inp.delta
+    state.initialized = 0
+
+
+@njit(cache=True, error_model="numpy")
+def flight_step(p, veh, state, inp, out):
+    """One step of the flight law (docs/control.md, "Flight law", Eqs. F1-F9)."""
+    dt = inp.dt
+    first = state.initialized == 0
+    if first:
+        flight_reset(p, state, inp)
+    f_alpha, f_omega, g1_model = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega,
+                                               inp.delta, inp.chi1, inp.chi2)
+    # F0: the elevator effectiveness the law designs with (FLT_G1_SCALE of the model's); the
+    # rest of the model's g1 delta goes to the pitch observer like any other model error.
+    g1 = p.g1_scale * g1_model
+    f_omega += (g1_model - g1) * inp.delta
+    if first:
+        state.d_omega_hat = -(f_omega + g1 * inp.delta)     # bumpless: first command = held deflection
+        state.initialized = 1
+    d_alpha_hat = state.d_alpha_hat
+    d_omega_hat = state.d_omega_hat
+    w1 = p.a1 / (p.a1 + p.c1) if p.a1 + p.c1 > 0.0 else 0.5
+    w2 = p.a2 / (p.a2 + p.c2) if p.a2 + p.c2 > 0.0 else 0.5
+
+    # F1-F2: alpha loop on the compensated error v1 = s1 - xi1.
+    xi1_now = state.xi1
+    xi2_now = state.xi2
+    s1 = inp.alpha - inp.alpha_c
+    v1 = s1 - state.xi1
+    omega_zc = -(f_alpha - inp.alpha_c_dot + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
+                 + p.k1f * state.xi1 + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
+    # F3: the command filter's present output (magnitude- and rate-limited second order).
+    omega_zd = state.omega_zd
+    omega_zd_dot = state.omega_zd_dot
+    # F4-F5: pitch-rate loop on v2 = s2 - xi2, cross term v1 (Farrell et al. 2009).
+    s2 = inp.omega - omega_zd
+    v2 = s2 - state.xi2
+    demand = (f_omega - omega_zd_dot + homogeneous(v2, p.k2f, p.l2f, p.r1, p.r2, w2)
+              + p.k2f * state.xi2 + v1 + d_omega_hat + p.b2 * saturate(v2 / p.l2f))
+    fault = FAULT_NONE
+    if not (g1 > p.g1_min):
+        fault = FAULT_LOW_G1
+    delta_demand = -demand / g1 if fault == FAULT_NONE else state.last_good_delta
+    # F6: the elevator command filter (the servo's travel and rate limits), then the lead
+    # that cancels the servo's lag and the transport delay at low frequency.
+    delta_f, delta_f_dot = tracking_filter(state.delta_f, state.delta_f_dot, delta_demand, p.wfe,
+                                           p.srv_limit, p.srv_rate, dt)
+    # Low-frequency lag: the servo's 2 zeta / wn, the transport delay and half a hold.
+    lag_s = 2.0 * p.srv_zeta / p.srv_wn + (p.delay_ticks + 0.5) * dt
+    delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot, p.srv_limit)
+
+    # F6: the onboard servo model, driven by the command as the servo receives it (after
+    # the transport delay): its deflection is what the law expects the elevator to do.
+    delta_model = state.srv_delta
+    nd = p.delay_ticks
+    arriving = delta_cmd if nd <= 0 else state.cmd_hist[nd - 1]
+    srv_delta, srv_rate = second_order_limited(state.srv_delta, state.srv_rate,
+                                               clip(arriving, p.srv_limit), p.srv_wn,
+                                               p.srv_zeta, p.srv_rate, dt)
+    srv_delta = clip(srv_delta, p.srv_limit)
+    # F7: compensating signals: what the limits, the lag and the filter took away.
+    xi2 = state.xi2 + dt * (-p.k2f * state.xi2 + g1 * (delta_model - delta_demand))
+    xi1 = state.xi1 + dt * (-p.k1f * state.xi1 + (omega_zd - omega_zc) + state.xi2)
+    # F3: the pitch-rate command filter advanced towards the new virtual command.
+    wzd_next, wzd_dot_next = tracking_filter(omega_zd, omega_zd_dot, omega_zc, p.wf, p.q_max,
+                                             p.qd_max, dt)
+    # F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
+    # layer), driven by the measured (achieved) deflection.
+    ia, ida, ira = observer3_rates((inp.alpha - state.alpha_hat) / p.eps_a, p.obs_w, p.eps_a, p.a1o, p.b1o)
+    iw, idw, irw = observer3_rates((inp.omega - state.omega_hat) / p.eps_w, p.obs_w, p.eps_w, p.a2o, p.b2o)
+    alpha_hat = state.alpha_hat + dt * (ia + d_alpha_hat + f_alpha + inp.omega)
+    d_alpha_hat_next = d_alpha_hat + dt * (ida + state.r_alpha_hat)
+    r_alpha_hat = state.r_alpha_hat + dt * ira
+    omega_hat = state.omega_hat + dt * (iw + d_omega_hat + f_omega + g1 * inp.delta)
+    d_omega_hat_next = d_omega_hat + dt * (idw + state.r_omega_hat)
+    r_omega_hat = state.r_omega_hat + dt * irw
+
+    if fault == FAULT_NONE and not math.isfinite(
+            delta_cmd + alpha_hat + d_alpha_hat_next + omega_hat + d_omega_hat_next + wzd_next
+            + r_alpha_hat + r_omega_hat
+            + wzd_dot_next + xi1 + xi2 + srv_delta + srv_rate):
+        fault = FAULT_NON_FINITE
+    if fault != FAULT_NONE:
+        out.delta_cmd = state.last_good_delta
+        reset_state(state, inp)
+    else:
+        out.delta_cmd = delta_cmd
+        state.last_good_delta = delta_cmd
+        state.alpha_hat = alpha_hat
+        state.d_alpha_hat = d_alpha_hat_next
+        state.omega_hat = omega_hat
+        state.d_omega_hat = d_omega_hat_next
+        state.omega_zd = wzd_next
+        state.omega_zd_dot = wzd_dot_next
+        state.xi1 = xi1
+        state.xi2 = xi2
+        state.srv_delta = srv_delta
+        state.srv_rate = srv_rate
+        state.delta_f = delta_f
+        state.delta_f_dot = delta_f_dot
+        state.r_alpha_hat = r_alpha_hat
+        state.r_omega_hat = r_omega_hat
+        for i in range(N_DELAY_SLOTS - 1, 0, -1):
+            state.cmd_hist[i] = state.cmd_hist[i - 1]
+        state.cmd_hist[0] = delta_cmd
+    out.fault = fault
+    out.omega_zc = omega_zc
+    out.omega_zd = omega_zd
+    out.omega_zd_dot = omega_zd_dot
+    out.s1 = s1
+    out.s2 = s2
+    out.d_alpha_hat = d_alpha_hat
+    out.d_omega_hat = d_omega_hat
+    out.f_alpha = f_alpha
+    out.f_omega = f_omega
+    out.g1 = g1
+    out.xi1 = xi1_now
+    out.xi2 = xi2_now
+    out.delta_model = delta_model
+    out.delta_demand = delta_demand
+
+
+@njit(cache=True, error_model="numpy")
+def control_step(p, veh, state, inp, out):
+    """The law selected by CTL_MODE: 0 the paper's (``law_step``), 1 the flight law."""
+    if p.mode == 1:
+        flight_step(p, veh, state, inp, out)
+    else:
+        law_step(p, veh, state, inp, out)
+
+
+@njit(cache=True, error_model="numpy")
+def control_step_arrays(p, veh, state, inp, out):
+    """``control_step`` on the one-element record arrays (see ``law_step_arrays``)."""
+    control_step(p[0], veh[0], state[0], inp[0], out[0])
+
+
+@njit(cache=True, error_model="numpy")
+def control_reset(p, state, inp):
+    """Re-initialise the selected law from the measurement (bumpless for the flight law)."""
+    if p.mode == 1:
+        flight_reset(p, state, inp)
+    else:
+        reset_state(state, inp)

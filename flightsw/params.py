@@ -58,11 +58,32 @@ PARAMS: tuple[ParamSpec, ...] = (
     # Guards of the law.
     ParamSpec("CTL_G1_MIN", 1.0, "1/s^2", 1e-3, 1e3, "smallest pitch authority g1 the law divides by"),
     ParamSpec("CTL_DLT_LIM", 20.0, "deg", 1.0, 1e4, "elevator command limit applied by the law"),
+    # Law selection: the paper's law (Eqs. 32, 38-45 as printed) or the flight law
+    # (docs/control.md, "Flight law"): same observers, backstepping and filter, made to fly
+    # the vehicle's own actuator.
+    ParamSpec("CTL_MODE", 1.0, "enum", 0.0, 1.0, "0: paper law (ideal reproduction); 1: flight law"),
+    # Flight law (CTL_MODE = 1). Gains from the bandwidth budget (hmw margins).
+    ParamSpec("FLT_K1", 6.0, "rad/s", 0.1, 100.0, "alpha loop: linear gain inside the layer (bandwidth)"),
+    ParamSpec("FLT_K2", 12.0, "rad/s", 0.1, 200.0, "pitch-rate loop: linear gain inside the layer"),
+    ParamSpec("FLT_L1", 0.01, "rad", 1e-5, 1.0, "alpha loop: layer of the homogeneous terms"),
+    ParamSpec("FLT_L2", 0.05, "rad/s", 1e-5, 10.0, "pitch-rate loop: layer of the homogeneous terms"),
+    ParamSpec("FLT_WF", 40.0, "rad/s", 1.0, 500.0, "pitch-rate command filter natural frequency"),
+    ParamSpec("FLT_Q_MAX", 2.0, "rad/s", 0.05, 10.0, "pitch-rate command magnitude limit"),
+    ParamSpec("FLT_QD_MAX", 2.5, "rad/s^2", 0.1, 100.0, "pitch-rate command rate limit"),
+    ParamSpec("FLT_WFE", 100.0, "rad/s", 1.0, 1000.0, "elevator command filter natural frequency"),
+    ParamSpec("FLT_LEAD", 0.5, "1", 0.0, 2.0, "share of the servo lag and delay the elevator lead cancels"),
+    ParamSpec("FLT_OBS_W", 120.0, "rad/s", 1.0, 1000.0, "observers: bandwidth (triple pole inside the layer)"),
+    ParamSpec("FLT_G1_SCALE", 0.92, "1", 0.2, 2.0, "elevator effectiveness the law designs with, share of the model's"),
+    ParamSpec("FLT_EPS_A", 0.002, "rad", 1e-6, 1.0, "alpha observer: layer of the homogeneous terms"),
+    ParamSpec("FLT_EPS_W", 0.02, "rad/s", 1e-6, 10.0, "pitch-rate observer: layer of the homogeneous terms"),
+    ParamSpec("FLT_RATE_USE", 0.9, "1", 0.1, 1.0, "share of the elevator rate limit the law plans with"),
+    ParamSpec("FLT_DELAY_TK", 1.0, "ticks", 0.0, 4.0, "transport delay of the elevator command, in control ticks"),
     # Morph manager.
     ParamSpec("MRPH_TS", 8.0, "s", 0.5, 100.0, "morph duration Ts of chi = t / Ts"),
     ParamSpec("MRPH_ENABLE", 1.0, "bool", 0.0, 1.0, "1: run the morph schedule; 0: hold the wings"),
 )
 SPECS = {p.name: p for p in PARAMS}
+INTEGER_UNITS = ("enum", "bool", "ticks")
 assert all(len(p.name) <= 16 for p in PARAMS)
 
 
@@ -86,6 +107,8 @@ class ParameterSet:
             raise ParameterError(name, f"value {value} is not finite")
         if not spec.minimum <= value <= spec.maximum:
             raise ParameterError(name, f"value {value} {spec.unit} outside [{spec.minimum}, {spec.maximum}]")
+        if spec.unit in INTEGER_UNITS and value != int(value):
+            raise ParameterError(name, f"value {value} is not a whole number ({spec.unit})")
         return value
 
     def set(self, name: str, value: float) -> None:
@@ -114,6 +137,12 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("k1", "f8"), ("k2", "f8"), ("eps1", "f8"), ("a1o", "f8"), ("b1o", "f8"),
     ("k3", "f8"), ("k4", "f8"), ("eps2", "f8"), ("a2o", "f8"), ("b2o", "f8"),
     ("g1_min", "f8"), ("delta_limit", "f8"),
+    ("mode", "i8"), ("k1f", "f8"), ("k2f", "f8"), ("l1f", "f8"), ("l2f", "f8"), ("wf", "f8"),
+    ("q_max", "f8"), ("qd_max", "f8"), ("obs_w", "f8"), ("eps_a", "f8"), ("eps_w", "f8"),
+    ("delay_ticks", "i8"),
+    # The onboard actuator model (nominal elevator servo of the vehicle file).
+    ("srv_wn", "f8"), ("srv_zeta", "f8"), ("srv_rate", "f8"), ("srv_limit", "f8"),
+    ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"),
 ])
 
 _RECORD_MAP = {
@@ -122,12 +151,26 @@ _RECORD_MAP = {
     "k1": "DOB_K1", "k2": "DOB_K2", "eps1": "DOB_EPS1", "a1o": "DOB_A1", "b1o": "DOB_B1",
     "k3": "DOB_K3", "k4": "DOB_K4", "eps2": "DOB_EPS2", "a2o": "DOB_A2", "b2o": "DOB_B2",
     "g1_min": "CTL_G1_MIN",
+    "k1f": "FLT_K1", "k2f": "FLT_K2", "l1f": "FLT_L1", "l2f": "FLT_L2", "wf": "FLT_WF",
+    "q_max": "FLT_Q_MAX", "qd_max": "FLT_QD_MAX", "obs_w": "FLT_OBS_W", "eps_a": "FLT_EPS_A", "eps_w": "FLT_EPS_W", "wfe": "FLT_WFE", "lead": "FLT_LEAD", "g1_scale": "FLT_G1_SCALE",
 }
+LAW_MODES = {"paper": 0, "flight": 1}
 
 
-def write_law_record(params: ParameterSet, rec: np.ndarray) -> None:
-    """Copy the law's parameters into its (preallocated) record, in SI units."""
+def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
+    """Copy the law's parameters and the onboard actuator model (``vehicle``: the nominal
+    ``link.vehicle.VehicleData``) into the law's (preallocated) record, in SI units."""
     r = rec[0]
     for field, name in _RECORD_MAP.items():
         r[field] = params[name]
     r["delta_limit"] = math.radians(params["CTL_DLT_LIM"])
+    r["mode"] = int(params["CTL_MODE"])
+    r["delay_ticks"] = int(round(params["FLT_DELAY_TK"]))
+    r["srv_wn"] = vehicle.elevator_wn_rad_s
+    r["srv_zeta"] = vehicle.elevator_zeta
+    r["srv_rate"] = params["FLT_RATE_USE"] * vehicle.elevator_rate_limit_rad_s
+    r["srv_limit"] = min(vehicle.elevator_limit_rad, r["delta_limit"])
+
+
+def law_mode_name(params: ParameterSet) -> str:
+    return "flight" if int(params["CTL_MODE"]) == LAW_MODES["flight"] else "paper"

@@ -8,17 +8,18 @@ import numpy as np
 import pytest
 
 from flightsw.control import AttitudeController
-from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, filter_rate, sig
+from flightsw.laws import (FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, capped_sig, filter_rate, homogeneous,
+                           sig)
 from flightsw.onboard_model import onboard_terms
-from flightsw.params import PARAMS, ParameterSet
+from flightsw.params import LAW_MODES, PARAMS, ParameterSet
 from link.errors import ParameterError
 from link.vehicle import load_vehicle, vehicle_record
 
 VEH = load_vehicle()
 
 
-def _controller(variant="fixed-time"):
-    c = AttitudeController(VEH, ParameterSet.for_variant(variant))
+def _controller(variant="fixed-time", law="paper"):
+    c = AttitudeController(VEH, ParameterSet.for_variant(variant, {"CTL_MODE": LAW_MODES[law]}))
     i = c.inputs[0]
     i["alpha"], i["omega"], i["theta"], i["v"] = math.radians(6), 0.05, math.radians(5), 2400.0
     i["delta"], i["chi1"], i["chi2"] = math.radians(6), 0.3, 0.3
@@ -92,8 +93,9 @@ def test_observer_recovers_a_known_disturbance():
     assert c.outputs[0]["d_omega_hat"] == pytest.approx(-1.2, rel=1e-3)
 
 
-def test_low_authority_gives_safe_output_and_reset():
-    c = _controller()
+@pytest.mark.parametrize("law", ["paper", "flight"])
+def test_low_authority_gives_safe_output_and_reset(law):
+    c = _controller(law=law)
     c.step()
     last = c.outputs[0]["delta_cmd"]
     c.inputs[0]["v"] = 1.0          # dynamic pressure ~ 0: no authority
@@ -103,8 +105,9 @@ def test_low_authority_gives_safe_output_and_reset():
     assert c.state[0]["initialized"] == 0
 
 
-def test_non_finite_input_is_never_propagated():
-    c = _controller()
+@pytest.mark.parametrize("law", ["paper", "flight"])
+def test_non_finite_input_is_never_propagated(law):
+    c = _controller(law=law)
     c.step()
     last = c.outputs[0]["delta_cmd"]
     c.inputs[0]["alpha"] = float("nan")
@@ -129,11 +132,12 @@ def test_parameters_are_checked():
     assert all(len(p.name) <= 16 and p.minimum <= p.default <= p.maximum for p in PARAMS)
 
 
-def test_step_allocates_nothing():
+@pytest.mark.parametrize("law", ["paper", "flight"])
+def test_step_allocates_nothing(law):
     """No memory is retained per step. One retained object per step would be >= 1 MB over
     20000 steps; what numba's dispatcher and the interpreter's free lists keep or release
     once (a few hundred bytes to a few kB, varying run to run) stays far under the bound."""
-    c = _controller()
+    c = _controller(law=law)
     for _ in range(1000):
         c.step()
     gc.collect()
@@ -148,3 +152,58 @@ def test_step_allocates_nothing():
     diffs = after.filter_traces(ours).compare_to(before.filter_traces(ours), "filename")
     grown = sum(s.size_diff for s in diffs if s.size_diff > 0)
     assert grown < 64 * 1024, f"{grown} bytes retained over 20000 steps"
+
+
+# --- the flight law (CTL_MODE = 1) -------------------------------------------------------
+
+def test_flight_law_homogeneous_terms_are_linear_inside_the_layer_and_continuous():
+    k, layer = 6.0, 0.01
+    assert homogeneous(0.004, k, layer, 5 / 9, 9 / 5, 0.5) == pytest.approx(k * 0.004)
+    for r1, r2 in ((5 / 9, 9 / 5), (5 / 9, 5 / 9), (1.0, 1.0)):
+        inside = homogeneous(layer * (1 - 1e-9), k, layer, r1, r2, 0.5)
+        outside = homogeneous(layer * (1 + 1e-9), k, layer, r1, r2, 0.5)
+        assert outside == pytest.approx(inside, rel=1e-6)
+        z = 30.0        # the paper's shape outside: z^r1 and z^r2 with z = |v| / layer
+        assert homogeneous(-z * layer, k, layer, r1, r2, 0.5) == pytest.approx(
+            -k * layer * 0.5 * (z ** r1 + z ** r2))
+    assert homogeneous(0.5, k, layer, 1.0, 1.0, 0.5) == pytest.approx(k * 0.5)   # backstepping: k v
+    assert capped_sig(0.3, 0.6) == 0.3 and capped_sig(-4.0, 0.5) == pytest.approx(-2.0)
+
+
+def test_flight_law_first_command_is_the_held_deflection():
+    """Bumpless start: whatever the error, the first command is the deflection the actuator
+    holds, and the compensated errors start at zero; the same after a re-initialisation."""
+    c = _controller(law="flight")
+    c.inputs[0]["alpha"] = math.radians(9.0)        # 4 deg off the reference
+    c.step()
+    o = c.outputs[0]
+    assert o["delta_cmd"] == pytest.approx(c.inputs[0]["delta"], abs=1e-9)
+    assert o["xi1"] == pytest.approx(o["s1"]) and o["xi2"] == 0.0
+    c.inputs[0]["delta"] = math.radians(3.0)
+    c.reset()
+    c.step()
+    assert c.outputs[0]["delta_cmd"] == pytest.approx(math.radians(3.0), abs=1e-9)
+
+
+def test_flight_law_commands_respect_the_servo_limits():
+    """A demand far beyond the travel: the command stays within the travel and moves no
+    faster than the servo can follow, while the unlimited demand is beyond the travel."""
+    c = _controller(law="flight")
+    c.step()
+    c.inputs[0]["alpha_c"] = math.radians(40.0)
+    prev = c.outputs[0]["delta_cmd"]
+    lim = VEH.elevator_limit_rad
+    worst_rate = 0.0
+    for _ in range(400):
+        c.step()
+        d = c.outputs[0]["delta_cmd"]
+        assert abs(d) <= lim + 1e-12
+        worst_rate = max(worst_rate, abs(d - prev) / 1e-3)
+        prev = d
+    assert abs(c.outputs[0]["delta_demand"]) > lim
+    assert worst_rate < 2.0 * VEH.elevator_rate_limit_rad_s
+
+
+def test_ctl_mode_is_a_whole_number():
+    with pytest.raises(ParameterError, match="whole number"):
+        ParameterSet({"CTL_MODE": 0.5})

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from flightsw.control import AttitudeController
-from flightsw.laws import law_step
+from flightsw.laws import control_step
 from flightsw.params import ParameterSet
 from link.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step
@@ -34,7 +34,7 @@ FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
 @njit(cache=True)
 def _law_loop(p, veh, s, i, o, n):
     for _ in range(n):
-        law_step(p[0], veh[0], s[0], i[0], o[0])
+        control_step(p[0], veh[0], s[0], i[0], o[0])
 
 
 @njit(cache=True)

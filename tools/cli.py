@@ -92,6 +92,31 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_margins(args) -> int:
+    import warnings
+
+    from tools.margins import margins_table, plot
+
+    out = Path(args.out) if args.out else _timestamp_dir("margins-")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HmwError(f"--out: cannot create {str(out)!r}: {exc.strerror}") from None
+    servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")        # python-control's notes on its numerics
+        rows, loops = margins_table(args.controller, rate_hz=args.rate, **servo)
+    print(f"{'chi':>4} {'u':>5} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} {'w180 rad/s':>10} {'closed loop':>12}")
+    for m in rows:
+        print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.gain_margin_db:>7.1f} {m.phase_margin_deg:>7.1f} "
+              f"{m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} {m.phase_crossover_rad_s:>10.1f} "
+              f"{'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
+    plot(rows, loops, out / "margins.png")
+    (out / "margins.json").write_text(json.dumps([m.__dict__ for m in rows], indent=1))
+    print(f"-> {out}/margins.png, margins.json")
+    return 0
+
+
 def cmd_trim(args) -> int:
     from tools.trim_report import print_trim_report
 
@@ -152,6 +177,9 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
                        help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
     if node in (None, "fsw"):
         p.add_argument("--controller", choices=CONTROLLERS, default="fixed-time", help="control law variant (default: fixed-time)")
+        p.add_argument("--law", choices=("flight", "paper"), default="flight",
+                       help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
+                            "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)")
         p.add_argument("--mavlink", default="udpout:127.0.0.1:14550", metavar="URL",
                        help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
                             "(default: udpout:127.0.0.1:14550, where ground stations listen)")
@@ -230,7 +258,7 @@ def cmd_fsw(args) -> int:
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
         ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink),
-        dispersion=args.dispersion, inject=args.inject, stuck_samples=args.stuck_samples))
+        dispersion=args.dispersion, inject=args.inject, stuck_samples=args.stuck_samples, law=args.law))
 
 
 def _mavlink_url(url: str) -> str:
@@ -339,7 +367,8 @@ def cmd_run(args) -> int:
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink, "--stuck-samples", str(args.stuck_samples), *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
+                      extra_fsw=["--mavlink", args.mavlink, "--stuck-samples", str(args.stuck_samples),
+                                 "--law", args.law, *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
                       inject=args.inject,
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
@@ -380,6 +409,20 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Trim of the vehicle at V0 over chi and alpha, and the control-authority budget.")
     t.add_argument("--vehicle", metavar="FILE", default=None, help="vehicle data file (default: the packaged one)")
     t.set_defaults(func=cmd_trim)
+
+    mg = sub.add_parser("margins", help="stability margins of the flight law, loop broken at the elevator command",
+                        description=(
+                            "Linearise the sampled closed loop (plant with the elevator servo, one-sample "
+                            "delay, zero-order hold, the whole flight law) about trim at chi = 0 and 1 and "
+                            "at +-40 %% aerodynamic uncertainty, and print gain, phase and delay margins "
+                            "(python-control); writes DIR/margins.png (Bode and Nichols) and margins.json."))
+    mg.add_argument("--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time", help="variant (default: fixed-time)")
+    mg.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate (default: 1000)")
+    mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                    help="the plant's servo natural frequency (default: the vehicle file's)")
+    mg.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS)
+    mg.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/margins-<timestamp>/)")
+    mg.set_defaults(func=cmd_margins)
 
     f = sub.add_parser("run", help="fly one scenario as three processes (hub, plant, flight software) over CAN",
                        description=(

@@ -2,7 +2,7 @@
 compiled loop.
 
 This module only composes: it calls ``plant_sim.dynamics.rk4_step``, ``plant_sim.sensors.
-measure`` and ``flightsw.laws.law_step`` (the same functions the two processes call), with
+measure`` and ``flightsw.laws.control_step`` (the same functions the two processes call), with
 the sampling of the chosen mode:
 - ideal: the law runs at every integration step (10 kHz), sees the exact states, and its
   command is applied at once; the elevator follows the command exactly;
@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from flightsw.guidance import alpha_reference, morph_command
-from flightsw.laws import law_step
+from flightsw.laws import control_step
 from flightsw.onboard_model import onboard_terms
 from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2,
                                 IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step,
@@ -73,7 +73,7 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
             law_in.alpha_c = a_c
             law_in.alpha_c_dot = a_c_dot
             law_in.dt = ctrl_div * dt
-            law_step(law_p, veh_nom, law_s, law_in, law_out)
+            control_step(law_p, veh_nom, law_s, law_in, law_out)
             chi_cmd = morph_command(t, morph_ts, morph_enabled)
             if delay == 1:
                 delta_applied = delta_pending

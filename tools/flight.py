@@ -333,6 +333,7 @@ class Flight:
         summary = {
             "schema": 1, "mode": s.mode, "rate_hz": s.rate_hz, "duration_s": s.duration_s,
             "scenario": s.scenario, "case": s.case, "case_name": case.name, "controller": s.controller,
+            "law": "paper" if int(fsw.get("params", {}).get("CTL_MODE", 1)) == 0 else "flight",
             "uncertainty": uncertainty, "completed": completed, "reason": reason,
             "pids": {n: p.pid for n, p in self.procs.items()},
             "exit_codes": {n: p.returncode for n, p in self.procs.items()},
@@ -461,7 +462,8 @@ def print_summary(summary: dict, out: Path) -> None:
     fmt = lambda v, spec: format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"  # noqa: E731
     lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
     rows = [
-        ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']}, "
+        ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']} "
+                   f"({summary['law']} law), "
                    f"u = {summary['uncertainty']:+g}, {summary['mode']} at {summary['rate_hz']:g} Hz"),
         ("result", "completed" if summary["completed"] else f"NOT COMPLETED: {summary.get('reason')}"),
         ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "

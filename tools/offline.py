@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
-from flightsw.params import ParameterSet, LAW_PARAMS_DTYPE, write_law_record
+from flightsw.params import LAW_MODES, LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.scenarios import DURATION_S, STEP_S
 from link.vehicle import VehicleData, load_vehicle, vehicle_record
 from plant_sim import setup
@@ -52,6 +52,7 @@ class RunSpec:
     alpha_bias_deg: float = 0.0
     omega_bias_deg_s: float = 0.0
     delta_limit_deg: float | None = None      # realistic: elevator travel, instead of the vehicle's
+    law: str | None = None                    # "paper" or "flight"; default: paper ideal, flight realistic
 
 
 @dataclass
@@ -64,7 +65,7 @@ class RunResult:
     params: dict
 
     def to_json(self) -> dict:
-        return {"case": self.spec.case, "controller": self.spec.controller,
+        return {"case": self.spec.case, "controller": self.spec.controller, "law": law_of(self.spec),
                 "uncertainty": self.spec.uncertainty, "params": self.params,
                 "inputs": {k: v for k, v in asdict(self.spec).items() if k != "params"},
                 "metrics": self.metrics}
@@ -87,8 +88,14 @@ def dispersion_of(spec: RunSpec) -> dict:
     return d
 
 
+def law_of(spec: RunSpec) -> str:
+    """The law a run flies: the spec's, else the paper's in the ideal loop (the
+    reproduction) and the flight law in the realistic one."""
+    return spec.law or ("flight" if spec.realistic else "paper")
+
+
 def law_parameters(spec: RunSpec) -> ParameterSet:
-    overrides = {"MRPH_TS": spec.ts_s}
+    overrides = {"MRPH_TS": spec.ts_s, "CTL_MODE": LAW_MODES[law_of(spec)]}
     if not spec.realistic:
         overrides["CTL_DLT_LIM"] = IDEAL_DELTA_LIMIT_DEG
     overrides.update(spec.params)
@@ -101,7 +108,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     veh_true = vehicle_record(veh, aero_scale=spec.aero_scales or 1.0 + spec.uncertainty)
     params = law_parameters(spec)
     law_p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
-    write_law_record(params, law_p)
+    write_law_record(params, law_p, veh)
     law_s = np.zeros(1, dtype=LAW_STATE_DTYPE)
     law_in = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
     law_out = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
