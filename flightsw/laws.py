@@ -38,9 +38,14 @@ LAW_STATE_DTYPE = np.dtype([
     ("omega_zd", "f8"), ("initialized", "i8"), ("last_good_delta", "f8"),
     # Flight law only: command filter of the pitch rate (omega_zd above and its rate),
     # the onboard servo model (deflection and rate), compensating signals, command history.
-    ("omega_zd_dot", "f8"), ("srv_delta", "f8"), ("srv_rate", "f8"), ("xi1", "f8"), ("xi2", "f8"),
-    ("delta_f", "f8"), ("delta_f_dot", "f8"), ("r_alpha_hat", "f8"), ("r_omega_hat", "f8"),
-    ("cmd_hist", "f8", (N_DELAY_SLOTS,)),
+    # Each filter and servo model twice: with the limits (what will happen) and without
+    # (what the law asked for); the compensating signals are split the same way.
+    ("omega_zd_dot", "f8"), ("wzu", "f8"), ("wzu_dot", "f8"),
+    ("delta_f", "f8"), ("delta_f_dot", "f8"), ("dfu", "f8"), ("dfu_dot", "f8"),
+    ("srv_delta", "f8"), ("srv_rate", "f8"), ("sru", "f8"), ("sru_rate", "f8"),
+    ("cmd_hist", "f8", (N_DELAY_SLOTS,)), ("cmu_hist", "f8", (N_DELAY_SLOTS,)),
+    ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"),
+    ("r_alpha_hat", "f8"), ("r_omega_hat", "f8"),
 ])
 LAW_OUTPUTS_DTYPE = np.dtype([
     ("delta_cmd", "f8"), ("omega_zc", "f8"), ("omega_zd", "f8"), ("omega_zd_dot", "f8"),
@@ -48,7 +53,8 @@ LAW_OUTPUTS_DTYPE = np.dtype([
     ("f_alpha", "f8"), ("f_omega", "f8"), ("g1", "f8"), ("fault", "i8"),
     # Flight law only (0 in the paper law): compensating signals, the servo model's
     # predicted deflection, the unlimited command.
-    ("xi1", "f8"), ("xi2", "f8"), ("delta_model", "f8"), ("delta_demand", "f8"),
+    ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"), ("delta_model", "f8"),
+    ("delta_demand", "f8"),
 ])
 
 FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
@@ -273,11 +279,11 @@ def tracking_filter(q, q_dot, target, wn, magnitude_limit, rate_limit, dt):
 @njit(cache=True, error_model="numpy")
 def flight_reset(p, state, inp):
     """Bumpless (re-)start from the measured state and the deflection the actuator holds:
-    observers at the measurement; the pitch-rate command filter at the measured rate; the
-    servo model and the command history at the measured deflection; the compensating
-    signals at the present errors, so the compensated errors v1 = v2 = 0; the pitch
-    disturbance estimate at the value that makes the first command the held deflection
-    (d_omega_hat is set on the first step, when f_omega and g1 are known)."""
+    observers at the measurement; the pitch-rate command filters at the measured rate; the
+    elevator filters, servo models and command histories at the measured deflection; the
+    compensating signals at the present errors (xi1 = s1, so the compensated errors
+    v1 = v2 = 0); the pitch disturbance estimate at the value that makes the first command
+    the held deflection (set on the first step, when f_omega and g1 are known)."""
     state.alpha_hat = inp.alpha
     state.omega_hat = inp.omega
     state.d_alpha_hat = 0.0
@@ -286,21 +292,39 @@ def flight_reset(p, state, inp):
     state.r_omega_hat = 0.0
     state.omega_zd = inp.omega
     state.omega_zd_dot = 0.0
-    state.srv_delta = inp.delta
-    state.srv_rate = 0.0
-    for i in range(N_DELAY_SLOTS):
-        state.cmd_hist[i] = inp.delta
+    state.wzu = inp.omega
+    state.wzu_dot = 0.0
     state.delta_f = inp.delta
     state.delta_f_dot = 0.0
+    state.dfu = inp.delta
+    state.dfu_dot = 0.0
+    state.srv_delta = inp.delta
+    state.srv_rate = 0.0
+    state.sru = inp.delta
+    state.sru_rate = 0.0
+    for i in range(N_DELAY_SLOTS):
+        state.cmd_hist[i] = inp.delta
+        state.cmu_hist[i] = inp.delta
     state.xi1 = inp.alpha - inp.alpha_c
     state.xi2 = 0.0
-    state.last_good_delta = inp.delta
+    state.xi1s = 0.0
+    state.xi2s = 0.0
     state.initialized = 0
+
+
+UNLIMITED = 1e9
+
+
+@njit(cache=True, error_model="numpy")
+def _push(hist, value):
+    for i in range(N_DELAY_SLOTS - 1, 0, -1):
+        hist[i] = hist[i - 1]
+    hist[0] = value
 
 
 @njit(cache=True, error_model="numpy")
 def flight_step(p, veh, state, inp, out):
-    """One step of the flight law (docs/control.md, "Flight law", Eqs. F1-F9)."""
+    """One step of the flight law (docs/control.md, "Flight law", Eqs. F0-F8)."""
     dt = inp.dt
     first = state.initialized == 0
     if first:
@@ -318,49 +342,58 @@ def flight_step(p, veh, state, inp, out):
     d_omega_hat = state.d_omega_hat
     w1 = p.a1 / (p.a1 + p.c1) if p.a1 + p.c1 > 0.0 else 0.5
     w2 = p.a2 / (p.a2 + p.c2) if p.a2 + p.c2 > 0.0 else 0.5
+    xi1s_now, xi2s_now = state.xi1s, state.xi2s
+    xi1, xi2 = state.xi1 + xi1s_now, state.xi2 + xi2s_now
 
     # F1-F2: alpha loop on the compensated error v1 = s1 - xi1.
-    xi1_now = state.xi1
-    xi2_now = state.xi2
     s1 = inp.alpha - inp.alpha_c
-    v1 = s1 - state.xi1
+    v1 = s1 - xi1
     omega_zc = -(f_alpha - inp.alpha_c_dot + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
-                 + p.k1f * state.xi1 + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
-    # F3: the command filter's present output (magnitude- and rate-limited second order).
+                 + p.k1f * state.xi1 + p.lam1 * state.xi1s + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
+    # F3: the pitch-rate command filter's present output (limited), and its unlimited twin.
     omega_zd = state.omega_zd
     omega_zd_dot = state.omega_zd_dot
     # F4-F5: pitch-rate loop on v2 = s2 - xi2, cross term v1 (Farrell et al. 2009).
     s2 = inp.omega - omega_zd
-    v2 = s2 - state.xi2
+    v2 = s2 - xi2
     demand = (f_omega - omega_zd_dot + homogeneous(v2, p.k2f, p.l2f, p.r1, p.r2, w2)
-              + p.k2f * state.xi2 + v1 + d_omega_hat + p.b2 * saturate(v2 / p.l2f))
+              + p.k2f * state.xi2 + p.lam2 * state.xi2s + v1 + d_omega_hat + p.b2 * saturate(v2 / p.l2f))
     fault = FAULT_NONE
     if not (g1 > p.g1_min):
         fault = FAULT_LOW_G1
     delta_demand = -demand / g1 if fault == FAULT_NONE else state.last_good_delta
-    # F6: the elevator command filter (the servo's travel and rate limits), then the lead
-    # that cancels the servo's lag and the transport delay at low frequency.
+    # F6: the elevator command filter (the servo's travel and rate limits) and the lead that
+    # cancels part of the servo's lag, the transport delay and half a hold; the same
+    # without the limits.
+    lag_s = 2.0 * p.srv_zeta / p.srv_wn + (p.delay_ticks + 0.5) * dt
     delta_f, delta_f_dot = tracking_filter(state.delta_f, state.delta_f_dot, delta_demand, p.wfe,
                                            p.srv_limit, p.srv_rate, dt)
-    # Low-frequency lag: the servo's 2 zeta / wn, the transport delay and half a hold.
-    lag_s = 2.0 * p.srv_zeta / p.srv_wn + (p.delay_ticks + 0.5) * dt
+    dfu, dfu_dot = tracking_filter(state.dfu, state.dfu_dot, delta_demand, p.wfe, UNLIMITED, UNLIMITED, dt)
     delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot, p.srv_limit)
-
-    # F6: the onboard servo model, driven by the command as the servo receives it (after
-    # the transport delay): its deflection is what the law expects the elevator to do.
+    cmd_unlimited = dfu + p.lead * lag_s * dfu_dot
+    # F6: the onboard servo model, driven by each command as the servo receives it (after
+    # the transport delay): what the elevator will do, and what it would do unlimited.
     delta_model = state.srv_delta
+    delta_model_unl = state.sru
     nd = p.delay_ticks
     arriving = delta_cmd if nd <= 0 else state.cmd_hist[nd - 1]
-    srv_delta, srv_rate = second_order_limited(state.srv_delta, state.srv_rate,
-                                               clip(arriving, p.srv_limit), p.srv_wn,
-                                               p.srv_zeta, p.srv_rate, dt)
+    arriving_unl = cmd_unlimited if nd <= 0 else state.cmu_hist[nd - 1]
+    srv_delta, srv_rate = second_order_limited(state.srv_delta, state.srv_rate, arriving,
+                                               p.srv_wn, p.srv_zeta, p.srv_rate, dt)
     srv_delta = clip(srv_delta, p.srv_limit)
-    # F7: compensating signals: what the limits, the lag and the filter took away.
-    xi2 = state.xi2 + dt * (-p.k2f * state.xi2 + g1 * (delta_model - delta_demand))
-    xi1 = state.xi1 + dt * (-p.k1f * state.xi1 + (omega_zd - omega_zc) + state.xi2)
-    # F3: the pitch-rate command filter advanced towards the new virtual command.
+    sru, sru_rate = second_order_limited(state.sru, state.sru_rate, arriving_unl, p.srv_wn,
+                                         p.srv_zeta, UNLIMITED, dt)
+    # F3: both pitch-rate command filters advanced towards the new virtual command.
     wzd_next, wzd_dot_next = tracking_filter(omega_zd, omega_zd_dot, omega_zc, p.wf, p.q_max,
                                              p.qd_max, dt)
+    wzu_next, wzu_dot_next = tracking_filter(state.wzu, state.wzu_dot, omega_zc, p.wf, UNLIMITED,
+                                             UNLIMITED, dt)
+    # F7: compensating signals. The linear part (lag of the servo, the delay and the filters)
+    # decays at the loop's gain; the part the limits took away at the slower lam1, lam2.
+    xi2l = state.xi2 + dt * (-p.k2f * state.xi2 + g1 * (delta_model_unl - delta_demand))
+    xi2s = state.xi2s + dt * (-p.lam2 * state.xi2s + g1 * (delta_model - delta_model_unl))
+    xi1l = state.xi1 + dt * (-p.k1f * state.xi1 + (state.wzu - omega_zc) + state.xi2)
+    xi1s = state.xi1s + dt * (-p.lam1 * state.xi1s + (omega_zd - state.wzu) + state.xi2s)
     # F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
     # layer), driven by the measured (achieved) deflection.
     ia, ida, ira = observer3_rates((inp.alpha - state.alpha_hat) / p.eps_a, p.obs_w, p.eps_a, p.a1o, p.b1o)
@@ -373,9 +406,9 @@ def flight_step(p, veh, state, inp, out):
     r_omega_hat = state.r_omega_hat + dt * irw
 
     if fault == FAULT_NONE and not math.isfinite(
-            delta_cmd + alpha_hat + d_alpha_hat_next + omega_hat + d_omega_hat_next + wzd_next
-            + r_alpha_hat + r_omega_hat
-            + wzd_dot_next + xi1 + xi2 + srv_delta + srv_rate):
+            delta_cmd + alpha_hat + d_alpha_hat_next + r_alpha_hat + omega_hat + d_omega_hat_next
+            + r_omega_hat + wzd_next + wzd_dot_next + wzu_next + wzu_dot_next + xi1l + xi1s + xi2l
+            + xi2s + srv_delta + srv_rate + sru + sru_rate + dfu + dfu_dot + delta_f + delta_f_dot):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
         out.delta_cmd = state.last_good_delta
@@ -385,21 +418,28 @@ def flight_step(p, veh, state, inp, out):
         state.last_good_delta = delta_cmd
         state.alpha_hat = alpha_hat
         state.d_alpha_hat = d_alpha_hat_next
+        state.r_alpha_hat = r_alpha_hat
         state.omega_hat = omega_hat
         state.d_omega_hat = d_omega_hat_next
+        state.r_omega_hat = r_omega_hat
         state.omega_zd = wzd_next
         state.omega_zd_dot = wzd_dot_next
-        state.xi1 = xi1
-        state.xi2 = xi2
-        state.srv_delta = srv_delta
-        state.srv_rate = srv_rate
+        state.wzu = wzu_next
+        state.wzu_dot = wzu_dot_next
         state.delta_f = delta_f
         state.delta_f_dot = delta_f_dot
-        state.r_alpha_hat = r_alpha_hat
-        state.r_omega_hat = r_omega_hat
-        for i in range(N_DELAY_SLOTS - 1, 0, -1):
-            state.cmd_hist[i] = state.cmd_hist[i - 1]
-        state.cmd_hist[0] = delta_cmd
+        state.dfu = dfu
+        state.dfu_dot = dfu_dot
+        state.srv_delta = srv_delta
+        state.srv_rate = srv_rate
+        state.sru = sru
+        state.sru_rate = sru_rate
+        state.xi1 = xi1l
+        state.xi2 = xi2l
+        state.xi1s = xi1s
+        state.xi2s = xi2s
+        _push(state.cmd_hist, delta_cmd)
+        _push(state.cmu_hist, cmd_unlimited)
     out.fault = fault
     out.omega_zc = omega_zc
     out.omega_zd = omega_zd
@@ -411,8 +451,10 @@ def flight_step(p, veh, state, inp, out):
     out.f_alpha = f_alpha
     out.f_omega = f_omega
     out.g1 = g1
-    out.xi1 = xi1_now
-    out.xi2 = xi2_now
+    out.xi1 = xi1
+    out.xi2 = xi2
+    out.xi1s = xi1s_now
+    out.xi2s = xi2s_now
     out.delta_model = delta_model
     out.delta_demand = delta_demand
 

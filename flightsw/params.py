@@ -69,11 +69,13 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FLT_L2", 0.05, "rad/s", 1e-5, 10.0, "pitch-rate loop: layer of the homogeneous terms"),
     ParamSpec("FLT_WF", 40.0, "rad/s", 1.0, 500.0, "pitch-rate command filter natural frequency"),
     ParamSpec("FLT_Q_MAX", 2.0, "rad/s", 0.05, 10.0, "pitch-rate command magnitude limit"),
-    ParamSpec("FLT_QD_MAX", 2.5, "rad/s^2", 0.1, 100.0, "pitch-rate command rate limit"),
+    ParamSpec("FLT_QD_MAX", 3.0, "rad/s^2", 0.1, 100.0, "pitch-rate command rate limit"),
     ParamSpec("FLT_WFE", 100.0, "rad/s", 1.0, 1000.0, "elevator command filter natural frequency"),
     ParamSpec("FLT_LEAD", 0.5, "1", 0.0, 2.0, "share of the servo lag and delay the elevator lead cancels"),
     ParamSpec("FLT_OBS_W", 120.0, "rad/s", 1.0, 1000.0, "observers: bandwidth (triple pole inside the layer)"),
     ParamSpec("FLT_G1_SCALE", 0.92, "1", 0.2, 2.0, "elevator effectiveness the law designs with, share of the model's"),
+    ParamSpec("FLT_LAM1", 4.5, "rad/s", 0.0, 100.0, "alpha loop: decay of what the limits took away"),
+    ParamSpec("FLT_LAM2", 6.0, "rad/s", 0.0, 200.0, "pitch-rate loop: decay of what the limits took away"),
     ParamSpec("FLT_EPS_A", 0.002, "rad", 1e-6, 1.0, "alpha observer: layer of the homogeneous terms"),
     ParamSpec("FLT_EPS_W", 0.02, "rad/s", 1e-6, 10.0, "pitch-rate observer: layer of the homogeneous terms"),
     ParamSpec("FLT_RATE_USE", 0.9, "1", 0.1, 1.0, "share of the elevator rate limit the law plans with"),
@@ -142,7 +144,7 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("delay_ticks", "i8"),
     # The onboard actuator model (nominal elevator servo of the vehicle file).
     ("srv_wn", "f8"), ("srv_zeta", "f8"), ("srv_rate", "f8"), ("srv_limit", "f8"),
-    ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"),
+    ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"), ("lam1", "f8"), ("lam2", "f8"),
 ])
 
 _RECORD_MAP = {
@@ -152,7 +154,7 @@ _RECORD_MAP = {
     "k3": "DOB_K3", "k4": "DOB_K4", "eps2": "DOB_EPS2", "a2o": "DOB_A2", "b2o": "DOB_B2",
     "g1_min": "CTL_G1_MIN",
     "k1f": "FLT_K1", "k2f": "FLT_K2", "l1f": "FLT_L1", "l2f": "FLT_L2", "wf": "FLT_WF",
-    "q_max": "FLT_Q_MAX", "qd_max": "FLT_QD_MAX", "obs_w": "FLT_OBS_W", "eps_a": "FLT_EPS_A", "eps_w": "FLT_EPS_W", "wfe": "FLT_WFE", "lead": "FLT_LEAD", "g1_scale": "FLT_G1_SCALE",
+    "q_max": "FLT_Q_MAX", "qd_max": "FLT_QD_MAX", "obs_w": "FLT_OBS_W", "eps_a": "FLT_EPS_A", "eps_w": "FLT_EPS_W", "wfe": "FLT_WFE", "lead": "FLT_LEAD", "g1_scale": "FLT_G1_SCALE", "lam1": "FLT_LAM1", "lam2": "FLT_LAM2",
 }
 LAW_MODES = {"paper": 0, "flight": 1}
 

@@ -21,11 +21,11 @@ from link.faults import parse_fault  # noqa: E402
 from link.transport import RxTable  # noqa: E402
 from tools.flight import Flight, FlightSpec  # noqa: E402
 
-FAST = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0, "quiet": True}
+QUIET = {"quiet": True}
 
 
 def _fly(out: Path, *inject: str, **kw) -> dict:
-    return Flight(FlightSpec(out=out, inject=list(inject), **FAST, **kw)).fly()
+    return Flight(FlightSpec(out=out, inject=list(inject), **QUIET, **kw)).fly()
 
 
 def _events(s: dict, kind: str) -> list[dict]:

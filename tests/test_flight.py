@@ -1,8 +1,7 @@
 """Two-process flights, back to back: hub, plant and flight software as three processes.
 
-Short flights (2 s simulated) with the fast servo of docs/results.md (600 rad/s,
-2000 deg/s), the settings at which the fixed-time law flies; bounds are generous where
-the machine's timing enters, exact where it does not (lockstep).
+Short flights (2 s simulated) of the flight law on the vehicle file's elevator servo;
+bounds are generous where the machine's timing enters, exact where it does not (lockstep).
 """
 
 import gc
@@ -29,12 +28,11 @@ from link.transport import TxFrame
 from tools.flight import Flight, FlightSpec, flight_log
 from tools.offline import RunSpec, run
 
-FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
 DURATION = 2.0
 
 
 def _fly(out: Path, **kw) -> dict:
-    spec = FlightSpec(out=out, duration_s=DURATION, quiet=True, **FAST_SERVO, **kw)
+    spec = FlightSpec(out=out, duration_s=DURATION, quiet=True, **kw)
     return Flight(spec).fly()
 
 
@@ -96,7 +94,7 @@ def test_lockstep_reruns_are_byte_identical(lockstep):
 def test_lockstep_agrees_with_the_offline_realistic_run(lockstep):
     _, a, _ = lockstep
     off = run(RunSpec(scenario=2, case="symmetric", controller="fixed-time", uncertainty=0.2,
-                      realistic=True, duration_s=DURATION, **FAST_SERVO)).metrics
+                      realistic=True, duration_s=DURATION)).metrics
     assert a["metrics"]["rms_err_deg"] == pytest.approx(off["rms_err_deg"], rel=0.10)
     assert a["metrics"]["max_abs_err_deg"] == pytest.approx(off["max_abs_err_deg"], rel=0.25)
 
@@ -122,7 +120,7 @@ def test_realtime_flight_with_generous_bounds(tmp_path):
 
 def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--duration", "60", "--out", str(tmp_path),
-                          "--quiet", "--servo-wn", "600", "--servo-rate", "2000"],
+                          "--quiet"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     t_end = time.monotonic() + 120
     while not (tmp_path / "start.json").exists():

@@ -17,8 +17,7 @@ DURATION = 3.0
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    s = Flight(FlightSpec(out=out, duration_s=DURATION, quiet=True, servo_wn_rad_s=600.0,
-                          servo_rate_deg_s=2000.0, extra_fsw=["--mavlink", "off"])).fly()
+    s = Flight(FlightSpec(out=out, duration_s=DURATION, quiet=True, extra_fsw=["--mavlink", "off"])).fly()
     return out, s
 
 

@@ -136,8 +136,11 @@ def test_servo_override_needs_realistic(capsys):
 
 
 def test_faster_servo_is_applied():
-    slow = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True))
+    """The override reaches the plant: the paper's law is lost on the vehicle's servo and
+    flies on a faster one."""
+    slow = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True,
+                       law="paper"))
     fast = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True,
-                       servo_wn_rad_s=300.0, servo_rate_deg_s=400.0))
+                       law="paper", servo_wn_rad_s=300.0, servo_rate_deg_s=400.0))
     assert slow.metrics["lost"] and not fast.metrics["lost"]
     assert fast.metrics["rms_err_deg"] < 0.2

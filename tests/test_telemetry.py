@@ -17,7 +17,6 @@ from flightsw.telemetry import NAMED_VALUES, RX_COUNTERS, Telemetry, parse_url  
 from link.errors import HmwError  # noqa: E402
 from tools.flight import Flight, FlightSpec  # noqa: E402
 
-FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
 
 
 def _free_port() -> int:
@@ -84,8 +83,7 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
     port = _free_port()
     gcs = GroundStation(port)
     gcs.start()
-    spec = FlightSpec(out=tmp_path, duration_s=12.0, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{port}"],
-                      **FAST_SERVO)
+    spec = FlightSpec(out=tmp_path, duration_s=12.0, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{port}"])
     summary = Flight(spec).fly()
     gcs.stop.set()
     gcs.done.wait(10)
@@ -108,8 +106,7 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
 
 def test_tlog_has_the_rates_of_the_table(tmp_path):
     duration = 4.0
-    spec = FlightSpec(out=tmp_path, duration_s=duration, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{_free_port()}"],
-                      **FAST_SERVO)
+    spec = FlightSpec(out=tmp_path, duration_s=duration, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{_free_port()}"])
     summary = Flight(spec).fly()
     assert summary["completed"] and summary["artifacts"]["tlog"] == "telemetry.tlog"
     log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))

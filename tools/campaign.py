@@ -19,12 +19,13 @@ table with `low`/`high` (uniform), `choices` (uniform among them) or `value` (fi
 | chi1 | uniform (right wing's travel, asymmetry) | [0.6, 1.0] |
 | noise_scale | uniform, on the sensors' noise | [0.5, 2.0] |
 | alpha_bias_deg, omega_bias_deg_s | uniform | [-0.02, 0.02], [-0.02, 0.02] |
-| servo_rate_deg_s | uniform (elevator rate limit) | [1500, 2500] |
+| servo_rate_deg_s | uniform (elevator rate limit) | [70, 90], about the vehicle file's 80 |
+| servo_wn_rad_s | uniform (elevator servo natural frequency) | [70, 90], about the vehicle file's 80 |
 | delta_limit_deg | uniform (elevator travel) | [15, 20] |
 | control_rate_hz | choice | 500, 1000, 2000 |
 
-The servo's natural frequency is fixed at 600 rad/s by default (`[dispersion.servo_wn_rad_s]`):
-the published 80 rad/s loses the vehicle in every run (docs/results.md).
+Runs fly the flight law (docs/control.md), whose onboard servo model stays the vehicle
+file's nominal one whatever the dispersed servo does.
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ DISPERSIONS: dict[str, dict] = {
     "noise_scale": {"low": 0.5, "high": 2.0},
     "alpha_bias_deg": {"low": -0.02, "high": 0.02},
     "omega_bias_deg_s": {"low": -0.02, "high": 0.02},
-    "servo_rate_deg_s": {"low": 1500.0, "high": 2500.0},
-    "servo_wn_rad_s": {"value": 600.0},
+    "servo_rate_deg_s": {"low": 70.0, "high": 90.0},
+    "servo_wn_rad_s": {"low": 70.0, "high": 90.0},
     "delta_limit_deg": {"low": 15.0, "high": 20.0},
     "control_rate_hz": {"choices": [500.0, 1000.0, 2000.0]},
 }

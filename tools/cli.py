@@ -75,6 +75,8 @@ def cmd_reproduce(args) -> int:
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
     if servo and not args.realistic:
         raise HmwError("--servo-wn/--servo-rate: only with --realistic (the ideal elevator has no servo)")
+    if args.law:
+        servo["law"] = args.law
     res = reproduce(args.scenario, args.realistic, out, args.jobs, progress=not args.quiet,
                     duration_s=args.duration, figures=not args.no_figures, servo=servo)
     print(f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
@@ -401,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
     r.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
                    help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)")
+    r.add_argument("--law", choices=("flight", "paper"), default=None,
+                   help="the law flown (default: paper in the ideal loop, the reproduction; flight with --realistic)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)

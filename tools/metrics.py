@@ -36,7 +36,20 @@ def relative_rms(d: np.ndarray, d_hat: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean((d - d_hat) ** 2)) / rms_d)
 
 
-def compute_metrics(log: np.ndarray, lost: bool, duration_s: float) -> dict:
+def rate_limit_fraction(t: np.ndarray, delta: np.ndarray, rate_limit_rad_s: float) -> float | None:
+    """Share of the samples (t >= 1 s) where the elevator moves at 98 % of its rate limit
+    or faster."""
+    late = t >= T_METRIC_START_S
+    if np.count_nonzero(late) < 3:
+        return None
+    rate = np.abs(np.diff(delta[late]) / np.diff(t[late]))
+    return float(np.mean(rate >= 0.98 * rate_limit_rad_s))
+
+
+def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
+                    rate_limit_rad_s: float | None = None) -> dict:
+    """The metrics of a run over t >= 1 s; with the servo's rate limit (realistic runs),
+    also the share of the time the elevator spends on it (rate_limit_frac)."""
     t = log[:, cl.L_T]
     err = np.degrees(log[:, cl.L_ALPHA] - log[:, cl.L_ALPHA_REF])
     late = t >= T_METRIC_START_S
@@ -59,4 +72,6 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float) -> dict:
     out["max_abs_elev_cmd_deg"] = _finite(np.degrees(np.max(np.abs(log[:, cl.L_DELTA_CMD]))))
     out["flown_s"] = float(t[-1]) if t.size else 0.0
     out["faults"] = int(np.count_nonzero(log[:, cl.L_FAULT]))
+    if rate_limit_rad_s is not None:
+        out["rate_limit_frac"] = rate_limit_fraction(t, log[:, cl.L_DELTA], rate_limit_rad_s)
     return out

@@ -130,7 +130,8 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     wall = time.perf_counter() - t0
     rows = int(np.count_nonzero(np.isfinite(log[:, cl.L_T])))
     log = log[:rows]
-    metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s)
+    metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s,
+                              rate_limit_rad_s=float(cfg[0]["delta_rate_limit"]) if spec.realistic else None)
     return RunResult(spec=spec, metrics=metrics, log=log, steps_flown=flown, wall_s=wall,
                      params=params.as_dict())
 

@@ -16,7 +16,7 @@ from tqdm import tqdm
 from link.scenarios import load_scenarios
 from tools.claims import evaluate_claims
 from tools.figures import make_figures
-from tools.offline import RunSpec, run, warm_up
+from tools.offline import RunSpec, law_of, run, warm_up
 
 METRIC_COLUMNS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s",
                   "max_abs_elev_deg", "dhat_alpha_rel_rms", "dhat_omega_rel_rms")
@@ -83,7 +83,7 @@ def _cell(v) -> str:
 
 
 def write_report(path: Path, results: dict) -> None:
-    lines = [f"# Reproduction of Fang et al. 2024 ({'realistic' if results['realistic'] else 'ideal'})", "",
+    lines = [f"# Reproduction of Fang et al. 2024 ({'realistic' if results['realistic'] else 'ideal'}, {results['law']} law)", "",
              f"Simulation wall time {results['wall_s']:.2f} s for {results['runs']} runs "
              f"({results['jobs']} worker processes).", "", "## Claims", ""]
     for name, c in results["claims"].items():
@@ -106,7 +106,9 @@ def reproduce(scenario_ids: list[int], realistic: bool, out_dir: Path, jobs: int
     t_start = time.perf_counter()
     specs = build_specs(scenario_ids, realistic, duration_s, servo=servo)
     scenarios, logs, wall = run_all(specs, jobs, progress)
-    results = {"schema": 1, "realistic": realistic, "wall_s": round(wall, 3), "runs": len(specs),
+    laws = sorted({law_of(s) for s in specs})
+    results = {"schema": 1, "realistic": realistic, "law": laws[0] if len(laws) == 1 else laws,
+               "wall_s": round(wall, 3), "runs": len(specs),
                "jobs": jobs, "scenarios": scenarios, "claims": evaluate_claims(scenarios)}
     out_dir.mkdir(parents=True, exist_ok=True)
     if figures:

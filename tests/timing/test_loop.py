@@ -73,8 +73,7 @@ def test_group_that_raises_is_counted_and_the_loop_goes_on():
 def test_realtime_flight_timing(bounds, tmp_path):
     """The issue's realtime figures (strict), or bounds no healthy machine misses."""
     d = bounds["flight_s"]
-    s = Flight(FlightSpec(out=tmp_path, mode="realtime", duration_s=d, quiet=True, servo_wn_rad_s=600.0,
-                          servo_rate_deg_s=2000.0)).fly()
+    s = Flight(FlightSpec(out=tmp_path, mode="realtime", duration_s=d, quiet=True)).fly()
     assert s["completed"], s["events"]
     assert s["ticks"] + s["deadline_misses"] >= int(d * 1000) + 1
     assert s["deadline_misses"] <= bounds["misses_per_s"] * d
