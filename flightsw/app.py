@@ -99,7 +99,7 @@ class FswNode:
         self.s = s
         _, case = resolve_case(s.scenario, s.case)
         overrides = {"MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s), "CTL_MODE": LAW_MODES[s.law],
-                     **(s.params or {})}
+                     **(s.dispersion or {}).get("params", {}), **(s.params or {})}
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)

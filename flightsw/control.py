@@ -12,9 +12,14 @@ from __future__ import annotations
 import numpy as np
 
 from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
-                          control_step_arrays)
+                          control_step_context)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
-from link.vehicle import VehicleData, vehicle_record
+from link.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
+
+# Every record of the law in one: the compiled step takes it as its only argument, which
+# halves numba's dispatch cost per call from Python against five separate arrays.
+CONTEXT_DTYPE = np.dtype([("p", LAW_PARAMS_DTYPE), ("veh", VEHICLE_DTYPE), ("state", LAW_STATE_DTYPE),
+                          ("inputs", LAW_INPUTS_DTYPE), ("outputs", LAW_OUTPUTS_DTYPE)])
 
 
 class AttitudeController:
@@ -22,11 +27,14 @@ class AttitudeController:
 
     def __init__(self, vehicle: VehicleData, params: ParameterSet):
         self._vehicle = vehicle
-        self._veh = vehicle_record(vehicle)          # nominal onboard model data
-        self._p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
-        self.state = np.zeros(1, dtype=LAW_STATE_DTYPE)
-        self.inputs = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
-        self.outputs = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
+        self._ctx = np.zeros(1, dtype=CONTEXT_DTYPE)
+        # Views of the context's records (one element each).
+        self._veh = self._ctx["veh"]
+        self._veh[0] = vehicle_record(vehicle)[0]    # nominal onboard model data
+        self._p = self._ctx["p"]
+        self.state = self._ctx["state"]
+        self.inputs = self._ctx["inputs"]
+        self.outputs = self._ctx["outputs"]
         self.params = params
         write_law_record(params, self._p, vehicle)
         # The inputs as a float64 vector (fields in flightsw.laws.INPUT_INDEX order): the
@@ -44,4 +52,4 @@ class AttitudeController:
         control_reset(self._p[0], self.state[0], self.inputs[0])
 
     def step(self) -> None:
-        control_step_arrays(*self._args)
+        control_step_context(self._ctx)

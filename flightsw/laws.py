@@ -177,13 +177,6 @@ def law_step(p, veh, state, inp, out):
     out.g1 = g1
 
 
-@njit(cache=True, error_model="numpy")
-def law_step_arrays(p, veh, state, inp, out):
-    """``law_step`` on the one-element record arrays themselves: called from Python, numba
-    types arrays faster than record scalars (1.5 us against 6 us a call)."""
-    law_step(p[0], veh[0], state[0], inp[0], out[0])
-
-
 # Index of each input field in the input record viewed as float64 (every field is f8).
 INPUT_INDEX = {name: i for i, name in enumerate(LAW_INPUTS_DTYPE.names)}
 assert all(LAW_INPUTS_DTYPE[n] == np.float64 for n in LAW_INPUTS_DTYPE.names)
@@ -469,9 +462,11 @@ def control_step(p, veh, state, inp, out):
 
 
 @njit(cache=True, error_model="numpy")
-def control_step_arrays(p, veh, state, inp, out):
-    """``control_step`` on the one-element record arrays (see ``law_step_arrays``)."""
-    control_step(p[0], veh[0], state[0], inp[0], out[0])
+def control_step_context(ctx):
+    """``control_step`` on one context array holding all five records
+    (``flightsw.control.CONTEXT_DTYPE``): one argument to type per call from Python."""
+    c = ctx[0]
+    control_step(c.p, c.veh, c.state, c.inputs, c.outputs)
 
 
 @njit(cache=True, error_model="numpy")

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from link.errors import DataFileError, HmwError
+from link.scenarios import D_ALPHA_AMP_RAD_S
 from tools.offline import RunSpec, run
 
 DISPERSIONS: dict[str, dict] = {
@@ -60,8 +61,14 @@ DISPERSIONS: dict[str, dict] = {
     "delta_limit_deg": {"low": 15.0, "high": 20.0},
     "control_rate_hz": {"choices": [500.0, 1000.0, 2000.0]},
 }
-METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s", "max_abs_elev_deg",
-           "dhat_alpha_rel_rms", "dhat_omega_rel_rms", "lost")
+METRICS = ("rms_err_deg", "max_abs_err_deg", "max_abs_err_late_deg", "settle_s", "elev_tv_deg_per_s",
+           "max_abs_elev_deg", "rate_limit_frac", "dhat_alpha_rel_rms", "dhat_omega_rel_rms", "lost")
+
+
+def d_alpha_at_start(row: dict) -> float:
+    """|d_alpha(0)| (rad/s, Eq. 64 with the run's amplitude and phase): the disturbance the
+    law meets at engagement, before its observer has seen any of it."""
+    return abs(row["d_alpha_scale"] * D_ALPHA_AMP_RAD_S * math.sin(row["d_phase_rad"]))
 
 
 def load_config(path: Path | None) -> dict[str, dict]:
@@ -98,8 +105,10 @@ def _draw(rng: np.random.Generator, d: dict) -> float:
     return float(rng.uniform(d["low"], d["high"]))
 
 
-def draw(table: dict, seed: int, i: int, controller: str, duration_s: float) -> RunSpec:
-    """Run i of the campaign: depends only on (seed, i) and the table."""
+def draw(table: dict, seed: int, i: int, controller: str, duration_s: float,
+         params: dict | None = None) -> RunSpec:
+    """Run i of the campaign: depends only on (seed, i), the table and the law's parameter
+    overrides."""
     rng = np.random.default_rng([seed, i])
     x = {name: _draw(rng, table[name]) for name in DISPERSIONS}      # fixed order
     return RunSpec(scenario=0, case=f"run {i}", controller=controller, uncertainty=0.0,
@@ -111,13 +120,13 @@ def draw(table: dict, seed: int, i: int, controller: str, duration_s: float) -> 
                    d_alpha_scale=x["d_alpha_scale"], d_omega_scale=x["d_omega_scale"],
                    d_phase_rad=x["d_phase_rad"], noise_scale=x["noise_scale"],
                    alpha_bias_deg=x["alpha_bias_deg"], omega_bias_deg_s=x["omega_bias_deg_s"],
-                   delta_limit_deg=x["delta_limit_deg"])
+                   delta_limit_deg=x["delta_limit_deg"], params=dict(params or {}))
 
 
 def inputs_of(spec: RunSpec) -> dict:
     d = asdict(spec)
     lift, drag, moment = d.pop("aero_scales")
-    d.pop("params")
+    d["params"] = json.dumps(d.pop("params"), sort_keys=True)     # the law's overrides, as text
     for k in ("scenario", "case", "uncertainty", "realistic", "disturbance", "step_s"):
         d.pop(k)
     return {**d, "aero_lift": lift - 1, "aero_drag": drag - 1, "aero_moment": moment - 1}
@@ -149,7 +158,8 @@ def _warm(_=None) -> bool:
 
 
 def campaign(n_runs: int, seed: int, workers: int | None, scheduler: str | None, controller: str,
-             table: dict, duration_s: float, batch_size: int | None = None, progress: bool = True) -> dict:
+             table: dict, duration_s: float, batch_size: int | None = None, progress: bool = True,
+             params: dict | None = None) -> dict:
     """Fly the campaign on Dask; returns {"rows": [...], "timing": {...}}."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
@@ -159,7 +169,7 @@ def campaign(n_runs: int, seed: int, workers: int | None, scheduler: str | None,
 
         if urlparse(scheduler).hostname not in ("127.0.0.1", "localhost"):
             raise HmwError(f"--scheduler: this machine's network stays on 127.0.0.1, got {scheduler!r}")
-    specs = [(i, draw(table, seed, i, controller, duration_s)) for i in range(n_runs)]
+    specs = [(i, draw(table, seed, i, controller, duration_s, params)) for i in range(n_runs)]
     cluster = None
     t0 = time.perf_counter()
     if scheduler is None:
@@ -205,10 +215,10 @@ def write_outputs(result: dict, out: Path, seed: int, command: str) -> dict:
     pq.write_table(pa.Table.from_pylist(rows), out / "runs.parquet")
     ok = [r for r in rows if not r["error"]]
     pct = {}
-    for k in ("rms_err_deg", "max_abs_err_deg", "elev_tv_deg_per_s"):
+    for k in ("rms_err_deg", "max_abs_err_deg", "max_abs_err_late_deg", "elev_tv_deg_per_s"):
         v = np.array([r[k] for r in ok if r[k] is not None and not r["lost"]], dtype=float)
         v = v[np.isfinite(v)]
-        pct[k] = {q: (float(np.percentile(v, float(q[1:]))) if v.size else None) for q in ("p50", "p90", "p99")}
+        pct[k] = {q: (float(np.percentile(v, float(q[1:]))) if v.size else None) for q in ("p50", "p90", "p95", "p99")}
     worst = sorted((r for r in ok), key=lambda r: (not r["lost"], -(r["max_abs_err_deg"] or 0.0)))[:5]
     summary = {
         "schema": 1, "command": command, "runs": len(rows), "seed": seed,
@@ -243,7 +253,9 @@ def refly_args(args, out: Path):
     keys = ("aero_lift", "aero_drag", "aero_moment", "d_alpha_scale", "d_omega_scale", "d_phase_rad", "noise_scale",
             "alpha_bias_deg", "omega_bias_deg_s", "delta_limit_deg", "alpha0_deg", "chi1", "ts_s")
     disp = out / "dispersion.json"
-    disp.write_text(json.dumps({k: r[k] for k in keys} | {"campaign": str(args.campaign), "run": args.run}))
+    params = json.loads(r.get("params") or "{}")
+    disp.write_text(json.dumps({k: r[k] for k in keys} | {"params": params, "campaign": str(args.campaign),
+                                                          "run": args.run}))
     return args, ["--dispersion", str(disp)], ["--dispersion", str(disp)]
 
 
@@ -287,8 +299,9 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
     # Which dispersion moves the error most: rank correlation with max |error|
     ok = np.isfinite(err) & ~lost
     ranks = {}
-    for name in names:
-        x = np.array([r[name] for r in rows], dtype=float)[ok]
+    derived = {"d_alpha_at_start_rad_s (derived)": np.array([d_alpha_at_start(r) for r in rows])}
+    for name in [*names, *derived]:
+        x = (derived[name] if name in derived else np.array([r[name] for r in rows], dtype=float))[ok]
         if x.size > 2 and np.ptp(x) > 0:
             rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(err[ok]))
             ranks[name] = float(np.corrcoef(rx, ry)[0, 1])
@@ -296,10 +309,19 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
              f"Command: `{summary['command']}`", "",
              f"- lost: {summary['lost']}, raised: {summary['errors']}",
              f"- {result['timing']['workers']} workers, {result['timing']['runs_per_s']:.2f} runs/s", ""]
-    lines += ["| metric | p50 | p90 | p99 |", "|---|---|---|---|"]
+    lines += ["| metric | p50 | p90 | p95 | p99 |", "|---|---|---|---|---|"]
     fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
     for k, p in summary["percentiles"].items():
-        lines.append(f"| {k} | {fmt(p['p50'])} | {fmt(p['p90'])} | {fmt(p['p99'])} |")
+        lines.append(f"| {k} | {fmt(p['p50'])} | {fmt(p['p90'])} | {fmt(p.get('p95'))} | {fmt(p['p99'])} |")
+    lines += ["", "(max_abs_err_deg over t >= 1 s, as the paper's metrics; max_abs_err_late_deg over t >= 3 s,"
+              " once an engagement transient is over.)", ""]
+    start = derived["d_alpha_at_start_rad_s (derived)"]
+    lines += ["Max |error| (t >= 1 s) by the disturbance met at engagement, |d_alpha(0)|:", "",
+              "| abs d_alpha(0) (rad/s) | runs | p50 (deg) | p95 (deg) |", "|---|---|---|---|"]
+    for lo, hi in ((0.0, 0.3), (0.3, 0.7), (0.7, 2.0)):
+        k = ok & (start >= lo) & (start < hi)
+        if k.any():
+            lines.append(f"| [{lo}, {hi}) | {int(k.sum())} | {np.median(err[k]):.3f} | {np.quantile(err[k], 0.95):.3f} |")
     lines += ["", "Spearman rank correlation of max |error| with each dispersion (the ones that drive it):", "",
               "| dispersion | rank correlation |", "|---|---|"]
     lines += [f"| {k} | {v:+.2f} |" for k, v in sorted(ranks.items(), key=lambda kv: -abs(kv[1]))]

@@ -64,6 +64,18 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _param_override(text: str) -> tuple[str, float]:
+    from flightsw.params import ParameterSet
+
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name, ParameterSet().check(name, value)
+    except HmwError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _timestamp_dir(prefix: str) -> Path:
     return Path("runs") / f"{prefix}{time.strftime('%Y%m%d-%H%M%S')}"
 
@@ -77,6 +89,8 @@ def cmd_reproduce(args) -> int:
         raise HmwError("--servo-wn/--servo-rate: only with --realistic (the ideal elevator has no servo)")
     if args.law:
         servo["law"] = args.law
+    if args.param:
+        servo["params"] = dict(args.param)
     res = reproduce(args.scenario, args.realistic, out, args.jobs, progress=not args.quiet,
                     duration_s=args.duration, figures=not args.no_figures, servo=servo)
     print(f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
@@ -336,7 +350,7 @@ def cmd_campaign(args) -> int:
     table = load_config(args.config)
     out = Path(args.out) if args.out else _timestamp_dir("campaign-")
     res = campaign(args.runs, args.seed, args.workers, args.scheduler, args.controller, table, args.duration,
-                   progress=not args.quiet)
+                   progress=not args.quiet, params=dict(args.param))
     command = " ".join(["hmw campaign", *sys.argv[2:]])
     s = write_outputs(res, out, args.seed, command)
     write_report(res, s, out)
@@ -344,7 +358,7 @@ def cmd_campaign(args) -> int:
     print(f"\n{s['runs']} runs, {s['lost']} lost, {s['errors']} raised; {t['workers']} workers, "
           f"{t['runs_per_s']:.2f} runs/s ({t['wall_s']:.1f} s)")
     for k, p in s["percentiles"].items():
-        print(f"  {k:<20} p50 {p['p50']}  p90 {p['p90']}  p99 {p['p99']}")
+        print(f"  {k:<20} p50 {p['p50']:.4g}  p90 {p['p90']:.4g}  p95 {p['p95']:.4g}  p99 {p['p99']:.4g}")
     print(f"-> {out}")
     return 0
 
@@ -403,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
     r.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
                    help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)")
+    r.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
+                   help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked")
     r.add_argument("--law", choices=("flight", "paper"), default=None,
                    help="the law flown (default: paper in the ideal loop, the reproduction; flight with --realistic)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
@@ -464,6 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--scheduler", default=None, metavar="tcp://127.0.0.1:8786", help="an existing Dask scheduler")
     c.add_argument("--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time")
     c.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    c.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
+                   help="override a law parameter in every run (e.g. FLT_QD_MAX=6), repeatable; checked")
     c.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds per run (default: 10)")
     c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -36,6 +36,9 @@ def relative_rms(d: np.ndarray, d_hat: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean((d - d_hat) ** 2)) / rms_d)
 
 
+T_LATE_S = 3.0      # realistic runs: the max error once an engagement transient is over
+
+
 def rate_limit_fraction(t: np.ndarray, delta: np.ndarray, rate_limit_rad_s: float) -> float | None:
     """Share of the samples (t >= 1 s) where the elevator moves at 98 % of its rate limit
     or faster."""
@@ -74,4 +77,6 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
     out["faults"] = int(np.count_nonzero(log[:, cl.L_FAULT]))
     if rate_limit_rad_s is not None:
         out["rate_limit_frac"] = rate_limit_fraction(t, log[:, cl.L_DELTA], rate_limit_rad_s)
+        after = t >= T_LATE_S
+        out["max_abs_err_late_deg"] = _finite(np.max(np.abs(err[after]))) if np.any(after) else None
     return out
