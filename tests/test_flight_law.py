@@ -38,3 +38,17 @@ def test_flight_law_tracks_on_the_vehicle_servo(u):
     assert m["rms_err_deg"] <= 0.06 and m["max_abs_err_deg"] <= 0.2, m
     assert m["rate_limit_frac"] < 0.05, m
     assert r.to_json()["law"] == "flight"
+
+
+@pytest.mark.parametrize("alpha0", [0.0, 3.0, 8.0, 10.0])
+def test_flight_law_recovers_from_initial_errors_at_minus_40_percent(alpha0):
+    """Scenario 3 at -40 %: up to 5 deg of initial error with the weakest elevator. With the
+    compensation of Farrell et al. as printed (the saturated part decaying at the loop
+    gains) the loop locks into a rate-limited cycle here (docs/control.md)."""
+    m = run(RunSpec(scenario=3, case="a", controller="fixed-time", uncertainty=-0.4, alpha0_deg=alpha0,
+                    realistic=True)).metrics
+    assert not m["lost"] and m["rms_err_deg"] <= 0.06 and m["max_abs_err_deg"] <= 0.2, m
+    if alpha0 == 0.0:
+        farrell = run(RunSpec(scenario=3, case="a", controller="fixed-time", uncertainty=-0.4, alpha0_deg=0.0,
+                              realistic=True, params={"FLT_LAM1": 6.0, "FLT_LAM2": 12.0, "FLT_QD_MAX": 8.0})).metrics
+        assert farrell["rms_err_deg"] > 5.0, farrell

@@ -144,3 +144,15 @@ def test_faster_servo_is_applied():
                        law="paper", servo_wn_rad_s=300.0, servo_rate_deg_s=400.0))
     assert slow.metrics["lost"] and not fast.metrics["lost"]
     assert fast.metrics["rms_err_deg"] < 0.2
+
+
+def test_param_override_is_checked_and_applied(capsys, tmp_path):
+    for bad, name in (("FLT_LAM1=nan", "FLT_LAM1"), ("NO_SUCH=1", "NO_SUCH"), ("FLT_K1", "NAME=VALUE")):
+        with pytest.raises(SystemExit) as exc:
+            main(["reproduce", "--scenario", "1", "--realistic", "--param", bad])
+        assert exc.value.code == 2 and name in capsys.readouterr().err
+    out = tmp_path / "r"
+    assert main(["reproduce", "--scenario", "1", "--realistic", "--duration", "2", "--no-figures", "--quiet",
+                 "--param", "FLT_K1=3", "--out", str(out)]) == 0
+    runs = json.loads((out / "results.json").read_text())["scenarios"]["1"]
+    assert all(r["params"]["FLT_K1"] == 3.0 and r["law"] == "flight" for r in runs)
