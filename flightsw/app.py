@@ -85,6 +85,7 @@ class FswSettings:
     start_file: Path | None = None
     params: dict | None = None
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
+    sysid: int = 1                              # MAVLink system id
     dispersion: dict | None = None              # a campaign run's (ts_s: the morph duration)
     inject: list[str] = field(default_factory=list)   # link.faults specs (the FSW's share)
     stale_periods: int = 3          # an input older than this many of its frame's periods is stale
@@ -134,7 +135,7 @@ class FswNode:
         self.completed = False
         self.sched: dict = {}
         self._worst_compute_ns = 0
-        self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz)
+        self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid)
                           if s.mavlink != "off" else None)
         self.loop_load = 0.0            # mean tick compute over the last second / period
         self.worst_cycle_us = 0.0       # worst tick compute over the last second

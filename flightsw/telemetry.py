@@ -18,7 +18,22 @@ flight time, in lockstep as in realtime.
 | SERVO_OUTPUT_RAW (elevator, both wings, as 1500 +- 500 us over their travel) | 10 Hz |
 | NAMED_VALUE_FLOAT alpha, alpha_cmd, dA_hat, dW_hat, chi_l, chi_r, delta, cyc_max_us | 10 Hz each |
 | NAMED_VALUE_INT rx_cksum, rx_length, rx_range, rx_lost, rx_repeat, rx_unknown, rx_2send (frames refused, by reason; rx_2send: backward counter steps, the sign of two senders) | 1 Hz each |
-| STATUSTEXT | one per event |
+| STATUSTEXT | one per event; a text longer than 50 characters in chunks (MAVLink 2 `id`, `chunk_seq`) |
+| AUTOPILOT_VERSION (capabilities MAVLINK2, PARAM_FLOAT, COMMAND_INT; no FTP) | at start and on request |
+
+Rates can be changed by the ground station (MAV_CMD_SET_MESSAGE_INTERVAL); every command
+(COMMAND_LONG, COMMAND_INT) addressed to this system is answered with a COMMAND_ACK: ACCEPTED
+for MAV_CMD_REQUEST_MESSAGE, SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL and
+REQUEST_AUTOPILOT_CAPABILITIES, DENIED for a message this vehicle does not send, UNSUPPORTED
+for any other command. MAVLink FTP requests are answered with a NAK at once, so a ground
+station that tries FTP first (MAVProxy) falls back to PARAM_REQUEST_LIST without waiting.
+Messages whose target_system (or target_component) is another system are ignored and
+counted (``foreign``). A HEARTBEAT from another vehicle with this system id, or another
+flight on this machine sending as the same system to the same ground station (a lock file
+per port and system id), is warned about (``sysid_conflicts``): fly it with ``--sysid``.
+
+Every packet carries the link's next sequence number (one MAVLink instance per link), so
+``mavloss.py telemetry.tlog`` reports no loss.
 
 Every message sent and received is also written to ``telemetry.tlog``: an 8-byte
 big-endian UNIX time in microseconds, then the packet, the format mavlogdump.py and
@@ -28,9 +43,11 @@ MAVExplorer read. The ground station's address is taken from the URL
 
 from __future__ import annotations
 
+import fcntl
 import os
 import socket
 import struct
+import tempfile
 import time
 from collections import deque
 from pathlib import Path
@@ -43,6 +60,21 @@ from link import protocol as pr  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 
 DEFAULT_URL = "udpout:127.0.0.1:14550"
+DEFAULT_SYSID = 1
+COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+STATUSTEXT_CHUNK = 50            # characters of one STATUSTEXT
+# AUTOPILOT_VERSION.capabilities: what this vehicle speaks (no MAVLink FTP, no missions)
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV    # 0.1.0 dev
+# periodic message kind (the slot table) -> its MAVLink message id
+_MSG_ID_OF_KIND = {"attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE, "servo": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+                   "heartbeat": mavlink.MAVLINK_MSG_ID_HEARTBEAT, "sys_status": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                   "system_time": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, "nvf": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+                   "nvi": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT}
+DEFAULT_RATES_HZ = {"attitude": 50, "servo": 10, "nvf": 10, "heartbeat": 1, "sys_status": 1, "system_time": 1, "nvi": 1}
+FREE_SLOTS = 0.25                # SET_MESSAGE_INTERVAL keeps this share of the ticks for queued messages
+_FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 129, 7     # MAVLink FTP: opcode Nak, error UnknownCommand
 NAMED_VALUES = ("alpha", "alpha_cmd", "dA_hat", "dW_hat", "chi_l", "chi_r", "delta", "cyc_max_us")
 # NAMED_VALUE_INT, 1 Hz each: frames the FSW refused, by reason (flightsw.app RX_REASONS)
 RX_COUNTERS = ("rx_cksum", "rx_length", "rx_range", "rx_lost", "rx_repeat", "rx_unknown", "rx_2send")
@@ -79,16 +111,18 @@ def parse_url(url: str) -> tuple[str, int]:
 class Telemetry:
     """The MAVLink endpoint. ``node`` is what it reports on: a RingView of the FSW."""
 
-    def __init__(self, node, url: str, tlog_path: Path | None, rate_hz: float):
+    def __init__(self, node, url: str, tlog_path: Path | None, rate_hz: float, sysid: int = DEFAULT_SYSID):
         self.node = node
         self.addr = parse_url(url)
-        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.sysid = sysid
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT)   # owns the link's seq
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
         self.gcs = self.addr            # replies go where the last request came from
         self.tlog = open(tlog_path, "wb") if tlog_path else None
         self.queue: deque = deque()     # one-off messages, sent on free slots
+        self.replies: deque = deque()   # COMMAND_ACK and FTP answers: before the queue (a GCS waits on them)
         self.events_sent = 0
         self.sent = 0
         self.received = 0
@@ -96,19 +130,33 @@ class Telemetry:
         self.params_set = 0
         self.params_refused = 0
         self.errors = 0
+        self.foreign = 0                # messages for another system or component, ignored
+        self.commands = {"accepted": 0, "denied": 0, "unsupported": 0}
+        self.ftp_refused = 0
+        self.sysid_conflicts = 0
+        self._text_id = 0               # STATUSTEXT.id of the last chunked text
         self._t0 = time.monotonic()
         self._names = [n.encode() for n in NAMED_VALUES]
         self._counter_names = [n.encode() for n in RX_COUNTERS]
         self._param_names = [p.name for p in PARAMS]
-        self.slots = self._slot_table(int(round(rate_hz)))
+        self.ticks_per_s = int(round(rate_hz))
+        self.rates_hz = dict(DEFAULT_RATES_HZ)
+        self.slots = self._slot_table(self.ticks_per_s)
+        self._lock = None
+        self._last_k = 0
 
     # --- schedule -----------------------------------------------------------------------
     def _slot_table(self, n: int) -> list:
         """For each tick of a second, the periodic message it sends (or None)."""
         slots: list = [None] * n
-        want = [("attitude", 50)] + [("servo", 10)] + [(("nvf", i), 10) for i in range(len(NAMED_VALUES))] + \
-               [("heartbeat", 1), ("sys_status", 1), ("system_time", 1)] + [(("nvi", i), 1) for i in range(len(RX_COUNTERS))]
+        r = self.rates_hz
+        want = [("attitude", r["attitude"]), ("servo", r["servo"])] + \
+               [(("nvf", i), r["nvf"]) for i in range(len(NAMED_VALUES))] + \
+               [("heartbeat", r["heartbeat"]), ("sys_status", r["sys_status"]), ("system_time", r["system_time"])] + \
+               [(("nvi", i), r["nvi"]) for i in range(len(RX_COUNTERS))]
         for kind, hz in want:
+            if hz <= 0:
+                continue
             hz = min(hz, n)
             step = n // hz
             for j in range(hz):
@@ -137,17 +185,36 @@ class Telemetry:
             if 0 <= index < len(self._param_names):
                 self.queue.append(self._param_value(index, value))
         for kind, text in self.node.new_events():
-            sev = _SEVERITY.get(kind, mavlink.MAV_SEVERITY_INFO)
-            self.queue.append(self.mav.statustext_encode(sev, text[:50].encode()))
+            self.statustext(_SEVERITY.get(kind, mavlink.MAV_SEVERITY_INFO), text)
             self.events_sent += 1
+
+    def statustext(self, severity: int, text: str) -> None:
+        """Queue one text: one STATUSTEXT (id 0) up to 50 bytes, else chunks of 50 with a
+        common nonzero id and chunk_seq 0, 1, ...; a text of a whole number of chunks gets an
+        empty last chunk, since a NUL in a chunk is what ends the text."""
+        raw = text.encode(errors="replace")
+        if len(raw) <= STATUSTEXT_CHUNK:
+            self.queue.append(self.mav.statustext_encode(severity, raw))
+            return
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)]
+        if len(chunks[-1]) == STATUSTEXT_CHUNK:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self.queue.append(self.mav.statustext_encode(severity, chunk, self._text_id, seq))
 
     def step(self, k: int) -> None:
         """Tick k of the FSW: its periodic message, or one queued message."""
+        self._last_k = k
         kind = self.slots[k % len(self.slots)]
         if kind is not None:
             self._send(self._periodic(kind, k))
-        elif self.queue:
-            self._send(self.queue.popleft())
+        elif self.replies or self.queue:
+            self.send_queued()
+
+    def send_queued(self) -> None:
+        """The oldest answer, else the oldest queued message."""
+        self._send(self.replies.popleft() if self.replies else self.queue.popleft())
 
     def _periodic(self, kind, k: int):
         n = self.node
@@ -177,6 +244,7 @@ class Telemetry:
 
     def _send(self, msg) -> None:
         buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF      # what MAVLink.send does after pack
         try:
             self.sock.sendto(buf, self.gcs)
         except OSError:
@@ -206,7 +274,17 @@ class Telemetry:
             self.received += 1
             if self.tlog is not None:
                 self.tlog.write(_TLOG_HEADER.pack(int(time.time() * 1e6)) + m.get_msgbuf())
-            if t == "PARAM_REQUEST_LIST":
+            if t == "HEARTBEAT":
+                self._heartbeat_in(m)
+                continue
+            if not self._for_us(m):
+                self.foreign += 1
+                continue
+            if t in ("COMMAND_LONG", "COMMAND_INT"):
+                self._command(m)
+            elif t == "FILE_TRANSFER_PROTOCOL":
+                self._ftp_nak(m)
+            elif t == "PARAM_REQUEST_LIST":
                 for i in range(len(self._param_names)):
                     self.queue.append(self._param_value(i))
             elif t == "PARAM_REQUEST_READ":
@@ -215,6 +293,123 @@ class Telemetry:
                     self.queue.append(self._param_value(i))
             elif t == "PARAM_SET":
                 self._param_set(m.param_id, m.param_value)
+
+    def _for_us(self, m) -> bool:
+        """A message with a target is ours when it names this system (or 0, broadcast) and
+        our component (or 0)."""
+        ts = getattr(m, "target_system", 0)
+        tc = getattr(m, "target_component", 0)
+        return ts in (0, self.sysid) and tc in (0, COMPONENT)
+
+    def _heartbeat_in(self, m) -> None:
+        """A HEARTBEAT from another vehicle with our system id: two vehicles on one id."""
+        if m.get_srcSystem() != self.sysid or m.type == mavlink.MAV_TYPE_GCS \
+                or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return
+        self.sysid_conflicts += 1
+        if self.sysid_conflicts == 1:
+            self.warn(f"another vehicle sends HEARTBEATs as system {self.sysid}: fly one with --sysid")
+
+    def warn(self, text: str) -> None:
+        print(f"telemetry: warning: {text}", flush=True)
+        self.statustext(mavlink.MAV_SEVERITY_WARNING, f"sysid: {text}")
+
+    def take_sysid_lock(self) -> None:
+        """One flight per (ground-station port, system id) on this machine: a lock file held
+        while the telemetry runs; a second flight warns (the lock goes with the process)."""
+        path = Path(tempfile.gettempdir()) / f"hmw-mavlink-{self.addr[1]}-sys{self.sysid}.lock"
+        try:
+            f = open(path, "a+")
+        except OSError:
+            return
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            other = f.read().strip() or "?"
+            f.close()
+            self.sysid_conflicts += 1
+            self.warn(f"another flight (pid {other}) already sends as system {self.sysid} to "
+                      f"127.0.0.1:{self.addr[1]}: use --sysid or another --mavlink port")
+            return
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        self._lock = f
+
+    # --- commands -----------------------------------------------------------------------
+    def _command(self, m) -> None:
+        """COMMAND_LONG / COMMAND_INT: do it and answer with a COMMAND_ACK."""
+        cmd = m.command
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            result = self._request_message(int(m.param1), m.param2)
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result = self._request_message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0)
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(m.param1), m.param2)
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            result = self._request_message(mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL, m.param1)
+        key = {mavlink.MAV_RESULT_ACCEPTED: "accepted", mavlink.MAV_RESULT_DENIED: "denied"}.get(result, "unsupported")
+        self.commands[key] += 1
+        self.replies.append(self.mav.command_ack_encode(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _kind_of(self, msg_id: int) -> str | None:
+        return next((k for k, i in _MSG_ID_OF_KIND.items() if i == msg_id), None)
+
+    def _request_message(self, msg_id: int, param2: float) -> int:
+        """MAV_CMD_REQUEST_MESSAGE: one copy of a message this vehicle sends."""
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self.queue.append(self.autopilot_version())
+        elif msg_id == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
+            kind = self._kind_of(int(param2))
+            if kind is None:
+                return mavlink.MAV_RESULT_DENIED
+            hz = self.rates_hz[kind]
+            self.queue.append(self.mav.message_interval_encode(int(param2), int(1e6 / hz) if hz > 0 else -1))
+        else:
+            kind = self._kind_of(msg_id)
+            if kind is None:
+                return mavlink.MAV_RESULT_DENIED
+            kinds = [(kind, i) for i in range(len(NAMED_VALUES if kind == "nvf" else RX_COUNTERS))] \
+                if kind in ("nvf", "nvi") else [kind]
+            for kd in kinds:            # the newest tick the telemetry has stepped
+                self.queue.append(self._periodic(kd, self._last_k))
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: -1 off, 0 the default rate, else 1e6 / interval_us
+        in whole Hz (1 Hz up to the tick rate), if the slot table still leaves FREE_SLOTS."""
+        kind = self._kind_of(msg_id)
+        if kind is None or not interval_us == interval_us or interval_us < -1:
+            return mavlink.MAV_RESULT_DENIED
+        if interval_us == -1:
+            hz = 0
+        elif interval_us == 0:
+            hz = DEFAULT_RATES_HZ[kind]
+        else:
+            hz = max(1, min(self.ticks_per_s, int(round(1e6 / interval_us))))
+        rates = dict(self.rates_hz, **{kind: hz})
+        per_kind = {"nvf": len(NAMED_VALUES), "nvi": len(RX_COUNTERS)}
+        if sum(v * per_kind.get(k, 1) for k, v in rates.items()) > (1.0 - FREE_SLOTS) * self.ticks_per_s:
+            return mavlink.MAV_RESULT_DENIED
+        self.rates_hz = rates
+        self.slots = self._slot_table(self.ticks_per_s)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def autopilot_version(self):
+        return self.mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, bytes(8), bytes(8), bytes(8),
+                                                 0, 0, 0)
+
+    def _ftp_nak(self, m) -> None:
+        """No MAVLink FTP here: NAK (UnknownCommand) whatever the request, at once."""
+        req = bytes(m.payload[:12]).ljust(12, b"\0")
+        seq, session, opcode = struct.unpack_from("<HBB", req)
+        payload = struct.pack("<HBBBBBBIB", (seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode, 0, 0, 0,
+                              _FTP_ERR_UNKNOWN_COMMAND).ljust(251, b"\0")
+        self.ftp_refused += 1
+        self.replies.append(self.mav.file_transfer_protocol_encode(0, m.get_srcSystem(), m.get_srcComponent(),
+                                                                     payload))
 
     def _index_of(self, name, index: int):
         name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
@@ -246,10 +441,15 @@ class Telemetry:
             self.tlog.close()
             self.tlog = None
         self.sock.close()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     def counts(self) -> dict:
         return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes, "errors": self.errors,
-                "params_set": self.params_set, "params_refused": self.params_refused}
+                "params_set": self.params_set, "params_refused": self.params_refused, "foreign": self.foreign,
+                "commands": dict(self.commands), "ftp_refused": self.ftp_refused, "sysid": self.sysid,
+                "sysid_conflicts": self.sysid_conflicts}
 
 
 class RingView:
@@ -337,12 +537,15 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--url", default=DEFAULT_URL)
     p.add_argument("--rate", type=float, default=1000.0)
+    p.add_argument("--sysid", type=int, default=DEFAULT_SYSID)
     a = p.parse_args(argv)
     from link.rt import become_background
 
     become_background()
     view = RingView(a.out, a.rate)
-    tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate)
+    tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate, a.sysid)
+    tm.take_sysid_lock()
+    tm.queue.append(tm.autopilot_version())
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -363,8 +566,8 @@ def main(argv=None) -> int:
             done += 1
         if finishing:
             tm.poll()
-            while tm.queue:                  # the last events and answers
-                tm._send(tm.queue.popleft())
+            while tm.replies or tm.queue:    # the last events and answers
+                tm.send_queued()
             break
         try:
             select.select([tm.sock], [], [], 0.002)

@@ -10,7 +10,7 @@ Mailboxes (link.ring blocks, used modulo their capacity; ``published`` counts en
   params  one row per parameter (flightsw.params.PARAMS order): the current value
   cmd     written by the telemetry process: [index (-1: unknown name), value, name bytes]
   ack     written by the FSW: [index, accepted (0/1), value now]
-  events  written by the FSW: [t_s, then 64 bytes of UTF-8 "kind: text"]
+  events  written by the FSW: [t_s, then EVENT_TEXT (248) bytes of UTF-8 "kind: text"]
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from link.errors import ParameterError
 from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 
-CMD_COLS, ACK_COLS, EVENT_COLS = 4, 3, 9
+EVENT_TEXT = 248                 # bytes of an event's text (STATUSTEXT sends it in chunks of 50)
+CMD_COLS, ACK_COLS, EVENT_COLS = 4, 3, 1 + EVENT_TEXT // 8
 MAILBOX = 256
-EVENT_TEXT = 64
 
 
 def name_to_row(name: str, row: np.ndarray) -> None:
@@ -58,8 +58,9 @@ def mailbox_names(out: Path) -> dict[str, str]:
 class TelemetryLink:
     """Owned by the FswNode; starts and stops the telemetry process."""
 
-    def __init__(self, node, url: str, out: Path, rate_hz: float):
+    def __init__(self, node, url: str, out: Path, rate_hz: float, sysid: int = 1):
         self.node = node
+        self.sysid = sysid
         self.url = url
         self.out = out
         self.rate_hz = rate_hz
@@ -84,7 +85,7 @@ class TelemetryLink:
         log = open(self.out / "telemetry.log", "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "flightsw.telemetry", "--out", str(self.out), "--url", self.url,
-             "--rate", repr(self.rate_hz)],
+             "--rate", repr(self.rate_hz), "--sysid", str(self.sysid)],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
 

@@ -1,9 +1,14 @@
 """MAVLink telemetry and the PARAM protocol, with a pymavlink ground station on loopback."""
 
 import os
+import re
 import socket
+import struct
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -17,7 +22,16 @@ from flightsw.telemetry import NAMED_VALUES, RX_COUNTERS, Telemetry, parse_url  
 from link.errors import HmwError  # noqa: E402
 from tools.flight import Flight, FlightSpec  # noqa: E402
 
+MAVLOSS = str(Path(sys.executable).with_name("mavloss.py"))
 FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
+
+
+def mavloss(tlog: Path) -> tuple[int, int]:
+    """(packets, lost) as pymavlink's mavloss.py reports them for a tlog."""
+    out = subprocess.run([sys.executable, MAVLOSS, str(tlog)], capture_output=True, text=True, check=True).stdout
+    m = re.search(r"Total: (\d+) packets, (\d+) lost", out)
+    assert m, out
+    return int(m[1]), int(m[2])
 
 
 def _free_port() -> int:
@@ -129,6 +143,7 @@ def test_tlog_has_the_rates_of_the_table(tmp_path):
     assert all(abs(names[n] - 10 * ticks_s) <= 1 for n in NAMED_VALUES)
     assert all(abs(names[n] - ticks_s) <= 1 for n in RX_COUNTERS)
     assert stamps == sorted(stamps) and stamps[0] > 1.6e9     # UNIX seconds, in order
+    assert mavloss(tmp_path / "telemetry.tlog") == (len(stamps), 0)
 
 
 def test_malformed_bytes_are_counted_not_fatal(tmp_path):
@@ -170,3 +185,196 @@ def test_ground_station_must_be_on_loopback():
     for bad in ("udpout:10.1.1.1:14550", "udp:127.0.0.1:1", "udpout:127.0.0.1:x"):
         with pytest.raises(HmwError, match="--mavlink"):
             parse_url(bad)
+
+
+class _Node:
+    """What Telemetry reads of the FSW (a RingView in flight), for standalone checks."""
+    params = {p.name: p.default for p in PARAMS}
+    period_s = 1e-3
+    delta_limit = 0.35
+    theta_rad = omega_rad_s = delta_meas_rad = 0.0
+    chi_meas = (0.0, 0.0)
+    mode = 0
+    loop_load = 0.1
+
+    def __init__(self):
+        self.sets = []
+
+    def new_acks(self):
+        return ()
+
+    def new_events(self):
+        return ()
+
+    def sensor_health_bits(self):
+        return 0
+
+    def frames_rejected(self):
+        return 0
+
+    def rx_reason(self, i):
+        return 0
+
+    def named_value(self, i):
+        return 1.0
+
+    def request_param_set(self, index, name, value):
+        self.sets.append((index, name, value))
+
+
+class _Link:
+    """A vehicle-side Telemetry and a pymavlink ground station on loopback, stepped by hand."""
+
+    def __init__(self, tmp_path, sysid=1):
+        self.port = _free_port()
+        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=255)
+        self.node = _Node()
+        self.tm = Telemetry(self.node, f"udpout:127.0.0.1:{self.port}", tmp_path / "t.tlog", 1000.0, sysid)
+        self.k = 0
+
+    def to_vehicle(self, msg):
+        buf = msg.pack(self.gcs.mav)
+        self.gcs.mav.seq = (self.gcs.mav.seq + 1) % 256
+        self.gcs.port.sendto(buf, self.tm.sock.getsockname())
+
+    def run(self, ticks):
+        """Step the vehicle `ticks` ticks; everything the ground station received."""
+        got = []
+        for _ in range(ticks):
+            self.tm.poll()
+            self.tm.step(self.k)
+            self.k += 1
+            while (m := self.gcs.recv_match(blocking=False)) is not None:
+                got.append(m)
+        time.sleep(0.02)
+        while (m := self.gcs.recv_match(blocking=False)) is not None:
+            got.append(m)
+        return got
+
+    def close(self):
+        self.tm.close()
+        self.gcs.close()
+
+
+def test_sequence_numbers_count_up_per_packet(tmp_path):
+    link = _Link(tmp_path)
+    try:
+        got = link.run(2000)                                     # 150 messages a second
+        seqs = [m.get_seq() for m in got]
+        assert len(seqs) > 256                                   # wraps once at least
+        assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:])), seqs[:20]
+    finally:
+        link.close()
+    assert mavloss(tmp_path / "t.tlog") == (len(seqs), 0)
+
+
+def test_messages_for_another_system_are_ignored_and_counted(tmp_path):
+    link = _Link(tmp_path)
+    try:
+        mav = link.gcs.mav
+        link.run(5)
+        link.to_vehicle(mav.param_set_encode(42, 1, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
+        link.to_vehicle(mav.param_set_encode(1, 77, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
+        link.to_vehicle(mav.command_long_encode(42, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.02)
+        got = link.run(50)
+        assert link.node.sets == [] and link.tm.foreign == 3
+        assert not [m for m in got if m.get_type() == "COMMAND_ACK"]
+        link.to_vehicle(mav.param_set_encode(1, 1, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
+        link.to_vehicle(mav.param_set_encode(0, 0, b"CTL_C1", 4.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))   # broadcast
+        time.sleep(0.02)
+        link.run(5)
+        assert [s[1:] for s in link.node.sets] == [("CTL_A1", 3.0), ("CTL_C1", 4.0)]
+        assert link.tm.counts()["foreign"] == 3
+    finally:
+        link.close()
+
+
+def test_commands_are_acknowledged(tmp_path):
+    link = _Link(tmp_path)
+    M = mavutil.mavlink
+    try:
+        mav = link.gcs.mav
+        link.run(5)
+        cmds = [(M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0), M.MAV_RESULT_ACCEPTED),
+                (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_ATTITUDE, 0), M.MAV_RESULT_ACCEPTED),
+                (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_GPS_RAW_INT, 0), M.MAV_RESULT_DENIED),
+                (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, 10_000), M.MAV_RESULT_ACCEPTED),
+                (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, 100), M.MAV_RESULT_DENIED),   # 10 kHz: no room
+                (M.MAV_CMD_GET_HOME_POSITION, (0, 0), M.MAV_RESULT_UNSUPPORTED),
+                (M.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0), M.MAV_RESULT_UNSUPPORTED)]
+        for cmd, (p1, p2), _ in cmds:
+            link.to_vehicle(mav.command_long_encode(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0))
+        link.to_vehicle(mav.command_int_encode(1, 1, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0,
+                                               M.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.02)
+        got = link.run(1000)
+        acks = [(m.command, m.result, m.target_system) for m in got if m.get_type() == "COMMAND_ACK"]
+        assert acks == [(c, r, 255) for c, _, r in cmds] + [(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED, 255)]
+        versions = [m for m in got if m.get_type() == "AUTOPILOT_VERSION"]
+        assert versions and versions[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        assert versions[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+        assert not versions[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP
+        # ATTITUDE now at 100 Hz, over the 1000 ticks after the command (1 requested copy too)
+        assert 100 <= sum(1 for m in got if m.get_type() == "ATTITUDE") <= 102
+        assert link.tm.commands == {"accepted": 4, "denied": 2, "unsupported": 2}
+    finally:
+        link.close()
+
+
+def test_ftp_is_refused_at_once(tmp_path):
+    link = _Link(tmp_path)
+    try:
+        link.run(5)
+        req = struct.pack("<HBBBBBBI", 7, 0, 4, 10, 0, 0, 0, 0) + b"@PARAM/param.pck"   # OpenFileRO
+        link.to_vehicle(link.gcs.mav.file_transfer_protocol_encode(0, 1, 1, req.ljust(251, b"\0")))
+        time.sleep(0.02)
+        got = [m for m in link.run(20) if m.get_type() == "FILE_TRANSFER_PROTOCOL"]   # 20 ms
+        assert len(got) == 1 and got[0].target_system == 255
+        seq, _, opcode, size, req_opcode = struct.unpack_from("<HBBBB", bytes(got[0].payload))
+        assert (seq, opcode, size, req_opcode, got[0].payload[12]) == (8, 129, 1, 4, 7)   # Nak, UnknownCommand
+    finally:
+        link.close()
+
+
+def test_long_statustext_goes_in_chunks(tmp_path):
+    link = _Link(tmp_path)
+    try:
+        text = "param-refused: CTL_TAU = nan: " + "x" * 90          # 120 characters
+        link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_WARNING, text)
+        link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_INFO, "y" * 100)     # two full chunks and an empty one
+        link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_INFO, "short")
+        got = [m for m in link.run(100) if m.get_type() == "STATUSTEXT"]
+        assert [(m.id, m.chunk_seq) for m in got] == [(1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2), (0, 0)]
+        assert "".join(m.text for m in got[:3]) == text
+        assert "".join(m.text for m in got[3:6]) == "y" * 100 and got[5].text == ""
+        assert got[6].text == "short"
+    finally:
+        link.close()
+
+
+def test_same_sysid_twice_is_warned(tmp_path, capsys):
+    a, b = _Link(tmp_path), None
+    try:
+        a.tm.take_sysid_lock()
+        assert a.tm.sysid_conflicts == 0
+        b = Telemetry(_Node(), f"udpout:127.0.0.1:{a.port}", None, 1000.0, 1)
+        b.take_sysid_lock()
+        assert b.sysid_conflicts == 1
+        assert f"pid {os.getpid()}" in capsys.readouterr().out
+        c = Telemetry(_Node(), f"udpout:127.0.0.1:{a.port}", None, 1000.0, 2)   # another id: fine
+        c.take_sysid_lock()
+        assert c.sysid_conflicts == 0
+        c.close()
+        # a HEARTBEAT from another vehicle on our id
+        other = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        hb = other.heartbeat_encode(mavutil.mavlink.MAV_TYPE_FIXED_WING, mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
+        a.gcs.port.sendto(hb.pack(other), a.tm.sock.getsockname())
+        time.sleep(0.02)
+        got = a.run(100)
+        assert a.tm.sysid_conflicts == 1
+        assert any(m.get_type() == "STATUSTEXT" and "sysid" in m.text for m in got)
+    finally:
+        a.close()
+        if b is not None:
+            b.close()

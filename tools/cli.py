@@ -54,6 +54,13 @@ _positive_int = _int_at_least(1, "a positive integer")
 _non_negative_int = _int_at_least(0, "a whole number, 0 or more")
 
 
+def _sysid(text: str) -> int:
+    v = _int_at_least(1, "a MAVLink system id, 1-255")(text)
+    if v > 255:
+        raise argparse.ArgumentTypeError(f"expected a MAVLink system id, 1-255, got {v}")
+    return v
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -155,6 +162,8 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
         p.add_argument("--mavlink", default="udpout:127.0.0.1:14550", metavar="URL",
                        help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
                             "(default: udpout:127.0.0.1:14550, where ground stations listen)")
+        p.add_argument("--sysid", type=_sysid, default=1, metavar="ID",
+                       help="MAVLink system id, 1-255 (default: 1); two flights to one ground station need two ids")
         p.add_argument("--stuck-samples", type=_non_negative_int, default=25, metavar="N",
                        help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
                             "latched (default: 25; 0 turns the check off)")
@@ -229,7 +238,7 @@ def cmd_fsw(args) -> int:
         rate_hz=args.rate, duration_s=args.duration, out=Path(args.out) if args.out else _timestamp_dir("fsw-"),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
-        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink),
+        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink), sysid=args.sysid,
         dispersion=args.dispersion, inject=args.inject, stuck_samples=args.stuck_samples))
 
 
@@ -339,7 +348,7 @@ def cmd_run(args) -> int:
                       uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
                       servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink, "--stuck-samples", str(args.stuck_samples), *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
+                      extra_fsw=["--mavlink", args.mavlink, "--sysid", str(args.sysid), "--stuck-samples", str(args.stuck_samples), *extra_fsw], extra_plant=extra_plant, rerun=args.rerun[0],
                       inject=args.inject,
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
