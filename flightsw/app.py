@@ -213,6 +213,8 @@ class FswNode:
         f = self.rx.feed(msg)
         if f is not None:
             f.rx_tick = self.exec.tick
+            if f.saturated_mask & ~f.reported_mask:
+                self._input_saturated(f)
         if f is self._air:
             self._flatline(f.values[0])
         elif f is self._imu:
@@ -220,6 +222,17 @@ class FswNode:
             wire = int(f.values[2])
             self.sensor_tick = k + ((wire - k + pr.TICK_MOD // 2) % pr.TICK_MOD) - pr.TICK_MOD // 2
             self.t_sensor_ns = time.monotonic_ns()
+
+    def _input_saturated(self, f) -> None:
+        """A signal of a received frame at the end of its DBC range (link.codec): what the
+        FSW read is not what the sensor saw. An event the first time per signal; every such
+        frame is counted (fsw.json frames.saturated_signals) and flagged in the log."""
+        new = f.saturated_mask & ~f.reported_mask
+        f.reported_mask |= new
+        for i, name in enumerate(f.codec.signals):
+            if new >> i & 1:
+                self.event("input-saturated", f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
+                                              f"DBC range: the measurement was clipped by the sender")
 
     def _flatline(self, alpha_deg: float) -> None:
         """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
@@ -484,9 +497,9 @@ class FswNode:
         now = time.monotonic()
         ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
         bits = 0
-        if ok(self._imu):
+        if ok(self._imu) and not self._imu.saturated_mask:        # a clipped reading is not a healthy one
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
-        if ok(self._air) and not self.alpha_stuck:
+        if ok(self._air) and not self.alpha_stuck and not self._air.saturated_mask:
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
         if ok(self._act):
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS

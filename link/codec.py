@@ -13,8 +13,13 @@ Conventions every frame of the DBC follows (checked when a codec is built):
 - every other signal little-endian (Intel), scaled integer, physical = raw * scale + offset.
 
 Encoding rounds like cantools (``round((value - offset) / scale)``) and saturates at the
-signal's DBC range; a non-finite value is sent as the range's lower end and reported.
-Decoding checks the length and the checksum, and reports a value outside the DBC range.
+signal's DBC range; a non-finite value is sent as the range's lower end and reported; the
+value sent (the range end) is written back in place of the one asked for, so that a log of
+what was sent is what the bus carried. Decoding checks the length and the checksum, and
+reports a value outside the DBC range. A signal with the DBC attribute ``HmwSaturates`` = 1
+(the physical measurements and commands, whose ranges cover every scenario with margin) at
+either end of its range is a saturated one: decode says so in the bits above the counter
+(``counter | mask << SATURATED_SHIFT``, bit i for data signal i).
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ BAD_LENGTH = -1
 BAD_CHECKSUM = -2
 OUT_OF_RANGE = -3
 DECODE_ERRORS = {BAD_LENGTH: "length", BAD_CHECKSUM: "checksum", OUT_OF_RANGE: "range"}
+SATURATED_SHIFT = 4          # decode() >= 0: counter | (saturated-signal mask << 4)
+SATURATES = "HmwSaturates"   # DBC signal attribute: a value at a range end is a saturated one
 
 
 def checksum_of(frame_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
@@ -53,6 +60,7 @@ class _Field:
     offset: float
     minimum: float
     maximum: float
+    saturates: bool = False
 
     @property
     def raw_limits(self) -> tuple[int, int]:
@@ -75,9 +83,10 @@ class FrameCodec:
     ``signals``: the data signals in DBC order (counter and checksum excluded).
     ``encode(values, counter, data) -> bool``: write the frame into ``data`` (a bytearray
     of the frame's length, e.g. a reused ``can.Message.data``); False if a value had to be
-    saturated or was not finite. ``decode(data, out) -> int``: write the physical values in
-    ``out`` (a list of len(signals)) and return the rolling counter (0-15), or BAD_LENGTH,
-    BAD_CHECKSUM, OUT_OF_RANGE.
+    saturated or was not finite (``values`` then holds what was sent). ``decode(data, out)
+    -> int``: write the physical values in ``out`` (a list of len(signals)) and return the
+    rolling counter (0-15) with the mask of saturated signals above it (``SATURATED_SHIFT``),
+    or BAD_LENGTH, BAD_CHECKSUM, OUT_OF_RANGE.
     """
 
     def __init__(self, message: cantools.database.can.Message):
@@ -90,9 +99,11 @@ class FrameCodec:
         for s in message.signals:
             if s.byte_order != "little_endian" or s.is_float or s.is_multiplexer:
                 raise ValueError(f"{message.name}.{s.name}: only little-endian scaled integers")
+            attrs = s.dbc.attributes if s.dbc is not None else {}
             f = _Field(s.name, s.start, s.length, s.is_signed, s.scale, s.offset,
                        s.minimum if s.minimum is not None else -math.inf,
-                       s.maximum if s.maximum is not None else math.inf)
+                       s.maximum if s.maximum is not None else math.inf,
+                       bool(attrs[SATURATES].value) if SATURATES in attrs else False)
             if s.name == COUNTER:
                 counter = f
             elif s.name == CHECKSUM:
@@ -104,6 +115,7 @@ class FrameCodec:
         if checksum is None or checksum.length != 8 or checksum.start != 8 * (self.length - 1):
             raise ValueError(f"{message.name}: needs an 8-bit '{CHECKSUM}' in the last byte")
         self.signals = tuple(f.name for f in fields)
+        self.saturating = tuple(f.name for f in fields if f.saturates)
         self.index = {n: i for i, n in enumerate(self.signals)}
         self.checksum_byte = self.length - 1
         self._fields = tuple(fields)
@@ -117,7 +129,7 @@ class FrameCodec:
         dec = [f"def decode(data, out):",
                f"    if len(data) != {n}:", "        return BAD_LENGTH",
                f"    if (sum(data) + {id_sum + 1}) & 255:", "        return BAD_CHECKSUM",
-               "    raw = int.from_bytes(data, 'little')", "    ok = True"]
+               "    raw = int.from_bytes(data, 'little')", "    ok = True", "    sat = 0"]
         consts = {"BAD_LENGTH": BAD_LENGTH, "BAD_CHECKSUM": BAD_CHECKSUM, "OUT_OF_RANGE": OUT_OF_RANGE}
         for i, f in enumerate(fields):
             lo, hi = f.raw_limits
@@ -128,9 +140,9 @@ class FrameCodec:
             enc += [f"    x = v[{i}]",
                     f"    if x == x and -1e300 < x < 1e300:",
                     f"        r = round((x - O{i}) / S{i})",
-                    f"        if r < {lo}:", f"            r = {lo}; ok = False",
-                    f"        elif r > {hi}:", f"            r = {hi}; ok = False",
-                    f"    else:", f"        r = {lo}; ok = False",
+                    f"        if r < {lo}:", f"            r = {lo}; ok = False; v[{i}] = r * S{i} + O{i}",
+                    f"        elif r > {hi}:", f"            r = {hi}; ok = False; v[{i}] = r * S{i} + O{i}",
+                    f"    else:", f"        r = {lo}; ok = False; v[{i}] = r * S{i} + O{i}",
                     f"    raw |= (r & {mask}) << {f.start}"]
             dec += [f"    r = (raw >> {f.start}) & {mask}"]
             if f.signed:
@@ -138,11 +150,13 @@ class FrameCodec:
             dec += [f"    out[{i}] = r * S{i} + O{i}"]
             if lo > span_lo or hi < span_hi:
                 dec += [f"    if r < {lo} or r > {hi}:", "        ok = False"]
+            if f.saturates:
+                dec += [f"    if r == {lo} or r == {hi}:", f"        sat |= {1 << i}"]
         enc += [f"    data[0:{n}] = raw.to_bytes({n}, 'little')",
                 f"    data[{cb}] = ~(sum(data) + {id_sum}) & 255",
                 "    return ok"]
         dec += ["    if not ok:", "        return OUT_OF_RANGE",
-                f"    return (raw >> {counter.start}) & 15"]
+                f"    return ((raw >> {counter.start}) & 15) | (sat << {SATURATED_SHIFT})"]
         namespace = dict(consts)
         exec(compile("\n".join(enc) + "\n\n" + "\n".join(dec) + "\n", f"<codec {self.name}>", "exec"),
              namespace)

@@ -247,7 +247,9 @@ class Hub:
         """Serve until stop() (or SIGTERM/SIGINT when run as the main thread)."""
         self._log_thread.start()
         if ready_file is not None:
-            ready_file.write_text(json.dumps({"url": self.url, "port": self.port}))
+            tmp = ready_file.with_suffix(".tmp")    # whole or absent: the launcher reads it as soon as it exists
+            tmp.write_text(json.dumps({"url": self.url, "port": self.port}))
+            tmp.replace(ready_file)
         try:
             self._server.serve_forever(poll_interval=0.05)
         finally:

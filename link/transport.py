@@ -24,7 +24,7 @@ from urllib.parse import urlparse
 
 import can
 
-from link.codec import DECODE_ERRORS, CounterMonitor, codec
+from link.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.errors import HmwError
 from link.hub import DEFAULT_PORT, LOOPBACK
 from link.rt import become_background
@@ -365,7 +365,7 @@ def _close_quietly(bus: can.BusABC, graceful: bool) -> None:
 class TxFrame:
     """One transmitted frame: ``values`` (in ``codec(name).signals`` order), then ``send``."""
 
-    __slots__ = ("codec", "msg", "values", "counter", "sent", "saturated")
+    __slots__ = ("codec", "msg", "values", "counter", "sent", "saturated", "last_saturated")
 
     def __init__(self, name: str):
         self.codec = codec(name)
@@ -373,11 +373,13 @@ class TxFrame:
         self.values = [0.0] * len(self.codec.signals)
         self.counter = 0
         self.sent = 0
-        self.saturated = 0
+        self.saturated = 0             # frames with a value beyond its DBC range (sent as the range end)
+        self.last_saturated = False    # the last one did; ``values`` then holds what was sent
 
     def send(self, bus: can.BusABC, corrupt: bool = False) -> None:
         """Encode and send; ``corrupt`` flips the first byte after encoding (fault injection)."""
-        if not self.codec.encode(self.values, self.counter, self.msg.data):
+        self.last_saturated = not self.codec.encode(self.values, self.counter, self.msg.data)
+        if self.last_saturated:
             self.saturated += 1
         if corrupt:
             self.msg.data[0] ^= 0xFF
@@ -393,7 +395,8 @@ class TxFrame:
 class RxFrame:
     """The newest valid copy of one received frame."""
 
-    __slots__ = ("codec", "values", "monitor", "received", "fresh", "t_rx", "rx_tick")
+    __slots__ = ("codec", "values", "monitor", "received", "fresh", "t_rx", "rx_tick", "saturated",
+                 "saturated_mask", "reported_mask")
 
     def __init__(self, name: str):
         self.codec = codec(name)
@@ -403,6 +406,9 @@ class RxFrame:
         self.fresh = False     # set on each valid frame; the consumer clears it
         self.t_rx = 0.0        # time.monotonic() of the last valid frame
         self.rx_tick = -1      # the receiver's tick of the last valid frame (set by the node)
+        self.saturated = [0] * len(self.codec.signals)   # frames with signal i at a range end
+        self.saturated_mask = 0                          # ... in the newest frame (bit i: signal i)
+        self.reported_mask = 0                           # signals the node has reported (its business)
 
 
 class RxTable:
@@ -417,6 +423,7 @@ class RxTable:
         self.rx = 0
         self.unknown = 0
         self.invalid = {reason: 0 for reason in DECODE_ERRORS.values()}
+        self.saturated_frames = 0      # valid frames with a signal at a range end (link.codec)
         self._scratch = {fid: [0.0] * len(f.values) for fid, f in self.frames.items()}
 
     def feed(self, msg: can.Message) -> RxFrame | None:
@@ -431,8 +438,15 @@ class RxTable:
         if counter < 0:
             self.invalid[DECODE_ERRORS[counter]] += 1
             return None
-        if not f.monitor.update(counter):
+        sat = counter >> SATURATED_SHIFT
+        if not f.monitor.update(counter & 15):
             return None           # a repeat: counted by the monitor, not used
+        f.saturated_mask = sat
+        if sat:
+            self.saturated_frames += 1
+            for i in range(len(f.saturated)):
+                if sat >> i & 1:
+                    f.saturated[i] += 1
         f.values[:] = scratch
         f.received += 1
         f.fresh = True
@@ -449,6 +463,9 @@ class RxTable:
         return {"rx": self.rx, "unknown": self.unknown, "lost": self.lost(),
                 "repeats": self.repeats(), "invalid": dict(self.invalid),
                 "backward": sum(f.monitor.backward for f in self.frames.values()),
+                "saturated": self.saturated_frames,
+                "saturated_signals": {f"{f.codec.name}.{n}": c for f in self.frames.values()
+                                      for n, c in zip(f.codec.signals, f.saturated) if c},
                 "per_frame": {f.codec.name: f.received for f in self.frames.values()}}
 
 

@@ -128,6 +128,7 @@ class PlantFaults:
         """A sensor frame through the bus faults: dropped, corrupted, or sent."""
         if self.drop and self.rng.random() < self.drop:
             frame.counter = (frame.counter + 1) & 15      # the sender counted it: a gap
+            frame.last_saturated = False                  # nothing went out
             self.dropped += 1
             return
         bad = bool(self.corrupt) and self.rng.random() < self.corrupt
@@ -200,18 +201,25 @@ class PlantNode:
         row = self.truth[k]
         row[TR_RAW:TR_RAW + N_MEAS] = p.meas_raw
         row[TR_SENT:TR_SENT + N_MEAS] = m
+        sent = row[TR_SENT:TR_SENT + N_MEAS]
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
             f.values[0] = m[M_ALPHA] * DEG
             f.values[1] = m[M_V]
             f.values[2] = 0.5 * self._rho * m[M_V] ** 2
             faults.send(f, self.bus)
+            if f.last_saturated:                      # log what went out: the range end (link.codec)
+                sent[M_ALPHA], sent[M_V] = f.values[0] / DEG, f.values[1]
+                self._saturated(f)
         if sampled(cfg, M_OMEGA, k):
             f = self.tx["PLANT_INERTIAL"]
             f.values[0] = m[M_OMEGA] * DEG
             f.values[1] = m[M_THETA] * DEG
             f.values[2] = pr.wire_tick(k)
             faults.send(f, self.bus)
+            if f.last_saturated:
+                sent[M_OMEGA], sent[M_THETA] = f.values[0] / DEG, f.values[1] / DEG
+                self._saturated(f)
         if sampled(cfg, M_DELTA, k):
             f = self.tx["PLANT_ACTUATORS"]
             f.values[0] = m[M_DELTA] * DEG
@@ -219,12 +227,22 @@ class PlantNode:
             f.values[2] = m[M_CHI2]
             f.values[3] = self._actuator_status()
             faults.send(f, self.bus)
+            if f.last_saturated:
+                sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = f.values[0] / DEG, f.values[1], f.values[2]
+                self._saturated(f)
         if k % self._status_div == 0:
             f = self.tx["PLANT_STATUS"]
             f.values[0] = self.mode
             f.values[1] = 0
             f.values[2] = k / self.s.rate_hz
             f.send(self.bus)
+
+    def _saturated(self, f: TxFrame) -> None:
+        """A measurement beyond its DBC range went out as the range end: counted per frame
+        (plant.json saturated), an event the first time per frame."""
+        if f.saturated == 1:
+            self.event("output-saturated", f"{f.codec.name}: a value beyond its DBC range was sent as the range end "
+                                           f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})")
 
     def _actuator_status(self) -> int:
         x = self.plant.x

@@ -5,17 +5,19 @@ import math
 import time
 
 import can
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from link.can_db import bus_load, database, worst_case_bits
-from link.codec import BAD_CHECKSUM, BAD_LENGTH, CounterMonitor, all_codecs, codec
+from link.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
 from link.errors import HmwError
 from link.hub import BoundedVirtualBus, SimClock, stats
 from link.transport import RxTable, TxFrame, bus_config
 
 MESSAGES = sorted(database().messages, key=lambda m: m.frame_id)
+MESSAGES_BY_NAME = {m.name: m for m in MESSAGES}
 
 
 def test_every_frame_follows_the_conventions():
@@ -38,6 +40,10 @@ def _value_strategy(message, name):
     raw = st.integers(min_value=round((s.minimum - s.offset) / s.scale),
                       max_value=round((s.maximum - s.offset) / s.scale))
     return raw.map(lambda r: r * s.scale + s.offset)
+
+
+def _raw_ends(s) -> tuple[int, int]:
+    return round((s.minimum - s.offset) / s.scale), round((s.maximum - s.offset) / s.scale)
 
 
 @st.composite
@@ -64,7 +70,10 @@ def test_codecs_are_byte_identical_to_cantools(frame):
     data["checksum"] = msg.data[-1]
     assert bytes(msg.data) == m.encode(data)
     out = [0.0] * len(c.signals)
-    assert c.decode(msg.data, out) == counter
+    ends = [_raw_ends(m.get_signal_by_name(n)) for n in c.signals]
+    saturated = sum(1 << i for i, (n, v) in enumerate(zip(c.signals, physical))
+                    if n in c.saturating and round((v - m.get_signal_by_name(n).offset) / m.get_signal_by_name(n).scale) in ends[i])
+    assert c.decode(msg.data, out) == counter | saturated << SATURATED_SHIFT
     ref = m.decode(bytes(msg.data), decode_choices=False)
     assert out == pytest.approx([ref[n] for n in c.signals], rel=0, abs=1e-12)
 
@@ -80,17 +89,21 @@ def test_decoder_rejects_what_it_should_and_never_raises(m, payload):
     elif (sum(payload) + (m.frame_id & 0xFF) + (m.frame_id >> 8) + 1) & 0xFF:
         assert r == BAD_CHECKSUM
     else:
-        assert -3 <= r <= 15
+        assert r >= -3 and r >> SATURATED_SHIFT < 1 << len(c.signals)
 
 
 def test_encoder_saturates_and_reports_bad_values():
     c = codec("FSW_ELEVATOR_CMD")
     msg = c.new_message()
     out = [0.0, 0.0]
-    for bad in (1e9, -1e9, math.nan, math.inf):
-        assert not c.encode([bad, 7], 0, msg.data)
-        assert c.decode(msg.data, out) == 0
-        assert math.isfinite(out[0]) and abs(out[0]) <= 32.767
+    for bad, sent in ((1e9, 32.767), (-1e9, -32.767), (math.nan, -32.767), (math.inf, -32.767)):
+        values = [bad, 7]
+        assert not c.encode(values, 0, msg.data)
+        assert values[0] == pytest.approx(sent)                  # what went out, in place of what was asked
+        assert c.decode(msg.data, out) == 1 << SATURATED_SHIFT   # counter 0, delta_cmd at a range end
+        assert out[0] == pytest.approx(sent)
+    values = [32.766, 7]                                         # one LSB inside: not saturated
+    assert c.encode(values, 3, msg.data) and c.decode(msg.data, out) == 3
 
 
 def test_rx_table_counts_every_reason():
@@ -106,7 +119,7 @@ def test_rx_table_counts_every_reason():
         tx.send(bus_a)
         tx.counter = (tx.counter - 1) & 15        # a repeat
         tx.send(bus_a)
-        bad = can.Message(arbitration_id=0x101, data=bytes(7), is_extended_id=False)
+        bad = can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False)
         bus_a.send(bad)                           # checksum
         bus_a.send(can.Message(arbitration_id=0x101, data=bytes(3), is_extended_id=False))
         bus_a.send(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
@@ -119,6 +132,27 @@ def test_rx_table_counts_every_reason():
     assert f.received == 6 and f.values[0] == pytest.approx(4.0)
     assert rx.lost() == 3 and rx.repeats() == 1
     assert rx.invalid["checksum"] == 1 and rx.invalid["length"] == 1 and rx.unknown == 1
+
+
+def test_a_saturated_value_is_sent_as_the_range_end_and_known_to_the_receiver():
+    tx = TxFrame("PLANT_INERTIAL")
+    rx = RxTable(["PLANT_INERTIAL"])
+    bus_a = can.Bus(interface="virtual", channel="t-sat")
+    bus_b = can.Bus(interface="virtual", channel="t-sat")
+    try:
+        for theta in (-108.8, -5000.0, 50.0, 1e6):
+            tx.values[:] = [10.0, theta, 0]
+            tx.send(bus_a)
+            assert tx.last_saturated == (abs(theta) > 4194.302)
+            assert tx.values[1] == pytest.approx(max(-4194.302, min(4194.302, theta)))   # as sent
+            rx.feed(bus_b.recv(1.0))
+            f = rx.by_name["PLANT_INERTIAL"]
+            assert f.values[1] == pytest.approx(tx.values[1]) and f.saturated_mask == (2 if tx.last_saturated else 0)
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+    assert tx.saturated == 2 and rx.counts()["saturated"] == 2
+    assert rx.counts()["saturated_signals"] == {"PLANT_INERTIAL.theta": 2}
 
 
 def test_counter_monitor_wraps():
@@ -274,3 +308,47 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
         assert kind == "bus-lost" and "did not come back within 0.2 s" in text and "attempts" in text
     finally:
         down.shutdown()
+
+
+@pytest.mark.parametrize("realistic", [False, True], ids=["ideal", "realistic"])
+def test_every_scenario_fits_the_dbc_ranges(realistic):
+    """The plant's truth over every case of the paper's five scenarios (all controllers, both
+    signs of the uncertainty; lost runs up to the loss) stays strictly inside the range of
+    the signal that carries it, so no frame of a flight is clipped. The elevator is checked
+    in the realistic loop only: the ideal one has no servo and no travel limit (its command
+    reaches 314 deg in Scenario 3 at u = +0.4); a real elevator, and the two-process
+    plant's, stops at the vehicle's travel, which the DBC covers."""
+    from link.vehicle import load_vehicle
+    from tools import closed_loop as cl
+    from tools.reproduce import build_specs, run_all
+
+    veh = load_vehicle()
+    _, logs, _ = run_all(build_specs([1, 2, 3, 4, 5], realistic=realistic), jobs=2, progress=False)
+    assert len(logs) == 33
+    deg = 180.0 / math.pi
+    carried = {("PLANT_AIR_DATA", "alpha"): lambda g: g[:, cl.L_ALPHA] * deg,
+               ("PLANT_AIR_DATA", "airspeed"): lambda g: g[:, cl.L_V],
+               ("PLANT_AIR_DATA", "qbar"): lambda g: 0.5 * veh.density_kg_m3 * g[:, cl.L_V] ** 2,
+               ("PLANT_INERTIAL", "omega_z"): lambda g: g[:, cl.L_OMEGA] * deg,
+               ("PLANT_INERTIAL", "theta"): lambda g: g[:, cl.L_THETA] * deg,
+               ("PLANT_ACTUATORS", "chi_left"): lambda g: g[:, cl.L_CHI1],
+               ("PLANT_ACTUATORS", "chi_right"): lambda g: g[:, cl.L_CHI2]}
+    if realistic:
+        carried[("PLANT_ACTUATORS", "delta")] = lambda g: g[:, cl.L_DELTA] * deg
+        carried[("FSW_ELEVATOR_CMD", "delta_cmd")] = lambda g: g[:, cl.L_DELTA_CMD] * deg
+    worst = {}
+    for key, log in logs.items():
+        log = log[np.isfinite(log[:, cl.L_T])]
+        for (frame, name), of in carried.items():
+            v = of(log.astype(np.float64))
+            lo, hi = worst.get((frame, name), (np.inf, -np.inf))
+            worst[(frame, name)] = (min(lo, v.min()), max(hi, v.max()))
+    for (frame, name), (lo, hi) in worst.items():
+        s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
+        saturates = name in codec(frame).saturating          # at a range end: saturated
+        inside = (s.minimum < lo and hi < s.maximum) if saturates else (s.minimum <= lo and hi < s.maximum)
+        assert inside, f"{frame}.{name}: {lo:.3f}..{hi:.3f} outside [{s.minimum}, {s.maximum}]"
+    limit_deg = veh.elevator_limit_rad * deg
+    for frame, name in (("PLANT_ACTUATORS", "delta"), ("FSW_ELEVATOR_CMD", "delta_cmd")):
+        s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
+        assert -s.maximum < -limit_deg and limit_deg < s.maximum
