@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,9 +20,26 @@ EXIT_USAGE = 2
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's own errors: usage + message, exit 2
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"hmw: error: {message}\n")
+    def error(self, message):  # argparse's own errors: one line naming the argument, exit 2
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def out_dir(text: str | Path, option: str = "--out") -> Path:
+    """An output folder, made now (parents too) and proven writable, else an HmwError
+    naming the option and the path: nothing has started yet."""
+    path = Path(text)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".hmw-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except FileExistsError:
+        raise HmwError(f"{option}: {path} is a file, not a folder") from None
+    except NotADirectoryError:
+        raise HmwError(f"{option}: {path}: a part of the path is a file, not a folder") from None
+    except OSError as exc:
+        raise HmwError(f"{option}: cannot write to {path}: {exc.strerror or exc}") from None
+    return path
 
 
 def _scenario_list(text: str) -> list[int]:
@@ -30,10 +48,10 @@ def _scenario_list(text: str) -> list[int]:
     try:
         ids = [int(p) for p in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--scenario: expected 1-5, a comma list or 'all', got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected 1-5, a comma list or 'all', got {text!r}") from None
     bad = [i for i in ids if i not in (1, 2, 3, 4, 5)]
     if bad:
-        raise argparse.ArgumentTypeError(f"--scenario: no scenario {bad[0]} (the paper has 1-5)")
+        raise argparse.ArgumentTypeError(f"no scenario {bad[0]} (the paper has 1-5)")
     return ids
 
 
@@ -78,10 +96,10 @@ def _timestamp_dir(prefix: str) -> Path:
 def cmd_reproduce(args) -> int:
     from tools.reproduce import reproduce
 
-    out = Path(args.out) if args.out else _timestamp_dir("reproduce-")
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
     if servo and not args.realistic:
         raise HmwError("--servo-wn/--servo-rate: only with --realistic (the ideal elevator has no servo)")
+    out = out_dir(args.out if args.out else _timestamp_dir("reproduce-"))
     res = reproduce(args.scenario, args.realistic, out, args.jobs, progress=not args.quiet,
                     duration_s=args.duration, figures=not args.no_figures, servo=servo)
     print(f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
@@ -119,7 +137,7 @@ def _uncertainty(text: str) -> float:
 def _scenario_id(text: str) -> int:
     ids = _scenario_list(text)
     if len(ids) != 1:
-        raise argparse.ArgumentTypeError(f"--scenario: one scenario (1-5), got {text!r}")
+        raise argparse.ArgumentTypeError(f"one scenario (1-5), got {text!r}")
     return ids[0]
 
 
@@ -223,7 +241,7 @@ def cmd_plant(args) -> int:
     return plant_main(PlantSettings(
         scenario=args.scenario, case=args.case, uncertainty=args.uncertainty, mode=args.mode,
         rate_hz=args.rate, duration_s=args.duration, seed=args.seed, servo_wn_rad_s=args.servo_wn,
-        servo_rate_deg_s=args.servo_rate, out=Path(args.out) if args.out else _timestamp_dir("plant-"),
+        servo_rate_deg_s=args.servo_rate, out=out_dir(args.out if args.out else _timestamp_dir("plant-")),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 70), cpus=default_cpu("plant") if _rt_priority(args, 70) else None,
         ready_file=args.ready_file, start_file=args.start_file, dispersion=args.dispersion,
@@ -235,7 +253,7 @@ def cmd_fsw(args) -> int:
 
     return fsw_main(FswSettings(
         scenario=args.scenario, case=args.case, controller=args.controller, mode=args.mode,
-        rate_hz=args.rate, duration_s=args.duration, out=Path(args.out) if args.out else _timestamp_dir("fsw-"),
+        rate_hz=args.rate, duration_s=args.duration, out=out_dir(args.out if args.out else _timestamp_dir("fsw-")),
         can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
         realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
         ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink), sysid=args.sysid,
@@ -288,6 +306,7 @@ def cmd_bench(args) -> int:
     from tools.bench import main as bench_main
 
     out = Path(args.json) if args.json else _timestamp_dir("bench-") / "bench.json"
+    out_dir(out.parent, "--json")
     return bench_main(args.quick, out)
 
 
@@ -299,7 +318,7 @@ def cmd_fuzz(args) -> int:
     from tools.fuzz import TARGETS, print_table, run_fuzz
 
     targets = args.target or list(TARGETS)
-    out = Path(args.out) if args.out else Path("runs/fuzz")
+    out = out_dir(args.out if args.out else Path("runs/fuzz"))
     rows = run_fuzz(targets, out, args.runs, args.seconds, quiet=args.quiet)
     print_table(rows)
     (out / "fuzz.json").write_text(json.dumps(rows, indent=1))
@@ -313,7 +332,7 @@ def cmd_campaign(args) -> int:
     if args.scheduler is not None and args.workers is not None:
         raise HmwError("--workers: not with --scheduler (the cluster has its own workers)")
     table = load_config(args.config)
-    out = Path(args.out) if args.out else _timestamp_dir("campaign-")
+    out = out_dir(args.out if args.out else _timestamp_dir("campaign-"))
     res = campaign(args.runs, args.seed, args.workers, args.scheduler, args.controller, table, args.duration,
                    progress=not args.quiet)
     command = " ".join(["hmw campaign", *sys.argv[2:]])
@@ -335,7 +354,7 @@ def cmd_run(args) -> int:
     resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
     _mavlink_url(args.mavlink)
     _rerun_mode(args.rerun)
-    out = Path(args.out) if args.out else _timestamp_dir("")
+    out = out_dir(args.out if args.out else _timestamp_dir(""))
     extra_plant: list[str] = []
     extra_fsw: list[str] = []
     if args.campaign is not None:                   # re-fly run N of a campaign
@@ -352,7 +371,9 @@ def cmd_run(args) -> int:
                       inject=args.inject,
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
-    print_summary(summary, out)
+    print_summary(summary, out, verbose=args.verbose)
+    if any(e["kind"] == "stop" for e in summary["events"]):
+        return 130                                  # stopped by Ctrl-C / SIGTERM, as asked
     return 0 if summary["completed"] else 1
 
 
@@ -406,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
                         "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.add_argument("--verbose", action="store_true", help="the summary also shows each start-up stage's seconds")
     f.set_defaults(func=cmd_run)
 
     rc = sub.add_parser("record", help="the flight recorder (started by `hmw run`)",

@@ -21,21 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS)
-from flightsw.onboard_model import onboard_terms
-from flightsw.guidance import alpha_reference
 from link.errors import HmwError
 from link.faults import for_node
 from link.protocol import LOCKSTEP_TIMEOUT_S
 from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 from link.scenarios import resolve_case
-from link.vehicle import load_vehicle, vehicle_record
-from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
-from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA,
-                                ITHETA, IV)
-from tools import closed_loop as cl
-from tools.metrics import compute_metrics
+
+# The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
+# artifacts are read, after the flight: the launcher starts its processes without them.
 
 READY_TIMEOUT_S = 180.0     # a cold numba cache compiles for a minute or more
 START_LEAD_S = 0.2
@@ -90,6 +84,7 @@ class Flight:
         self._epoch_ns = 0
         self._plant_ring: Ring | None = None
         self._hub_counts_lost = 0     # hubs that died without writing their counts
+        self.stages: dict[str, float] = {}   # start-up: monotonic time at the end of each stage
 
     def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "a" if append_log else "w")
@@ -163,6 +158,7 @@ class Flight:
             (self.out / f).unlink(missing_ok=True)
         old = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         t0 = time.monotonic()
+        self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
             hub_args = ["hub", "--port", "0", "--log", str(self.out / "can.log"),
                         "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
@@ -173,6 +169,7 @@ class Flight:
             self._hub_args = hub_args
             self._spawn("hub", hub_args)
             self._wait_files(["hub"], 30.0)
+            self.stages["hub"] = time.monotonic()
             ready = json.loads((self.out / "hub.ready").read_text())
             url, self._hub_port = ready["url"], ready["port"]
             plant = ["plant", *self._node_args(url, "plant"), "--seed", str(s.seed)]
@@ -184,14 +181,18 @@ class Flight:
                 plant += ["--servo-rate", repr(s.servo_rate_deg_s)]
             self._spawn("plant", [*plant, *s.extra_plant])
             self._spawn("fsw", ["fsw", *self._node_args(url, "fsw"), "--controller", s.controller, *s.extra_fsw])
-            self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
-            if s.rerun != "off":
+            if s.rerun != "off":         # at the same time: it attaches to the nodes' rings when they exist
                 rec = ["record", "--out", str(self.out), "--mode", s.rerun, "--ready-file", str(self.out / "record.ready")]
                 if s.rerun_url:
                     rec += ["--url", s.rerun_url]
                 self._spawn("record", rec)
+            self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
+            self.stages["nodes"] = time.monotonic()
+            if s.rerun != "off":
                 self._wait_files(["record"], 60.0)
+                self.stages["recorder"] = time.monotonic()
             epoch = time.monotonic_ns() + round(START_LEAD_S * 1e9)
+            self.stages["first_tick"] = epoch * 1e-9
             self._epoch_ns = epoch
             tmp = self.out / "start.tmp"
             tmp.write_text(json.dumps({"epoch_ns": epoch}))
@@ -298,6 +299,9 @@ class Flight:
 
     def _reason(self, plant: dict, fsw: dict, lost: bool) -> str:
         """One line: why the flight did not complete."""
+        stop = next((e for e in self.events if e["kind"] == "stop"), None)
+        if stop is not None:          # the user's Ctrl-C or a SIGTERM: the processes died of our stop
+            return f"stopped: {stop['text']}"
         for n in ("plant", "fsw", "hub"):
             p = self.procs.get(n)
             if p is not None and p.returncode is not None and p.returncode < 0:
@@ -320,6 +324,8 @@ class Flight:
         metrics = {}
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
         if (self.out / "plant.npz").exists() and (self.out / "fsw.npz").exists():
+            from tools.metrics import compute_metrics
+
             log = flight_log(self.out / "plant.npz", self.out / "fsw.npz")
             if len(log):
                 metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
@@ -359,6 +365,7 @@ class Flight:
                     "hub_restarts": self._restart_report(fsw, plant),
                     "hub_counts_lost": self._hub_counts_lost},
             "wall_s": round(wall_s, 3),
+            "startup_s": self._startup()[0], "startup_stages_s": self._startup()[1],
             "telemetry": fsw.get("telemetry"),
             "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
                                             ("fsw_log", "fsw.npz"), ("tlog", "telemetry.tlog"),
@@ -367,6 +374,17 @@ class Flight:
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
 
+
+    def _startup(self) -> tuple[float | None, dict]:
+        """Launch of `hmw run` to the first tick (the start epoch), and each stage's share:
+        imports (the launcher's Python and modules), hub (process up, serving), nodes (plant
+        and FSW: imports, compiled code, warm-up, connected), recorder, lead (START_LEAD_S)."""
+        st = self.stages
+        if "first_tick" not in st:
+            return None, {}
+        names = [n for n in ("launch", "imports", "hub", "nodes", "recorder", "first_tick") if n in st]
+        parts = {("lead" if b == "first_tick" else b): round(st[b] - st[a], 3) for a, b in zip(names, names[1:])}
+        return round(st["first_tick"] - st["launch"], 3), parts
 
     def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
         """Per hub restart: when the new hub was ready, and when each node was back on it
@@ -383,6 +401,18 @@ class Flight:
             row["resumed_s"] = max(backs) if None not in backs else None
             report.append(row)
         return report
+
+
+def process_start_monotonic() -> float:
+    """When this process was created, on the monotonic clock (Linux: its start time in
+    /proc/self/stat, in clock ticks since boot; CLOCK_BOOTTIME counts from boot too)."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")
+        age = time.clock_gettime(time.CLOCK_BOOTTIME) - started
+        return time.monotonic() - age
+    except (OSError, IndexError, ValueError):
+        return time.monotonic()
 
 
 def _reasons(frames: dict) -> dict:
@@ -409,6 +439,14 @@ def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
 def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
     """The two nodes' logs joined by tick into the offline log layout (tools.closed_loop),
     so that `hmw run` and `hmw reproduce` compute their metrics with the same code."""
+    from flightsw.app import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD
+    from flightsw.guidance import alpha_reference
+    from flightsw.onboard_model import onboard_terms
+    from link.vehicle import load_vehicle, vehicle_record
+    from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
+    from plant_sim.dynamics import A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA, ITHETA, IV
+    from tools import closed_loop as cl
+
     truth = np.load(plant_npz)["truth"]
     fsw = np.load(fsw_npz)["log"]
     n = min(len(truth), len(fsw))
@@ -456,7 +494,16 @@ def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
     return log
 
 
-def print_summary(summary: dict, out: Path) -> None:
+SUMMARY_EVENTS = 6     # events named in the summary table; summary.json has them all
+
+
+def _more(n: int) -> str:
+    if n == 0:
+        return "none"
+    return f" (+{n - SUMMARY_EVENTS} more: summary.json)" if n > SUMMARY_EVENTS else ""
+
+
+def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
     m = summary["metrics"]
     fmt = lambda v, spec: format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"  # noqa: E731
     lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
@@ -479,10 +526,13 @@ def print_summary(summary: dict, out: Path) -> None:
                               f"{fmt(r['resumed_s'], '.3f')} s" for r in summary["bus"]["hub_restarts"])
                    + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down")]
           if summary["bus"]["hub_restarts"] else []),
+        ("start-up", (f"{summary['startup_s']:.2f} s from launch to the first tick"
+                      + (" (" + ", ".join(f"{k} {v:.2f}" for k, v in summary["startup_stages_s"].items()) + " s)"
+                         if verbose else "")) if summary.get("startup_s") is not None else "-"),
         ("real time", f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
                       f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}"),
         ("events", "; ".join(f"{e['kind']}" + (f" @{e['t_s']:g}s" if e['t_s'] is not None else "")
-                             for e in summary["events"][:6]) or "none"),
+                             for e in summary["events"][:SUMMARY_EVENTS]) + _more(len(summary["events"]))),
         ("output", str(out)),
     ]
     width = max(len(r[0]) for r in rows)
