@@ -518,15 +518,17 @@ class FswNode:
         s.out.mkdir(parents=True, exist_ok=True)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        self._warm_up()
         cpus = s.cpus if s.cpus is not None else (default_cpu("fsw") if s.realtime_priority else None)
+        if self.telemetry is not None:
+            self.telemetry.start(cpus)      # its start-up overlaps the warm-up
+        self._warm_up()
         self.sched = apply_and_report("fsw", s.realtime_priority, cpus)
         t0 = time.monotonic()
         try:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
             if self.telemetry is not None:
-                self.telemetry.start()
+                self.telemetry.wait_ready()
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()

@@ -538,14 +538,18 @@ def main(argv=None) -> int:
     p.add_argument("--url", default=DEFAULT_URL)
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--sysid", type=int, default=DEFAULT_SYSID)
+    p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--node-cpus", default="", help="the FSW's CPUs, to stay off (comma list)")
     a = p.parse_args(argv)
     from link.rt import become_background
 
-    become_background()
+    become_background({int(c) for c in a.node_cpus.split(",") if c} or None)
     view = RingView(a.out, a.rate)
     tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate, a.sysid)
     tm.take_sysid_lock()
     tm.queue.append(tm.autopilot_version())
+    if a.ready_file is not None:
+        a.ready_file.write_text(str(os.getpid()))
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))

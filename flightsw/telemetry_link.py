@@ -18,6 +18,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -81,13 +82,31 @@ class TelemetryLink:
             self.params.rows[i, 0] = self.node.params[n]
         self.params.publish(self.params.published + 1)     # a version number
 
-    def start(self) -> None:
+    def start(self, node_cpus=None) -> None:
+        """Start the process (its imports overlap the FSW's own start-up; see wait_ready);
+        ``node_cpus``: where the FSW will run, which the process keeps off."""
         log = open(self.out / "telemetry.log", "w")
+        self._ready = self.out / "telemetry.ready"
+        self._ready.unlink(missing_ok=True)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "flightsw.telemetry", "--out", str(self.out), "--url", self.url,
-             "--rate", repr(self.rate_hz), "--sysid", str(self.sysid)],
+             "--rate", repr(self.rate_hz), "--sysid", str(self.sysid), "--ready-file", str(self._ready),
+             "--node-cpus", ",".join(str(c) for c in node_cpus or ())],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
+
+    def wait_ready(self, timeout_s: float = 60.0) -> bool:
+        """Before the FSW says it is ready: the telemetry process has its socket and its
+        mailboxes, so a flight shorter than its start-up still sends and logs everything.
+        False (and an event) if it died or did not come up in time; the flight goes on."""
+        t_end = time.monotonic() + timeout_s
+        while not self._ready.exists():
+            if self.proc.poll() is not None or time.monotonic() > t_end or self.node.stop_requested:
+                self.node.event("telemetry-down", f"the telemetry process did not start (exit "
+                                                  f"{self.proc.poll()}); see {self.out / 'telemetry.log'}")
+                return False
+            time.sleep(0.01)
+        return True
 
     def service(self, k: int) -> None:
         """The telemetry rate group: parameter requests in, events out."""

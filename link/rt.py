@@ -95,15 +95,16 @@ def die_with_parent() -> None:
         pass
 
 
-def become_background() -> None:
+def become_background(node_cpus: set[int] | None = None) -> None:
     """A helper process of a real-time node (telemetry): default policy, off the node's CPU
-    when there is another, so it never takes time from the loop it serves."""
+    (``node_cpus``, else the CPUs it inherited) when there is another, so it never takes
+    time from the loop it serves."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
     try:
-        mine = os.sched_getaffinity(0)
+        mine = set(node_cpus) if node_cpus else os.sched_getaffinity(0)
         others = set(range(os.cpu_count() or 1)) - mine
         if others:
             os.sched_setaffinity(0, others)

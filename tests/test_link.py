@@ -319,6 +319,7 @@ def test_every_scenario_fits_the_dbc_ranges(realistic):
     reaches 314 deg in Scenario 3 at u = +0.4); a real elevator, and the two-process
     plant's, stops at the vehicle's travel, which the DBC covers."""
     from link.vehicle import load_vehicle
+    from plant_sim.sensors import DEFAULT_NOISE
     from tools import closed_loop as cl
     from tools.reproduce import build_specs, run_all
 
@@ -343,7 +344,14 @@ def test_every_scenario_fits_the_dbc_ranges(realistic):
             v = of(log.astype(np.float64))
             lo, hi = worst.get((frame, name), (np.inf, -np.inf))
             worst[(frame, name)] = (min(lo, v.min()), max(hi, v.max()))
+    # a measurement is the truth plus the sensor's noise: 6 sigma of it inside too
+    sigma = {("PLANT_AIR_DATA", "alpha"): DEFAULT_NOISE["alpha_rad"] * deg, ("PLANT_AIR_DATA", "airspeed"): DEFAULT_NOISE["v_m_s"],
+             ("PLANT_INERTIAL", "omega_z"): DEFAULT_NOISE["omega_z_rad_s"] * deg,
+             ("PLANT_INERTIAL", "theta"): DEFAULT_NOISE["theta_rad"] * deg,
+             ("PLANT_ACTUATORS", "delta"): DEFAULT_NOISE["delta_rad"] * deg,
+             ("PLANT_ACTUATORS", "chi_left"): DEFAULT_NOISE["chi_left"], ("PLANT_ACTUATORS", "chi_right"): DEFAULT_NOISE["chi_right"]}
     for (frame, name), (lo, hi) in worst.items():
+        lo, hi = lo - 6 * sigma.get((frame, name), 0.0), hi + 6 * sigma.get((frame, name), 0.0)
         s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
         saturates = name in codec(frame).saturating          # at a range end: saturated
         inside = (s.minimum < lo and hi < s.maximum) if saturates else (s.minimum <= lo and hi < s.maximum)
