@@ -65,3 +65,18 @@ def test_recording_verifies_and_carries_a_blueprint(flight):
     assert r.returncode == 0, r.stderr
     blueprints = rr.chunk.RrdReader(str(out / "flight.rrd")).blueprints()
     assert [b.application_id for b in blueprints] == ["hmw_flight"]
+
+
+@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
+                    reason="needs Debian's chromium (apt-get install chromium; see README)")
+def test_the_web_viewer_shows_the_blueprint_in_chromium(flight, tmp_path):
+    """The recording served by `hmw view --web`'s server, in headless Chromium: the viewer
+    runs without crashing and its active blueprint has every view of ours."""
+    from tools.browser_check import _views, check
+    from tools.recorder import blueprint
+
+    out, s = flight
+    r = check(out, tmp_path / "viewer.png", timeout_s=240.0)
+    assert {v.name for v in _views(blueprint())} <= set(r["views"])
+    png = (tmp_path / "viewer.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000      # a page with plots, not a blank one

@@ -287,13 +287,9 @@ def cmd_record(args) -> int:
 
 
 def cmd_view(args) -> int:
-    import subprocess
+    from tools.viewer import view
 
-    rrd = args.dir / "flight.rrd" if args.dir.is_dir() else args.dir
-    if not rrd.exists():
-        raise HmwError(f"DIR: no recording at {rrd}")
-    viewer = Path(sys.executable).with_name("rerun")
-    return subprocess.call([str(viewer) if viewer.exists() else "rerun", str(rrd)])
+    return view(args.dir, args.web, args.port)
 
 
 def cmd_bench(args) -> int:
@@ -482,8 +478,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     v = sub.add_parser("view", help="open a finished flight's recording in the Rerun viewer",
-                       description="Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer.")
+                       description=("Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer, on 127.0.0.1. "
+                                    "Without a display: --web serves the web viewer and prints the URL to open."))
     v.add_argument("dir", type=Path, metavar="DIR")
+    v.add_argument("--web", action="store_true", help="serve the web viewer (127.0.0.1) instead of opening a window")
+    v.add_argument("--port", type=_positive_int, default=None, metavar="PORT",
+                   help="with --web: the web viewer's HTTP port (default: a free one)")
     v.set_defaults(func=cmd_view)
 
     h = sub.add_parser("hub", help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
