@@ -136,3 +136,13 @@ def test_ctrl_c_during_start_up_is_a_stop(tmp_path):
     assert summary["reason"] == "stopped: SIGINT received", summary["reason"]
     assert "NOT COMPLETED: stopped: SIGINT received" in stdout
     assert not summary["completed"] and summary["startup_s"] is None
+
+
+def test_view_without_a_display_points_to_web(tmp_path, monkeypatch):
+    (tmp_path / "flight.rrd").write_bytes(b"")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    rc, err = _run_main(["view", str(tmp_path)])
+    _one_line_error(rc, err, "no display", f"hmw view {tmp_path} --web")
+    rc, err = _run_main(["view", str(tmp_path / "nothing")])
+    _one_line_error(rc, err, "no recording")
