@@ -313,50 +313,20 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
 @pytest.mark.parametrize("realistic", [False, True], ids=["ideal", "realistic"])
 def test_every_scenario_fits_the_dbc_ranges(realistic):
     """The plant's truth over every case of the paper's five scenarios (all controllers, both
-    signs of the uncertainty; lost runs up to the loss) stays strictly inside the range of
-    the signal that carries it, so no frame of a flight is clipped. The elevator is checked
-    in the realistic loop only: the ideal one has no servo and no travel limit (its command
-    reaches 314 deg in Scenario 3 at u = +0.4); a real elevator, and the two-process
-    plant's, stops at the vehicle's travel, which the DBC covers."""
+    signs of the uncertainty; lost runs up to the loss), plus 6 sigma of sensor noise, stays
+    strictly inside the range of the signal that carries it (tools.signal_ranges), so no
+    frame of a flight is clipped; the elevator's travel is inside delta's range."""
     from link.vehicle import load_vehicle
-    from plant_sim.sensors import DEFAULT_NOISE
-    from tools import closed_loop as cl
-    from tools.reproduce import build_specs, run_all
+    from tools.signal_ranges import extremes
 
-    veh = load_vehicle()
-    _, logs, _ = run_all(build_specs([1, 2, 3, 4, 5], realistic=realistic), jobs=2, progress=False)
-    assert len(logs) == 33
-    deg = 180.0 / math.pi
-    carried = {("PLANT_AIR_DATA", "alpha"): lambda g: g[:, cl.L_ALPHA] * deg,
-               ("PLANT_AIR_DATA", "airspeed"): lambda g: g[:, cl.L_V],
-               ("PLANT_AIR_DATA", "qbar"): lambda g: 0.5 * veh.density_kg_m3 * g[:, cl.L_V] ** 2,
-               ("PLANT_INERTIAL", "omega_z"): lambda g: g[:, cl.L_OMEGA] * deg,
-               ("PLANT_INERTIAL", "theta"): lambda g: g[:, cl.L_THETA] * deg,
-               ("PLANT_ACTUATORS", "chi_left"): lambda g: g[:, cl.L_CHI1],
-               ("PLANT_ACTUATORS", "chi_right"): lambda g: g[:, cl.L_CHI2]}
-    if realistic:
-        carried[("PLANT_ACTUATORS", "delta")] = lambda g: g[:, cl.L_DELTA] * deg
-        carried[("FSW_ELEVATOR_CMD", "delta_cmd")] = lambda g: g[:, cl.L_DELTA_CMD] * deg
-    worst = {}
-    for key, log in logs.items():
-        log = log[np.isfinite(log[:, cl.L_T])]
-        for (frame, name), of in carried.items():
-            v = of(log.astype(np.float64))
-            lo, hi = worst.get((frame, name), (np.inf, -np.inf))
-            worst[(frame, name)] = (min(lo, v.min()), max(hi, v.max()))
-    # a measurement is the truth plus the sensor's noise: 6 sigma of it inside too
-    sigma = {("PLANT_AIR_DATA", "alpha"): DEFAULT_NOISE["alpha_rad"] * deg, ("PLANT_AIR_DATA", "airspeed"): DEFAULT_NOISE["v_m_s"],
-             ("PLANT_INERTIAL", "omega_z"): DEFAULT_NOISE["omega_z_rad_s"] * deg,
-             ("PLANT_INERTIAL", "theta"): DEFAULT_NOISE["theta_rad"] * deg,
-             ("PLANT_ACTUATORS", "delta"): DEFAULT_NOISE["delta_rad"] * deg,
-             ("PLANT_ACTUATORS", "chi_left"): DEFAULT_NOISE["chi_left"], ("PLANT_ACTUATORS", "chi_right"): DEFAULT_NOISE["chi_right"]}
-    for (frame, name), (lo, hi) in worst.items():
-        lo, hi = lo - 6 * sigma.get((frame, name), 0.0), hi + 6 * sigma.get((frame, name), 0.0)
+    worst, runs = extremes(realistic)
+    assert runs == 33 and len(worst) == (9 if realistic else 7)
+    for (frame, name), (lo, hi, _, _) in worst.items():
         s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
         saturates = name in codec(frame).saturating          # at a range end: saturated
         inside = (s.minimum < lo and hi < s.maximum) if saturates else (s.minimum <= lo and hi < s.maximum)
         assert inside, f"{frame}.{name}: {lo:.3f}..{hi:.3f} outside [{s.minimum}, {s.maximum}]"
-    limit_deg = veh.elevator_limit_rad * deg
+    limit_deg = math.degrees(load_vehicle().elevator_limit_rad)
     for frame, name in (("PLANT_ACTUATORS", "delta"), ("FSW_ELEVATOR_CMD", "delta_cmd")):
         s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
-        assert -s.maximum < -limit_deg and limit_deg < s.maximum
+        assert s.minimum < -limit_deg and limit_deg < s.maximum

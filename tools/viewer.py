@@ -23,6 +23,16 @@ HOST = "127.0.0.1"
 
 
 def rerun_exe() -> str:
+    """The viewer binary itself (rerun-sdk's rerun_cli), not the Python wrapper script in
+    bin/, which runs it as a child: stopping the wrapper would leave the server running."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
     exe = Path(sys.executable).with_name("rerun")
     return str(exe) if exe.exists() else "rerun"
 
