@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export CI ?=
 
-.PHONY: run test reproduce bench clean
+.PHONY: run test reproduce bench clean chromium
 
 $(VENV)/.installed: pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (the project needs Python 3.11; set PYTHON=...)"; exit 2; }
@@ -25,6 +25,11 @@ test: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e ".[test,bench]"
 	$(VENV)/bin/hmw bench --json runs/bench/bench.json
+
+# The browser check's Chromium is a system package: installed on request, never by `make test`.
+chromium:
+	@command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] || { echo "make chromium: needs root and apt-get (Debian); else install chromium yourself"; exit 2; }
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
