@@ -527,8 +527,6 @@ class FswNode:
         try:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
-            if self.telemetry is not None:
-                self.telemetry.wait_ready()
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()

@@ -548,11 +548,11 @@ def main(argv=None) -> int:
     tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate, a.sysid)
     tm.take_sysid_lock()
     tm.queue.append(tm.autopilot_version())
-    if a.ready_file is not None:
-        a.ready_file.write_text(str(os.getpid()))
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    if a.ready_file is not None:                     # the FSW waits for this before its SIGTERM
+        a.ready_file.write_text(str(os.getpid()))
     done = 0
     while True:
         finishing = bool(stop)

@@ -95,13 +95,14 @@ class TelemetryLink:
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
 
-    def wait_ready(self, timeout_s: float = 60.0) -> bool:
-        """Before the FSW says it is ready: the telemetry process has its socket and its
-        mailboxes, so a flight shorter than its start-up still sends and logs everything.
-        False (and an event) if it died or did not come up in time; the flight goes on."""
+    def wait_ready(self, timeout_s: float = 1.0) -> bool:
+        """At the end of the flight, before the SIGTERM: a telemetry process still starting
+        (a short flight on a busy machine) comes up, then sends and logs every tick from the
+        ring; the flight itself never waited for it. False (and an event) if it died or did
+        not come up in time."""
         t_end = time.monotonic() + timeout_s
         while not self._ready.exists():
-            if self.proc.poll() is not None or time.monotonic() > t_end or self.node.stop_requested:
+            if self.proc.poll() is not None or time.monotonic() > t_end:
                 self.node.event("telemetry-down", f"the telemetry process did not start (exit "
                                                   f"{self.proc.poll()}); see {self.out / 'telemetry.log'}")
                 return False
@@ -151,6 +152,8 @@ class TelemetryLink:
         """After the last tick: let the process send what is left, then free the mailboxes."""
         self._write_events()
         if self.proc is not None and self.proc.poll() is None:
+            # bounded: the launcher's patience with a node that outlives the other is short
+            self.wait_ready(1.0)
             self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout_s)

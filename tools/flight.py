@@ -302,6 +302,9 @@ class Flight:
         stop = next((e for e in self.events if e["kind"] == "stop"), None)
         if stop is not None:          # the user's Ctrl-C or a SIGTERM: the processes died of our stop
             return f"stopped: {stop['text']}"
+        failed = next((e for e in self.events if e["kind"] == "start-failed"), None)
+        if failed is not None:        # then we stopped the others (SIGTERM): not why it failed
+            return f"start-failed: {failed['text']}"
         for n in ("plant", "fsw", "hub"):
             p = self.procs.get(n)
             if p is not None and p.returncode is not None and p.returncode < 0:
