@@ -37,7 +37,7 @@ from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
 from link.faults import for_node
 from link.ring import Ring, ring_name
-from link.rt import apply_and_report, default_cpu, freeze_gc
+from link.rt import apply_and_report, default_cpu, freeze_gc, process_start_monotonic
 from link.scenarios import resolve_case
 from link.transport import BusDown, NodeBus, RxTable, TxFrame, poll
 from link.vehicle import load_vehicle
@@ -515,6 +515,8 @@ class FswNode:
     # --- process ------------------------------------------------------------------------
     def run(self) -> int:
         s = self.s
+        t_run = time.monotonic()
+        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}   # start-up, seconds
         s.out.mkdir(parents=True, exist_ok=True)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
@@ -522,11 +524,13 @@ class FswNode:
         if self.telemetry is not None:
             self.telemetry.start(cpus)      # its start-up overlaps the warm-up
         self._warm_up()
+        self.startup["warm_up"] = round(time.monotonic() - t_run, 3)
         self.sched = apply_and_report("fsw", s.realtime_priority, cpus)
         t0 = time.monotonic()
         try:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
+            self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
@@ -609,6 +613,7 @@ class FswNode:
         pr.write_node_outputs(self.s.out, "fsw", {"log": self.log[:rows], "channels": np.array(FSW_CHANNELS)},
                               {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
                                "sched": self.sched, "params": self.params.as_dict(), "events": self.events,
+                               "startup_s": getattr(self, "startup", {}),
                                **self.stats()}, self.s)
 
 

@@ -110,3 +110,18 @@ def become_background(node_cpus: set[int] | None = None) -> None:
             os.sched_setaffinity(0, others)
     except OSError:
         pass
+
+
+def process_start_monotonic() -> float:
+    """When this process was created, on the monotonic clock (Linux: its start time in
+    /proc/self/stat, in clock ticks since boot; CLOCK_BOOTTIME counts from boot too)."""
+    import time
+    from pathlib import Path
+
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")
+        age = time.clock_gettime(time.CLOCK_BOOTTIME) - started
+        return time.monotonic() - age
+    except (OSError, IndexError, ValueError):
+        return time.monotonic()

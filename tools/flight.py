@@ -25,7 +25,7 @@ from link.errors import HmwError
 from link.faults import for_node
 from link.protocol import LOCKSTEP_TIMEOUT_S
 from link.ring import Ring, ring_name
-from link.rt import die_with_parent
+from link.rt import die_with_parent, process_start_monotonic
 from link.scenarios import resolve_case
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
@@ -369,6 +369,7 @@ class Flight:
                     "hub_counts_lost": self._hub_counts_lost},
             "wall_s": round(wall_s, 3),
             "startup_s": self._startup()[0], "startup_stages_s": self._startup()[1],
+            "startup_fsw_s": fsw.get("startup_s", {}),
             "telemetry": fsw.get("telemetry"),
             "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
                                             ("fsw_log", "fsw.npz"), ("tlog", "telemetry.tlog"),
@@ -404,18 +405,6 @@ class Flight:
             row["resumed_s"] = max(backs) if None not in backs else None
             report.append(row)
         return report
-
-
-def process_start_monotonic() -> float:
-    """When this process was created, on the monotonic clock (Linux: its start time in
-    /proc/self/stat, in clock ticks since boot; CLOCK_BOOTTIME counts from boot too)."""
-    try:
-        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
-        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")
-        age = time.clock_gettime(time.CLOCK_BOOTTIME) - started
-        return time.monotonic() - age
-    except (OSError, IndexError, ValueError):
-        return time.monotonic()
 
 
 def _reasons(frames: dict) -> dict:
@@ -530,7 +519,8 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
                    + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down")]
           if summary["bus"]["hub_restarts"] else []),
         ("start-up", (f"{summary['startup_s']:.2f} s from launch to the first tick"
-                      + (" (" + ", ".join(f"{k} {v:.2f}" for k, v in summary["startup_stages_s"].items()) + " s)"
+                      + (" (" + ", ".join(f"{k} {v:.2f}" for k, v in summary["startup_stages_s"].items()) + " s; fsw: "
+                         + ", ".join(f"{k} {v:.2f}" for k, v in summary.get("startup_fsw_s", {}).items()) + " s)"
                          if verbose else "")) if summary.get("startup_s") is not None else "-"),
         ("real time", f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
                       f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}"),
