@@ -337,6 +337,11 @@ class Flight:
         completed = bool(plant.get("completed") and fsw.get("completed") and not lost)
         reason = None if completed else self._reason(plant, fsw, lost)
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
+        tm = fsw.get("telemetry") or {}
+        if tm.get("sysid_conflicts"):            # another vehicle or flight on our MAVLink system id
+            events.append({"t_s": None, "kind": "mavlink-sysid",
+                           "text": f"another vehicle or flight used system id {tm.get('sysid')} "
+                                   f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid"})
         loop_wall = plant.get("loop_wall_s") or 0.0
         frames_fsw = fsw.get("frames", {})
         frames_plant = plant.get("frames", {})
