@@ -160,11 +160,7 @@ class Flight:
         t0 = time.monotonic()
         self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
-            # the hub's port chosen here, so that the nodes start with it at once (their first
-            # connect retries while the hub comes up: link.transport.open_bus)
-            self._hub_port = _free_tcp_port()
-            url = f"ws://127.0.0.1:{self._hub_port}/"
-            hub_args = ["hub", "--port", str(self._hub_port), "--log", str(self.out / "can.log"),
+            hub_args = ["hub", "--port", "0", "--log", str(self.out / "can.log"),
                         "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
@@ -172,6 +168,10 @@ class Flight:
                 hub_args += ["--rt"]
             self._hub_args = hub_args
             self._spawn("hub", hub_args)
+            self._wait_files(["hub"], 30.0)
+            self.stages["hub"] = time.monotonic()
+            ready = json.loads((self.out / "hub.ready").read_text())
+            url, self._hub_port = ready["url"], ready["port"]
             plant = ["plant", *self._node_args(url, "plant"), "--seed", str(s.seed)]
             if s.uncertainty is not None:
                 plant += ["--uncertainty", repr(s.uncertainty)]
@@ -186,8 +186,6 @@ class Flight:
                 if s.rerun_url:
                     rec += ["--url", s.rerun_url]
                 self._spawn("record", rec)
-            self._wait_files(["hub"], 30.0)
-            self.stages["hub"] = time.monotonic()
             self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
             self.stages["nodes"] = time.monotonic()
             if s.rerun != "off":
@@ -412,14 +410,6 @@ class Flight:
             row["resumed_s"] = max(backs) if None not in backs else None
             report.append(row)
         return report
-
-
-def _free_tcp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _reasons(frames: dict) -> dict:
