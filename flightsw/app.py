@@ -531,6 +531,10 @@ class FswNode:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
             self.startup["bus"] = round(time.monotonic() - t0, 3)
+            if self.telemetry is not None:      # up before the first tick: every tick is sent and logged
+                t1 = time.monotonic()
+                self.telemetry.wait_ready(60.0)
+                self.startup["telemetry_wait"] = round(time.monotonic() - t1, 3)
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()

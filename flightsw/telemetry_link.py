@@ -87,6 +87,7 @@ class TelemetryLink:
         ``node_cpus``: where the FSW will run, which the process keeps off."""
         log = open(self.out / "telemetry.log", "w")
         self._ready = self.out / "telemetry.ready"
+        self._down_reported = False
         self._ready.unlink(missing_ok=True)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "flightsw.telemetry", "--out", str(self.out), "--url", self.url,
@@ -96,13 +97,18 @@ class TelemetryLink:
         log.close()
 
     def wait_ready(self, timeout_s: float = 1.0) -> bool:
-        """At the end of the flight, before the SIGTERM: a telemetry process still starting
-        (a short flight on a busy machine) comes up, then sends and logs every tick from the
-        ring; the flight itself never waited for it. False (and an event) if it died or did
-        not come up in time."""
+        """Until the process has its socket, mailboxes and SIGTERM handler (its ready file):
+        before the FSW's start gate (its imports overlap the FSW's warm-up, so this costs
+        nothing unless the machine is busy), and again, briefly, before its SIGTERM. False
+        (and an event, once) if it died or did not come up in time; the flight goes on."""
         t_end = time.monotonic() + timeout_s
         while not self._ready.exists():
+            if self.node.stop_requested and time.monotonic() + 1.0 < t_end:
+                t_end = time.monotonic() + 1.0          # a stop asked for: do not hold it up
             if self.proc.poll() is not None or time.monotonic() > t_end:
+                if self._down_reported:
+                    return False
+                self._down_reported = True
                 self.node.event("telemetry-down", f"the telemetry process did not start (exit "
                                                   f"{self.proc.poll()}); see {self.out / 'telemetry.log'}")
                 return False
