@@ -95,17 +95,21 @@ def die_with_parent() -> None:
         pass
 
 
+ALLOWED_CPUS_ENV = "HMW_ALLOWED_CPUS"    # set by `hmw run`: the CPUs of the flight (a user's taskset)
+
+
 def become_background(node_cpus: set[int] | None = None) -> None:
     """A helper process of a real-time node (telemetry): default policy, off the node's CPU
-    (``node_cpus``, else the CPUs it inherited) when there is another, so it never takes
-    time from the loop it serves."""
+    (``node_cpus``, else the CPUs it inherited) when the flight has another (``HMW_ALLOWED_CPUS``
+    from `hmw run`, else all), so it never takes time from the loop it serves."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
     try:
         mine = set(node_cpus) if node_cpus else os.sched_getaffinity(0)
-        others = set(range(os.cpu_count() or 1)) - mine
+        allowed = {int(c) for c in os.environ.get(ALLOWED_CPUS_ENV, "").split(",") if c.strip().isdigit()}
+        others = (allowed or set(range(os.cpu_count() or 1))) - mine
         if others:
             os.sched_setaffinity(0, others)
     except OSError:

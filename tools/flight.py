@@ -25,7 +25,7 @@ from link.errors import HmwError
 from link.faults import for_node
 from link.protocol import LOCKSTEP_TIMEOUT_S
 from link.ring import Ring, ring_name
-from link.rt import die_with_parent, process_start_monotonic
+from link.rt import ALLOWED_CPUS_ENV, die_with_parent, process_start_monotonic
 from link.scenarios import resolve_case
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
@@ -98,8 +98,10 @@ class Flight:
                 except OSError:
                     pass
 
+        # the CPUs this flight may use (the user's taskset), for helper processes placing themselves
+        env = {**os.environ, ALLOWED_CPUS_ENV: ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))}
         p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, preexec_fn=child_setup, cwd=os.getcwd())
+                             stdin=subprocess.DEVNULL, preexec_fn=child_setup, cwd=os.getcwd(), env=env)
         log.close()
         self.procs[name] = p
         return p
