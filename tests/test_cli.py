@@ -130,7 +130,7 @@ def test_ctrl_c_during_start_up_is_a_stop(tmp_path):
         time.sleep(0.01)
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 130, (stdout, stderr)
+    assert p.returncode == 1, (stdout, stderr)       # not completed, as a SIGTERM'd flight (test_flight.py)
     assert "Traceback" not in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["reason"] == "stopped: SIGINT received", summary["reason"]

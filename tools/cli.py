@@ -368,8 +368,6 @@ def cmd_run(args) -> int:
                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()
     print_summary(summary, out, verbose=args.verbose)
-    if any(e["kind"] == "stop" for e in summary["events"]):
-        return 130                                  # stopped by Ctrl-C / SIGTERM, as asked
     return 0 if summary["completed"] else 1
 
 
