@@ -42,7 +42,8 @@ class Ring:
             pass
         shm = shared_memory.SharedMemory(name=name, create=True, size=8 * (_HEADER + capacity * columns))
         header = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
-        header[:] = (MAGIC, 0, columns, capacity)
+        header[1:] = (0, columns, capacity)
+        header[0] = MAGIC               # last: a reader attaching now sees a whole header or none
         ring = cls(shm, owner=True)
         ring.rows[:] = np.nan
         return ring

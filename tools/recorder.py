@@ -116,7 +116,7 @@ class Recorder:
             if self.rings[node] is None:
                 try:
                     self.rings[node] = Ring.attach(ring_name(self.out, node))
-                except FileNotFoundError:
+                except (FileNotFoundError, ValueError):   # not there yet, or being created by its node
                     pass
 
     def _send(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall=None) -> None:
