@@ -37,7 +37,7 @@ from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
 from link.faults import for_node
 from link.ring import Ring, ring_name
-from link.rt import apply_and_report, default_cpu, freeze_gc
+from link.rt import apply_and_report, default_cpu, freeze_gc, process_start_monotonic
 from link.scenarios import resolve_case
 from link.transport import BusDown, NodeBus, RxTable, TxFrame, poll
 from link.vehicle import load_vehicle
@@ -85,6 +85,7 @@ class FswSettings:
     start_file: Path | None = None
     params: dict | None = None
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
+    sysid: int = 1                              # MAVLink system id
     dispersion: dict | None = None              # a campaign run's (ts_s: the morph duration)
     inject: list[str] = field(default_factory=list)   # link.faults specs (the FSW's share)
     stale_periods: int = 3          # an input older than this many of its frame's periods is stale
@@ -136,7 +137,7 @@ class FswNode:
         self.completed = False
         self.sched: dict = {}
         self._worst_compute_ns = 0
-        self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz)
+        self.telemetry = (TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid)
                           if s.mavlink != "off" else None)
         self.loop_load = 0.0            # mean tick compute over the last second / period
         self.worst_cycle_us = 0.0       # worst tick compute over the last second
@@ -214,6 +215,8 @@ class FswNode:
         f = self.rx.feed(msg)
         if f is not None:
             f.rx_tick = self.exec.tick
+            if f.saturated_mask & ~f.reported_mask:
+                self._input_saturated(f)
         if f is self._air:
             self._flatline(f.values[0])
         elif f is self._imu:
@@ -221,6 +224,17 @@ class FswNode:
             wire = int(f.values[2])
             self.sensor_tick = k + ((wire - k + pr.TICK_MOD // 2) % pr.TICK_MOD) - pr.TICK_MOD // 2
             self.t_sensor_ns = time.monotonic_ns()
+
+    def _input_saturated(self, f) -> None:
+        """A signal of a received frame at the end of its DBC range (link.codec): what the
+        FSW read is not what the sensor saw. An event the first time per signal; every such
+        frame is counted (fsw.json frames.saturated_signals) and flagged in the log."""
+        new = f.saturated_mask & ~f.reported_mask
+        f.reported_mask |= new
+        for i, name in enumerate(f.codec.signals):
+            if new >> i & 1:
+                self.event("input-saturated", f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
+                                              f"DBC range: the measurement was clipped by the sender")
 
     def _flatline(self, alpha_deg: float) -> None:
         """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
@@ -485,9 +499,9 @@ class FswNode:
         now = time.monotonic()
         ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
         bits = 0
-        if ok(self._imu):
+        if ok(self._imu) and not self._imu.saturated_mask:        # a clipped reading is not a healthy one
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
-        if ok(self._air) and not self.alpha_stuck:
+        if ok(self._air) and not self.alpha_stuck and not self._air.saturated_mask:
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
         if ok(self._act):
             bits |= mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
@@ -503,18 +517,26 @@ class FswNode:
     # --- process ------------------------------------------------------------------------
     def run(self) -> int:
         s = self.s
+        t_run = time.monotonic()
+        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}   # start-up, seconds
         s.out.mkdir(parents=True, exist_ok=True)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        self._warm_up()
         cpus = s.cpus if s.cpus is not None else (default_cpu("fsw") if s.realtime_priority else None)
+        if self.telemetry is not None:
+            self.telemetry.start(cpus)      # its start-up overlaps the warm-up
+        self._warm_up()
+        self.startup["warm_up"] = round(time.monotonic() - t_run, 3)
         self.sched = apply_and_report("fsw", s.realtime_priority, cpus)
         t0 = time.monotonic()
         try:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
-            if self.telemetry is not None:
-                self.telemetry.start()
+            self.startup["bus"] = round(time.monotonic() - t0, 3)
+            if self.telemetry is not None:      # up before the first tick: every tick is sent and logged
+                t1 = time.monotonic()
+                self.telemetry.wait_ready(60.0)
+                self.startup["telemetry_wait"] = round(time.monotonic() - t1, 3)
             self.mode = pr.NODE_STANDBY
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
@@ -597,6 +619,7 @@ class FswNode:
         pr.write_node_outputs(self.s.out, "fsw", {"log": self.log[:rows], "channels": np.array(FSW_CHANNELS)},
                               {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
                                "sched": self.sched, "params": self.params.as_dict(), "events": self.events,
+                               "startup_s": getattr(self, "startup", {}),
                                **self.stats()}, self.s)
 
 

@@ -10,7 +10,7 @@ Mailboxes (link.ring blocks, used modulo their capacity; ``published`` counts en
   params  one row per parameter (flightsw.params.PARAMS order): the current value
   cmd     written by the telemetry process: [index (-1: unknown name), value, name bytes]
   ack     written by the FSW: [index, accepted (0/1), value now]
-  events  written by the FSW: [t_s, then 64 bytes of UTF-8 "kind: text"]
+  events  written by the FSW: [t_s, then EVENT_TEXT (248) bytes of UTF-8 "kind: text"]
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +28,9 @@ from link.errors import ParameterError
 from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 
-CMD_COLS, ACK_COLS, EVENT_COLS = 4, 3, 9
+EVENT_TEXT = 248                 # bytes of an event's text (STATUSTEXT sends it in chunks of 50)
+CMD_COLS, ACK_COLS, EVENT_COLS = 4, 3, 1 + EVENT_TEXT // 8
 MAILBOX = 256
-EVENT_TEXT = 64
 
 
 def name_to_row(name: str, row: np.ndarray) -> None:
@@ -58,8 +59,9 @@ def mailbox_names(out: Path) -> dict[str, str]:
 class TelemetryLink:
     """Owned by the FswNode; starts and stops the telemetry process."""
 
-    def __init__(self, node, url: str, out: Path, rate_hz: float):
+    def __init__(self, node, url: str, out: Path, rate_hz: float, sysid: int = 1):
         self.node = node
+        self.sysid = sysid
         self.url = url
         self.out = out
         self.rate_hz = rate_hz
@@ -80,13 +82,38 @@ class TelemetryLink:
             self.params.rows[i, 0] = self.node.params[n]
         self.params.publish(self.params.published + 1)     # a version number
 
-    def start(self) -> None:
+    def start(self, node_cpus=None) -> None:
+        """Start the process (its imports overlap the FSW's own start-up; see wait_ready);
+        ``node_cpus``: where the FSW will run, which the process keeps off."""
         log = open(self.out / "telemetry.log", "w")
+        self._ready = self.out / "telemetry.ready"
+        self._down_reported = False
+        self._ready.unlink(missing_ok=True)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "flightsw.telemetry", "--out", str(self.out), "--url", self.url,
-             "--rate", repr(self.rate_hz)],
+             "--rate", repr(self.rate_hz), "--sysid", str(self.sysid), "--ready-file", str(self._ready),
+             "--node-cpus", ",".join(str(c) for c in node_cpus or ())],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
+
+    def wait_ready(self, timeout_s: float = 1.0) -> bool:
+        """Until the process has its socket, mailboxes and SIGTERM handler (its ready file):
+        before the FSW's start gate (its imports overlap the FSW's warm-up, so this costs
+        nothing unless the machine is busy), and again, briefly, before its SIGTERM. False
+        (and an event, once) if it died or did not come up in time; the flight goes on."""
+        t_end = time.monotonic() + timeout_s
+        while not self._ready.exists():
+            if self.node.stop_requested and time.monotonic() + 1.0 < t_end:
+                t_end = time.monotonic() + 1.0          # a stop asked for: do not hold it up
+            if self.proc.poll() is not None or time.monotonic() > t_end:
+                if self._down_reported:
+                    return False
+                self._down_reported = True
+                self.node.event("telemetry-down", f"the telemetry process did not start (exit "
+                                                  f"{self.proc.poll()}); see {self.out / 'telemetry.log'}")
+                return False
+            time.sleep(0.01)
+        return True
 
     def service(self, k: int) -> None:
         """The telemetry rate group: parameter requests in, events out."""
@@ -131,6 +158,8 @@ class TelemetryLink:
         """After the last tick: let the process send what is left, then free the mailboxes."""
         self._write_events()
         if self.proc is not None and self.proc.poll() is None:
+            # bounded: the launcher's patience with a node that outlives the other is short
+            self.wait_ready(1.0)
             self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout_s)
