@@ -103,6 +103,23 @@ def reset_state(state, inp):
 
 
 @njit(cache=True, error_model="numpy")
+def write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
+                  f_alpha, f_omega, g1):
+    """The outputs both laws report."""
+    out.fault = fault
+    out.omega_zc = omega_zc
+    out.omega_zd = omega_zd
+    out.omega_zd_dot = omega_zd_dot
+    out.s1 = s1
+    out.s2 = s2
+    out.d_alpha_hat = d_alpha_hat
+    out.d_omega_hat = d_omega_hat
+    out.f_alpha = f_alpha
+    out.f_omega = f_omega
+    out.g1 = g1
+
+
+@njit(cache=True, error_model="numpy")
 def law_step(p, veh, state, inp, out):
     """One step of observer + controller + filter (see module docstring)."""
     if state.initialized == 0:
@@ -164,17 +181,8 @@ def law_step(p, veh, state, inp, out):
         state.omega_hat = omega_hat
         state.d_omega_hat = d_omega_hat_next
         state.omega_zd = omega_zd_next
-    out.fault = fault
-    out.omega_zc = omega_zc
-    out.omega_zd = omega_zd
-    out.omega_zd_dot = omega_zd_dot
-    out.s1 = s1
-    out.s2 = s2
-    out.d_alpha_hat = d_alpha_hat
-    out.d_omega_hat = d_omega_hat
-    out.f_alpha = f_alpha
-    out.f_omega = f_omega
-    out.g1 = g1
+    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
+                  f_alpha, f_omega, g1)
 
 
 # Index of each input field in the input record viewed as float64 (every field is f8).
@@ -433,17 +441,8 @@ def flight_step(p, veh, state, inp, out):
         state.xi2s = xi2s
         _push(state.cmd_hist, delta_cmd)
         _push(state.cmu_hist, cmd_unlimited)
-    out.fault = fault
-    out.omega_zc = omega_zc
-    out.omega_zd = omega_zd
-    out.omega_zd_dot = omega_zd_dot
-    out.s1 = s1
-    out.s2 = s2
-    out.d_alpha_hat = d_alpha_hat
-    out.d_omega_hat = d_omega_hat
-    out.f_alpha = f_alpha
-    out.f_omega = f_omega
-    out.g1 = g1
+    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
+                  f_alpha, f_omega, g1)
     out.xi1 = xi1
     out.xi2 = xi2
     out.xi1s = xi1s_now
