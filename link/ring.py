@@ -1,10 +1,15 @@
-"""Per-tick logs in shared memory: a node writes one row per tick; a recorder process reads
-the rows as they are published, so recording never runs in a node's control loop.
+"""Per-tick logs in shared memory: a node writes one row per tick; helper processes (the
+log writer, the recorder, telemetry) read the rows as they are published, so logging and
+recording never run in a node's control loop.
 
-Layout of the block: an int64 header [magic, rows published, columns, capacity], then a
-float64 array (capacity, columns). The writer fills row k, then publishes k + 1; a reader
-copies rows [last, published). The block is named after the run's output folder, so a
-node and the recorder find it without a side channel (``ring_name``).
+Layout of the block: an int64 header [magic, rows published, columns, capacity, finished,
+names bytes, tick column, 0], the channel names (UTF-8, one per line), then a float64
+array (capacity, columns). The ring wraps: row k lives in slot k % capacity, so its size
+is fixed whatever the flight's length. The writer fills row k, then publishes k + 1;
+while it fills row k the slot of row k - capacity is being overwritten, so a reader may
+copy rows [published - capacity + 1, published) (``read``). The block is named after the
+run's output folder, so a node and its readers find it without a side channel
+(``ring_name``).
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 MAGIC = 0x484D5752   # "HMWR"
-_HEADER = 4
+_HEADER = 8
+H_PUBLISHED, H_COLUMNS, H_CAPACITY, H_FINISHED, H_NAMES, H_TICK = 1, 2, 3, 4, 5, 6
 
 
 def ring_name(out_dir: Path, node: str) -> str:
@@ -29,22 +35,36 @@ class Ring:
         self._shm = shm
         self.owner = owner
         self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
-        cols, cap = int(self.header[2]), int(self.header[3])
-        self.rows = np.ndarray((cap, cols), dtype=np.float64, buffer=shm.buf, offset=8 * _HEADER)
+        cols, cap, nbytes = int(self.header[H_COLUMNS]), int(self.header[H_CAPACITY]), int(self.header[H_NAMES])
+        self.capacity = cap
+        raw = bytes(shm.buf[8 * _HEADER:8 * _HEADER + nbytes])
+        self.names = tuple(raw.decode().split("\n")) if nbytes else tuple(f"c{i}" for i in range(cols))
+        self.tick_column = int(self.header[H_TICK])
+        self.rows = np.ndarray((cap, cols), dtype=np.float64, buffer=shm.buf,
+                               offset=8 * _HEADER + _padded(nbytes))
 
     @classmethod
-    def create(cls, name: str, capacity: int, columns: int) -> "Ring":
+    def create(cls, name: str, capacity: int, columns: int, names: tuple[str, ...] | None = None,
+               tick_column: int = -1) -> "Ring":
+        """``names``: the channels (the log writer's schema); ``tick_column``: a column that
+        holds the row's own index when the row was written (a slot left from an earlier lap
+        is then told apart from a fresh row: realtime ticks skipped after a slip)."""
         try:    # a block left by a killed run of the same folder
             old = shared_memory.SharedMemory(name=name)
             old.close()
             old.unlink()
         except FileNotFoundError:
             pass
-        shm = shared_memory.SharedMemory(name=name, create=True, size=8 * (_HEADER + capacity * columns))
+        raw = "\n".join(names).encode() if names else b""
+        if names is not None and len(names) != columns:
+            raise ValueError(f"{name}: {len(names)} names for {columns} columns")
+        size = 8 * _HEADER + _padded(len(raw)) + 8 * capacity * columns
+        shm = shared_memory.SharedMemory(name=name, create=True, size=size)
         header = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
-        header[:] = (MAGIC, 0, columns, capacity)
+        header[:] = (MAGIC, 0, columns, capacity, 0, len(raw), tick_column, 0)
+        shm.buf[8 * _HEADER:8 * _HEADER + len(raw)] = raw
         ring = cls(shm, owner=True)
-        ring.rows[:] = np.nan
+        ring.rows[:] = np.nan        # every page touched now: the block's memory is flat from here
         return ring
 
     @classmethod
@@ -61,10 +81,47 @@ class Ring:
 
     @property
     def published(self) -> int:
-        return int(self.header[1])
+        return int(self.header[H_PUBLISHED])
 
     def publish(self, rows: int) -> None:
-        self.header[1] = rows
+        self.header[H_PUBLISHED] = rows
+
+    def slot(self, k: int) -> np.ndarray:
+        """Row k (a view of its slot)."""
+        return self.rows[k % self.capacity]
+
+    @property
+    def finished(self) -> bool:
+        """The writer has published its last row."""
+        return bool(self.header[H_FINISHED])
+
+    def finish(self) -> None:
+        self.header[H_FINISHED] = 1
+
+    def oldest(self, published: int | None = None) -> int:
+        """The first row still intact in the ring."""
+        p = self.published if published is None else published
+        return max(0, p - self.capacity + 1)
+
+    def read(self, lo: int, hi: int) -> tuple[int, np.ndarray]:
+        """A copy of rows [lo, hi) as far as the ring still holds them: (first, rows) with
+        first >= lo; rows first..lo-1 were overwritten before they were read (a reader more
+        than a lap behind). Stale slots (``tick_column`` not the row's index) come out NaN."""
+        first = max(lo, self.oldest())
+        if first >= hi:
+            return hi, np.empty((0, self.rows.shape[1]))
+        cap = self.capacity
+        a, b = first % cap, (hi - 1) % cap + 1
+        block = np.array(self.rows[a:b]) if a < b else np.concatenate((self.rows[a:], self.rows[:b]))
+        again = self.oldest()            # the writer may have lapped the copy meanwhile
+        if again > first:
+            block = block[min(again, hi) - first:]
+            first = min(again, hi)
+        if self.tick_column >= 0 and len(block):
+            tick = block[:, self.tick_column]
+            stale = np.isfinite(tick) & (tick != np.arange(first, first + len(block)))
+            block[stale] = np.nan
+        return first, block
 
     def close(self) -> None:
         self.header = self.rows = None
@@ -74,3 +131,7 @@ class Ring:
                 self._shm.unlink()
             except FileNotFoundError:
                 pass
+
+
+def _padded(n: int) -> int:
+    return (n + 7) // 8 * 8
