@@ -11,8 +11,9 @@ Wiring (the one place it is done, ``FswNode._wire``), in call order within a tic
   health   1 Hz         loop load and worst cycle of the last second, input freshness
 
 The onboard model sees the wings' measured chi (PLANT_ACTUATORS), never the command.
-Writes ``fsw.npz`` (per tick: what the software knew and did) and ``fsw.json`` (loop and
-frame accounting, events) in its output folder.
+Streams ``fsw.arrows`` (per tick: what the software knew and did; link.logstream, from a
+helper process) and writes ``fsw.json`` (loop and frame accounting, events) in its output
+folder. ``--duration 0`` flies until stopped.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from flightsw.telemetry import mavlink
 from flightsw.telemetry_link import TelemetryLink
 from link import protocol as pr
 from link.faults import for_node
+from link.logstream import LogWriter, ring_capacity
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, default_cpu, freeze_gc
 from link.scenarios import resolve_case
@@ -63,6 +65,7 @@ N_FSW = len(FSW_CHANNELS)
 HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
 LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}
 TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id
+STATS_WINDOW_S = 300.0     # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
 
 
 @dataclass
@@ -104,7 +107,7 @@ class FswNode:
         self.delta_limit = self.vehicle.elevator_limit_rad
         self.period_s = 1.0 / s.rate_hz
         self.period_ns = round(1e9 / s.rate_hz)
-        self.n_ticks = int(round(s.duration_s * s.rate_hz))
+        self.n_ticks = pr.flight_ticks(s.duration_s, s.rate_hz)
         self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
         self._air = self.rx.by_name["PLANT_AIR_DATA"]
         self._imu = self.rx.by_name["PLANT_INERTIAL"]
@@ -113,10 +116,16 @@ class FswNode:
         self.tx_elev = TxFrame("FSW_ELEVATOR_CMD")
         self.tx_morph = TxFrame("FSW_MORPH_CMD")
         self.tx_status = TxFrame("FSW_STATUS")
-        # The per-tick log lives in shared memory: the recorder process reads it (link.ring).
-        self.ring = Ring.create(ring_name(s.out, "fsw"), self.n_ticks + 1, N_FSW)
+        # The per-tick log lives in a shared-memory ring that wraps: the log writer, the
+        # recorder and telemetry read it (link.ring, link.logstream).
+        self.ring = Ring.create(ring_name(s.out, "fsw"), ring_capacity(s.rate_hz, self.n_ticks), N_FSW,
+                                FSW_CHANNELS, tick_column=F_TICK)
         self.log = self.ring.rows
-        self.s2a_ns = np.zeros(self.n_ticks + 1, dtype=np.int64)
+        self.log_writer: LogWriter | None = None
+        self.log_counts = None
+        window = min(self.n_ticks + 1, round(STATS_WINDOW_S * s.rate_hz))   # percentiles of the last window
+        self.s2a_ns = np.zeros(window, dtype=np.int64)
+        self.s2a_ns.fill(0)            # pages touched now, not as the flight goes
         self.n_s2a = 0
         self._mode = pr.NODE_INIT
         self.faults = 0
@@ -145,7 +154,7 @@ class FswNode:
         self._backward_seen: dict[str, int] = {}
         self._two_senders: set[str] = set()
         self.telemetry_counts = None
-        self.exec = Executive(s.rate_hz, self._wire(), capacity=self.n_ticks + 1,
+        self.exec = Executive(s.rate_hz, self._wire(), capacity=window,
                               phase_ns=round(s.phase_us * 1e3))
         self.exec.on_tick_done = self._tick_done
         # watchdog limits, in ticks: a few of each input frame's own periods
@@ -276,6 +285,7 @@ class FswNode:
 
     # --- rate groups --------------------------------------------------------------------
     def control(self, k: int) -> None:
+        self.ring.slot(k).fill(np.nan)       # the slot's row of the last lap goes; a tick that returns early stays NaN
         self.drain()
         if self.s.mode == "realtime" and self.sensor_tick < k and self.bus.up:
             self.sensor_waits += 1
@@ -328,7 +338,7 @@ class FswNode:
                 self.event("law-ok", "the law computes again")
         if fault != FAULT_NONE:
             self.law_fault_ticks += 1
-        row = self.log[min(k, self.log.shape[0] - 1)]
+        row = self.ring.slot(k)
         row[F_TICK] = k
         row[F_T] = t
         row[F_STICK] = self.sensor_tick
@@ -384,7 +394,7 @@ class FswNode:
         trim = lim if trim > lim else (-lim if trim < -lim else trim)
         self.tx_elev.values[0] = trim / RAD
         self.tx_elev.values[1] = pr.wire_tick(k)
-        row = self.log[min(k, self.log.shape[0] - 1)]
+        row = self.ring.slot(k)
         row[F_TICK], row[F_T], row[F_DELTA_CMD] = k, k * self.period_s, trim
         row[F_ALPHA], row[F_OMEGA], row[F_ALPHA_REF] = air[0] * RAD, imu[0] * RAD, alpha_reference(k * self.period_s)[0]
         return True
@@ -426,7 +436,7 @@ class FswNode:
                 s2a = now - self.t_sensor_ns
             self.s2a_ns[self.n_s2a % self.s2a_ns.size] = s2a
             self.n_s2a += 1
-            self.log[min(k, self.log.shape[0] - 1), F_S2A] = s2a * 1e-3
+            self.ring.slot(k)[F_S2A] = s2a * 1e-3
 
     def _check_senders(self) -> None:
         """Two senders on one id: many backward counter steps within the last second."""
@@ -439,12 +449,14 @@ class FswNode:
 
     def health(self, k: int) -> None:
         self._check_senders()
-        n = self.exec.ticks % self.exec.capacity
-        lo = self._health_from
-        if n > lo:
-            window = self.exec.compute_ns[lo:n]
-            self.worst_cycle_us = float(window.max()) * 1e-3
-            self.loop_load = float(window.mean()) / self.period_ns
+        n = self.exec.ticks
+        lo = max(self._health_from, n - self.exec.capacity)
+        if n > lo:                              # the ticks since the last call, around the wrap
+            c = self.exec.compute_ns
+            a, b = lo % c.size, (n - 1) % c.size + 1
+            parts = (c[a:b],) if a < b else (c[a:], c[:b])
+            self.worst_cycle_us = max(float(x.max()) for x in parts if x.size) * 1e-3
+            self.loop_load = sum(float(x.sum()) for x in parts) / (n - lo) / self.period_ns
         self._health_from = n
         self._health_bits = self.sensor_health_bits()
         self._rejected = self.frames_rejected()
@@ -456,9 +468,7 @@ class FswNode:
 
     def _tick_done(self, k: int, late_ns: int, compute_ns: int) -> None:
         """The executive's accounting of tick k: completes its log row and publishes it."""
-        if k >= self.log.shape[0]:
-            return
-        row = self.log[k]
+        row = self.ring.slot(k)
         row[F_LATE] = late_ns * 1e-3
         row[F_COMPUTE] = compute_ns * 1e-3
         row[F_WALL] = time.time()
@@ -511,6 +521,7 @@ class FswNode:
         try:
             if self.bus is None:
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
+            self.log_writer = LogWriter(s.out, "fsw", ring_name(s.out, "fsw"))
             if self.telemetry is not None:
                 self.telemetry.start()
             self.mode = pr.NODE_STANDBY
@@ -526,14 +537,22 @@ class FswNode:
                 self.event("stopped", "stop requested")
             if self.telemetry is not None:
                 self.telemetry_counts = self.telemetry.stop()
+            if self.log_writer is not None:
+                self.log_counts = self.log_writer.stop(self.ring)
             self.write_outputs()
             if self.bus is not None:
                 self.bus.shutdown()
             self._release_ring()
-        return 0 if self.completed else 1
+        return 0 if self.completed or self.stopped_unlimited else 1
+
+    @property
+    def stopped_unlimited(self) -> bool:
+        """A flight of unlimited duration ends when it is stopped: its normal end."""
+        return self.s.duration_s == 0 and self.stop_requested and self.mode != pr.NODE_FAILSAFE
 
     def _release_ring(self) -> None:
-        """Keep the log as a private array (for tests and callers), then free the block."""
+        """Keep the ring's rows as a private array (for tests and callers: the whole flight
+        when it fits in the ring), then free the block."""
         self.log = np.array(self.log)
         self.ring.close()
 
@@ -585,14 +604,14 @@ class FswNode:
             "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
             "law_fault_ticks": self.law_fault_ticks,
             "telemetry": self.telemetry_counts,
+            "log": self.log_counts,
             "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
                        **self.rx.counts()},
             "bus": self.bus.counts() if self.bus is not None else None,
         }
 
     def write_outputs(self) -> None:
-        rows = min(self.exec.ticks, self.log.shape[0])
-        pr.write_node_outputs(self.s.out, "fsw", {"log": self.log[:rows], "channels": np.array(FSW_CHANNELS)},
+        pr.write_node_outputs(self.s.out, "fsw",
                               {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
                                "sched": self.sched, "params": self.params.as_dict(), "events": self.events,
                                **self.stats()}, self.s)

@@ -58,6 +58,10 @@ class Executive:
         self.capacity = max(1, capacity)
         self.lateness_ns = np.zeros(self.capacity, dtype=np.int64)
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
+        self.lateness_ns.fill(0)         # pages touched now: memory flat as the flight goes
+        self.compute_ns.fill(0)
+        self.max_lateness_ns = 0         # over the whole flight (the arrays: the last capacity ticks)
+        self.max_compute_ns = 0
         self.hist = np.zeros(HIST_EDGES_US.size - 1, dtype=np.int64)
         self.ticks = 0
         self.deadline_misses = 0
@@ -93,6 +97,10 @@ class Executive:
         i = self.ticks % self.capacity
         self.lateness_ns[i] = lateness_ns
         self.compute_ns[i] = compute_ns
+        if lateness_ns > self.max_lateness_ns:
+            self.max_lateness_ns = lateness_ns
+        if compute_ns > self.max_compute_ns:
+            self.max_compute_ns = compute_ns
         us = lateness_ns * 1e-3
         b = int(us) if us < 100 else (100 + int((us - 100) // 100) if us < 10_000 else self.hist.size - 1)
         self.hist[max(0, min(b, self.hist.size - 1))] += 1
@@ -159,9 +167,10 @@ class Executive:
         return {
             "ticks": self.ticks, "deadline_misses": int(self.deadline_misses), "overruns": int(self.overruns),
             "wake_lateness_us": {**pct(lat, {"p50": 50, "p99": 99, "p999": 99.9}),
-                                 "max": round(float(lat.max()), 2) if n else None},
+                                 "max": round(self.max_lateness_ns * 1e-3, 2) if n else None},
             "tick_compute_us": {**pct(comp, {"p50": 50, "p99": 99}),
-                                "max": round(float(comp.max()), 2) if n else None},
+                                "max": round(self.max_compute_ns * 1e-3, 2) if n else None},
+            "percentile_window_ticks": n,
             "wake_lateness_hist": {"edges_us": [float(e) for e in HIST_EDGES_US[:-1]],
                                    "counts": [int(c) for c in self.hist]},
             "groups": {g.name: {"divider": g.divider, "calls": g.calls, "errors": g.errors}

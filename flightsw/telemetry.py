@@ -96,6 +96,7 @@ class Telemetry:
         self.params_set = 0
         self.params_refused = 0
         self.errors = 0
+        self.rows_skipped = 0           # FSW log rows the ring overwrote before they were sent
         self._t0 = time.monotonic()
         self._names = [n.encode() for n in NAMED_VALUES]
         self._counter_names = [n.encode() for n in RX_COUNTERS]
@@ -249,7 +250,8 @@ class Telemetry:
 
     def counts(self) -> dict:
         return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes, "errors": self.errors,
-                "params_set": self.params_set, "params_refused": self.params_refused}
+                "params_set": self.params_set, "params_refused": self.params_refused,
+                "rows_skipped": self.rows_skipped}
 
 
 class RingView:
@@ -275,8 +277,11 @@ class RingView:
         self.row = self.log.rows[0]
         self._names = [p.name for p in PARAMS]
 
-    def at(self, k: int) -> None:
-        self.row = self.log.rows[k]
+    def at(self, k: int) -> bool:
+        """Point at tick k's row; False if it did not run (a missed tick) or the ring has
+        moved past it (link.ring: the slot holds another lap's row)."""
+        self.row = self.log.slot(k)
+        return self.row[self._fa.F_TICK] == k
 
     @property
     def params(self) -> dict[str, float]:
@@ -351,9 +356,11 @@ def main(argv=None) -> int:
         finishing = bool(stop)
         n = view.log.published
         tm.poll()
+        if done < view.log.oldest(n):        # more than a lap behind: skip what the ring no longer holds
+            tm.rows_skipped += view.log.oldest(n) - done
+            done = view.log.oldest(n)
         while done < n:
-            view.at(done)
-            if view.row[view._fa.F_TICK] == view.row[view._fa.F_TICK]:   # a tick that ran (a missed one is NaN)
+            if view.at(done):                # a tick that ran (a missed one is NaN)
                 try:
                     tm.step(done)
                 except Exception as exc:   # noqa: BLE001 - one bad row never ends the telemetry

@@ -33,6 +33,14 @@ NODE_MODE_NAMES = {NODE_INIT: "init", NODE_STANDBY: "standby", NODE_RUN: "run",
 ACT_ELEVATOR_AT_LIMIT, ACT_ELEVATOR_RATE_LIMITED, ACT_LEFT_AT_LIMIT, ACT_RIGHT_AT_LIMIT = 1, 2, 4, 8
 
 
+UNLIMITED_TICKS = 1 << 62      # --duration 0: fly until stopped
+
+
+def flight_ticks(duration_s: float, rate_hz: float) -> int:
+    """Ticks of a flight of ``duration_s`` (0: unlimited, until a stop is requested)."""
+    return UNLIMITED_TICKS if duration_s == 0 else int(round(duration_s * rate_hz))
+
+
 def wire_tick(tick: int) -> int:
     return tick % TICK_MOD
 
@@ -68,14 +76,11 @@ def start_gate(ready_file: Path | None, start_file: Path | None, should_stop,
     return None
 
 
-def write_node_outputs(out: Path, node: str, arrays: dict, summary: dict, settings) -> None:
-    """A node's artifacts: ``<node>.npz`` (its per-tick log) and ``<node>.json`` (summary
-    plus the settings it ran with)."""
+def write_node_outputs(out: Path, node: str, summary: dict, settings) -> None:
+    """A node's summary: ``<node>.json`` (its counts plus the settings it ran with). Its
+    per-tick log is streamed to ``<node>.arrows`` as it flies (link.logstream)."""
     from dataclasses import asdict
 
-    import numpy as np
-
-    np.savez(out / f"{node}.npz", **arrays)
     summary = {**summary, "settings": {k: (str(v) if isinstance(v, Path) else v)
                                        for k, v in asdict(settings).items()}}
     (out / f"{node}.json").write_text(json.dumps(summary, indent=1))

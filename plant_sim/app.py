@@ -3,7 +3,8 @@
 Flies the truth model at 10 kHz (RK4) one control period at a time, with the elevator
 servo, the wing actuators and the sensors of the realistic model (plant_sim.setup,
 plant_sim.sensors), and speaks the bench protocol of ``link.protocol``. Writes, in its
-output folder, ``plant.npz`` (the truth at every control tick) and ``plant.json``.
+output folder, ``plant.arrows`` (the truth at every control tick, streamed as it flies by a
+helper process: link.logstream) and ``plant.json``. ``--duration 0`` flies until stopped.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from link import protocol as pr
 from link.faults import for_node
+from link.logstream import LogWriter, ring_capacity
 from link.ring import Ring, ring_name
 from link.rt import apply_and_report, freeze_gc, wait_until
 from link.scenarios import resolve_case
@@ -34,7 +36,7 @@ from plant_sim.setup import aero_scales, disperse_plant, disperse_sensors, initi
 DEG = 180.0 / math.pi
 PLANT_SPIN_NS = 100_000    # realtime: spin the last 100 us before a tick (the FSW spins 300)
 
-# plant.npz "truth": one row per control tick, at the sample instant t_k
+# plant.arrows "truth": one row per control tick, at the sample instant t_k
 TRUTH_CHANNELS = (("t_s",) + tuple(f"x_{i}" for i in range(N_STATE)) + tuple(f"dx_{i}" for i in range(N_STATE))
                   + tuple(f"aux_{i}" for i in range(N_AUX)) + ("elev_tv_cum_rad", "delta_applied_rad",
                                                                "chi_left_cmd", "chi_right_cmd")
@@ -143,7 +145,7 @@ class PlantNode:
         veh = load_vehicle()
         self.period_steps = pr.period_steps(s.rate_hz)
         self.dt = pr.PLANT_STEP_S
-        self.n_ticks = int(round(s.duration_s * s.rate_hz))
+        self.n_ticks = pr.flight_ticks(s.duration_s, s.rate_hz)
         d = s.dispersion or {}
         alpha0, chi1 = d.get("alpha0_deg", case.alpha0_deg), d.get("chi1", case.chi1)
         x0 = initial_state(veh, vehicle_record(veh), alpha0)
@@ -161,10 +163,14 @@ class PlantNode:
         self._trim_delta = x0[IDELTA]
         self._last_command_tick = 0
         self._fsw_silent = 0
-        # The truth per tick lives in shared memory: the recorder process reads it (link.ring).
+        # The truth per tick lives in a shared-memory ring that wraps: the log writer and
+        # the recorder read it (link.ring, link.logstream).
         s.out.mkdir(parents=True, exist_ok=True)
-        self.ring = Ring.create(ring_name(s.out, "plant"), self.n_ticks + 1, N_TRUTH)
+        self.ring = Ring.create(ring_name(s.out, "plant"), ring_capacity(s.rate_hz, self.n_ticks), N_TRUTH,
+                                TRUTH_CHANNELS)
         self.truth = self.ring.rows
+        self.log_writer: LogWriter | None = None
+        self.log_counts = None
         self.tx = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS",
                                            "SIM_TICK", "PLANT_STATUS")}
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
@@ -197,7 +203,7 @@ class PlantNode:
         m = p.meas
         faults = self.faults
         faults.sensors(m)
-        row = self.truth[k]
+        row = self.ring.slot(k)
         row[TR_RAW:TR_RAW + N_MEAS] = p.meas_raw
         row[TR_SENT:TR_SENT + N_MEAS] = m
         if sampled(cfg, M_ALPHA, k):
@@ -246,7 +252,8 @@ class PlantNode:
             self.plant.commands[2] = f.values[1]
 
     def record(self) -> None:
-        p, row = self.plant, self.truth[self.tick]
+        p, row = self.plant, self.ring.slot(self.tick)
+        row.fill(np.nan)                    # the slot's row of the last lap goes (the last tick flies no period)
         row[TR_T] = self.tick / self.s.rate_hz
         row[TR_X:TR_X + N_STATE] = p.x
         row[TR_TV] = p.tv[0]
@@ -255,7 +262,7 @@ class PlantNode:
 
     def fly_period(self) -> bool:
         ok = self.plant.advance(self.dt, self.period_steps)
-        row = self.truth[self.tick]
+        row = self.ring.slot(self.tick)
         row[TR_DX:TR_DX + N_STATE] = self.plant.dx0
         row[TR_AUX:TR_AUX + N_AUX] = self.plant.aux0
         row[TR_DELTA_APPLIED] = self.plant.commands[0]
@@ -380,6 +387,7 @@ class PlantNode:
         try:
             self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change)
             self._burst = Burst(self.bus)
+            self.log_writer = LogWriter(s.out, "plant", ring_name(s.out, "plant"))
             epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
             t_loop = time.monotonic()
@@ -402,12 +410,14 @@ class PlantNode:
                 self.event("stopped", "stop requested")
             if self.completed:
                 self.mode = pr.NODE_DONE
+            if self.log_writer is not None:
+                self.log_counts = self.log_writer.stop(self.ring)
             self.write_outputs()
             if self.bus is not None:
                 self.bus.shutdown()
             self.truth = np.array(self.truth)
             self.ring.close()
-        return 0 if self.completed else 1
+        return 0 if self.completed or (s.duration_s == 0 and self.stop_requested) else 1
 
     def warm_up(self) -> None:
         """Compile (or load) every compiled function a tick calls, before the loop: a first
@@ -421,7 +431,6 @@ class PlantNode:
         self.stop_requested = True
 
     def write_outputs(self) -> None:
-        rows = min(self.tick + 1, self.truth.shape[0])
         summary = {
             "completed": self.completed, "ticks": self.tick, "uncertainty": self.uncertainty,
             "mode": self.s.mode, "wall_s": self.wall_s, "loop_wall_s": self.loop_wall_s, "sched": self.sched,
@@ -430,9 +439,9 @@ class PlantNode:
             "saturated": sum(f.saturated for f in self.tx.values()),
             "commands_late": self.commands_late, "events": self.events,
             "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted},
+            "log": self.log_counts,
         }
-        pr.write_node_outputs(self.s.out, "plant", {"truth": self.truth[:rows], "channels": np.array(TRUTH_CHANNELS)},
-                              summary, self.s)
+        pr.write_node_outputs(self.s.out, "plant", summary, self.s)
 
 
 def main(settings: PlantSettings) -> int:

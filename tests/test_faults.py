@@ -18,6 +18,7 @@ from flightsw.params import PARAMS  # noqa: E402
 from flightsw.telemetry import Telemetry  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 from link.faults import parse_fault  # noqa: E402
+from link.logstream import log_path, read_array  # noqa: E402
 from link.transport import RxTable  # noqa: E402
 from tools.flight import Flight, FlightSpec  # noqa: E402
 
@@ -92,6 +93,9 @@ def test_plant_death_in_lockstep_is_seen_on_the_wall_clock(tmp_path):
     assert silent and failsafe and "wall clock" in silent[0]["text"]
     assert s["exit_codes"]["fsw"] == 1
     assert any(t.startswith("failsafe") for t in _records_valid(tmp_path))
+    truth = read_array(log_path(tmp_path, "plant"))          # the killed node's log: every row it published
+    assert len(truth) >= 1000
+    assert np.all(np.isfinite(truth[:1000, 0])) and truth[999, 0] == pytest.approx(0.999)
 
 
 def test_five_percent_frame_loss_keeps_tracking(tmp_path, clean4):
@@ -127,8 +131,8 @@ def test_hub_restart_in_lockstep_resumes_on_the_same_trajectory(tmp_path, clean4
     assert 0 < restart["resumed_s"] < 2.0                       # target 1 s; CI machines are noisy
     for node in ("fsw", "plant"):
         assert s["bus"][node]["outages"] == 1 and s["bus"][node]["reconnects"] == 1
-    clean_truth = np.load(clean4[1] / "plant.npz")["truth"]
-    assert np.array_equal(np.load(tmp_path / "plant.npz")["truth"], clean_truth, equal_nan=True)
+    clean_truth = read_array(log_path(clean4[1], "plant"))
+    assert np.array_equal(read_array(log_path(tmp_path, "plant")), clean_truth, equal_nan=True)
     stamps = [m.timestamp for m in can.LogReader(tmp_path / "can.log") if m.arbitration_id == 0x020]
     assert len(stamps) >= 4001 and stamps == sorted(stamps) and stamps[-1] == pytest.approx(4.0)
     texts = _records_valid(tmp_path)
@@ -171,6 +175,8 @@ def test_fsw_death_puts_the_plant_actuators_in_their_safe_state(tmp_path):
     hold = _events(s, "fsw-silent")[0]["t_s"]
     assert 1.05 < hold < 1.2                                  # the plant's 0.1 s hold
     _records_valid(tmp_path)                                  # the telemetry process closed its log
+    fsw = read_array(log_path(tmp_path, "fsw"))               # the killed node's log: up to the kill
+    assert 950 <= np.nanmax(fsw[:, 0]) <= 1001
 
 
 def test_slow_tick_is_a_recorded_slip(tmp_path):

@@ -26,6 +26,7 @@ from flightsw.app import F_DELTA_CMD, F_FAULT, FswNode, FswSettings
 from link.can_db import database
 from link.hub import BoundedVirtualBus
 from link.transport import TxFrame
+from link.logstream import log_path, read_array
 from tools.flight import Flight, FlightSpec, flight_log
 from tools.offline import RunSpec, run
 
@@ -56,14 +57,14 @@ def test_lockstep_flight_completes_in_three_processes(lockstep):
 
 
 def test_plant_logs_each_sample_before_and_after_quantization(lockstep):
-    """plant.npz holds every sensor's sample before quantization and as sent: the first is
+    """plant.arrows holds every sensor's sample before quantization and as sent: the first is
     the truth plus the sensor's noise, the second that rounded to the frame's LSB."""
     from plant_sim.app import TR_RAW, TR_SENT, TR_X
     from plant_sim.dynamics import IALPHA
     from plant_sim.sensors import DEFAULT_NOISE, can_resolutions
 
     base, _, _ = lockstep
-    truth = np.load(base / "a" / "plant.npz")["truth"]
+    truth = read_array(log_path(base / "a", "plant"))
     raw, sent = truth[:, TR_RAW], truth[:, TR_SENT]             # alpha, sampled every tick at 1 kHz
     sigma = DEFAULT_NOISE["alpha_rad"]
     assert np.std(raw - truth[:, TR_X + IALPHA]) == pytest.approx(sigma, rel=0.1)
@@ -103,7 +104,7 @@ def test_lockstep_agrees_with_the_offline_realistic_run(lockstep):
 
 def test_flight_log_joins_the_two_nodes(lockstep):
     base, _, _ = lockstep
-    log = flight_log(base / "a" / "plant.npz", base / "a" / "fsw.npz")
+    log = flight_log(base / "a")
     assert log.shape[0] == int(DURATION * 1000)
     assert np.all(np.isfinite(log))
 
@@ -138,7 +139,7 @@ def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert len(list(can.LogReader(str(tmp_path / "can.log")))) == s["frames"]["logged"] > 0
-    assert np.load(tmp_path / "plant.npz")["truth"].shape[0] > 0
+    assert read_array(log_path(tmp_path, "plant")).shape[0] > 0
     rerun = Path(sys.executable).with_name("rerun")       # the interrupted recording is complete
     assert subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "flight.rrd")]).returncode == 0
     log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))   # the tlog parses to its end
@@ -146,6 +147,67 @@ def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
     while (m := log.recv_match()) is not None:
         kinds.add(m.get_type())
     assert {"HEARTBEAT", "ATTITUDE", "NAMED_VALUE_FLOAT"} <= kinds
+
+
+def _start_run(out: Path, *args: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--out", str(out), "--quiet",
+                          "--servo-wn", "600", "--servo-rate", "2000", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    t_end = time.monotonic() + 120
+    while not (out / "start.json").exists():
+        assert p.poll() is None and time.monotonic() < t_end
+        time.sleep(0.05)
+    return p
+
+
+def _rows_while_flying(out: Path, want: int) -> int:
+    """The logs are readable while the flight runs: wait until both hold ``want`` rows."""
+    t_end = time.monotonic() + 60
+    while True:
+        try:
+            n = min(read_array(log_path(out, n), ["t_s"]).shape[0] for n in ("plant", "fsw"))
+        except (FileNotFoundError, ValueError):       # the writers not started yet
+            n = 0
+        if n >= want:
+            return n
+        assert time.monotonic() < t_end, n
+        time.sleep(0.2)
+
+
+def test_duration_0_flies_until_stopped_then_exits_0(tmp_path):
+    p = _start_run(tmp_path, "--duration", "0")
+    seen = _rows_while_flying(tmp_path, 1500)
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0, out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["completed"] and s["reason"] == "stopped" and s["duration_s"] == 0
+    assert b"stopped after" in out
+    fsw, truth = read_array(log_path(tmp_path, "fsw")), read_array(log_path(tmp_path, "plant"))
+    assert len(truth) >= seen and len(truth) == s["logs"]["plant"]["rows"] and s["logs"]["plant"]["rows_lost"] == 0
+    assert len(fsw) == s["logs"]["fsw"]["rows"] == s["ticks"] and s["logs"]["fsw"]["rows_lost"] == 0
+    assert np.array_equal(fsw[:, 0], np.arange(len(fsw)))      # one row per tick, in order
+    assert s["metrics"]["rms_err_deg"] < 0.5
+    rerun = Path(sys.executable).with_name("rerun")
+    assert subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "flight.rrd")]).returncode == 0
+
+
+def test_a_killed_launcher_leaves_logs_up_to_the_kill(tmp_path):
+    """SIGKILL of `hmw run`: its children get SIGTERM (PR_SET_PDEATHSIG), the nodes stop and
+    the log writers drain their rings: the logs hold at least what was on disk before."""
+    p = _start_run(tmp_path, "--duration", "0")
+    seen = _rows_while_flying(tmp_path, 1000)
+    p.kill()
+    p.wait(10)
+    t_end = time.monotonic() + 30
+    while not all((tmp_path / f"{n}_log.json").exists() for n in ("plant", "fsw")):
+        assert time.monotonic() < t_end
+        time.sleep(0.1)
+    for node in ("plant", "fsw"):
+        counts = json.loads((tmp_path / f"{node}_log.json").read_text())
+        log = read_array(log_path(tmp_path, node))
+        assert len(log) == counts["rows"] >= seen and counts["rows_lost"] == 0
+        assert np.all(np.isfinite(log[:seen, 0]))
 
 
 def test_bad_arguments_exit_2(tmp_path):

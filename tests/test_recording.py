@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from flightsw.app import F_COMPUTE
+from link.logstream import log_path, read_array
 from tools.flight import Flight, FlightSpec
-from tools.recorder import FSW_SERIES, JOINED_SERIES, PLANT_SERIES
+from tools.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
 
 DURATION = 3.0
 
@@ -35,17 +37,30 @@ def _read(path: Path) -> dict[str, dict]:
     return {k: {"tick": np.array(v["tick"]), "value": np.array(v["value"], dtype=float)} for k, v in out.items()}
 
 
-def test_recording_has_every_entity_at_the_tick_rate(flight):
+def test_recording_holds_each_entity_at_its_rate(flight):
+    """FULL_RATE entities at every tick; the others one point per DECIMATE ticks."""
     out, s = flight
     assert s["completed"] and s["artifacts"]["rrd"] == "flight.rrd"
     data = _read(out / "flight.rrd")
     n = int(DURATION * 1000) + 1
-    for entity in list(FSW_SERIES) + list(PLANT_SERIES):
-        assert f"/{entity}" in data, entity
-        assert len(data[f"/{entity}"]["tick"]) == n, entity
-        assert np.array_equal(np.sort(data[f"/{entity}"]["tick"]), np.arange(n))
-    for entity in JOINED_SERIES:
-        assert len(data[f"/{entity}"]["tick"]) == n - 1     # the last sample has no flown period
+    for entity in list(FSW_SERIES) + list(PLANT_SERIES) + list(JOINED_SERIES):
+        ticks = np.sort(data[f"/{entity}"]["tick"])
+        last = n - 1 if entity in JOINED_SERIES else n         # the last sample has no flown period
+        want = np.arange(last) if entity in FULL_RATE else np.arange(0, last, DECIMATE)
+        assert np.array_equal(ticks, want), entity
+
+
+def test_decimated_timing_keeps_the_worst_tick(flight):
+    """A timing entity's point is the worst of its DECIMATE ticks in the full-rate log."""
+    out, _ = flight
+    data = _read(out / "flight.rrd")["/timing/tick_compute_us"]
+    fsw = read_array(log_path(out, "fsw"))
+    full = fsw[:, F_COMPUTE]
+    order = np.argsort(data["tick"])
+    ticks, values = data["tick"][order], data["value"][order]
+    want = [np.nanmax(full[k:k + DECIMATE]) for k in ticks]
+    assert np.allclose(values, want)
+    assert values.max() == pytest.approx(np.nanmax(full))
 
 
 def test_recording_agrees_with_the_summary(flight):

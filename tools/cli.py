@@ -99,6 +99,19 @@ def cmd_trim(args) -> int:
     return 0
 
 
+def _flight_duration(text: str) -> float:
+    """Simulated seconds; 0 or 'inf': until stopped (returned as 0)."""
+    if text.strip().lower() in ("inf", "infinity"):
+        return 0.0
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds (0 or 'inf': until stopped), got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected seconds (0 or 'inf': until stopped), got {text!r}")
+    return v
+
+
 def _uncertainty(text: str) -> float:
     try:
         v = float(text)
@@ -136,7 +149,8 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall clock")
     p.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate; must divide 10 kHz (default: 1000)")
-    p.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds (default: 10)")
+    p.add_argument("--duration", type=_flight_duration, default=10.0, metavar="S",
+                   help="simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: 10)")
     p.add_argument("--no-rt", action="store_true",
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
     p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
@@ -159,7 +173,7 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
                        help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
                             "latched (default: 25; 0 turns the check off)")
     if node is not None:
-        p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.npz and {node}.json go (default: runs/{node}-<timestamp>/)")
+        p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)")
         p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
         p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
         p.add_argument("--hub-port", type=_positive_int, default=54701, help="port of the hub when no interface is configured (default: 54701)")
@@ -386,8 +400,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "Start the hub, the plant simulator and the flight software as three "
                            "processes, start both nodes on one epoch, wait for the flight, collect the "
                            "artifacts and print a summary. Writes DIR/summary.json, DIR/can.log (every "
-                           "frame, decodable with link/data/hmw.dbc), DIR/plant.npz, DIR/fsw.npz and each "
-                           "process's log. Exit 0 only if the flight completed. Ctrl-C stops all three."))
+                           "frame, decodable with link/data/hmw.dbc), DIR/plant.arrows and DIR/fsw.arrows (per-tick "
+                           "logs, Arrow IPC streams written as the flight goes; tools.flight.flight_log reads "
+                           "them), DIR/flight.rrd and each process's log. Exit 0 only if the flight completed "
+                           "(--duration 0: until stopped, then exit 0, reason 'stopped'). Ctrl-C stops all three."))
     _flight_args(f, None)
     f.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/<timestamp>/)")
     f.add_argument("--campaign", type=Path, default=None, metavar="DIR",

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS)
+from link.logstream import log_path, read_array
 from flightsw.onboard_model import onboard_terms
 from flightsw.guidance import alpha_reference
 from link.errors import HmwError
@@ -31,7 +32,7 @@ from link.ring import Ring, ring_name
 from link.rt import die_with_parent
 from link.scenarios import resolve_case
 from link.vehicle import load_vehicle, vehicle_record
-from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
+from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X, TRUTH_CHANNELS
 from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA,
                                 ITHETA, IV)
 from tools import closed_loop as cl
@@ -213,8 +214,10 @@ class Flight:
         from tqdm import tqdm
 
         s = self.spec
-        bar = tqdm(total=s.duration_s, unit="sim s", disable=s.quiet, leave=False,
-                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]")
+        unlimited = s.duration_s == 0
+        bar = tqdm(total=None if unlimited else s.duration_s, unit="sim s", disable=s.quiet, leave=False,
+                   bar_format=("{n:.1f} sim s [{elapsed}] (until stopped: Ctrl-C)" if unlimited
+                               else "{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]"))
         pending = sorted(self.hub_faults, key=lambda f: f.t_s)
         next_draw = 0.0
         try:
@@ -224,7 +227,7 @@ class Flight:
                     break
                 if any(done):    # one node ended: give the other time to see it, then stop it
                     try:
-                        self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + 1.0)
+                        self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + GRACE_S)
                     except subprocess.TimeoutExpired:
                         pass
                     break
@@ -236,7 +239,7 @@ class Flight:
                     self._restart_hub("died", t_sim, f"the hub exited with {self.procs['hub'].returncode}")
                 now = time.monotonic()
                 if now >= next_draw:                 # the bar at 10 Hz, whatever the polling rate
-                    bar.n = min(s.duration_s, max(0.0, t_sim))
+                    bar.n = max(0.0, t_sim) if unlimited else min(s.duration_s, max(0.0, t_sim))
                     bar.refresh()
                     next_draw = now + 0.1
                 time.sleep(0.01 if pending else 0.1)
@@ -319,12 +322,14 @@ class Flight:
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
         metrics = {}
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
-        if (self.out / "plant.npz").exists() and (self.out / "fsw.npz").exists():
-            log = flight_log(self.out / "plant.npz", self.out / "fsw.npz")
+        if log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists():
+            log = flight_log(self.out)
             if len(log):
                 metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
         completed = bool(plant.get("completed") and fsw.get("completed") and not lost)
         reason = None if completed else self._reason(plant, fsw, lost)
+        if s.duration_s == 0 and self._stopped_cleanly(lost):
+            completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
         loop_wall = plant.get("loop_wall_s") or 0.0
         frames_fsw = fsw.get("frames", {})
@@ -344,7 +349,8 @@ class Flight:
             "wake_lateness_us": fsw.get("wake_lateness_us", {}),
             "tick_compute_us": fsw.get("tick_compute_us", {}),
             "sensor_to_actuator_us": fsw.get("sensor_to_actuator_us", {}),
-            "real_time_factor": round(s.duration_s / loop_wall, 3) if loop_wall and completed else 0.0,
+            "real_time_factor": round(plant.get("ticks", 0) / s.rate_hz / loop_wall, 3) if loop_wall and completed else 0.0,
+            "flown_s": plant.get("ticks", 0) / s.rate_hz,
             "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
                        "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
                        "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
@@ -360,13 +366,21 @@ class Flight:
                     "hub_counts_lost": self._hub_counts_lost},
             "wall_s": round(wall_s, 3),
             "telemetry": fsw.get("telemetry"),
-            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
-                                            ("fsw_log", "fsw.npz"), ("tlog", "telemetry.tlog"),
+            "logs": {"fsw": fsw.get("log"), "plant": plant.get("log")},
+            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.arrows"),
+                                            ("fsw_log", "fsw.arrows"), ("tlog", "telemetry.tlog"),
                                             ("rrd", "flight.rrd")) if (self.out / v).exists()},
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
 
+
+    def _stopped_cleanly(self, lost: bool) -> bool:
+        """Stopped by the user (Ctrl-C, SIGTERM) with nothing else wrong: no process killed
+        by a signal, the vehicle not lost."""
+        user_stop = self.stopping or any(p.returncode == 0 for n, p in self.procs.items() if n in ("plant", "fsw"))
+        died = any(p.returncode is not None and p.returncode < 0 and n in ("plant", "fsw") for n, p in self.procs.items())
+        return user_stop and not died and not lost
 
     def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
         """Per hub restart: when the new hub was ready, and when each node was back on it
@@ -406,11 +420,13 @@ def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
         return 0.0
 
 
-def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
-    """The two nodes' logs joined by tick into the offline log layout (tools.closed_loop),
-    so that `hmw run` and `hmw reproduce` compute their metrics with the same code."""
-    truth = np.load(plant_npz)["truth"]
-    fsw = np.load(fsw_npz)["log"]
+def flight_log(out: Path) -> np.ndarray:
+    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.logstream) joined
+    by tick into the offline log layout (tools.closed_loop), so that `hmw run` and `hmw
+    reproduce` compute their metrics with the same code. Readable while the flight runs and
+    after a kill: up to the last complete batch of each log."""
+    truth = read_array(log_path(out, "plant"), list(TRUTH_CHANNELS[:TR_DELTA_APPLIED + 1]))
+    fsw = read_array(log_path(out, "fsw"), list(FSW_CHANNELS[:F_FAULT + 1]))
     n = min(len(truth), len(fsw))
     truth = truth[:n]
     fsw = fsw[:n]
@@ -463,7 +479,12 @@ def print_summary(summary: dict, out: Path) -> None:
     rows = [
         ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']}, "
                    f"u = {summary['uncertainty']:+g}, {summary['mode']} at {summary['rate_hz']:g} Hz"),
-        ("result", "completed" if summary["completed"] else f"NOT COMPLETED: {summary.get('reason')}"),
+        ("result", (f"stopped after {summary['flown_s']:.1f} sim s (flight until stopped)"
+                    if summary.get("reason") == "stopped" else "completed") if summary["completed"]
+                   else f"NOT COMPLETED: {summary.get('reason')}"),
+        ("logs", ", ".join(f"{n} {v['rows']} rows, {v['bytes'] / 1e6:.1f} MB"
+                           + (f", {v['rows_lost']} lost" if v.get("rows_lost") else "")
+                           for n, v in summary["logs"].items() if v) or "-"),
         ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
                      f"settle {fmt(m.get('settle_s'), '.3f')} s"),
         ("elevator", f"TV {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s, max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),

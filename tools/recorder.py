@@ -7,6 +7,11 @@ into preallocated shared memory, and this process sends the new rows every 200 m
 timelines). The recording carries a default blueprint laid out like the paper's figures.
 On SIGTERM (or when both nodes are done) it sends what is left and closes the recording,
 so the file is complete even when the flight was interrupted.
+
+Size budget: the entities of the paper's tracking figures (alpha, its error, the elevator:
+FULL_RATE) go at every tick; every other entity at one point per DECIMATE ticks (100 Hz at
+1 kHz), the timing ones as the worst value of those ticks, so a spike is never hidden.
+The full-rate data of every channel is in the logs (DIR/fsw.arrows, DIR/plant.arrows).
 """
 
 from __future__ import annotations
@@ -29,6 +34,10 @@ from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2
+DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
+FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "error/alpha_deg",
+             "elevator/command_deg", "elevator/position_deg")
+PEAK = ("timing/",)           # decimated as the worst of the DECIMATE ticks
 DEG = 180.0 / math.pi
 
 # entity -> (node, column or function of the joined rows)
@@ -107,7 +116,7 @@ class Recorder:
             self.rec.connect_grpc(url, default_blueprint=bp)
         self.rings: dict[str, Ring | None] = {"fsw": None, "plant": None}
         self.sent = {"fsw": 0, "plant": 0, "joined": 0}
-        self.rows = {"fsw": 0, "plant": 0}
+        self.lost = {"fsw": 0, "plant": 0}      # rows the rings overwrote before they were sent
         self.veh = vehicle_record(load_vehicle())[0]
         self.stop_requested = False
 
@@ -120,20 +129,28 @@ class Recorder:
                     pass
 
     def _send(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall=None) -> None:
+        if entity not in FULL_RATE:
+            ticks, t, values, wall = _decimate(entity, ticks, t, values, wall)
+            if not len(ticks):
+                return
         rr = self.rr
         idx = [rr.TimeColumn("tick", sequence=ticks.astype(np.int64)), rr.TimeColumn("sim_time", duration=t)]
         if wall is not None:
             idx.append(rr.TimeColumn("wall_time", timestamp=wall))
         rr.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values), recording=self.rec)
 
-    def flush(self) -> None:
+    def flush(self, last: bool = False) -> None:
+        """Send the rows published since the last call; until the ``last`` call, only up to
+        a multiple of DECIMATE rows, so a decimation window never spans two calls."""
         self._attach()
         fsw, plant = self.rings["fsw"], self.rings["plant"]
+        upto = (lambda n: n) if last else (lambda n: n - n % DECIMATE)  # noqa: E731
         if fsw is not None:
-            n = fsw.published
+            n = upto(fsw.published)
             lo = self.sent["fsw"]
             if n > lo:
-                f = np.array(fsw.rows[lo:n])
+                lo, f = fsw.read(lo, n)
+                self.lost["fsw"] += lo - self.sent["fsw"]
                 f = f[np.isfinite(f[:, fsw_app.F_TICK])]          # a missed deadline leaves its row empty
                 ticks, t, wall = f[:, fsw_app.F_TICK], f[:, fsw_app.F_T], f[:, fsw_app.F_WALL]
                 if len(f):
@@ -141,10 +158,11 @@ class Recorder:
                         self._send(entity, ticks, t, fn(f, None), wall)
                 self.sent["fsw"] = n
         if plant is not None:
-            n = plant.published
+            n = upto(plant.published)
             lo = self.sent["plant"]
             if n > lo:
-                p = np.array(plant.rows[lo:n])
+                lo, p = plant.read(lo, n)
+                self.lost["plant"] += lo - self.sent["plant"]
                 ticks = np.arange(lo, n)
                 t = p[:, plant_app.TR_T]
                 for entity, fn in PLANT_SERIES.items():
@@ -154,17 +172,20 @@ class Recorder:
             n = min(self.sent["fsw"], self.sent["plant"])
             lo = self.sent["joined"]
             if n > lo:
-                f = np.array(fsw.rows[lo:n])
-                p = np.array(plant.rows[lo:n])
+                lo_f, f = fsw.read(lo, n)
+                lo_p, p = plant.read(lo, n)
+                lo = max(lo_f, lo_p)
+                f, p = f[lo - lo_f:], p[lo - lo_p:]
                 ok = np.isfinite(p[:, plant_app.TR_DX + IALPHA]) & np.isfinite(f[:, fsw_app.F_ALPHA_REF])
                 ticks = np.arange(lo, n)[ok]
                 t = p[ok, plant_app.TR_T]
                 err = (p[ok, _X + IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
-                da, dw = self._true_disturbances(p[ok])
                 if len(ticks):
                     self._send("error/alpha_deg", ticks, t, err)
-                    self._send("d_alpha/true", ticks, t, da)
-                    self._send("d_omega/true", ticks, t, dw)
+                    dec = ticks % DECIMATE == 0          # decimated entities: the model on their rows only
+                    da, dw = self._true_disturbances(p[ok][dec])
+                    self._send("d_alpha/true", ticks[dec], t[dec], da)
+                    self._send("d_omega/true", ticks[dec], t[dec], dw)
                 self.sent["joined"] = n
 
     def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,12 +206,25 @@ class Recorder:
         while not self.stop_requested:
             self.flush()
             time.sleep(FLUSH_S)
-        self.flush()
+        self.flush(last=True)
         for ring in self.rings.values():
             if ring is not None:
                 ring.close()
         self.rec.flush()
         self.rec.disconnect()
+
+
+def _decimate(entity: str, ticks, t, values, wall):
+    """One point per DECIMATE ticks: the first of each window, or for PEAK entities the
+    window's worst value (at its first tick)."""
+    window = (ticks // DECIMATE).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, window[1:] != window[:-1]]) if len(window) else window
+    if entity.startswith(PEAK):
+        values = np.fmax.reduceat(values, starts) if len(starts) else values[:0]
+    else:
+        starts = starts[ticks[starts] % DECIMATE == 0]
+        values = values[starts]
+    return ticks[starts], t[starts], values, (wall[starts] if wall is not None else None)
 
 
 def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
@@ -202,5 +236,6 @@ def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
         ready_file.write_text("{}")
     rec.run()
     print(f"hmw record: {rec.sent['fsw']} FSW rows, {rec.sent['plant']} plant rows"
+          + (f", {rec.lost} rows the rings overwrote first" if any(rec.lost.values()) else "")
           + (f" -> {out / 'flight.rrd'}" if mode == "save" else ""), flush=True)
     return 0
