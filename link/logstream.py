@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 CHUNK_S = 0.5                 # wall seconds between batches
-RING_SECONDS = 30.0           # the ring holds this much flight time: the writer's slack
+RING_SECONDS = 60.0           # the ring holds this much flight time: its readers' slack (the recorder's 20 s batches)
 COMPRESSION = "zstd"          # per buffer: a third of the FSW log's raw size, 3/4 of the plant's
 
 
@@ -145,13 +145,14 @@ def main(argv=None) -> int:
     import argparse
 
     from link.ring import Ring
-    from link.rt import become_background
+    from link.rt import become_background, return_large_allocations
 
     p = argparse.ArgumentParser(prog="python -m link.logstream", description=__doc__)
     p.add_argument("--ring", required=True, help="shared-memory ring name (link.ring.ring_name)")
     p.add_argument("--out", type=Path, required=True, help="the .arrows file")
     a = p.parse_args(argv)
     become_background()
+    return_large_allocations()
     stop: list = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.append(1))

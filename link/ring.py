@@ -77,7 +77,9 @@ class Ring:
         if int(np.ndarray((1,), dtype=np.int64, buffer=shm.buf)[0]) != MAGIC:
             shm.close()
             raise ValueError(f"{name}: not an hmw ring")
-        return cls(shm, owner=False)
+        ring = cls(shm, owner=False)
+        ring.rows[:, 0].sum()        # every page mapped now, not as the first lap is read: memory flat from here
+        return ring
 
     @property
     def published(self) -> int:

@@ -109,3 +109,15 @@ def become_background() -> None:
             os.sched_setaffinity(0, others)
     except OSError:
         pass
+
+
+def return_large_allocations() -> None:
+    """A helper process that copies large blocks each batch (the log writer, the recorder):
+    have glibc serve every allocation above 128 KiB with its own mapping, returned to the
+    system when freed. By default glibc raises that threshold to the largest block freed so
+    far, and later blocks of that size come from the heap, which does not shrink: resident
+    memory that climbs with the batches (measured: docs/performance.md, long flights)."""
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).mallopt(-3, 128 * 1024)   # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass

@@ -12,6 +12,14 @@ Size budget: the entities of the paper's tracking figures (alpha, its error, the
 FULL_RATE) go at every tick; every other entity at one point per DECIMATE ticks (100 Hz at
 1 kHz), the timing ones as the worst value of those ticks, so a spike is never hidden.
 The full-rate data of every channel is in the logs (DIR/fsw.arrows, DIR/plant.arrows).
+
+Memory: a file sink keeps an index entry per chunk for the .rrd footer (rerun's
+re_log_encoding Encoder, FooterState: about 300 bytes a chunk measured, for the whole
+flight), and every send_columns call is a chunk per entity. Saving, the recorder therefore
+reads the rings SAVE_BATCH_TICKS rows at a time (20 s of flight at 1 kHz) and sends each
+entity's rows in one call: about 6 000 chunks per flown hour, instead of 600 000 at one
+call per entity every 200 ms. Streaming to a viewer (spawn,
+connect) it sends every 200 ms, as the rows come.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2
+SAVE_BATCH_TICKS = 20_000     # saving: ticks per chunk (20 s at 1 kHz; the rings hold 60 s: link.logstream.RING_SECONDS)
 DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
 FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "error/alpha_deg",
              "elevator/command_deg", "elevator/position_deg")
@@ -119,6 +128,7 @@ class Recorder:
         self.lost = {"fsw": 0, "plant": 0}      # rows the rings overwrote before they were sent
         self.veh = vehicle_record(load_vehicle())[0]
         self.stop_requested = False
+        self.batch_ticks = SAVE_BATCH_TICKS if mode == "save" else 1
 
     def _attach(self) -> None:
         for node in self.rings:
@@ -144,9 +154,15 @@ class Recorder:
         a multiple of DECIMATE rows, so a decimation window never spans two calls."""
         self._attach()
         fsw, plant = self.rings["fsw"], self.rings["plant"]
-        upto = (lambda n: n) if last else (lambda n: n - n % DECIMATE)  # noqa: E731
+        def upto(n: int, sent: int) -> int:
+            if last:
+                return n
+            if n - sent < self.batch_ticks:
+                return sent                   # not a whole batch yet
+            return n - n % DECIMATE
+
         if fsw is not None:
-            n = upto(fsw.published)
+            n = upto(fsw.published, self.sent["fsw"])
             lo = self.sent["fsw"]
             if n > lo:
                 lo, f = fsw.read(lo, n)
@@ -158,7 +174,7 @@ class Recorder:
                         self._send(entity, ticks, t, fn(f, None), wall)
                 self.sent["fsw"] = n
         if plant is not None:
-            n = upto(plant.published)
+            n = upto(plant.published, self.sent["plant"])
             lo = self.sent["plant"]
             if n > lo:
                 lo, p = plant.read(lo, n)
@@ -228,6 +244,9 @@ def _decimate(entity: str, ticks, t, values, wall):
 
 
 def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
+    from link.rt import return_large_allocations
+
+    return_large_allocations()
     os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(1 << 20))
     rec = Recorder(out, mode, url)
     for sig in (signal.SIGTERM, signal.SIGINT):
