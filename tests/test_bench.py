@@ -23,3 +23,14 @@ def test_step_and_codec_rows():
     # the compiled limit is below the call from Python, which pays numba's dispatch
     assert rows["control_step"]["reference"] < rows["control_step"]["project"]
     assert rows["plant_step"]["reference"] < rows["plant_step"]["project"]
+
+
+def test_soak_growth_is_the_slope_after_the_first_minute():
+    import numpy as np
+
+    from tools.soak import WARM_UP_S, growth_per_hour
+
+    t = np.arange(0.0, 1800.0, 5.0)
+    mb = np.where(t < WARM_UP_S, 100.0 + t, 200.0 + 10.0 * t / 3600.0)   # warm-up jump, then 10 MB/h
+    assert math.isclose(growth_per_hour(t, mb), 10.0, rel_tol=1e-9)
+    assert growth_per_hour(t[:10], mb[:10]) is None                      # nothing after the first minute

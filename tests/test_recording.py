@@ -80,3 +80,18 @@ def test_recording_verifies_and_carries_a_blueprint(flight):
     assert r.returncode == 0, r.stderr
     blueprints = rr.chunk.RrdReader(str(out / "flight.rrd")).blueprints()
     assert [b.application_id for b in blueprints] == ["hmw_flight"]
+
+
+def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
+    from tools.bench import _sizes
+
+    out, s = flight
+    rows = {r["name"]: r for r in _sizes(out)}
+    minutes = s["flown_s"] / 60.0
+    rec = rows["recording_mb_per_sim_min"]
+    assert rec["project"] == pytest.approx((out / "flight.rrd").stat().st_size / 1e6 / minutes)
+    for node in ("fsw", "plant"):
+        r = rows[f"log_{node}_mb_per_sim_min"]
+        assert r["project"] == pytest.approx(log_path(out, node).stat().st_size / 1e6 / minutes)
+        assert 0 < r["ratio"] < 1.0                     # zstd: smaller than the raw float64 rows
+    assert rec["reference"] == pytest.approx(sum(rows[f"log_{n}_mb_per_sim_min"]["project"] for n in ("fsw", "plant")))

@@ -145,6 +145,7 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
         s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
         rows.append(_row(f"lockstep_rtf_{rate}hz" if rate != 1000 else "lockstep_rtf_1khz", "sim s / wall s",
                          s["real_time_factor"], "real time", 1.0, f"{d_ls:g} s flight, completed={s['completed']}"))
+    rows += _sizes(work / "lockstep-1000")
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
         s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
@@ -169,6 +170,27 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
     slope, icpt = np.polyfit(durations, walls, 1)
     rows.append(_row("lockstep_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
                      f"durations {durations}: loop wall {[round(w, 2) for w in walls]} s, intercept {icpt:.3f} s"))
+    return rows
+
+
+def _sizes(flight: Path) -> list[dict]:
+    """Recording and log size per simulated minute of a lockstep flight at 1 kHz. The
+    reference of each log: its raw size (rows x channels x 8 bytes)."""
+    from link.logstream import log_path, read_table
+
+    s = json.loads((flight / "summary.json").read_text())
+    minutes = s["flown_s"] / 60.0
+    mb = lambda p: p.stat().st_size / 1e6 / minutes  # noqa: E731
+    rows = []
+    logs = 0.0
+    for node in ("fsw", "plant"):
+        t = read_table(log_path(flight, node))
+        raw = t.num_rows * t.num_columns * 8 / 1e6 / minutes
+        logs += mb(log_path(flight, node))
+        rows.append(_row(f"log_{node}_mb_per_sim_min", "MB / sim min", mb(log_path(flight, node)), "raw float64 rows",
+                         raw, f"{t.num_columns} channels at 1 kHz, Arrow IPC stream"))
+    rows.append(_row("recording_mb_per_sim_min", "MB / sim min", mb(flight / "flight.rrd"), "both logs", logs,
+                     "flight.rrd: alpha, error, elevator at 1 kHz, the rest at 100 Hz (tools.recorder)"))
     return rows
 
 

@@ -284,6 +284,10 @@ def cmd_view(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.soak is not None:
+        from tools.soak import main as soak_main
+
+        return soak_main(args.soak, Path(args.json).parent if args.json else _timestamp_dir("soak-"))
     try:
         import control  # noqa: F401
         import scipy  # noqa: F401
@@ -463,7 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
                            "(default runs/bench-<timestamp>/bench.json). A full run takes about 7 minutes."))
     b.add_argument("--quick", action="store_true", help="short flights: a smoke run (about 2 minutes), not figures for the docs")
-    b.add_argument("--json", metavar="FILE", default=None, help="where the JSON goes")
+    b.add_argument("--json", metavar="FILE", default=None, help="where the JSON goes (with --soak: its folder takes the soak's files)")
+    b.add_argument("--soak", type=_positive_float, default=None, metavar="MINUTES",
+                   help="instead: a lockstep flight of MINUTES wall minutes, every process's memory sampled "
+                        "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)")
     b.set_defaults(func=cmd_bench)
 
     v = sub.add_parser("view", help="open a finished flight's recording in the Rerun viewer",

@@ -1,0 +1,223 @@
+"""`hmw bench --soak MINUTES`: a long lockstep flight with every process's memory sampled.
+
+Flies `hmw run --duration 0` (until stopped) for MINUTES of wall time, samples the
+resident memory of every process of the flight (launcher, hub, plant, FSW, telemetry,
+recorder, both log writers, the resource trackers) every SAMPLE_S seconds from
+/proc/PID/status (VmRSS, and its anonymous / shared-memory / file parts), then stops the
+flight with SIGTERM as a user would. Writes, in DIR (default runs/soak-<timestamp>/):
+``soak.csv`` (one row per sample and process), ``soak.png`` (resident memory against wall
+time), ``soak.json`` (per process: memory at 1 min and at the end, growth per hour from a
+least-squares line through the samples after the first minute; the flight's deadline
+misses, dropped frames, log rows lost, recording and log sizes per simulated minute) and
+``flight/`` (the flight itself). Prints the table.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SAMPLE_S = 5.0
+WARM_UP_S = 60.0         # growth is measured after the first minute
+
+
+def _children() -> dict[int, list[int]]:
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                ppid = int(f.read().rsplit(b")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        kids.setdefault(ppid, []).append(int(d))
+    return kids
+
+
+def _name(pid: int, parent: str | None) -> str | None:
+    try:
+        cmd = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
+    except OSError:
+        return None
+    text = " ".join(c.decode(errors="replace") for c in cmd)
+    if "resource_tracker" in text:
+        return f"{parent} resource tracker"
+    if "link.logstream" in text:
+        return "fsw log writer" if "fsw.arrows" in text else "plant log writer"
+    if "flightsw.telemetry" in text:
+        return "telemetry"
+    if "tools.cli" in text:
+        sub = cmd[cmd.index(b"tools.cli") + 1].decode() if b"tools.cli" in cmd else "?"
+        return {"run": "launcher", "record": "recorder"}.get(sub, sub)
+    return None
+
+
+def processes(root: int) -> dict[str, int]:
+    """The flight's processes by name: the tree under ``root``."""
+    kids, out = _children(), {}
+    todo = [(root, None)]
+    while todo:
+        pid, parent = todo.pop()
+        name = _name(pid, parent)
+        if name is not None:
+            out[name] = pid
+        todo += [(k, name or parent) for k in kids.get(pid, [])]
+    return out
+
+
+def memory_mb(pid: int) -> dict[str, float] | None:
+    want = {"VmRSS": "rss", "RssAnon": "anon", "RssShmem": "shmem", "RssFile": "file"}
+    out = {}
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            key = line.split(":", 1)[0]
+            if key in want:
+                out[want[key]] = int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return out if "rss" in out else None
+
+
+def growth_per_hour(t_s: np.ndarray, mb: np.ndarray) -> float | None:
+    late = t_s >= WARM_UP_S
+    if np.count_nonzero(late) < 3:
+        return None
+    return float(np.polyfit(t_s[late] / 3600.0, mb[late], 1)[0])
+
+
+def soak(minutes: float, out: Path, progress: bool = True) -> dict:
+    from tools.flight import _lockstep_progress
+
+    out.mkdir(parents=True, exist_ok=True)
+    flight = out / "flight"
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--duration", "0", "--out", str(flight), "--quiet",
+           "--servo-wn", "600", "--servo-rate", "2000"]
+    log = open(out / "run.log", "w")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    rows: list[dict] = []
+    t_start = None
+    t_end = None
+    next_print = 0.0
+    samples = 0
+    try:
+        while proc.poll() is None:
+            now = time.monotonic()
+            if t_start is None:
+                if (flight / "start.json").exists():
+                    t_start = now
+                    t_end = now + minutes * 60.0
+                time.sleep(0.2)
+                continue
+            if now >= t_end:
+                break
+            t = now - t_start
+            t_sim = _lockstep_progress(flight / "can.log", 1000.0)
+            for name, pid in sorted(processes(proc.pid).items()):
+                m = memory_mb(pid)
+                if m is not None:
+                    rows.append({"t_wall_s": round(t, 2), "t_sim_s": round(t_sim, 3), "process": name, "pid": pid,
+                                 **{k: round(v, 2) for k, v in m.items()}})
+            if progress and now >= next_print:
+                print(f"soak: {t / 60:5.1f}/{minutes:g} min, sim {t_sim:7.1f} s", flush=True)
+                next_print = now + 60.0
+            samples += 1
+            time.sleep(max(0.0, t_start + samples * SAMPLE_S - time.monotonic()))
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(600)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+    summary = json.loads((flight / "summary.json").read_text()) if (flight / "summary.json").exists() else {}
+    result = report(rows, summary, flight, minutes, proc.returncode)
+    _write(out, rows, result)
+    return result
+
+
+def report(rows: list[dict], summary: dict, flight: Path, minutes: float, code: int) -> dict:
+    per: dict[str, dict] = {}
+    for name in sorted({r["process"] for r in rows}):
+        mine = [r for r in rows if r["process"] == name]
+        t = np.array([r["t_wall_s"] for r in mine])
+        rss = np.array([r["rss"] for r in mine])
+        anon = np.array([r.get("anon", np.nan) for r in mine])
+        at1 = rss[np.searchsorted(t, WARM_UP_S)] if t[-1] >= WARM_UP_S else None
+        per[name] = {"samples": len(mine), "rss_first_mb": float(rss[0]), "rss_1min_mb": at1,
+                     "rss_end_mb": float(rss[-1]), "rss_max_mb": float(rss.max()),
+                     "growth_mb_per_h": growth_per_hour(t, rss), "anon_growth_mb_per_h": growth_per_hour(t, anon)}
+    flown_min = summary.get("flown_s", 0.0) / 60.0
+    size = lambda n: (flight / n).stat().st_size / 1e6 if (flight / n).exists() else None  # noqa: E731
+    logs = summary.get("logs") or {}
+    telemetry = summary.get("telemetry") or {}
+    return {
+        "command": f"hmw bench --soak {minutes:g}", "minutes": minutes, "exit_code": code,
+        "reason": summary.get("reason"), "completed": summary.get("completed"),
+        "flown_s": summary.get("flown_s"), "wall_s": summary.get("wall_s"),
+        "deadline_misses": summary.get("deadline_misses"), "overruns": summary.get("overruns"),
+        "frames": {k: v for k, v in (summary.get("frames") or {}).items() if k != "reasons"},
+        "log_rows_lost": {n: (v or {}).get("rows_lost") for n, v in logs.items()},
+        "telemetry_rows_skipped": telemetry.get("rows_skipped"),
+        "sizes_mb": {n: size(n) for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")},
+        "mb_per_sim_min": {n: (size(n) / flown_min if size(n) is not None and flown_min else None)
+                           for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")},
+        "processes": per,
+    }
+
+
+def _write(out: Path, rows: list[dict], result: dict) -> None:
+    if rows:
+        keys = ["t_wall_s", "t_sim_s", "process", "pid", "rss", "anon", "shmem", "file"]
+        with open(out / "soak.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(9, 5))
+        for name in sorted({r["process"] for r in rows}):
+            mine = [r for r in rows if r["process"] == name]
+            ax.plot([r["t_wall_s"] / 60 for r in mine], [r["rss"] for r in mine], label=name)
+        ax.axvline(WARM_UP_S / 60, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("wall time (min)")
+        ax.set_ylabel("resident memory (MB)")
+        ax.set_title(f"{result['command']}: resident memory of every process")
+        ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / "soak.png", dpi=110)
+        plt.close(fig)
+    (out / "soak.json").write_text(json.dumps(result, indent=1))
+
+
+def print_report(result: dict, out: Path) -> None:
+    fmt = lambda v, spec=".1f": "-" if v is None else format(v, spec)  # noqa: E731
+    print(f"\n{result['command']}: {fmt(result['flown_s'])} sim s in {fmt(result['wall_s'])} wall s, "
+          f"exit {result['exit_code']}, reason {result['reason']}")
+    print(f"{'process':<28} {'first MB':>9} {'1 min MB':>9} {'end MB':>9} {'max MB':>9} {'MB/h':>8} {'anon MB/h':>10}")
+    for name, p in result["processes"].items():
+        print(f"{name:<28} {fmt(p['rss_first_mb']):>9} {fmt(p['rss_1min_mb']):>9} {fmt(p['rss_end_mb']):>9} "
+              f"{fmt(p['rss_max_mb']):>9} {fmt(p['growth_mb_per_h'], '+.2f'):>8} {fmt(p['anon_growth_mb_per_h'], '+.2f'):>10}")
+    print(f"deadline misses {result['deadline_misses']}, frames {result['frames']}, log rows lost "
+          f"{result['log_rows_lost']}, telemetry rows skipped {result['telemetry_rows_skipped']}")
+    print("MB per simulated minute: " + ", ".join(f"{n} {fmt(v, '.2f')}" for n, v in result["mb_per_sim_min"].items()))
+    print(f"-> {out}/soak.json, soak.csv, soak.png")
+
+
+def main(minutes: float, out: Path) -> int:
+    result = soak(minutes, out)
+    print_report(result, out)
+    return 0 if result["completed"] else 1
