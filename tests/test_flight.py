@@ -210,6 +210,20 @@ def test_a_killed_launcher_leaves_logs_up_to_the_kill(tmp_path):
         assert np.all(np.isfinite(log[:seen, 0]))
 
 
+def test_a_killed_recorder_costs_the_recording_not_the_logs(tmp_path):
+    from tools.soak import processes
+
+    p = _start_run(tmp_path, "--duration", "3")
+    _rows_while_flying(tmp_path, 500)
+    os.kill(processes(p.pid)["recorder"], signal.SIGKILL)
+    out, _ = p.communicate(timeout=60)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["completed"] and s["exit_codes"]["record"] == -9, out
+    assert [e["kind"] for e in s["events"]].count("recorder-died") == 1
+    for node in ("plant", "fsw"):
+        assert read_array(log_path(tmp_path, node)).shape[0] == 3001
+
+
 def test_bad_arguments_exit_2(tmp_path):
     for args in (["--case", "nine"], ["--rate", "3000"], ["--uncertainty", "nan"], ["--scenario", "7"]):
         r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--out", str(tmp_path), *args],

@@ -330,6 +330,11 @@ class Flight:
         reason = None if completed else self._reason(plant, fsw, lost)
         if s.duration_s == 0 and self._stopped_cleanly(lost):
             completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
+        rec = self.procs.get("record")
+        if rec is not None and rec.returncode is not None and rec.returncode < 0:
+            self.events.append({"t_s": None, "kind": "recorder-died",
+                                "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
+                                        f"its last batch and its footer; the logs are complete"})
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
         loop_wall = plant.get("loop_wall_s") or 0.0
         frames_fsw = fsw.get("frames", {})
