@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from flightsw.app import (F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS)
 from link.logstream import log_path, read_array
@@ -436,45 +437,40 @@ def flight_log(out: Path) -> np.ndarray:
     truth = truth[:n]
     fsw = fsw[:n]
     fsw = np.array(fsw)
-    for i in range(1, len(fsw)):                        # a missed tick: the FSW's last outputs hold
-        if not np.isfinite(fsw[i, 0]):
-            fsw[i] = fsw[i - 1]
+    ran = np.isfinite(fsw[:, 0])                         # a missed tick: the FSW's last outputs hold
+    last = np.maximum.accumulate(np.where(ran, np.arange(len(fsw)), 0)) if len(fsw) else np.zeros(0, dtype=np.int64)
+    fsw = fsw[last]
     keep = np.isfinite(truth[:, TR_DX + IALPHA])        # periods that were flown
     truth, fsw = truth[keep], fsw[keep]
     veh_nom = vehicle_record(load_vehicle())[0]
+    x, dx, aux = truth[:, TR_X:TR_X + 8], truth[:, TR_DX:TR_DX + 8], truth[:, TR_AUX:TR_AUX + 13]
+    delta = aux[:, A_DELTA]
+    f_alpha, f_omega, g1, alpha_ref = _model_columns(veh_nom, np.ascontiguousarray(x), np.ascontiguousarray(delta),
+                                                     np.ascontiguousarray(truth[:, TR_T]))
     log = np.full((len(truth), cl.N_LOG), np.nan)
-    for i, row in enumerate(truth):
-        x = row[TR_X:TR_X + 8]
-        dx = row[TR_DX:TR_DX + 8]
-        aux = row[TR_AUX:TR_AUX + 13]
-        delta = aux[A_DELTA]
-        f_alpha, f_omega, g1 = onboard_terms(veh_nom, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta,
-                                             x[ICHI1], x[ICHI2])
-        t = row[TR_T]
-        out = log[i]
-        out[cl.L_T] = t
-        out[cl.L_ALPHA] = x[IALPHA]
-        out[cl.L_ALPHA_REF] = alpha_reference(t)[0]
-        out[cl.L_DELTA] = delta
-        out[cl.L_DELTA_CMD] = row[TR_DELTA_APPLIED]
-        out[cl.L_OMEGA] = x[IOMEGA]
-        out[cl.L_THETA] = x[ITHETA]
-        out[cl.L_V] = x[IV]
-        out[cl.L_CHI1] = x[ICHI1]
-        out[cl.L_CHI2] = x[ICHI2]
-        out[cl.L_DA] = dx[IALPHA] - x[IOMEGA] - f_alpha
-        out[cl.L_DA_HAT] = fsw[i, F_DA_HAT]
-        out[cl.L_DW] = dx[IOMEGA] - g1 * delta - f_omega
-        out[cl.L_DW_HAT] = fsw[i, F_DW_HAT]
-        out[cl.L_FSX] = aux[A_FSX]
-        out[cl.L_FSY] = aux[A_FSY]
-        out[cl.L_MSG] = aux[A_MSG]
-        out[cl.L_MSD] = aux[A_MSD]
-        out[cl.L_TV] = row[TR_TV]
-        out[cl.L_WZC] = fsw[i, F_WZC]
-        out[cl.L_WZD] = fsw[i, F_WZD]
-        out[cl.L_FAULT] = fsw[i, F_FAULT]
+    for col, values in ((cl.L_T, truth[:, TR_T]), (cl.L_ALPHA, x[:, IALPHA]), (cl.L_ALPHA_REF, alpha_ref),
+                        (cl.L_DELTA, delta), (cl.L_DELTA_CMD, truth[:, TR_DELTA_APPLIED]), (cl.L_OMEGA, x[:, IOMEGA]),
+                        (cl.L_THETA, x[:, ITHETA]), (cl.L_V, x[:, IV]), (cl.L_CHI1, x[:, ICHI1]), (cl.L_CHI2, x[:, ICHI2]),
+                        (cl.L_DA, dx[:, IALPHA] - x[:, IOMEGA] - f_alpha), (cl.L_DA_HAT, fsw[:, F_DA_HAT]),
+                        (cl.L_DW, dx[:, IOMEGA] - g1 * delta - f_omega), (cl.L_DW_HAT, fsw[:, F_DW_HAT]),
+                        (cl.L_FSX, aux[:, A_FSX]), (cl.L_FSY, aux[:, A_FSY]), (cl.L_MSG, aux[:, A_MSG]),
+                        (cl.L_MSD, aux[:, A_MSD]), (cl.L_TV, truth[:, TR_TV]), (cl.L_WZC, fsw[:, F_WZC]),
+                        (cl.L_WZD, fsw[:, F_WZD]), (cl.L_FAULT, fsw[:, F_FAULT])):
+        log[:, col] = values
     return log
+
+
+@njit(cache=True)
+def _model_columns(veh, x, delta, t):
+    """Per row: the onboard model's f_alpha, f_omega, g1 at the true state (Eq. 28) and the
+    reference alpha: compiled, so a long flight's log joins in seconds."""
+    n = len(t)
+    fa, fw, g1, ref = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        fa[i], fw[i], g1[i] = onboard_terms(veh, x[i, IV], x[i, IALPHA], x[i, ITHETA], x[i, IOMEGA], delta[i],
+                                            x[i, ICHI1], x[i, ICHI2])
+        ref[i] = alpha_reference(t[i])[0]
+    return fa, fw, g1, ref
 
 
 def print_summary(summary: dict, out: Path) -> None:
