@@ -33,6 +33,7 @@ import numpy as np
 
 CHUNK_S = 0.5                 # wall seconds between batches
 RING_SECONDS = 60.0           # the ring holds this much flight time: its readers' slack (the recorder's 20 s batches)
+BATCH_ROWS = 2000             # rows per batch at most (a writer that fell behind writes several)
 COMPRESSION = "zstd"          # per buffer: a third of the FSW log's raw size, 3/4 of the plant's
 
 
@@ -90,8 +91,9 @@ def drain(ring, path: Path, stop: list, chunk_s: float = CHUNK_S) -> dict:
         while True:
             last = bool(stop) or ring.finished
             n = ring.published
-            if n > done:
-                first, block = ring.read(done, n)
+            while n > done:                  # at most BATCH_ROWS a batch: memory bounded when behind
+                hi = min(n, done + BATCH_ROWS)
+                first, block = ring.read(done, hi)
                 if first > done:             # lapped: the gap is kept as NaN rows, counted
                     counts["rows_lost"] += first - done
                     block = np.concatenate((np.full((first - done, block.shape[1]), np.nan), block))
@@ -100,7 +102,7 @@ def drain(ring, path: Path, stop: list, chunk_s: float = CHUNK_S) -> dict:
                 sink.flush()
                 counts["rows"] += len(block)
                 counts["batches"] += 1
-                done = n
+                done = hi
             if last:
                 break
             t_next = time.monotonic() + chunk_s

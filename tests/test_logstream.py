@@ -67,3 +67,17 @@ def test_a_cut_stream_reads_up_to_its_last_complete_batch(tmp_path):
     t = read_table(path)
     assert t.num_rows == 200 and t.column("tick").to_pylist() == list(range(200))
     assert read_array(path, ["v"]).shape == (200, 1)
+
+
+def test_a_backlog_is_written_in_bounded_batches(tmp_path):
+    from link.logstream import BATCH_ROWS
+
+    r = Ring.create("hmw_test_logstream_big", 3 * BATCH_ROWS, 3, ("tick", "a", "b"), tick_column=0)
+    try:
+        _write(r, range(2 * BATCH_ROWS + 10))
+        r.finish()
+        counts = drain(r, tmp_path / "big.arrows", [])
+    finally:
+        r.close()
+    assert counts["batches"] == 3 and counts["rows"] == 2 * BATCH_ROWS + 10 and counts["rows_lost"] == 0
+    assert np.array_equal(read_array(tmp_path / "big.arrows", ["tick"])[:, 0], np.arange(2 * BATCH_ROWS + 10))
