@@ -205,9 +205,11 @@ class Flight:
             self._terminate(["plant", "fsw"])
             self._terminate(["record"])
             self._terminate(["hub"])
+        try:        # a stop during the collection (a long flight's logs) must not lose summary.json
+            return self.collect(time.monotonic() - t0)
+        finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
-        return self.collect(time.monotonic() - t0)
 
     def _progress(self, t0: float) -> None:
         """Wait for both nodes to finish, with a progress bar on the plant's simulated time;
