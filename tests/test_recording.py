@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from flightsw.app import F_COMPUTE
+from link.logstream import log_path, read_array
 from tools.flight import Flight, FlightSpec
-from tools.recorder import FSW_SERIES, JOINED_SERIES, PLANT_SERIES
+from tools.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
 
 DURATION = 3.0
 
@@ -34,17 +36,30 @@ def _read(path: Path) -> dict[str, dict]:
     return {k: {"tick": np.array(v["tick"]), "value": np.array(v["value"], dtype=float)} for k, v in out.items()}
 
 
-def test_recording_has_every_entity_at_the_tick_rate(flight):
+def test_recording_holds_each_entity_at_its_rate(flight):
+    """FULL_RATE entities at every tick; the others one point per DECIMATE ticks."""
     out, s = flight
     assert s["completed"] and s["artifacts"]["rrd"] == "flight.rrd"
     data = _read(out / "flight.rrd")
     n = int(DURATION * 1000) + 1
-    for entity in list(FSW_SERIES) + list(PLANT_SERIES):
-        assert f"/{entity}" in data, entity
-        assert len(data[f"/{entity}"]["tick"]) == n, entity
-        assert np.array_equal(np.sort(data[f"/{entity}"]["tick"]), np.arange(n))
-    for entity in JOINED_SERIES:
-        assert len(data[f"/{entity}"]["tick"]) == n - 1     # the last sample has no flown period
+    for entity in list(FSW_SERIES) + list(PLANT_SERIES) + list(JOINED_SERIES):
+        ticks = np.sort(data[f"/{entity}"]["tick"])
+        last = n - 1 if entity in JOINED_SERIES else n         # the last sample has no flown period
+        want = np.arange(last) if entity in FULL_RATE else np.arange(0, last, DECIMATE)
+        assert np.array_equal(ticks, want), entity
+
+
+def test_decimated_timing_keeps_the_worst_tick(flight):
+    """A timing entity's point is the worst of its DECIMATE ticks in the full-rate log."""
+    out, _ = flight
+    data = _read(out / "flight.rrd")["/timing/tick_compute_us"]
+    fsw = read_array(log_path(out, "fsw"))
+    full = fsw[:, F_COMPUTE]
+    order = np.argsort(data["tick"])
+    ticks, values = data["tick"][order], data["value"][order]
+    want = [np.nanmax(full[k:k + DECIMATE]) for k in ticks]
+    assert np.allclose(values, want)
+    assert values.max() == pytest.approx(np.nanmax(full))
 
 
 def test_recording_agrees_with_the_summary(flight):
@@ -79,3 +94,18 @@ def test_the_web_viewer_shows_the_blueprint_in_chromium(flight, tmp_path):
     assert {v.name for v in _views(blueprint())} <= set(r["views"])
     png = (tmp_path / "viewer.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000      # a page with plots, not a blank one
+
+
+def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
+    from tools.bench import _sizes
+
+    out, s = flight
+    rows = {r["name"]: r for r in _sizes(out)}
+    minutes = s["flown_s"] / 60.0
+    rec = rows["recording_mb_per_sim_min"]
+    assert rec["project"] == pytest.approx((out / "flight.rrd").stat().st_size / 1e6 / minutes)
+    for node in ("fsw", "plant"):
+        r = rows[f"log_{node}_mb_per_sim_min"]
+        assert r["project"] == pytest.approx(log_path(out, node).stat().st_size / 1e6 / minutes)
+        assert 0 < r["ratio"] < 1.0                     # zstd: smaller than the raw float64 rows
+    assert rec["reference"] == pytest.approx(sum(rows[f"log_{n}_mb_per_sim_min"]["project"] for n in ("fsw", "plant")))

@@ -206,9 +206,11 @@ class Flight:
             self._terminate(["plant", "fsw"])
             self._terminate(["record"])
             self._terminate(["hub"])
+        try:        # a stop during the collection (a long flight's logs) must not lose summary.json
+            return self.collect(time.monotonic() - t0)
+        finally:
             for sig, h in old.items():
                 signal.signal(sig, h)
-        return self.collect(time.monotonic() - t0)
 
     def _progress(self, t0: float) -> None:
         """Wait for both nodes to finish, with a progress bar on the plant's simulated time;
@@ -216,8 +218,10 @@ class Flight:
         from tqdm import tqdm
 
         s = self.spec
-        bar = tqdm(total=s.duration_s, unit="sim s", disable=s.quiet, leave=False,
-                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]")
+        unlimited = s.duration_s == 0
+        bar = tqdm(total=None if unlimited else s.duration_s, unit="sim s", disable=s.quiet, leave=False,
+                   bar_format=("{n:.1f} sim s [{elapsed}] (until stopped: Ctrl-C)" if unlimited
+                               else "{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]"))
         pending = sorted(self.hub_faults, key=lambda f: f.t_s)
         next_draw = 0.0
         try:
@@ -227,7 +231,7 @@ class Flight:
                     break
                 if any(done):    # one node ended: give the other time to see it, then stop it
                     try:
-                        self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + 1.0)
+                        self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + GRACE_S)
                     except subprocess.TimeoutExpired:
                         pass
                     break
@@ -239,7 +243,7 @@ class Flight:
                     self._restart_hub("died", t_sim, f"the hub exited with {self.procs['hub'].returncode}")
                 now = time.monotonic()
                 if now >= next_draw:                 # the bar at 10 Hz, whatever the polling rate
-                    bar.n = min(s.duration_s, max(0.0, t_sim))
+                    bar.n = max(0.0, t_sim) if unlimited else min(s.duration_s, max(0.0, t_sim))
                     bar.refresh()
                     next_draw = now + 0.1
                 time.sleep(0.01 if pending else 0.1)
@@ -328,14 +332,23 @@ class Flight:
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
         metrics = {}
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
-        if (self.out / "plant.npz").exists() and (self.out / "fsw.npz").exists():
+        from link.logstream import log_path
+
+        if log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists():
             from tools.metrics import compute_metrics
 
-            log = flight_log(self.out / "plant.npz", self.out / "fsw.npz")
+            log = flight_log(self.out)
             if len(log):
                 metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
         completed = bool(plant.get("completed") and fsw.get("completed") and not lost)
         reason = None if completed else self._reason(plant, fsw, lost)
+        if s.duration_s == 0 and self._stopped_cleanly(lost):
+            completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
+        rec = self.procs.get("record")
+        if rec is not None and rec.returncode is not None and rec.returncode < 0:
+            self.events.append({"t_s": None, "kind": "recorder-died",
+                                "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
+                                        f"its last batch and its footer; the logs are complete"})
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
         tm = fsw.get("telemetry") or {}
         if tm.get("sysid_conflicts"):            # another vehicle or flight on our MAVLink system id
@@ -361,7 +374,8 @@ class Flight:
             "wake_lateness_us": fsw.get("wake_lateness_us", {}),
             "tick_compute_us": fsw.get("tick_compute_us", {}),
             "sensor_to_actuator_us": fsw.get("sensor_to_actuator_us", {}),
-            "real_time_factor": round(s.duration_s / loop_wall, 3) if loop_wall and completed else 0.0,
+            "real_time_factor": round(plant.get("ticks", 0) / s.rate_hz / loop_wall, 3) if loop_wall and completed else 0.0,
+            "flown_s": plant.get("ticks", 0) / s.rate_hz,
             "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
                        "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
                        "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
@@ -379,8 +393,9 @@ class Flight:
             "startup_s": self._startup()[0], "startup_stages_s": self._startup()[1],
             "startup_fsw_s": fsw.get("startup_s", {}),
             "telemetry": fsw.get("telemetry"),
-            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.npz"),
-                                            ("fsw_log", "fsw.npz"), ("tlog", "telemetry.tlog"),
+            "logs": {"fsw": fsw.get("log"), "plant": plant.get("log")},
+            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.arrows"),
+                                            ("fsw_log", "fsw.arrows"), ("tlog", "telemetry.tlog"),
                                             ("rrd", "flight.rrd")) if (self.out / v).exists()},
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -397,6 +412,13 @@ class Flight:
         names = [n for n in ("launch", "imports", "hub", "nodes", "recorder", "first_tick") if n in st]
         parts = {("lead" if b == "first_tick" else b): round(st[b] - st[a], 3) for a, b in zip(names, names[1:])}
         return round(st["first_tick"] - st["launch"], 3), parts
+
+    def _stopped_cleanly(self, lost: bool) -> bool:
+        """Stopped by the user (Ctrl-C, SIGTERM) with nothing else wrong: no process killed
+        by a signal, the vehicle not lost."""
+        user_stop = self.stopping or any(p.returncode == 0 for n, p in self.procs.items() if n in ("plant", "fsw"))
+        died = any(p.returncode is not None and p.returncode < 0 and n in ("plant", "fsw") for n, p in self.procs.items())
+        return user_stop and not died and not lost
 
     def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
         """Per hub restart: when the new hub was ready, and when each node was back on it
@@ -436,62 +458,14 @@ def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
         return 0.0
 
 
-def flight_log(plant_npz: Path, fsw_npz: Path) -> np.ndarray:
-    """The two nodes' logs joined by tick into the offline log layout (tools.closed_loop),
-    so that `hmw run` and `hmw reproduce` compute their metrics with the same code."""
-    from flightsw.app import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD
-    from flightsw.guidance import alpha_reference
-    from flightsw.onboard_model import onboard_terms
-    from link.vehicle import load_vehicle, vehicle_record
-    from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X
-    from plant_sim.dynamics import A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA, ITHETA, IV
-    from tools import closed_loop as cl
+def flight_log(out: Path) -> np.ndarray:
+    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.logstream) joined
+    by tick into the offline log layout (tools.closed_loop), so that `hmw run` and `hmw
+    reproduce` compute their metrics with the same code. Readable while the flight runs and
+    after a kill: up to the last complete batch of each log (tools.flight_log)."""
+    from tools.flight_log import flight_log as join
 
-    truth = np.load(plant_npz)["truth"]
-    fsw = np.load(fsw_npz)["log"]
-    n = min(len(truth), len(fsw))
-    truth = truth[:n]
-    fsw = fsw[:n]
-    fsw = np.array(fsw)
-    for i in range(1, len(fsw)):                        # a missed tick: the FSW's last outputs hold
-        if not np.isfinite(fsw[i, 0]):
-            fsw[i] = fsw[i - 1]
-    keep = np.isfinite(truth[:, TR_DX + IALPHA])        # periods that were flown
-    truth, fsw = truth[keep], fsw[keep]
-    veh_nom = vehicle_record(load_vehicle())[0]
-    log = np.full((len(truth), cl.N_LOG), np.nan)
-    for i, row in enumerate(truth):
-        x = row[TR_X:TR_X + 8]
-        dx = row[TR_DX:TR_DX + 8]
-        aux = row[TR_AUX:TR_AUX + 13]
-        delta = aux[A_DELTA]
-        f_alpha, f_omega, g1 = onboard_terms(veh_nom, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta,
-                                             x[ICHI1], x[ICHI2])
-        t = row[TR_T]
-        out = log[i]
-        out[cl.L_T] = t
-        out[cl.L_ALPHA] = x[IALPHA]
-        out[cl.L_ALPHA_REF] = alpha_reference(t)[0]
-        out[cl.L_DELTA] = delta
-        out[cl.L_DELTA_CMD] = row[TR_DELTA_APPLIED]
-        out[cl.L_OMEGA] = x[IOMEGA]
-        out[cl.L_THETA] = x[ITHETA]
-        out[cl.L_V] = x[IV]
-        out[cl.L_CHI1] = x[ICHI1]
-        out[cl.L_CHI2] = x[ICHI2]
-        out[cl.L_DA] = dx[IALPHA] - x[IOMEGA] - f_alpha
-        out[cl.L_DA_HAT] = fsw[i, F_DA_HAT]
-        out[cl.L_DW] = dx[IOMEGA] - g1 * delta - f_omega
-        out[cl.L_DW_HAT] = fsw[i, F_DW_HAT]
-        out[cl.L_FSX] = aux[A_FSX]
-        out[cl.L_FSY] = aux[A_FSY]
-        out[cl.L_MSG] = aux[A_MSG]
-        out[cl.L_MSD] = aux[A_MSD]
-        out[cl.L_TV] = row[TR_TV]
-        out[cl.L_WZC] = fsw[i, F_WZC]
-        out[cl.L_WZD] = fsw[i, F_WZD]
-        out[cl.L_FAULT] = fsw[i, F_FAULT]
-    return log
+    return join(out)
 
 
 SUMMARY_EVENTS = 6     # events named in the summary table; summary.json has them all
@@ -511,7 +485,12 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
         ("flight", f"scenario {summary['scenario']} ({summary['case_name']}), {summary['controller']} "
                    f"({summary['law']} law), "
                    f"u = {summary['uncertainty']:+g}, {summary['mode']} at {summary['rate_hz']:g} Hz"),
-        ("result", "completed" if summary["completed"] else f"NOT COMPLETED: {summary.get('reason')}"),
+        ("result", (f"stopped after {summary['flown_s']:.1f} sim s (flight until stopped)"
+                    if summary.get("reason") == "stopped" else "completed") if summary["completed"]
+                   else f"NOT COMPLETED: {summary.get('reason')}"),
+        ("logs", ", ".join(f"{n} {v['rows']} rows, {v['bytes'] / 1e6:.1f} MB"
+                           + (f", {v['rows_lost']} lost" if v.get("rows_lost") else "")
+                           for n, v in summary["logs"].items() if v) or "-"),
         ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
                      f"settle {fmt(m.get('settle_s'), '.3f')} s"),
         ("elevator", f"TV {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s, max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),
