@@ -28,7 +28,6 @@ from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
 from tools.offline import RunSpec, plant_config, run, warm_up
 
-FAST_SERVO = {"servo_wn_rad_s": 600.0, "servo_rate_deg_s": 2000.0}
 
 
 @njit(cache=True)
@@ -128,9 +127,10 @@ def bench_codecs(n: int) -> list[dict]:
 
 # --- 5-8: flights --------------------------------------------------------------------------
 def _fly(out: Path, **kw) -> dict:
+    """A flight as `hmw run` flies it: the flight law on the vehicle file's servo."""
     from tools.flight import Flight, FlightSpec
 
-    return Flight(FlightSpec(out=out, quiet=True, **FAST_SERVO, **kw)).fly()
+    return Flight(FlightSpec(out=out, quiet=True, **kw)).fly()
 
 
 def bench_flights(quick: bool, work: Path) -> list[dict]:

@@ -111,7 +111,7 @@ def probe_profile(duration: float) -> None:
     hub, url = _start_hub(out, "--rt")
     plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--mode", "realtime", "--duration",
                               str(duration), "--out", str(out), "--can-interface", "remote", "--can-channel", url,
-                              "--servo-wn", "600", "--servo-rate", "2000", "--ready-file", str(out / "plant.ready"),
+                              "--ready-file", str(out / "plant.ready"),
                               "--start-file", str(out / "start.json")], stdout=subprocess.DEVNULL)
     node = FswNode(FswSettings(mode="realtime", out=out, duration_s=duration, can_interface="remote",
                                can_channel=url, realtime_priority=80, cpus=[max(os.sched_getaffinity(0))],

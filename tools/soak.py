@@ -99,8 +99,7 @@ def soak(minutes: float, out: Path, progress: bool = True) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
     flight = out / "flight"
-    cmd = [sys.executable, "-m", "tools.cli", "run", "--duration", "0", "--out", str(flight), "--quiet",
-           "--servo-wn", "600", "--servo-rate", "2000"]
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--duration", "0", "--out", str(flight), "--quiet"]
     log = open(out / "run.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     rows: list[dict] = []
