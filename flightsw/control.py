@@ -40,7 +40,6 @@ class AttitudeController:
         # The inputs as a float64 vector (fields in flightsw.laws.INPUT_INDEX order): the
         # cheapest way to write them from Python.
         self.input_vector = self.inputs.view(np.float64)
-        self._args = (self._p, self._veh, self.state, self.inputs, self.outputs)
 
     def set_param(self, name: str, value: float) -> None:
         """Change one parameter (checked; raises ParameterError). Call between ticks."""

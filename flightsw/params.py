@@ -173,6 +173,3 @@ def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
     r["srv_rate"] = params["FLT_RATE_USE"] * vehicle.elevator_rate_limit_rad_s
     r["srv_limit"] = min(vehicle.elevator_limit_rad, r["delta_limit"])
 
-
-def law_mode_name(params: ParameterSet) -> str:
-    return "flight" if int(params["CTL_MODE"]) == LAW_MODES["flight"] else "paper"
