@@ -1,1 +1,1 @@
-import link  # noqa: F401  (numba cache keyed by the sources: link.compile_cache)
+import link  # noqa: F401  (numba cache keyed by the sources: link.runtime.compile_cache)

@@ -11,7 +11,7 @@ Wiring (the one place it is done, ``FswNode._wire``), in call order within a tic
   health   1 Hz         loop load and worst cycle of the last second, input freshness
 
 The onboard model sees the wings' measured chi (PLANT_ACTUATORS), never the command.
-Streams ``fsw.arrows`` (per tick: what the software knew and did; link.logstream, from a
+Streams ``fsw.arrows`` (per tick: what the software knew and did; link.runtime.logstream, from a
 helper process) and writes ``fsw.json`` (loop and frame accounting, events) in its output
 folder. ``--duration 0`` flies until stopped.
 """
@@ -28,21 +28,21 @@ from pathlib import Path
 import numpy as np
 
 from flightsw.control import AttitudeController
-from flightsw.executive import Executive, RateGroup
+from link.runtime.executive import Executive, RateGroup
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.onboard_model import onboard_trim
 from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, INPUT_INDEX
 from flightsw.params import LAW_MODES, ParameterSet
 from flightsw.telemetry import mavlink
 from flightsw.telemetry_link import TelemetryLink
-from link import protocol as pr
-from link.faults import for_node
-from link.logstream import LogWriter, ring_capacity
-from link.ring import Ring, ring_name
-from link.rt import apply_and_report, default_cpu, freeze_gc, process_start_monotonic
-from link.scenarios import resolve_case
-from link.transport import BusDown, NodeBus, RxTable, TxFrame, poll
-from link.vehicle import load_vehicle
+from link.wire import protocol as pr
+from link.runtime.faults import for_node
+from link.runtime.logstream import LogWriter, ring_capacity
+from link.runtime.ring import Ring, ring_name
+from link.runtime.rt import apply_and_report, default_cpu, freeze_gc, process_start_monotonic
+from link.model.scenarios import resolve_case
+from link.wire.transport import BusDown, NodeBus, RxTable, TxFrame, poll
+from link.model.vehicle import load_vehicle
 
 RAD = math.pi / 180.0
 
@@ -90,7 +90,7 @@ class FswSettings:
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
     sysid: int = 1                              # MAVLink system id
     dispersion: dict | None = None              # a campaign run's (ts_s: the morph duration)
-    inject: list[str] = field(default_factory=list)   # link.faults specs (the FSW's share)
+    inject: list[str] = field(default_factory=list)   # link.runtime.faults specs (the FSW's share)
     stale_periods: int = 3          # an input older than this many of its frame's periods is stale
     failsafe_s: float = 0.010       # stale this long -> FAILSAFE
     recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
@@ -120,7 +120,7 @@ class FswNode:
         self.tx_morph = TxFrame("FSW_MORPH_CMD")
         self.tx_status = TxFrame("FSW_STATUS")
         # The per-tick log lives in a shared-memory ring that wraps: the log writer, the
-        # recorder and telemetry read it (link.ring, link.logstream).
+        # recorder and telemetry read it (link.runtime.ring, link.runtime.logstream).
         self.ring = Ring.create(ring_name(s.out, "fsw"), ring_capacity(s.rate_hz, self.n_ticks), N_FSW,
                                 FSW_CHANNELS, tick_column=F_TICK)
         self.log = self.ring.rows
@@ -215,7 +215,7 @@ class FswNode:
                             "kind": kind, "text": text})
 
     def _bus_change(self, kind: str, text: str) -> None:
-        """The bus went away or came back (link.transport.NodeBus): an event either way; in
+        """The bus went away or came back (link.wire.transport.NodeBus): an event either way; in
         realtime the staleness watchdog does the rest (degraded, failsafe, recovered)."""
         self.event("bus-down" if kind == "down" else "bus-up", text)
 
@@ -235,7 +235,7 @@ class FswNode:
             self.t_sensor_ns = time.monotonic_ns()
 
     def _input_saturated(self, f) -> None:
-        """A signal of a received frame at the end of its DBC range (link.codec): what the
+        """A signal of a received frame at the end of its DBC range (link.wire.codec): what the
         FSW read is not what the sensor saw. An event the first time per signal; every such
         frame is counted (fsw.json frames.saturated_signals) and flagged in the log."""
         new = f.saturated_mask & ~f.reported_mask

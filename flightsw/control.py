@@ -14,7 +14,7 @@ import numpy as np
 from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
                           control_step_context)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
-from link.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
+from link.model.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
 
 # Every record of the law in one: the compiled step takes it as its only argument, which
 # halves numba's dispatch cost per call from Python against five separate arrays.

@@ -17,7 +17,7 @@ import math
 
 from numba import njit
 
-from link.aero import aero_forces, elevator_moment_slope, wing_centroid_x
+from link.model.aero import aero_forces, elevator_moment_slope, wing_centroid_x
 
 
 @njit(cache=True, error_model="numpy")

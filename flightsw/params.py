@@ -161,7 +161,7 @@ LAW_MODES = {"paper": 0, "flight": 1}
 
 def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
     """Copy the law's parameters and the onboard actuator model (``vehicle``: the nominal
-    ``link.vehicle.VehicleData``) into the law's (preallocated) record, in SI units."""
+    ``link.model.vehicle.VehicleData``) into the law's (preallocated) record, in SI units."""
     r = rec[0]
     for field, name in _RECORD_MAP.items():
         r[field] = params[name]

@@ -56,7 +56,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
-from link import protocol as pr  # noqa: E402
+from link.wire import protocol as pr  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 
 DEFAULT_URL = "udpout:127.0.0.1:14550"
@@ -459,8 +459,8 @@ class RingView:
     def __init__(self, out: Path, rate_hz: float):
         from flightsw import app as fa
         from flightsw import telemetry_link as tl
-        from link.ring import Ring, ring_name
-        from link.vehicle import load_vehicle
+        from link.runtime.ring import Ring, ring_name
+        from link.model.vehicle import load_vehicle
 
         self._fa, self._tl = fa, tl
         names = tl.mailbox_names(out)
@@ -478,7 +478,7 @@ class RingView:
 
     def at(self, k: int) -> bool:
         """Point at tick k's row; False if it did not run (a missed tick) or the ring has
-        moved past it (link.ring: the slot holds another lap's row)."""
+        moved past it (link.runtime.ring: the slot holds another lap's row)."""
         self.row = self.log.slot(k)
         return self.row[self._fa.F_TICK] == k
 
@@ -545,7 +545,7 @@ def main(argv=None) -> int:
     p.add_argument("--ready-file", type=Path, default=None)
     p.add_argument("--node-cpus", default="", help="the FSW's CPUs, to stay off (comma list)")
     a = p.parse_args(argv)
-    from link.rt import become_background
+    from link.runtime.rt import become_background
 
     become_background({int(c) for c in a.node_cpus.split(",") if c} or None)
     view = RingView(a.out, a.rate)

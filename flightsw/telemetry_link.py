@@ -6,7 +6,7 @@ too), the current parameter values, its events, and the answers to parameter req
 The telemetry process owns the socket, pymavlink and the tlog. Per tick, ``service``
 costs two integer reads when nothing is asked (a parameter set or an event is rare).
 
-Mailboxes (link.ring blocks, used modulo their capacity; ``published`` counts entries):
+Mailboxes (link.runtime.ring blocks, used modulo their capacity; ``published`` counts entries):
   params  one row per parameter (flightsw.params.PARAMS order): the current value
   cmd     written by the telemetry process: [index (-1: unknown name), value, name bytes]
   ack     written by the FSW: [index, accepted (0/1), value now]
@@ -25,8 +25,8 @@ import numpy as np
 
 from flightsw.params import PARAMS
 from link.errors import ParameterError
-from link.ring import Ring, ring_name
-from link.rt import die_with_parent
+from link.runtime.ring import Ring, ring_name
+from link.runtime.rt import die_with_parent
 
 EVENT_TEXT = 248                 # bytes of an event's text (STATUSTEXT sends it in chunks of 50)
 CMD_COLS, ACK_COLS, EVENT_COLS = 4, 3, 1 + EVENT_TEXT // 8

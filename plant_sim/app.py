@@ -2,9 +2,9 @@
 
 Flies the truth model at 10 kHz (RK4) one control period at a time, with the elevator
 servo, the wing actuators and the sensors of the realistic model (plant_sim.setup,
-plant_sim.sensors), and speaks the bench protocol of ``link.protocol``. Writes, in its
+plant_sim.sensors), and speaks the bench protocol of ``link.wire.protocol``. Writes, in its
 output folder, ``plant.arrows`` (the truth at every control tick, streamed as it flies by a
-helper process: link.logstream) and ``plant.json``. ``--duration 0`` flies until stopped.
+helper process: link.runtime.logstream) and ``plant.json``. ``--duration 0`` flies until stopped.
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from link import protocol as pr
-from link.faults import for_node
-from link.logstream import LogWriter, ring_capacity
-from link.ring import Ring, ring_name
-from link.rt import apply_and_report, freeze_gc, wait_until
-from link.scenarios import resolve_case
-from link.transport import Burst, BusDown, NodeBus, RxTable, TxFrame, poll
-from link.vehicle import load_vehicle, vehicle_record
+from link.wire import protocol as pr
+from link.runtime.faults import for_node
+from link.runtime.logstream import LogWriter, ring_capacity
+from link.runtime.ring import Ring, ring_name
+from link.runtime.rt import apply_and_report, freeze_gc, wait_until
+from link.model.scenarios import resolve_case
+from link.wire.transport import Burst, BusDown, NodeBus, RxTable, TxFrame, poll
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import (ICHI1, ICHI2, IDELTA, IDELTA_DOT,
                                 N_AUX, N_STATE)
 from plant_sim.plant import Plant
@@ -73,13 +73,13 @@ class PlantSettings:
     ready_file: Path | None = None
     start_file: Path | None = None
     dispersion: dict | None = None       # a campaign run's dispersions (plant_sim.setup)
-    inject: list[str] = field(default_factory=list)   # link.faults specs
+    inject: list[str] = field(default_factory=list)   # link.runtime.faults specs
     fsw_hold_s: float = 0.1              # realtime: FSW silent this long -> hold, then safe state
     fsw_safe_s: float = 0.3
 
 
 class PlantFaults:
-    """The plant's share of `--inject` (link.faults), applied tick by tick."""
+    """The plant's share of `--inject` (link.runtime.faults), applied tick by tick."""
 
     def __init__(self, node: "PlantNode", specs: list[str], seed: int):
         self.node = node
@@ -165,7 +165,7 @@ class PlantNode:
         self._last_command_tick = 0
         self._fsw_silent = 0
         # The truth per tick lives in a shared-memory ring that wraps: the log writer and
-        # the recorder read it (link.ring, link.logstream).
+        # the recorder read it (link.runtime.ring, link.runtime.logstream).
         s.out.mkdir(parents=True, exist_ok=True)
         self.ring = Ring.create(ring_name(s.out, "plant"), ring_capacity(s.rate_hz, self.n_ticks), N_TRUTH,
                                 TRUTH_CHANNELS)
@@ -214,7 +214,7 @@ class PlantNode:
             f.values[1] = m[M_V]
             f.values[2] = 0.5 * self._rho * m[M_V] ** 2
             faults.send(f, self.bus)
-            if f.last_saturated:                      # log what went out: the range end (link.codec)
+            if f.last_saturated:                      # log what went out: the range end (link.wire.codec)
                 sent[M_ALPHA], sent[M_V] = f.values[0] / DEG, f.values[1]
                 self._saturated(f)
         if sampled(cfg, M_OMEGA, k):

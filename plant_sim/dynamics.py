@@ -23,7 +23,7 @@ import math
 import numpy as np
 from numba import njit
 
-from link.aero import aero_forces, wing_centroid_x
+from link.model.aero import aero_forces, wing_centroid_x
 
 # State indices.
 IV, IALPHA, ITHETA, IOMEGA, IDELTA, IDELTA_DOT, ICHI1, ICHI2 = range(8)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from link.vehicle import VehicleData, vehicle_record
+from link.model.vehicle import VehicleData, vehicle_record
 from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step, vehicle_lost
 from plant_sim.sensors import N_MEAS, measure
 

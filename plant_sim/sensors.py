@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from link.can_db import cycle_time_s, signal_resolution
+from link.wire.can_db import cycle_time_s, signal_resolution
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV
 
 # Measured channels, in this order.

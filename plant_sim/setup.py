@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from link.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2
-from link.vehicle import VehicleData
+from link.model.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2
+from link.model.vehicle import VehicleData
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_STATE, PLANT_DTYPE
 from plant_sim.trim import trim_point
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from link.aero import aero_forces, poly_alpha, poly_delta, wing_centroid_x
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.aero import aero_forces, poly_alpha, poly_delta, wing_centroid_x
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import (A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA,
                                 ITHETA, IV, N_AUX, N_STATE, PLANT_DTYPE, WORK_COLS, WORK_ROWS, derivatives,
                                 rk4_step)

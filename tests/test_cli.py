@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tools import cli
-from tools.flight import SUMMARY_EVENTS, _more
+from tools.system.flight import SUMMARY_EVENTS, _more
 
 
 class _Started(Exception):
@@ -67,10 +67,10 @@ def _patch_work(monkeypatch):
     def started(*_a, **_k):
         raise _Started
 
-    import link.hub
+    import link.wire.hub
     import tools.bench
     import tools.campaign
-    import tools.flight
+    import tools.system.flight
     import tools.fuzz
     import tools.margins
     import tools.recorder
@@ -79,8 +79,8 @@ def _patch_work(monkeypatch):
     import flightsw.app
     import plant_sim.app
 
-    for mod, name in ((tools.flight.Flight, "fly"), (tools.reproduce, "reproduce"), (tools.campaign, "campaign"),
-                      (tools.fuzz, "run_fuzz"), (tools.bench, "main"), (link.hub, "run_hub"),
+    for mod, name in ((tools.system.flight.Flight, "fly"), (tools.reproduce, "reproduce"), (tools.campaign, "campaign"),
+                      (tools.fuzz, "run_fuzz"), (tools.bench, "main"), (link.wire.hub, "run_hub"),
                       (flightsw.app, "main"), (plant_sim.app, "main"), (tools.recorder, "main"),
                       (tools.trim_report, "print_trim_report"), (tools.margins, "margins_table"),
                       (subprocess, "call")):

@@ -17,10 +17,10 @@ from pymavlink import mavutil  # noqa: E402
 from flightsw.params import PARAMS  # noqa: E402
 from flightsw.telemetry import Telemetry  # noqa: E402
 from link.errors import HmwError  # noqa: E402
-from link.faults import parse_fault  # noqa: E402
-from link.logstream import log_path, read_array  # noqa: E402
-from link.transport import RxTable  # noqa: E402
-from tools.flight import Flight, FlightSpec  # noqa: E402
+from link.runtime.faults import parse_fault  # noqa: E402
+from link.runtime.logstream import log_path, read_array  # noqa: E402
+from link.wire.transport import RxTable  # noqa: E402
+from tools.system.flight import Flight, FlightSpec  # noqa: E402
 
 QUIET = {"quiet": True}
 
@@ -202,14 +202,15 @@ def test_random_frames_never_crash_the_receiver():
 
 def test_coverage_guided_fuzzing_finds_no_crash(tmp_path):
     """A short atheris run of every target (the long one is `hmw fuzz`, docs/reliability.md):
-    every input executed, coverage gained beyond the seeds, no crash."""
+    every input executed (libFuzzer counts the seed inputs it loads too: at least ``runs``),
+    coverage gained beyond the seeds, no crash."""
     from tools.fuzz import TARGETS, fuzz_target
 
     for target in TARGETS:
         runs = 300 if target == "files" else 3000
         r = fuzz_target(target, tmp_path, runs=runs, seconds=120)
         assert r["crashes"] == 0 and r["exit_code"] == 0, (target, Path(r["log"]).read_text()[-3000:])
-        assert r["execs"] == runs and r["coverage"] and r["coverage"] > 10, r
+        assert r["execs"] >= runs and r["coverage"] and r["coverage"] > 10, r
         assert r["corpus"] > 1, r
 
 

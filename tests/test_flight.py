@@ -22,11 +22,11 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from flightsw.app import F_DELTA_CMD, F_FAULT, FswNode, FswSettings
-from link.can_db import database
-from link.hub import BoundedVirtualBus
-from link.transport import TxFrame
-from link.logstream import log_path, read_array
-from tools.flight import Flight, FlightSpec, flight_log
+from link.wire.can_db import database
+from link.wire.hub import BoundedVirtualBus
+from link.wire.transport import TxFrame
+from link.runtime.logstream import log_path, read_array
+from tools.system.flight import Flight, FlightSpec, flight_log
 from tools.offline import RunSpec, run
 
 DURATION = 2.0

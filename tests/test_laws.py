@@ -13,7 +13,7 @@ from flightsw.laws import (FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, capped_si
 from flightsw.onboard_model import onboard_terms
 from flightsw.params import LAW_MODES, PARAMS, ParameterSet
 from link.errors import ParameterError
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.vehicle import load_vehicle, vehicle_record
 
 VEH = load_vehicle()
 

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from link.can_db import bus_load, database, worst_case_bits
-from link.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
+from link.wire.can_db import bus_load, database, worst_case_bits
+from link.wire.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
 from link.errors import HmwError
-from link.hub import BoundedVirtualBus, SimClock, stats
-from link.transport import RxTable, TxFrame, bus_config
+from link.wire.hub import BoundedVirtualBus, SimClock, stats
+from link.wire.transport import RxTable, TxFrame, bus_config
 
 MESSAGES = sorted(database().messages, key=lambda m: m.frame_id)
 MESSAGES_BY_NAME = {m.name: m for m in MESSAGES}
@@ -228,8 +228,8 @@ def test_node_bus_reconnects_with_backoff_and_resends_its_last_burst():
     import socket
     import threading
 
-    from link.hub import Hub
-    from link.transport import NodeBus, bus_config
+    from link.wire.hub import Hub
+    from link.wire.transport import NodeBus, bus_config
 
     with socket.socket() as probe:                 # a port nothing listens on, yet
         probe.bind(("127.0.0.1", 0))
@@ -273,8 +273,8 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
     or the bus not back within its time; a reconnection starts the silence over."""
     import socket
 
-    from link import protocol as pr
-    from link.transport import NodeBus, bus_config
+    from link.wire import protocol as pr
+    from link.wire.transport import NodeBus, bus_config
 
     monkeypatch.setattr(pr, "LOCKSTEP_TIMEOUT_S", 0.1)
     monkeypatch.setattr(pr, "LOCKSTEP_BUS_TIMEOUT_S", 0.2)
@@ -316,7 +316,7 @@ def test_every_scenario_fits_the_dbc_ranges(realistic):
     signs of the uncertainty; lost runs up to the loss), plus 6 sigma of sensor noise, stays
     strictly inside the range of the signal that carries it (tools.signal_ranges), so no
     frame of a flight is clipped; the elevator's travel is inside delta's range."""
-    from link.vehicle import load_vehicle
+    from link.model.vehicle import load_vehicle
     from tools.signal_ranges import extremes
 
     worst, runs = extremes(realistic)

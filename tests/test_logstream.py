@@ -4,8 +4,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from link.logstream import drain, read_array, read_table
-from link.ring import Ring
+from link.runtime.logstream import drain, read_array, read_table
+from link.runtime.ring import Ring
 
 
 @pytest.fixture
@@ -70,7 +70,7 @@ def test_a_cut_stream_reads_up_to_its_last_complete_batch(tmp_path):
 
 
 def test_a_backlog_is_written_in_bounded_batches(tmp_path):
-    from link.logstream import BATCH_ROWS
+    from link.runtime.logstream import BATCH_ROWS
 
     r = Ring.create("hmw_test_logstream_big", 3 * BATCH_ROWS, 3, ("tick", "a", "b"), tick_column=0)
     try:

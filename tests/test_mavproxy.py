@@ -18,7 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
-from tools.flight import Flight, FlightSpec  # noqa: E402
+from tools.system.flight import Flight, FlightSpec  # noqa: E402
 
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
 pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed (pip install -e '.[test]')")

@@ -9,8 +9,8 @@ import pytest
 import rerun as rr
 
 from flightsw.app import F_COMPUTE
-from link.logstream import log_path, read_array
-from tools.flight import Flight, FlightSpec
+from link.runtime.logstream import log_path, read_array
+from tools.system.flight import Flight, FlightSpec
 from tools.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
 
 DURATION = 3.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from link.errors import DataFileError
-from link.scenarios import load_scenarios
+from link.model.scenarios import load_scenarios
 from tools.claims import evaluate_claims
 from tools.cli import main
 from tools.offline import RunSpec, run
@@ -66,7 +66,7 @@ def test_same_settings_give_identical_results():
 def test_realistic_mode_samples_at_1khz_with_limits():
     r = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True, duration_s=0.3))
     log = r.log
-    from tools import closed_loop as cl
+    from tools.system import closed_loop as cl
     cmd = log[:, cl.L_DELTA_CMD]
     assert np.all(np.abs(cmd) <= np.radians(20.0) + 1e-12)
     assert np.all(np.abs(log[:, cl.L_DELTA]) <= np.radians(20.0) + 1e-12)

@@ -20,7 +20,7 @@ from pymavlink import mavutil  # noqa: E402
 from flightsw.params import PARAMS  # noqa: E402
 from flightsw.telemetry import NAMED_VALUES, RX_COUNTERS, Telemetry, parse_url  # noqa: E402
 from link.errors import HmwError  # noqa: E402
-from tools.flight import Flight, FlightSpec  # noqa: E402
+from tools.system.flight import Flight, FlightSpec  # noqa: E402
 
 MAVLOSS = str(Path(sys.executable).with_name("mavloss.py"))
 

@@ -6,7 +6,7 @@ import re
 import pytest
 
 from link.errors import DataFileError
-from link.vehicle import DEFAULT_VEHICLE_FILE, load_vehicle
+from link.model.vehicle import DEFAULT_VEHICLE_FILE, load_vehicle
 
 
 def test_packaged_vehicle_loads_with_si_units():

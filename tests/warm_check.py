@@ -6,8 +6,8 @@ import sys
 from pathlib import Path
 
 from flightsw.app import FswNode, FswSettings
-from link.hub import BoundedVirtualBus
-from link.transport import NodeBus, TxFrame
+from link.wire.hub import BoundedVirtualBus
+from link.wire.transport import NodeBus, TxFrame
 from plant_sim.app import PlantNode, PlantSettings
 from tests.test_flight import _plant_stand_in
 

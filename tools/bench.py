@@ -21,7 +21,7 @@ from numba import njit
 from flightsw.control import AttitudeController
 from flightsw.laws import control_step
 from flightsw.params import ParameterSet
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
@@ -98,8 +98,8 @@ def _timed(fn) -> float:
 
 # --- 4: codecs against cantools ------------------------------------------------------------
 def bench_codecs(n: int) -> list[dict]:
-    from link.can_db import database
-    from link.codec import codec
+    from link.wire.can_db import database
+    from link.wire.codec import codec
 
     rows = []
     enc_p = enc_c = dec_p = dec_c = 0.0
@@ -128,7 +128,7 @@ def bench_codecs(n: int) -> list[dict]:
 # --- 5-8: flights --------------------------------------------------------------------------
 def _fly(out: Path, **kw) -> dict:
     """A flight as `hmw run` flies it: the flight law on the vehicle file's servo."""
-    from tools.flight import Flight, FlightSpec
+    from tools.system.flight import Flight, FlightSpec
 
     return Flight(FlightSpec(out=out, quiet=True, **kw)).fly()
 
@@ -176,7 +176,7 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
 def _sizes(flight: Path) -> list[dict]:
     """Recording and log size per simulated minute of a lockstep flight at 1 kHz. The
     reference of each log: its raw size (rows x channels x 8 bytes)."""
-    from link.logstream import log_path, read_table
+    from link.runtime.logstream import log_path, read_table
 
     s = json.loads((flight / "summary.json").read_text())
     minutes = s["flown_s"] / 60.0

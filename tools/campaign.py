@@ -33,14 +33,14 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from link.errors import DataFileError, HmwError
-from link.scenarios import D_ALPHA_AMP_RAD_S
+from link.model.toml_file import load_toml
+from link.model.scenarios import D_ALPHA_AMP_RAD_S
 from tools.offline import RunSpec, run
 
 DISPERSIONS: dict[str, dict] = {
@@ -76,12 +76,7 @@ def load_config(path: Path | None) -> dict[str, dict]:
     table = {k: dict(v) for k, v in DISPERSIONS.items()}
     if path is None:
         return table
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise DataFileError(str(path), "(file)", "no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DataFileError(Path(path).name, "(syntax)", str(exc)) from None
+    doc = load_toml(path, schema=None)
     for name, d in doc.get("dispersion", {}).items():
         where = f"dispersion.{name}"
         if name not in table:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from link.errors import HmwError
-from link.rt import default_cpu
+from link.runtime.rt import default_cpu
 
 EXIT_USAGE = 2
 
@@ -192,7 +192,7 @@ def _scenario_id(text: str) -> int:
 
 
 def _rate(text: str) -> float:
-    from link.protocol import period_steps
+    from link.wire.protocol import period_steps
 
     v = _positive_float(text)
     try:
@@ -204,7 +204,7 @@ def _rate(text: str) -> float:
 
 def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`."""
-    from link.scenarios import CONTROLLERS
+    from link.model.scenarios import CONTROLLERS
 
     p.add_argument("--scenario", type=_scenario_id, default=2, help="the paper's scenario 1-5 (default: 2)")
     p.add_argument("--case", default=None, help="case of the scenario: 1-based index or name, e.g. 'Ts=3' (default: the first)")
@@ -217,7 +217,7 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
     p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
                    help="inject a fault, repeatable: TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, "
-                        "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/faults.py)")
+                        "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/runtime/faults.py)")
     if node in (None, "plant"):
         p.add_argument("--uncertainty", type=_uncertainty, default=None, metavar="U",
                        help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in Scenario 2)")
@@ -257,7 +257,7 @@ def _rt_priority(args, priority: int) -> int | None:
 
 
 def _fault_spec(text: str) -> str:
-    from link.faults import parse_fault
+    from link.runtime.faults import parse_fault
 
     try:
         parse_fault(text)
@@ -279,10 +279,10 @@ def _dispersion_file(text: str) -> dict:
 
 
 def cmd_hub(args) -> int:
-    from link.hub import run_hub
+    from link.wire.hub import run_hub
 
     if args.rt:
-        from link.rt import apply_and_report
+        from link.runtime.rt import apply_and_report
 
         apply_and_report("hub", 75, default_cpu("fsw"))
     return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
@@ -402,8 +402,8 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from link.scenarios import resolve_case
-    from tools.flight import Flight, FlightSpec, print_summary
+    from link.model.scenarios import resolve_case
+    from tools.system.flight import Flight, FlightSpec, print_summary
 
     resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
     _mavlink_url(args.mavlink)
@@ -489,7 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "processes, start both nodes on one epoch, wait for the flight, collect the "
                            "artifacts and print a summary. Writes DIR/summary.json, DIR/can.log (every "
                            "frame, decodable with link/data/hmw.dbc), DIR/plant.arrows and DIR/fsw.arrows (per-tick "
-                           "logs, Arrow IPC streams written as the flight goes; tools.flight.flight_log reads "
+                           "logs, Arrow IPC streams written as the flight goes; tools.system.flight.flight_log reads "
                            "them), DIR/flight.rrd and each process's log. Exit 0 only if the flight completed "
                            "(--duration 0: until stopped, then exit 0, reason 'stopped'). Ctrl-C stops all three."))
     _flight_args(f, None)

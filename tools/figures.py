@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tools import closed_loop as cl  # noqa: E402
+from tools.system import closed_loop as cl  # noqa: E402
 
 # Figure number -> (scenario, kind, caption). Captions are the paper's.
 FIGURES = {

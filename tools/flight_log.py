@@ -1,6 +1,6 @@
-"""A two-process flight's logs joined into the offline log layout (tools.closed_loop).
+"""A two-process flight's logs joined into the offline log layout (tools.system.closed_loop).
 
-Its own module so that the launcher (tools.flight) starts its processes without loading
+Its own module so that the launcher (tools.system.flight) starts its processes without loading
 the nodes' modules or compiling anything; it imports this after the flight.
 """
 
@@ -14,16 +14,16 @@ from numba import njit
 from flightsw.app import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS
 from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_terms
-from link.logstream import log_path, read_array
-from link.vehicle import load_vehicle, vehicle_record
+from link.runtime.logstream import log_path, read_array
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X, TRUTH_CHANNELS
 from plant_sim.dynamics import A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA, ITHETA, IV
-from tools import closed_loop as cl
+from tools.system import closed_loop as cl
 
 
 def flight_log(out: Path) -> np.ndarray:
-    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.logstream) joined
-    by tick into the offline log layout (tools.closed_loop), so that `hmw run` and `hmw
+    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.runtime.logstream) joined
+    by tick into the offline log layout (tools.system.closed_loop), so that `hmw run` and `hmw
     reproduce` compute their metrics with the same code. Readable while the flight runs and
     after a kill: up to the last complete batch of each log."""
     truth = read_array(log_path(out, "plant"), list(TRUTH_CHANNELS[:TR_DELTA_APPLIED + 1]))

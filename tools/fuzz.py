@@ -38,9 +38,9 @@ DEFAULT_DIR = Path("runs/fuzz")
 def _frames_target():
     import can
 
-    from link.codec import DECODE_ERRORS, all_codecs
-    from link.hub import SimClock
-    from link.transport import RxTable
+    from link.wire.codec import DECODE_ERRORS, all_codecs
+    from link.wire.hub import SimClock
+    from link.wire.transport import RxTable
 
     import atheris
 
@@ -142,8 +142,8 @@ def _mavlink_target():
 
 def _files_target():
     from link.errors import DataFileError
-    from link.scenarios import DEFAULT_SCENARIO_FILE, load_scenarios
-    from link.vehicle import DEFAULT_VEHICLE_FILE, load_vehicle
+    from link.model.scenarios import DEFAULT_SCENARIO_FILE, load_scenarios
+    from link.model.vehicle import DEFAULT_VEHICLE_FILE, load_vehicle
 
     import atheris
 
@@ -172,7 +172,7 @@ def _files_target():
 
 def _faults_target():
     from link.errors import HmwError
-    from link.faults import parse_fault
+    from link.runtime.faults import parse_fault
 
     def one_input(data: bytes) -> None:
         text = data.decode("utf-8", errors="replace")
@@ -221,17 +221,17 @@ def _seed_corpus(target: str, corpus: Path) -> None:
         return
     seeds: list[bytes] = []
     if target == "faults":
-        from link.faults import FAULTS
+        from link.runtime.faults import FAULTS
 
         seeds = [f"{t}:{k}{'=5%' if k in ('drop', 'corrupt') else '=0.01' if k == 'noise' else '=3ms' if k == 'slow_tick' else ''}@2s".encode()
                  for t, k in FAULTS]
     elif target == "files":
-        from link.scenarios import DEFAULT_SCENARIO_FILE
-        from link.vehicle import DEFAULT_VEHICLE_FILE
+        from link.model.scenarios import DEFAULT_SCENARIO_FILE
+        from link.model.vehicle import DEFAULT_VEHICLE_FILE
 
         seeds = [b"\x01" + DEFAULT_VEHICLE_FILE.read_bytes()[:400], b"\x00\x01" + DEFAULT_SCENARIO_FILE.read_bytes()[:400]]
     elif target == "frames":
-        from link.codec import all_codecs
+        from link.wire.codec import all_codecs
 
         import random
         rng = random.Random(1)

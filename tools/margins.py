@@ -24,7 +24,7 @@ import numpy as np
 
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_step
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
-from link.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
 from plant_sim import setup
 from plant_sim.dynamics import (IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE,
                                 derivatives)

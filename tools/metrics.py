@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from tools import closed_loop as cl
+from tools.system import closed_loop as cl
 
 T_METRIC_START_S = 1.0
 SETTLE_BAND_DEG = 0.1

@@ -10,12 +10,12 @@ import numpy as np
 
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
 from flightsw.params import LAW_MODES, LAW_PARAMS_DTYPE, ParameterSet, write_law_record
-from link.scenarios import DURATION_S, STEP_S
-from link.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.model.scenarios import DURATION_S, STEP_S
+from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
 from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
-from tools import closed_loop as cl
+from tools.system import closed_loop as cl
 from tools.metrics import compute_metrics
 
 CONTROL_RATE_REALISTIC_HZ = 1000.0

@@ -1,5 +1,5 @@
 """The flight recorder (`hmw record`, started by `hmw run`): both nodes' per-tick logs,
-read from their shared-memory rings (link.ring), into one Rerun recording.
+read from their shared-memory rings (link.runtime.ring), into one Rerun recording.
 
 Rerun never runs in a node's process: the FSW and the plant only write a row per tick
 into preallocated shared memory, and this process sends the new rows every 200 ms with
@@ -34,15 +34,15 @@ import numpy as np
 
 from flightsw import app as fsw_app
 from flightsw.onboard_model import onboard_terms
-from link.ring import Ring, ring_name
-from link.vehicle import load_vehicle, vehicle_record
+from link.runtime.ring import Ring, ring_name
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim import app as plant_app
 from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1,
                                 ICHI2, IDELTA, IOMEGA, ITHETA, IV)
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2
-SAVE_BATCH_TICKS = 20_000     # saving: ticks per chunk (20 s at 1 kHz; the rings hold 60 s: link.logstream.RING_SECONDS)
+SAVE_BATCH_TICKS = 20_000     # saving: ticks per chunk (20 s at 1 kHz; the rings hold 60 s: link.runtime.logstream.RING_SECONDS)
 DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
 FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "error/alpha_deg",
              "elevator/command_deg", "elevator/position_deg")
@@ -206,7 +206,7 @@ class Recorder:
 
     def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The lumped disturbances as the observers see them: the true derivative minus
-        the onboard model's prediction at the true state (as tools.flight.flight_log)."""
+        the onboard model's prediction at the true state (as tools.system.flight.flight_log)."""
         da = np.empty(len(p))
         dw = np.empty(len(p))
         for i, row in enumerate(p):
@@ -244,7 +244,7 @@ def _decimate(entity: str, ticks, t, values, wall):
 
 
 def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
-    from link.rt import return_large_allocations
+    from link.runtime.rt import return_large_allocations
 
     return_large_allocations()
     os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(1 << 20))

@@ -23,7 +23,7 @@ import numpy as np
 from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_terms
 from flightsw.params import ParameterSet
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.dynamics import IALPHA, IDELTA, IOMEGA, ITHETA, IV, ICHI1, ICHI2, N_AUX, N_STATE, derivatives
 from plant_sim.setup import initial_state, plant_config
 from tools.offline import RunSpec, run

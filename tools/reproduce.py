@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from link.scenarios import load_scenarios
+from link.model.scenarios import load_scenarios
 from tools.claims import evaluate_claims
 from tools.figures import make_figures
 from tools.offline import RunSpec, law_of, run, warm_up

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from link.rt import setup_realtime, wait_until
+from link.runtime.rt import setup_realtime, wait_until
 
 
 def _pct(a) -> str:
@@ -60,7 +60,7 @@ def _start_hub(tmp: Path, *extra: str) -> tuple[subprocess.Popen, str]:
 def _peer(role: str, url: str, n: int, cpu: int | None) -> None:
     import can
 
-    from link.transport import open_bus
+    from link.wire.transport import open_bus
     _pin(cpu)
     bus = open_bus("remote", url)
     msg = can.Message(arbitration_id=0x10 if role == "ping" else 0x20, data=bytearray(8), is_extended_id=False)

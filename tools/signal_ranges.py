@@ -19,9 +19,9 @@ NOISE_SIGMAS = 6.0
 
 def carried(realistic: bool) -> dict:
     """(frame, signal) -> (function of an offline log -> values in the DBC's unit, noise sigma)."""
-    from link.vehicle import load_vehicle
+    from link.model.vehicle import load_vehicle
     from plant_sim.sensors import DEFAULT_NOISE as N
-    from tools import closed_loop as cl
+    from tools.system import closed_loop as cl
 
     rho = load_vehicle().density_kg_m3
     deg = 180.0 / math.pi
@@ -40,7 +40,7 @@ def carried(realistic: bool) -> dict:
 
 def extremes(realistic: bool, jobs: int = 2) -> tuple[dict, int]:
     """((frame, signal) -> (low, high, where low, where high), number of runs)."""
-    from tools import closed_loop as cl
+    from tools.system import closed_loop as cl
     from tools.reproduce import build_specs, run_all
 
     _, logs, _ = run_all(build_specs([1, 2, 3, 4, 5], realistic=realistic), jobs=jobs, progress=False)
@@ -59,7 +59,7 @@ def extremes(realistic: bool, jobs: int = 2) -> tuple[dict, int]:
 
 
 def main() -> int:
-    from link.can_db import database
+    from link.wire.can_db import database
 
     for realistic in (False, True):
         worst, n = extremes(realistic)

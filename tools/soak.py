@@ -51,7 +51,7 @@ def _name(pid: int, parent: str | None) -> str | None:
     text = " ".join(c.decode(errors="replace") for c in cmd)
     if "resource_tracker" in text:
         return f"{parent} resource tracker"
-    if "link.logstream" in text:
+    if "link.runtime.logstream" in text:
         return "fsw log writer" if "fsw.arrows" in text else "plant log writer"
     if "flightsw.telemetry" in text:
         return "telemetry"
@@ -95,7 +95,7 @@ def growth_per_hour(t_s: np.ndarray, mb: np.ndarray) -> float | None:
 
 
 def soak(minutes: float, out: Path, progress: bool = True) -> dict:
-    from tools.flight import _lockstep_progress
+    from tools.system.flight import _lockstep_progress
 
     out.mkdir(parents=True, exist_ok=True)
     flight = out / "flight"

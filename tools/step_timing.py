@@ -10,7 +10,7 @@ import numpy as np
 
 from flightsw.control import AttitudeController
 from flightsw.params import ParameterSet
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state

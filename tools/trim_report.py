@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 from flightsw.onboard_model import onboard_terms
-from link.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2
-from link.vehicle import load_vehicle, vehicle_record
+from link.model.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2
+from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.trim import trim_point
 
 CHIS = (0.0, 0.25, 0.5, 0.75, 1.0)

@@ -17,7 +17,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from link.errors import HmwError
-from link.rt import die_with_parent
+from link.runtime.rt import die_with_parent
 
 HOST = "127.0.0.1"
 

@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from flightsw.executive import Executive, RateGroup
-from tools.flight import Flight, FlightSpec
+from link.runtime.executive import Executive, RateGroup
+from tools.system.flight import Flight, FlightSpec
 
 
 def _executive(calls, dividers=(1,), capacity=10_000):

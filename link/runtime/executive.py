@@ -7,7 +7,7 @@ order of the list it was wired in (flightsw.app wires them, in one place).
 
 Time source:
 - realtime: absolute deadlines ``epoch + k * period + phase`` on the monotonic clock,
-  sleep-then-spin wake-up (link.rt.wait_until). A tick that starts after its successor's
+  sleep-then-spin wake-up (link.runtime.rt.wait_until). A tick that starts after its successor's
   deadline is a slip: the skipped deadlines are counted as deadline misses and the loop
   resumes on the original phase (no drift). A tick whose work ends after the next
   deadline is an overrun.
@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from link.rt import DEFAULT_SPIN_NS, wait_until
+from link.runtime.rt import DEFAULT_SPIN_NS, wait_until
 
 # Wake-up lateness histogram: 1 us bins to 100 us, then 100 us bins to 10 ms, then overflow.
 HIST_EDGES_US = np.concatenate([np.arange(0, 100, 1.0), np.arange(100, 10_000, 100.0), [np.inf]])

@@ -78,7 +78,7 @@ def start_gate(ready_file: Path | None, start_file: Path | None, should_stop,
 
 def write_node_outputs(out: Path, node: str, summary: dict, settings) -> None:
     """A node's summary: ``<node>.json`` (its counts plus the settings it ran with). Its
-    per-tick log is streamed to ``<node>.arrows`` as it flies (link.logstream)."""
+    per-tick log is streamed to ``<node>.arrows`` as it flies (link.runtime.logstream)."""
     from dataclasses import asdict
 
     summary = {**summary, "settings": {k: (str(v) if isinstance(v, Path) else v)
@@ -90,7 +90,7 @@ class LockstepWatch:
     """Lockstep's watchdog on the other node, on the monotonic wall clock: the simulated
     clock stops with the other node, so a watchdog on it would never fire. ``expired``
     names what went wrong: the other node silent for LOCKSTEP_TIMEOUT_S while the bus is
-    up, or the bus (a link.transport.NodeBus) down for LOCKSTEP_BUS_TIMEOUT_S. A
+    up, or the bus (a link.wire.transport.NodeBus) down for LOCKSTEP_BUS_TIMEOUT_S. A
     reconnection starts the silence over (the other node resends its last frames).
     Frames are taken through ``recv``."""
 

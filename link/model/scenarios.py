@@ -8,12 +8,12 @@ duration. ``load_scenarios`` checks every field and names it in its error.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 from link.errors import DataFileError
+from link.model.toml_file import load_toml
 
 DEFAULT_SCENARIO_FILE = Path(str(resources.files("link") / "data" / "scenarios.toml"))
 CONTROLLERS = ("fixed-time", "finite-time", "backstepping")
@@ -57,17 +57,7 @@ def _number(src: str, field: str, value, lo: float, hi: float) -> float:
 def load_scenarios(path: str | Path | None = None) -> dict[int, Scenario]:
     path = Path(path) if path is not None else DEFAULT_SCENARIO_FILE
     src = path.name
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError:
-        raise DataFileError(str(path), "(file)", "no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DataFileError(src, "(syntax)", str(exc)) from None
-    except UnicodeDecodeError as exc:
-        raise DataFileError(src, "(encoding)", f"not UTF-8 text: {exc}") from None
-    if doc.get("schema") != 1:
-        raise DataFileError(src, "schema", f"expected 1, got {doc.get('schema')!r}")
+    doc = load_toml(path)
     out: dict[int, Scenario] = {}
     scenarios = doc.get("scenario", [])
     if not isinstance(scenarios, list):

@@ -1,7 +1,7 @@
 """numba's on-disk cache, keyed by the project's sources.
 
 numba invalidates a cached function when its own source file changes, not when a compiled
-function it calls from another module does: ``tools.closed_loop.simulate`` compiles
+function it calls from another module does: ``tools.system.closed_loop.simulate`` compiles
 ``flightsw.laws.control_step`` into itself, and after an edit of laws.py alone it would load
 the old law from its cache, silently. So the cache folder is named by a hash of every module
 of the project's four packages: any change to a source starts a fresh cache. Called by
@@ -16,7 +16,7 @@ import os
 import shutil
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("flightsw", "plant_sim", "link", "tools")
 KEEP = 3
 

@@ -4,13 +4,12 @@ Both sides of the interface read the same nominal file: the plant simulator turn
 the truth (with the scenario's uncertainty), the flight software into its onboard model.
 The loader checks every field (present, the right unit, finite, in range) and names the
 field in its error. ``vehicle_record`` packs the numbers into a numpy record that the
-compiled kernels of both sides read (``link.aero`` evaluates the coefficient matrices).
+compiled kernels of both sides read (``link.model.aero`` evaluates the coefficient matrices).
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from ambiance import Atmosphere
 
 from link.errors import DataFileError
+from link.model.toml_file import load_toml
 
 DEFAULT_VEHICLE_FILE = Path(str(resources.files("link") / "data" / "vehicle.toml"))
 
@@ -149,17 +149,7 @@ def load_vehicle(path: str | Path | None = None) -> VehicleData:
     """Read and check a vehicle file; raises DataFileError naming the field."""
     path = Path(path) if path is not None else DEFAULT_VEHICLE_FILE
     source = path.name
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError:
-        raise DataFileError(str(path), "(file)", "no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise DataFileError(source, "(syntax)", str(exc)) from None
-    except UnicodeDecodeError as exc:
-        raise DataFileError(source, "(encoding)", f"not UTF-8 text: {exc}") from None
-    if doc.get("schema") != 1:
-        raise DataFileError(source, "schema", f"expected 1, got {doc.get('schema')!r}")
+    doc = load_toml(path)
     s = {k: _scalar(doc, sec, k, source) for (sec, k) in _SCALARS}
     if s["span_max_m"] <= s["span_min_m"]:
         raise DataFileError(source, "wing.span_max_m", "must be larger than wing.span_min_m")

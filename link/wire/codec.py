@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import can
 import cantools
 
-from link.can_db import database
+from link.wire.can_db import database
 
 COUNTER = "counter"
 CHECKSUM = "checksum"

@@ -1,4 +1,4 @@
-"""Per-tick logs streamed to disk: a node's shared-memory ring (link.ring) drained into an
+"""Per-tick logs streamed to disk: a node's shared-memory ring (link.runtime.ring) drained into an
 Arrow IPC stream file (``DIR/<node>.arrows``) by a helper process, one record batch a
 chunk, as the flight goes.
 
@@ -8,7 +8,7 @@ after any kill, up to its last complete batch; pyarrow, polars and DuckDB open i
 (``pyarrow.ipc.open_stream``; buffers zstd-compressed, which they decode). One column per channel, float64, one row per tick: row i is
 tick i (a tick that did not run is a row of NaN), so two nodes' logs join by position.
 
-The writer (`python -m link.logstream`, started by the node, ``LogWriter``) wakes every
+The writer (`python -m link.runtime.logstream`, started by the node, ``LogWriter``) wakes every
 CHUNK_S of wall time, copies the rows published since its last batch out of the ring and
 appends them as one batch; the node's loop only writes its row into the ring. It is the
 node's child with PR_SET_PDEATHSIG = SIGTERM: when the node ends, normally or killed, it
@@ -50,12 +50,12 @@ class LogWriter:
     """Owned by a node: starts and stops its log-writer process."""
 
     def __init__(self, out: Path, node: str, ring_name: str):
-        from link.rt import die_with_parent
+        from link.runtime.rt import die_with_parent
 
         self.out, self.node = Path(out), node
         log = open(self.out / f"{node}_log.log", "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "link.logstream", "--ring", ring_name, "--out", str(log_path(out, node))],
+            [sys.executable, "-m", "link.runtime.logstream", "--ring", ring_name, "--out", str(log_path(out, node))],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
 
@@ -146,11 +146,11 @@ def read_array(path: Path, columns: list[str] | None = None) -> np.ndarray:
 def main(argv=None) -> int:
     import argparse
 
-    from link.ring import Ring
-    from link.rt import become_background, return_large_allocations
+    from link.runtime.ring import Ring
+    from link.runtime.rt import become_background, return_large_allocations
 
-    p = argparse.ArgumentParser(prog="python -m link.logstream", description=__doc__)
-    p.add_argument("--ring", required=True, help="shared-memory ring name (link.ring.ring_name)")
+    p = argparse.ArgumentParser(prog="python -m link.runtime.logstream", description=__doc__)
+    p.add_argument("--ring", required=True, help="shared-memory ring name (link.runtime.ring.ring_name)")
     p.add_argument("--out", type=Path, required=True, help="the .arrows file")
     a = p.parse_args(argv)
     become_background()

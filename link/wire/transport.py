@@ -24,10 +24,10 @@ from urllib.parse import urlparse
 
 import can
 
-from link.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
+from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.errors import HmwError
-from link.hub import DEFAULT_PORT, LOOPBACK
-from link.rt import become_background
+from link.wire.hub import DEFAULT_PORT, LOOPBACK
+from link.runtime.rt import become_background
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
 
@@ -423,7 +423,7 @@ class RxTable:
         self.rx = 0
         self.unknown = 0
         self.invalid = {reason: 0 for reason in DECODE_ERRORS.values()}
-        self.saturated_frames = 0      # valid frames with a signal at a range end (link.codec)
+        self.saturated_frames = 0      # valid frames with a signal at a range end (link.wire.codec)
         self._scratch = {fid: [0.0] * len(f.values) for fid, f in self.frames.items()}
 
     def feed(self, msg: can.Message) -> RxFrame | None:

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from link.errors import HmwError
-from link.faults import for_node
-from link.protocol import LOCKSTEP_TIMEOUT_S
-from link.ring import Ring, ring_name
-from link.rt import ALLOWED_CPUS_ENV, die_with_parent, process_start_monotonic
-from link.scenarios import resolve_case
+from link.runtime.faults import for_node
+from link.wire.protocol import LOCKSTEP_TIMEOUT_S
+from link.runtime.ring import Ring, ring_name
+from link.runtime.rt import ALLOWED_CPUS_ENV, die_with_parent, process_start_monotonic
+from link.model.scenarios import resolve_case
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
 # artifacts are read, after the flight: the launcher starts its processes without them.
@@ -42,7 +42,7 @@ SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_pe
 # inter-processor interrupt, and a hub round trip costs 260 us instead of 150 (docs/timing.md).
 LOCKSTEP_CPUS = {name: (lambda avail: [max(avail)]) for name in ("hub", "plant", "fsw")}
 LOCKSTEP_CPUS["record"] = lambda avail: [min(avail)]     # the recorder stays out of their way
-# Realtime: the nodes and the hub place themselves (link.rt); the recorder goes to the
+# Realtime: the nodes and the hub place themselves (link.runtime.rt); the recorder goes to the
 # plant's CPU, away from the flight software's.
 REALTIME_CPUS = {"record": lambda avail: [min(avail)]}
 
@@ -66,7 +66,7 @@ class FlightSpec:
     rerun_url: str | None = None
     extra_fsw: list[str] = field(default_factory=list)
     extra_plant: list[str] = field(default_factory=list)
-    inject: list[str] = field(default_factory=list)     # link.faults specs, to both nodes
+    inject: list[str] = field(default_factory=list)     # link.runtime.faults specs, to both nodes
 
 
 class Flight:
@@ -332,7 +332,7 @@ class Flight:
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
         metrics = {}
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
-        from link.logstream import log_path
+        from link.runtime.logstream import log_path
 
         if log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists():
             from tools.metrics import compute_metrics
@@ -438,7 +438,7 @@ class Flight:
 
 
 def _reasons(frames: dict) -> dict:
-    """A node's refused frames, by reason (link.transport.RxTable.counts)."""
+    """A node's refused frames, by reason (link.wire.transport.RxTable.counts)."""
     return {**{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
             **{k: frames.get(k, 0) for k in ("lost", "repeats", "unknown", "backward")}}
 
@@ -459,8 +459,8 @@ def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
 
 
 def flight_log(out: Path) -> np.ndarray:
-    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.logstream) joined
-    by tick into the offline log layout (tools.closed_loop), so that `hmw run` and `hmw
+    """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``; link.runtime.logstream) joined
+    by tick into the offline log layout (tools.system.closed_loop), so that `hmw run` and `hmw
     reproduce` compute their metrics with the same code. Readable while the flight runs and
     after a kill: up to the last complete batch of each log (tools.flight_log)."""
     from tools.flight_log import flight_log as join

@@ -47,7 +47,7 @@ def bus_load(control_rate_hz: float = 1000.0, lockstep: bool = True, bitrate: fl
 
 
 def _print_table() -> None:
-    """`python -m link.can_db`: the frame table and the bus-load budget (docs/link.md)."""
+    """`python -m link.wire.can_db`: the frame table and the bus-load budget (docs/link.md)."""
     for lockstep in (True, False):
         b = bus_load(lockstep=lockstep)
         print(f"\n{'lockstep' if lockstep else 'realtime'} at 1 kHz, classic CAN 1 Mbit/s, worst-case stuffing")

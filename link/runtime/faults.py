@@ -21,7 +21,7 @@ default 0), VALUE a number with an optional unit (``%`` for probabilities, ``ms`
 
 ``flight`` faults are carried out by `hmw run`, which supervises the hub: it restarts a
 hub that dies for any reason, injected or not, and both nodes reconnect with back-off
-(link.transport.NodeBus).
+(link.wire.transport.NodeBus).
 
 Random faults draw from a generator seeded by the run's seed, so a lockstep run with
 faults is as reproducible as one without.

@@ -4,7 +4,7 @@ and the wing-panel geometry.
 Both the plant (with true, uncertain coefficients) and the flight software's onboard model
 (with nominal ones) evaluate the same definitions, so they live with the data, in the
 interface. Compiled with numba; every function is pure arithmetic on scalars and the
-vehicle record (``link.vehicle.VEHICLE_DTYPE``).
+vehicle record (``link.model.vehicle.VEHICLE_DTYPE``).
 """
 
 from numba import njit

@@ -38,7 +38,7 @@ from pathlib import Path
 import can
 from can.interfaces.virtual import VirtualBus
 
-from link.codec import codec
+from link.wire.codec import codec
 
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORT = 54701

@@ -1,0 +1,1 @@
+"""The model data both nodes read: the vehicle file, the aerodynamic tables, the scenarios."""

@@ -1,0 +1,1 @@
+"""The runtime both nodes stand on: node skeleton, executive, rings, real-time set-up, faults."""
