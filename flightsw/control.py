@@ -52,3 +52,25 @@ class AttitudeController:
 
     def step(self) -> None:
         control_step_context(self._ctx)
+
+
+def warm_up_loop(ctl: AttitudeController, v_m_s: float, period_s: float) -> None:
+    """Compile (or load) every compiled function the FSW's loop calls, before the loop: the
+    law on a nominal flight condition, the failsafe's trim, guidance (a first call in the
+    loop loads it from the cache, 2-4 ms, and missed deadlines at every start)."""
+    import math
+
+    from flightsw.guidance import alpha_reference, morph_command
+    from flightsw.onboard_model import onboard_trim
+
+    inp = ctl.inputs[0]
+    inp["v"] = v_m_s
+    inp["alpha"] = inp["theta"] = inp["alpha_c"] = math.radians(5.0)
+    ctl.step()
+    ctl.reset()
+    onboard_trim(ctl._veh[0], inp["v"], inp["alpha"], inp["theta"], 0.0, 0.0, 0.0)
+    alpha_reference(0.0)
+    morph_command(0.0, 1.0, 1)
+    for name in ("alpha", "theta", "alpha_c", "v"):
+        inp[name] = 0.0
+    inp["dt"] = period_s

@@ -56,6 +56,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
+from flightsw.settings import parse_url  # noqa: E402
 from link.wire import protocol as pr  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 
@@ -76,7 +77,7 @@ DEFAULT_RATES_HZ = {"attitude": 50, "servo": 10, "nvf": 10, "heartbeat": 1, "sys
 FREE_SLOTS = 0.25                # SET_MESSAGE_INTERVAL keeps this share of the ticks for queued messages
 _FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 129, 7     # MAVLink FTP: opcode Nak, error UnknownCommand
 NAMED_VALUES = ("alpha", "alpha_cmd", "dA_hat", "dW_hat", "chi_l", "chi_r", "delta", "cyc_max_us")
-# NAMED_VALUE_INT, 1 Hz each: frames the FSW refused, by reason (flightsw.app RX_REASONS)
+# NAMED_VALUE_INT, 1 Hz each: frames the FSW refused, by reason (flightsw.schema RX_REASONS)
 RX_COUNTERS = ("rx_cksum", "rx_length", "rx_range", "rx_lost", "rx_repeat", "rx_unknown", "rx_2send")
 _TLOG_HEADER = struct.Struct(">Q")
 
@@ -93,19 +94,6 @@ _SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.
              "law-fault": mavlink.MAV_SEVERITY_ERROR}
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
-
-
-def parse_url(url: str) -> tuple[str, int]:
-    """``udpout:HOST:PORT`` (HOST must be the loopback) -> (host, port)."""
-    parts = url.split(":")
-    if len(parts) != 3 or parts[0] != "udpout":
-        raise HmwError(f"--mavlink: expected udpout:127.0.0.1:PORT or 'off', got {url!r}")
-    host, port = parts[1], parts[2]
-    if host not in ("127.0.0.1", "localhost"):
-        raise HmwError(f"--mavlink: the ground station must be on 127.0.0.1, got {host!r}")
-    if not port.isdigit() or not 0 < int(port) < 65536:
-        raise HmwError(f"--mavlink: bad port {port!r}")
-    return "127.0.0.1", int(port)
 
 
 class Telemetry:
@@ -457,7 +445,7 @@ class RingView:
     """What Telemetry reads of the flight software, from its shared memory."""
 
     def __init__(self, out: Path, rate_hz: float):
-        from flightsw import app as fa
+        from flightsw import schema as fa
         from flightsw import telemetry_link as tl
         from link.runtime.ring import Ring, ring_name
         from link.model.vehicle import load_vehicle

@@ -147,11 +147,12 @@ class TelemetryLink:
             self.ack.publish(self.ack.published + 1)
 
     def _write_events(self) -> None:
-        events = self.node.events
-        while self._events_written < len(events):
-            e = events[self._events_written]
+        events = self.node.events                  # link.runtime.events.EventLog
+        self._events_written = max(self._events_written, events.seq - events.capacity)   # what the ring still has
+        while self._events_written < events.seq:
+            t_s, kind, text = events.get(self._events_written)
             self._events_written += 1
-            text_to_row(e["t_s"] or 0.0, f"{e['kind']}: {e['text']}", self.events.rows[self.events.published % MAILBOX])
+            text_to_row(t_s or 0.0, f"{kind}: {text}", self.events.rows[self.events.published % MAILBOX])
             self.events.publish(self.events.published + 1)
 
     def stop(self, timeout_s: float = 5.0) -> dict | None:

@@ -29,3 +29,7 @@ class ParameterError(HmwError, ValueError):
         self.name = name
         self.problem = problem
         super().__init__(f"parameter {name}: {problem}")
+
+
+class SettingsError(HmwError, ValueError):
+    """A node's settings record holds a bad value; the message starts with the field."""

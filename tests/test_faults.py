@@ -161,7 +161,7 @@ def test_stuck_alpha_sensor_is_detected_and_fails_safe(tmp_path, clean4):
     stuck, failsafe = _events(s, "sensor-stuck"), _events(s, "failsafe")
     assert stuck and 2.0 < stuck[0]["t_s"] <= 2.03 and failsafe and failsafe[0]["t_s"] <= 2.031
     assert not _events(s, "recovered")                              # latched for the flight
-    off = _fly(tmp_path / "off", "sensor.alpha:stuck@2s", duration_s=4.0, extra_fsw=["--stuck-samples", "0"])
+    off = _fly(tmp_path / "off", "sensor.alpha:stuck@2s", duration_s=4.0, fsw={"stuck_samples": 0})
     assert not _events(off, "sensor-stuck")
     assert off["metrics"]["max_abs_err_deg"] > 20.0
     assert s["metrics"]["max_abs_err_deg"] < 0.5 * off["metrics"]["max_abs_err_deg"]

@@ -21,7 +21,9 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from flightsw.app import F_DELTA_CMD, F_FAULT, FswNode, FswSettings
+from flightsw.app import FswNode
+from flightsw.schema import F_DELTA_CMD, F_FAULT
+from flightsw.settings import FswSettings
 from link.wire.can_db import database
 from link.wire.hub import BoundedVirtualBus
 from link.wire.transport import TxFrame
@@ -57,7 +59,7 @@ def test_lockstep_flight_completes_in_three_processes(lockstep):
 def test_plant_logs_each_sample_before_and_after_quantization(lockstep):
     """plant.arrows holds every sensor's sample before quantization and as sent: the first is
     the truth plus the sensor's noise, the second that rounded to the frame's LSB."""
-    from plant_sim.app import TR_RAW, TR_SENT, TR_X
+    from plant_sim.schema import TR_RAW, TR_SENT, TR_X
     from plant_sim.dynamics import IALPHA
     from plant_sim.sensors import DEFAULT_NOISE, can_resolutions
 
@@ -256,7 +258,7 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
     bus = BoundedVirtualBus(channel="t-alloc")
     plant = BoundedVirtualBus(channel="t-alloc")
     node = FswNode(FswSettings(out=tmp_path, duration_s=40.0), bus=bus)
-    node._warm_up()
+    node.warm_up()
     sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
     sensors["PLANT_AIR_DATA"].values[:] = [5.0, 2400.0, 100000.0]
     sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
@@ -287,7 +289,7 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
         tracemalloc.stop()
     finally:
         gc.enable()
-        node._release_ring()
+        node.release()
         bus.shutdown()
         plant.shutdown()
     assert node.exec.ticks == 31_000 and node.ctl.outputs[0]["fault"] == 0
@@ -302,7 +304,7 @@ def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
     bus = BoundedVirtualBus(channel="t-guard")
     plant = BoundedVirtualBus(channel="t-guard")
     node = FswNode(FswSettings(out=tmp_path, duration_s=1.0), bus=bus)
-    node._warm_up()
+    node.warm_up()
     sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
     sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
     state = {"k": 0, "stop": 400}
@@ -317,11 +319,11 @@ def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
     try:
         node.exec.run_lockstep(wait_tick, 400)
     finally:
-        node._release_ring()
+        node.release()
         bus.shutdown()
         plant.shutdown()
-    kinds = [(e["kind"], round(e["t_s"], 3)) for e in node.events if e["kind"].startswith("law-")]
-    assert kinds == [("law-fault", 0.1), ("law-ok", 0.2)], node.events
+    kinds = [(e["kind"], round(e["t_s"], 3)) for e in node.events.kept() if e["kind"].startswith("law-")]
+    assert kinds == [("law-fault", 0.1), ("law-ok", 0.2)], node.events.kept()
     assert node.law_fault_ticks == 100
     cmd, fault = node.log[:400, F_DELTA_CMD], node.log[:400, F_FAULT]
     assert np.all(fault[100:200] != 0) and np.all(fault[200:400] == 0) and np.all(fault[:100] == 0)

@@ -86,7 +86,7 @@ def test_mavproxy_session_during_a_lockstep_flight(tmp_path):
     port = _free_port()
     gcs = MavProxy(port, tmp_path)
     spec = FlightSpec(out=tmp_path / "flight", duration_s=60.0, quiet=True, rerun="off",
-                      extra_fsw=["--mavlink", f"udpout:127.0.0.1:{port}"],
+                      fsw={"mavlink": f"udpout:127.0.0.1:{port}"},
                       servo_wn_rad_s=600.0, servo_rate_deg_s=2000.0)
     flight = Flight(spec)
     session: dict = {}

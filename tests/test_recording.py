@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from flightsw.app import F_COMPUTE
+from flightsw.schema import F_COMPUTE
 from link.runtime.logstream import log_path, read_array
 from tools.system.flight import Flight, FlightSpec
 from tools.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
@@ -19,7 +19,7 @@ DURATION = 3.0
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    s = Flight(FlightSpec(out=out, duration_s=DURATION, quiet=True, extra_fsw=["--mavlink", "off"])).fly()
+    s = Flight(FlightSpec(out=out, duration_s=DURATION, quiet=True, fsw={"mavlink": "off"})).fly()
     return out, s
 
 

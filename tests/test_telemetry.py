@@ -97,7 +97,7 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
     port = _free_port()
     gcs = GroundStation(port)
     gcs.start()
-    spec = FlightSpec(out=tmp_path, duration_s=12.0, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{port}"])
+    spec = FlightSpec(out=tmp_path, duration_s=12.0, quiet=True, fsw={"mavlink": f"udpout:127.0.0.1:{port}"})
     summary = Flight(spec).fly()
     gcs.stop.set()
     gcs.done.wait(10)
@@ -120,7 +120,7 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
 
 def test_tlog_has_the_rates_of_the_table(tmp_path):
     duration = 4.0
-    spec = FlightSpec(out=tmp_path, duration_s=duration, quiet=True, extra_fsw=["--mavlink", f"udpout:127.0.0.1:{_free_port()}"])
+    spec = FlightSpec(out=tmp_path, duration_s=duration, quiet=True, fsw={"mavlink": f"udpout:127.0.0.1:{_free_port()}"})
     summary = Flight(spec).fly()
     assert summary["completed"] and summary["artifacts"]["tlog"] == "telemetry.tlog"
     log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))

@@ -5,10 +5,12 @@ import gc
 import sys
 from pathlib import Path
 
-from flightsw.app import FswNode, FswSettings
+from flightsw.app import FswNode
+from flightsw.settings import FswSettings
 from link.wire.hub import BoundedVirtualBus
 from link.wire.transport import NodeBus, TxFrame
-from plant_sim.app import PlantNode, PlantSettings
+from plant_sim.app import PlantNode
+from plant_sim.settings import PlantSettings
 from tests.test_flight import _plant_stand_in
 
 
@@ -25,7 +27,7 @@ def main(out: Path) -> int:
     node = FswNode(FswSettings(out=out / "fsw", duration_s=1.0, mavlink="off"), bus=bus)
     pnode = PlantNode(PlantSettings(out=out / "plant", duration_s=1.0))
     pnode.bus = NodeBus(BoundedVirtualBus(channel="t-warm-plant"))
-    node._warm_up()
+    node.warm_up()
     pnode.warm_up()
     sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
     sensors["PLANT_AIR_DATA"].values[:] = [5.0, 2400.0, 100000.0]
@@ -44,7 +46,7 @@ def main(out: Path) -> int:
             pnode.tick += 1
         after = compiled_overloads()
     finally:
-        node._release_ring()
+        node.release()
         pnode.ring.close()
         for b in (bus, plant):
             b.shutdown()

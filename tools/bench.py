@@ -27,6 +27,7 @@ from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
 from tools.offline import RunSpec, plant_config, run, warm_up
+from tools.bench_rows import per_call as _per_call, row as _row
 
 
 
@@ -40,22 +41,6 @@ def _law_loop(p, veh, s, i, o, n):
 def _plant_loop(x, t, dt, veh, cfg, work, aux, dx, n):
     for k in range(n):
         rk4_step(x, t + k * dt, dt, x[IDELTA], 0.0, 0.0, veh, cfg, work, aux, dx)
-
-
-def _per_call(fn, n: int) -> np.ndarray:
-    ts = np.empty(n)
-    clock = time.perf_counter_ns
-    for k in range(n):
-        t0 = clock()
-        fn()
-        ts[k] = clock() - t0
-    return ts / 1e3
-
-
-def _row(name, unit, project, reference_name, reference, note=""):
-    ratio = project / reference if reference not in (None, 0) and project is not None else None
-    return {"name": name, "unit": unit, "project": project, "reference_name": reference_name,
-            "reference": reference, "ratio": ratio, "note": note}
 
 
 # --- 1, 2: one step against the compute limit ---------------------------------------------
@@ -159,7 +144,7 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
                          float(s["ticks"])))
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
-    off = _fly(work / "telemetry-off", mode="realtime", duration_s=d_tm, extra_fsw=["--mavlink", "off"], rerun="off")
+    off = _fly(work / "telemetry-off", mode="realtime", duration_s=d_tm, fsw={"mavlink": "off"}, rerun="off")
     rows.append(_row("telemetry_cost_p99", "us", on["tick_compute_us"]["p99"], "tick compute p99 without telemetry and recording",
                      off["tick_compute_us"]["p99"], f"realtime {d_tm:g} s each"))
     durations = (1.0, 2.0, 4.0) if quick else (2.5, 5.0, 10.0)

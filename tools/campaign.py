@@ -229,8 +229,8 @@ def write_outputs(result: dict, out: Path, seed: int, command: str) -> dict:
 
 def refly_args(args, out: Path):
     """`hmw run --campaign DIR --run N`: the run's settings for the two nodes. Returns the
-    argument namespace updated (rate, duration, seed, servo, controller) and the extra
-    arguments of plant and FSW (the dispersion file written in the flight's folder)."""
+    argument namespace updated (rate, duration, seed, servo, controller) and the settings
+    both nodes add (the dispersions, also written to the flight's folder)."""
     import pyarrow.parquet as pq
 
     if args.run is None:
@@ -251,7 +251,7 @@ def refly_args(args, out: Path):
     params = json.loads(r.get("params") or "{}")
     disp.write_text(json.dumps({k: r[k] for k in keys} | {"params": params, "campaign": str(args.campaign),
                                                           "run": args.run}))
-    return args, ["--dispersion", str(disp)], ["--dispersion", str(disp)]
+    return args, {"dispersion": json.loads(disp.read_text())}
 
 
 def write_report(result: dict, summary: dict, out: Path) -> None:

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 from link.errors import HmwError
-from link.runtime.rt import default_cpu
 
 EXIT_USAGE = 2
 
@@ -203,16 +202,19 @@ def _rate(text: str) -> float:
 
 
 def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
-    """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`."""
+    """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`; their defaults are the
+    settings records' (flightsw.settings, plant_sim.settings), written there once."""
+    from flightsw.settings import LAWS, FswSettings as F
     from link.model.scenarios import CONTROLLERS
+    from plant_sim.settings import PlantSettings as P
 
-    p.add_argument("--scenario", type=_scenario_id, default=2, help="the paper's scenario 1-5 (default: 2)")
+    p.add_argument("--scenario", type=_scenario_id, default=F.scenario, help=f"the paper's scenario 1-5 (default: {F.scenario})")
     p.add_argument("--case", default=None, help="case of the scenario: 1-based index or name, e.g. 'Ts=3' (default: the first)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=F.mode,
                    help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall clock")
-    p.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate; must divide 10 kHz (default: 1000)")
-    p.add_argument("--duration", type=_flight_duration, default=10.0, metavar="S",
-                   help="simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: 10)")
+    p.add_argument("--rate", type=_rate, default=F.rate_hz, metavar="HZ", help=f"control rate; must divide 10 kHz (default: {F.rate_hz:g})")
+    p.add_argument("--duration", type=_flight_duration, default=F.duration_s, metavar="S",
+                   help=f"simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: {F.duration_s:g})")
     p.add_argument("--no-rt", action="store_true",
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
     p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
@@ -221,39 +223,55 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     if node in (None, "plant"):
         p.add_argument("--uncertainty", type=_uncertainty, default=None, metavar="U",
                        help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in Scenario 2)")
-        p.add_argument("--seed", type=int, default=1, help="sensor-noise seed (default: 1)")
+        p.add_argument("--seed", type=int, default=P.seed, help=f"sensor-noise seed (default: {P.seed})")
         p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                        help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
         p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
                        help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
     if node in (None, "fsw"):
-        p.add_argument("--controller", choices=CONTROLLERS, default="fixed-time", help="control law variant (default: fixed-time)")
-        p.add_argument("--law", choices=("flight", "paper"), default="flight",
+        p.add_argument("--controller", choices=CONTROLLERS, default=F.controller, help=f"control law variant (default: {F.controller})")
+        p.add_argument("--law", choices=LAWS, default=F.law,
                        help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
                             "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)")
-        p.add_argument("--mavlink", default="udpout:127.0.0.1:14550", metavar="URL",
+        p.add_argument("--mavlink", default=F.mavlink, metavar="URL",
                        help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
-                            "(default: udpout:127.0.0.1:14550, where ground stations listen)")
-        p.add_argument("--sysid", type=_sysid, default=1, metavar="ID",
-                       help="MAVLink system id, 1-255 (default: 1); two flights to one ground station need two ids")
-        p.add_argument("--stuck-samples", type=_non_negative_int, default=25, metavar="N",
+                            f"(default: {F.mavlink}, where ground stations listen)")
+        p.add_argument("--sysid", type=_sysid, default=F.sysid, metavar="ID",
+                       help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two ids")
+        p.add_argument("--stuck-samples", type=_non_negative_int, default=F.stuck_samples, metavar="N",
                        help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
-                            "latched (default: 25; 0 turns the check off)")
+                            f"latched (default: {F.stuck_samples}; 0 turns the check off)")
     if node is not None:
+        p.add_argument("--settings", type=Path, default=None, metavar="FILE",
+                       help="the node's whole settings record (JSON, as `hmw run` writes it: DIR/<node>.settings.json); "
+                            "the other options are then ignored")
         p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)")
         p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
         p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
-        p.add_argument("--hub-port", type=_positive_int, default=54701, help="port of the hub when no interface is configured (default: 54701)")
+        p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
+                       help=f"port of the hub when no interface is configured (default: {F.hub_port})")
         p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
         p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
         p.add_argument("--dispersion", type=_dispersion_file, default=None, metavar="FILE",
                        help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)")
 
 
-def _rt_priority(args, priority: int) -> int | None:
-    """Real-time scheduling for the realtime mode only: in lockstep the nodes take turns
-    and a SCHED_FIFO node would only take CPU from the hub between them."""
-    return priority if args.mode == "realtime" and not args.no_rt else None
+def _node_settings_of_command(node: str, args):
+    """`hmw fsw` / `hmw plant`: the record from --settings, or from the options."""
+    from flightsw.settings import FswSettings
+    from plant_sim.settings import PlantSettings
+
+    cls = FswSettings if node == "fsw" else PlantSettings
+    if args.settings is not None:
+        return cls.load(args.settings)
+    extra = dict(out=out_dir(args.out if args.out else _timestamp_dir(f"{node}-")), can_interface=args.can_interface,
+                 can_channel=args.can_channel, hub_port=args.hub_port, ready_file=args.ready_file,
+                 start_file=args.start_file, dispersion=args.dispersion)
+    if node == "fsw":
+        extra.update(phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
+    from tools.system.flight import node_settings
+
+    return node_settings(node, flight_spec(args, extra["out"]), **extra)
 
 
 def _fault_spec(text: str) -> str:
@@ -284,34 +302,24 @@ def cmd_hub(args) -> int:
     if args.rt:
         from link.runtime.rt import apply_and_report
 
-        apply_and_report("hub", 75, default_cpu("fsw"))
+        from tools.system.topology import load_topology
+
+        hub = load_topology()["hub"]
+        apply_and_report("hub", hub.priority, hub.cpus("realtime", os.sched_getaffinity(0)))
     return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
                    append=args.append, sim_start_s=args.sim_start)
 
 
 def cmd_plant(args) -> int:
-    from plant_sim.app import PlantSettings, main as plant_main
+    from plant_sim.app import main as plant_main
 
-    return plant_main(PlantSettings(
-        scenario=args.scenario, case=args.case, uncertainty=args.uncertainty, mode=args.mode,
-        rate_hz=args.rate, duration_s=args.duration, seed=args.seed, servo_wn_rad_s=args.servo_wn,
-        servo_rate_deg_s=args.servo_rate, out=out_dir(args.out if args.out else _timestamp_dir("plant-")),
-        can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
-        realtime_priority=_rt_priority(args, 70), cpus=default_cpu("plant") if _rt_priority(args, 70) else None,
-        ready_file=args.ready_file, start_file=args.start_file, dispersion=args.dispersion,
-        inject=args.inject))
+    return plant_main(_node_settings_of_command("plant", args))
 
 
 def cmd_fsw(args) -> int:
-    from flightsw.app import FswSettings, main as fsw_main
+    from flightsw.app import main as fsw_main
 
-    return fsw_main(FswSettings(
-        scenario=args.scenario, case=args.case, controller=args.controller, mode=args.mode,
-        rate_hz=args.rate, duration_s=args.duration, out=out_dir(args.out if args.out else _timestamp_dir("fsw-")),
-        can_interface=args.can_interface, can_channel=args.can_channel, hub_port=args.hub_port,
-        realtime_priority=_rt_priority(args, 80), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us,
-        ready_file=args.ready_file, start_file=args.start_file, mavlink=_mavlink_url(args.mavlink), sysid=args.sysid,
-        dispersion=args.dispersion, inject=args.inject, stuck_samples=args.stuck_samples, law=args.law))
+    return fsw_main(_node_settings_of_command("fsw", args))
 
 
 def _mavlink_url(url: str) -> str:
@@ -401,32 +409,34 @@ def cmd_campaign(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    from link.model.scenarios import resolve_case
-    from tools.system.flight import Flight, FlightSpec, print_summary
+def flight_spec(args, out: Path, **kw):
+    """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments."""
+    from tools.system.flight import FlightSpec
 
-    resolve_case(args.scenario, args.case)          # bad --case: exit 2 before anything starts
-    _mavlink_url(args.mavlink)
+    fsw = {k: getattr(args, a) for k, a in (("law", "law"), ("mavlink", "mavlink"), ("sysid", "sysid"),
+                                             ("stuck_samples", "stuck_samples")) if hasattr(args, a)}
+    return FlightSpec(scenario=args.scenario, case=args.case, controller=getattr(args, "controller", "fixed-time"),
+                      uncertainty=getattr(args, "uncertainty", None), mode=args.mode, rate_hz=args.rate,
+                      duration_s=args.duration, out=out, seed=getattr(args, "seed", 1),
+                      servo_wn_rad_s=getattr(args, "servo_wn", None), servo_rate_deg_s=getattr(args, "servo_rate", None),
+                      rt=not args.no_rt, inject=list(args.inject), fsw=fsw, **kw)
+
+
+def cmd_run(args) -> int:
+    from tools.system.flight import Flight, print_summary
+
     _rerun_mode(args.rerun)
     out = out_dir(args.out if args.out else _timestamp_dir(""))
-    extra_plant: list[str] = []
-    extra_fsw: list[str] = []
+    node_extra: dict = {}
     if args.campaign is not None:                   # re-fly run N of a campaign
         from tools.campaign import refly_args
 
-        args, more_plant, more_fsw = refly_args(args, out)
-        extra_plant += more_plant
-        extra_fsw += more_fsw
-    spec = FlightSpec(scenario=args.scenario, case=args.case, controller=args.controller,
-                      uncertainty=args.uncertainty, mode=args.mode, rate_hz=args.rate,
-                      duration_s=args.duration, out=out, seed=args.seed, servo_wn_rad_s=args.servo_wn,
-                      servo_rate_deg_s=args.servo_rate, rt=not args.no_rt, quiet=args.quiet,
-                      extra_fsw=["--mavlink", args.mavlink, "--sysid", str(args.sysid),
-                                 "--stuck-samples", str(args.stuck_samples), "--law", args.law, *extra_fsw],
-                      extra_plant=extra_plant, rerun=args.rerun[0],
-                      inject=args.inject,
-                      rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
-    summary = Flight(spec).fly()
+        args, node_extra = refly_args(args, out)
+    spec = flight_spec(args, out, quiet=args.quiet, rerun=args.rerun[0],
+                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
+    spec.fsw.update(node_extra)
+    spec.plant.update(node_extra)
+    summary = Flight(spec).fly()                    # the nodes' records are checked here: exit 2 before anything starts
     print_summary(summary, out, verbose=args.verbose)
     return 0 if summary["completed"] else 1
 
@@ -583,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--sim-start", type=float, default=0.0, metavar="S",
                    help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)")
     h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
-    h.add_argument("--rt", action="store_true", help="SCHED_FIFO 75, on the FSW's CPU (same-CPU wake-ups are cheaper than cross-CPU ones)")
+    h.add_argument("--rt", action="store_true", help="SCHED_FIFO at the hub's priority and CPU of link/data/topology.toml (the FSW's CPU: same-CPU wake-ups are cheaper)")
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     h.set_defaults(func=cmd_hub)
 
@@ -595,9 +605,12 @@ def build_parser() -> argparse.ArgumentParser:
     fs = sub.add_parser("fsw", help="the flight software process on its own",
                         description="Run the flight software node against a CAN bus (the hub by default, or any python-can bus).")
     _flight_args(fs, "fsw")
-    fs.add_argument("--phase-us", type=float, default=250.0, help="realtime: tick phase after the plant's sample (default: 250)")
-    fs.add_argument("--sensor-wait-us", type=float, default=500.0,
-                    help="realtime: how long a tick may wait for its own inertial sample (default: 500)")
+    from flightsw.settings import FswSettings as F
+
+    fs.add_argument("--phase-us", type=float, default=F.phase_us,
+                    help=f"realtime: tick phase after the plant's sample (default: {F.phase_us:g})")
+    fs.add_argument("--sensor-wait-us", type=float, default=F.sensor_wait_us,
+                    help=f"realtime: how long a tick may wait for its own inertial sample (default: {F.sensor_wait_us:g})")
     fs.set_defaults(func=cmd_fsw)
     return p
 

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from flightsw.app import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS
+from flightsw.schema import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS
 from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_terms
 from link.runtime.logstream import log_path, read_array
 from link.model.vehicle import load_vehicle, vehicle_record
-from plant_sim.app import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X, TRUTH_CHANNELS
+from plant_sim.schema import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X, TRUTH_CHANNELS
 from plant_sim.dynamics import A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA, ITHETA, IV
 from tools.system import closed_loop as cl
 

@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-from flightsw import app as fsw_app
+from flightsw import schema as fsw_app
 from flightsw.onboard_model import onboard_terms
 from link.runtime.ring import Ring, ring_name
 from link.model.vehicle import load_vehicle, vehicle_record
-from plant_sim import app as plant_app
+from plant_sim import schema as plant_app
 from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1,
                                 ICHI2, IDELTA, IOMEGA, ITHETA, IV)
 

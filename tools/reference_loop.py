@@ -121,7 +121,7 @@ def solve_with_python_control(span_s: float):
 
 
 def compare(quick: bool) -> list[dict]:
-    from tools.bench import _row
+    from tools.bench_rows import row as _row
 
     span = 0.05 if quick else 0.25
     spec = RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0, disturbance=False)

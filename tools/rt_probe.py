@@ -105,7 +105,9 @@ def probe_rtt(cpus: list[int | None], n: int) -> dict:
 
 def probe_profile(duration: float) -> None:
     import flightsw.app as fa
-    from flightsw.app import FswNode, FswSettings
+    import link.runtime.node as rn
+    from flightsw.app import FswNode
+    from flightsw.settings import FswSettings
 
     out = Path(tempfile.mkdtemp(prefix="hmw-profile-"))
     hub, url = _start_hub(out, "--rt")
@@ -130,7 +132,8 @@ def probe_profile(duration: float) -> None:
         g.run = timed(g.name, g.run)
     node.drain = timed("drain", node.drain)
     poll = fa.poll
-    fa.poll = lambda bus, timeout: timed("receive (no wait)" if timeout == 0 else "receive (waiting)", poll)(bus, timeout)
+    for m in (fa, rn):           # the FSW's sample wait and the runtime's drain
+        m.poll = lambda bus, timeout: timed("receive (no wait)" if timeout == 0 else "receive (waiting)", poll)(bus, timeout)
 
     def start():
         while not ((out / "plant.ready").exists() and (out / "fsw.ready").exists()):
@@ -141,13 +144,13 @@ def probe_profile(duration: float) -> None:
     try:
         node.run()
     finally:
-        fa.poll = poll
+        fa.poll = rn.poll = poll
         plant.wait(30)
         hub.terminate()
         hub.wait()
     for name, v in times.items():
         print(f"{name:>18} {len(v):>6} calls, us: {_pct(np.array(v) / 1e3)}")
-    print("tick compute (us):", node.stats()["tick_compute_us"])
+    print("tick compute (us):", node.exec.stats()["tick_compute_us"])
 
 
 def main(argv=None) -> int:

@@ -14,7 +14,7 @@ from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
-from tools.bench import _per_call
+from tools.bench_rows import per_call as _per_call
 from tools.offline import RunSpec, plant_config, run, warm_up
 
 

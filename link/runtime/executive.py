@@ -3,15 +3,20 @@ loop's accounting.
 
 Like F Prime's rate groups and PX4's work queue, the executive owns time and the
 components own work: a rate group is a callable run every ``divider`` base ticks, in the
-order of the list it was wired in (flightsw.app wires them, in one place).
+order of the list it was wired in (each node wires its own, in one place). Both nodes
+stand on it (link.runtime.node), so both summaries carry the same accounting.
 
 Time source:
 - realtime: absolute deadlines ``epoch + k * period + phase`` on the monotonic clock,
   sleep-then-spin wake-up (link.runtime.rt.wait_until). A tick that starts after its successor's
   deadline is a slip: the skipped deadlines are counted as deadline misses and the loop
   resumes on the original phase (no drift). A tick whose work ends after the next
-  deadline is an overrun.
-- lockstep: ``wait_tick`` blocks until the plant announces the next tick; the tick is the
+  deadline is an overrun. A node that must run every tick (the plant: its physics cannot
+  skip a period) is built with ``catch_up=True``: a late tick runs at once, the ones behind
+  it back to back until the loop is on time again, and each tick that started after its
+  successor's deadline counts as a deadline miss.
+- lockstep: ``wait_tick`` blocks until the next tick may run (the FSW: the plant announced
+  it; the plant, the lockstep clock: the command of the last one came); the tick is the
   clock, there are no deadlines to miss, and compute time is still measured.
 
 Tick compute is the time the groups of a tick took, less the time a group declared it
@@ -36,6 +41,15 @@ from link.runtime.rt import DEFAULT_SPIN_NS, wait_until
 HIST_EDGES_US = np.concatenate([np.arange(0, 100, 1.0), np.arange(100, 10_000, 100.0), [np.inf]])
 
 
+def percentiles_us(ns: np.ndarray) -> dict:
+    """p50, p99 and max of durations in nanoseconds, in microseconds (None when empty)."""
+    if ns.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    us = ns * 1e-3
+    p50, p99 = np.percentile(us, (50, 99))
+    return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "max": round(float(us.max()), 2)}
+
+
 @dataclass
 class RateGroup:
     name: str
@@ -47,7 +61,7 @@ class RateGroup:
 
 class Executive:
     def __init__(self, rate_hz: float, groups: list[RateGroup], capacity: int,
-                 phase_ns: int = 0, spin_ns: int = DEFAULT_SPIN_NS):
+                 phase_ns: int = 0, spin_ns: int = DEFAULT_SPIN_NS, catch_up: bool = False):
         if any(g.divider < 1 for g in groups):
             raise ValueError("rate group dividers must be >= 1")
         self.rate_hz = rate_hz
@@ -55,6 +69,7 @@ class Executive:
         self.groups = list(groups)
         self.phase_ns = phase_ns
         self.spin_ns = spin_ns
+        self.catch_up = catch_up
         self.capacity = max(1, capacity)
         self.lateness_ns = np.zeros(self.capacity, dtype=np.int64)
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)
@@ -116,7 +131,11 @@ class Executive:
             deadline = epoch_ns + k * period + self.phase_ns
             woke = wait_until(deadline, self.spin_ns)
             late = woke - deadline
-            if late >= period:               # slipped: skip the deadlines already past
+            if late >= period and self.catch_up:   # late: run it now, count the miss
+                self.deadline_misses += 1
+                if self.on_slip is not None and (self.ticks == 0 or self.lateness_ns[(self.ticks - 1) % self.capacity] < period):
+                    self.on_slip(k, 0)       # once per episode of lateness
+            elif late >= period:             # slipped: skip the deadlines already past
                 skipped = late // period
                 self.deadline_misses += skipped
                 if self.on_slip is not None:

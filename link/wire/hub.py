@@ -39,9 +39,10 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from link.wire.codec import codec
+from link.wire.protocol import DEFAULT_HUB_PORT
 
 LOOPBACK = "127.0.0.1"
-DEFAULT_PORT = 54701
+DEFAULT_PORT = DEFAULT_HUB_PORT
 DEFAULT_CHANNEL = "hmw"
 DEFAULT_QUEUE = 4096           # frames buffered per receiver before the oldest is dropped
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 MODES = ("lockstep", "realtime")
 DEFAULT_RATE_HZ = 1000.0
+DEFAULT_HUB_PORT = 54701       # the hub's TCP port on 127.0.0.1 when none is given
 PLANT_STEP_S = 1e-4            # the truth model's RK4 step (10 kHz)
 TICK_MOD = 4096                # ticks are 12-bit on the wire
 LOCKSTEP_TIMEOUT_S = 2.0       # lockstep, wall clock: the other node silent this long (bus up) -> stop

@@ -9,6 +9,7 @@ hub last, so its CAN log is flushed after the last frame.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -21,7 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from link.errors import HmwError
+from flightsw.settings import FswSettings
+from link.errors import HmwError, SettingsError
+from link.runtime.settings import NodeSettings
+from plant_sim.settings import PlantSettings
+from tools.system.topology import load_topology
 from link.runtime.faults import for_node
 from link.wire.protocol import LOCKSTEP_TIMEOUT_S
 from link.runtime.ring import Ring, ring_name
@@ -37,41 +42,65 @@ GRACE_S = 5.0
 SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s", "max_abs_elev_deg")
 
 
-# Lockstep placement: hub, plant and FSW take turns, so all three share one CPU (the last).
-# A wake-up on the same CPU is a context switch; across CPUs of a virtual machine it is an
-# inter-processor interrupt, and a hub round trip costs 260 us instead of 150 (docs/timing.md).
-LOCKSTEP_CPUS = {name: (lambda avail: [max(avail)]) for name in ("hub", "plant", "fsw")}
-LOCKSTEP_CPUS["record"] = lambda avail: [min(avail)]     # the recorder stays out of their way
-# Realtime: the nodes and the hub place themselves (link.runtime.rt); the recorder goes to the
-# plant's CPU, away from the flight software's.
-REALTIME_CPUS = {"record": lambda avail: [min(avail)]}
+# Placement and priorities: link/data/topology.toml (tools.system.topology). Lockstep: hub,
+# plant and FSW take turns, so all three share one CPU; a wake-up on the same CPU is a
+# context switch, across CPUs of a virtual machine an inter-processor interrupt, and a hub
+# round trip costs 260 us instead of 150 (docs/timing.md).
+TOPOLOGY = load_topology()
 
 
 @dataclass
 class FlightSpec:
-    scenario: int = 2
+    """What `hmw run` flies: the fields both nodes share, and each node's own settings on
+    top of its record's defaults (``fsw``, ``plant``: field -> value of FswSettings,
+    PlantSettings). The records are built and checked once, here in the parent
+    (``node_settings``), and each node process reads its own from one file."""
+    scenario: int = NodeSettings.scenario
     case: str | None = None
-    controller: str = "fixed-time"
+    controller: str = FswSettings.controller
     uncertainty: float | None = None
-    mode: str = "lockstep"
-    rate_hz: float = 1000.0
-    duration_s: float = 10.0
+    mode: str = NodeSettings.mode
+    rate_hz: float = NodeSettings.rate_hz
+    duration_s: float = NodeSettings.duration_s
     out: Path = Path("runs/flight")
-    seed: int = 1
+    seed: int = PlantSettings.seed
     servo_wn_rad_s: float | None = None
     servo_rate_deg_s: float | None = None
     rt: bool = True
     quiet: bool = False
     rerun: str = "save"              # save | spawn | connect | off
     rerun_url: str | None = None
-    extra_fsw: list[str] = field(default_factory=list)
-    extra_plant: list[str] = field(default_factory=list)
+    fsw: dict = field(default_factory=dict)             # FswSettings fields, e.g. {"mavlink": "off"}
+    plant: dict = field(default_factory=dict)           # PlantSettings fields
     inject: list[str] = field(default_factory=list)     # link.runtime.faults specs, to both nodes
+
+
+def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
+    """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``
+    on top: the one place a flight's options become a node's settings."""
+    common = dict(scenario=spec.scenario, case=spec.case, mode=spec.mode, rate_hz=spec.rate_hz,
+                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject))
+    proc = TOPOLOGY[node]
+    common["realtime_priority"] = proc.realtime_priority(spec.mode, spec.rt)
+    common["cpus"] = proc.cpus(spec.mode, os.sched_getaffinity(0)) if common["realtime_priority"] else None
+    if node == "plant":
+        rec = PlantSettings(**common, uncertainty=spec.uncertainty, seed=spec.seed, servo_wn_rad_s=spec.servo_wn_rad_s,
+                            servo_rate_deg_s=spec.servo_rate_deg_s)
+        over = spec.plant
+    else:
+        rec = FswSettings(**common, controller=spec.controller)
+        over = spec.fsw
+    for k, v in {**over, **fields}.items():
+        if not hasattr(rec, k):
+            raise SettingsError(f"{k}: not a setting of the {node} node")
+        setattr(rec, k, v)
+    return rec.check()
 
 
 class Flight:
     def __init__(self, spec: FlightSpec):
         self.spec = spec
+        self.settings = {n: node_settings(n, spec) for n in ("plant", "fsw")}    # checked before anything starts
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -88,13 +117,16 @@ class Flight:
 
     def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "a" if append_log else "w")
-        cpus = LOCKSTEP_CPUS.get(name) if self.spec.mode == "lockstep" else REALTIME_CPUS.get(name)
+        mode = self.spec.mode
+        pin = mode == "lockstep" or name == "record" or self.spec.rt     # --no-rt: the nodes go unpinned
+        cpus = (lambda avail: TOPOLOGY[name].cpus(mode, avail)) if pin and name in TOPOLOGY.processes else None
 
         def child_setup():
             die_with_parent()
-            if cpus is not None:
+            placed = cpus(os.sched_getaffinity(0)) if cpus is not None else None
+            if placed:
                 try:
-                    os.sched_setaffinity(0, {c for c in cpus(os.sched_getaffinity(0))})
+                    os.sched_setaffinity(0, set(placed))
                 except OSError:
                     pass
 
@@ -107,18 +139,10 @@ class Flight:
         return p
 
     def _node_args(self, url: str, name: str) -> list[str]:
-        s = self.spec
-        a = ["--scenario", str(s.scenario), "--mode", s.mode, "--rate", repr(s.rate_hz),
-             "--duration", repr(s.duration_s), "--out", str(self.out),
-             "--can-interface", "remote", "--can-channel", url,
-             "--ready-file", str(self.out / f"{name}.ready"), "--start-file", str(self.out / "start.json")]
-        if s.case is not None:
-            a += ["--case", s.case]
-        if not s.rt:
-            a += ["--no-rt"]
-        for spec in s.inject:
-            a += ["--inject", spec]
-        return a
+        """The node's record, with the bus and the start gate of this flight, as one file."""
+        rec = dataclasses.replace(self.settings[name], can_interface="remote", can_channel=url,
+                                  ready_file=self.out / f"{name}.ready", start_file=self.out / "start.json")
+        return [name, "--settings", str(rec.save(self.out / f"{name}.settings.json"))]
 
     def _wait_files(self, names: list[str], timeout_s: float) -> None:
         t_end = time.monotonic() + timeout_s
@@ -174,15 +198,8 @@ class Flight:
             self.stages["hub"] = time.monotonic()
             ready = json.loads((self.out / "hub.ready").read_text())
             url, self._hub_port = ready["url"], ready["port"]
-            plant = ["plant", *self._node_args(url, "plant"), "--seed", str(s.seed)]
-            if s.uncertainty is not None:
-                plant += ["--uncertainty", repr(s.uncertainty)]
-            if s.servo_wn_rad_s:
-                plant += ["--servo-wn", repr(s.servo_wn_rad_s)]
-            if s.servo_rate_deg_s:
-                plant += ["--servo-rate", repr(s.servo_rate_deg_s)]
-            self._spawn("plant", [*plant, *s.extra_plant])
-            self._spawn("fsw", ["fsw", *self._node_args(url, "fsw"), "--controller", s.controller, *s.extra_fsw])
+            self._spawn("plant", self._node_args(url, "plant"))
+            self._spawn("fsw", self._node_args(url, "fsw"))
             if s.rerun != "off":         # at the same time: it attaches to the nodes' rings when they exist
                 rec = ["record", "--out", str(self.out), "--mode", s.rerun, "--ready-file", str(self.out / "record.ready")]
                 if s.rerun_url:
@@ -374,8 +391,11 @@ class Flight:
             "wake_lateness_us": fsw.get("wake_lateness_us", {}),
             "tick_compute_us": fsw.get("tick_compute_us", {}),
             "sensor_to_actuator_us": fsw.get("sensor_to_actuator_us", {}),
-            "real_time_factor": round(plant.get("ticks", 0) / s.rate_hz / loop_wall, 3) if loop_wall and completed else 0.0,
-            "flown_s": plant.get("ticks", 0) / s.rate_hz,
+            "plant_loop": {k: plant.get(k) for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us",
+                                                     "tick_compute_us")},
+            "event_counts": {"fsw": fsw.get("event_counts"), "plant": plant.get("event_counts")},
+            "real_time_factor": round(plant.get("periods", 0) / s.rate_hz / loop_wall, 3) if loop_wall and completed else 0.0,
+            "flown_s": plant.get("periods", 0) / s.rate_hz,
             "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
                        "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
                        "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
@@ -494,7 +514,8 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
         ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
                      f"settle {fmt(m.get('settle_s'), '.3f')} s"),
         ("elevator", f"TV {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s, max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),
-        ("ticks", f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns {summary['overruns']}"),
+        ("ticks", f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns {summary['overruns']}"
+                  f"; plant: deadline misses {summary.get('plant_loop', {}).get('deadline_misses')}"),
         ("wake-up late", f"p50 {fmt(lat.get('p50'), '.1f')}, p99 {fmt(lat.get('p99'), '.1f')}, "
                          f"p99.9 {fmt(lat.get('p999'), '.1f')}, max {fmt(lat.get('max'), '.1f')} us"),
         ("tick compute", f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "

@@ -1,0 +1,169 @@
+"""The flight software's input monitoring: what it trusts of what it receives.
+
+- staleness watchdog: an input older than a few of its own frame periods -> DEGRADED
+  (last valid values held, the observers coast on them); stale for ``failsafe_s`` ->
+  FAILSAFE (elevator to the trim of the present flight condition, wings held, law
+  re-initialised); every input fresh for ``recover_ticks`` -> RUN;
+- a stuck alpha sensor (flatline), latched FAILSAFE for the rest of the flight;
+- a reading at the end of its DBC range (clipped by the sender);
+- two senders on one id (many backward counter steps in a second);
+- the 1 Hz health figures telemetry reports: loop load, worst cycle, sensor health bits,
+  frames refused by reason.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from flightsw import schema as sc
+from flightsw.guidance import alpha_reference
+from flightsw.onboard_model import onboard_trim
+from link.wire import protocol as pr
+
+RAD = math.pi / 180.0
+HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
+TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id
+
+
+class Monitor:
+    def __init__(self, node):
+        self.node = node
+        s = node.s
+        self._stale_limits = [(f, s.stale_periods * max(1, round(f.codec.cycle_time_s * s.rate_hz)))
+                              for f in (node.air, node.imu, node.act)]
+        self._failsafe_ticks = max(1, round(s.failsafe_s * s.rate_hz))
+        self._stale_since = 0
+        self._fresh_ticks = 0
+        self._alpha_last = math.nan
+        self._alpha_repeats = 0
+        self.alpha_stuck = False         # latched for the flight
+        self._backward_seen: dict[str, int] = {}
+        self._two_senders: set[str] = set()
+        self._health_from = 0
+        self.health_bits = 0
+        self.rejected = 0
+        self.reasons = [0] * len(sc.RX_REASONS)    # frames refused, by reason (health group, 1 Hz)
+        self.loop_load = 0.0             # mean tick compute over the last second / period
+        self.worst_cycle_us = 0.0        # worst tick compute over the last second
+
+    # --- per frame --------------------------------------------------------------------------
+    def saturated(self, f) -> None:
+        """A signal of a received frame at the end of its DBC range (link.wire.codec): what
+        the FSW read is not what the sensor saw. An event the first time per signal; every
+        such frame is counted (fsw.json frames.saturated_signals) and flagged in the log."""
+        new = f.saturated_mask & ~f.reported_mask
+        f.reported_mask |= new
+        for i, name in enumerate(f.codec.signals):
+            if new >> i & 1:
+                self.node.event("input-saturated", f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
+                                                   f"DBC range: the measurement was clipped by the sender")
+
+    def flatline(self, alpha_deg: float) -> None:
+        """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
+        is five bus LSBs (0.001 deg), so two samples in a row agree with a probability of
+        about 0.06, and 25 in a row practically never (1e-30; 2e-23 at half the noise). A
+        stuck one repeats every time: latched for the flight (see watchdog)."""
+        if alpha_deg == self._alpha_last:
+            self._alpha_repeats += 1
+            n = self.node.s.stuck_samples
+            if not self.alpha_stuck and 0 < n <= self._alpha_repeats + 1:
+                self.alpha_stuck = True
+                self.node.event("sensor-stuck", f"alpha {alpha_deg:.3f} deg in {self._alpha_repeats + 1} "
+                                                f"air-data frames in a row")
+        else:
+            self._alpha_repeats = 0
+        self._alpha_last = alpha_deg
+
+    # --- per tick ----------------------------------------------------------------------------
+    def watchdog(self, k: int) -> bool:
+        """The mode logic of the module docstring; True while in FAILSAFE (the elevator
+        command, the trim, is then set here)."""
+        node = self.node
+        any_stale = False
+        for f, limit in self._stale_limits:          # no list per tick: names only when stale
+            if k - f.rx_tick > limit:
+                any_stale = True
+        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
+        if self.alpha_stuck:                         # no alpha to fly on: fail safe, latched
+            if node.mode != pr.NODE_FAILSAFE:
+                node.mode = pr.NODE_FAILSAFE
+                node.event("failsafe", "alpha sensor stuck (latched)")
+        elif stale:
+            self._fresh_ticks = 0
+            if node.mode == pr.NODE_RUN:
+                self._stale_since = k
+                node.mode = pr.NODE_DEGRADED
+                node.event("stale-input", ", ".join(stale))
+            elif node.mode == pr.NODE_DEGRADED and k - self._stale_since >= self._failsafe_ticks:
+                node.mode = pr.NODE_FAILSAFE
+                node.event("failsafe", f"{', '.join(stale)} stale for "
+                                       f"{(k - self._stale_since) * node.period_s * 1e3:.0f} ms")
+        else:
+            self._fresh_ticks += 1
+            if node.mode == pr.NODE_DEGRADED:
+                node.mode = pr.NODE_RUN
+                node.event("recovered", "inputs fresh again before failsafe")
+            elif node.mode == pr.NODE_FAILSAFE and self._fresh_ticks >= node.s.recover_ticks:
+                node.ctl.reset()
+                node.mode = pr.NODE_RUN
+                node.event("recovered", f"inputs fresh for {self._fresh_ticks} ticks: law re-initialised")
+        if node.mode != pr.NODE_FAILSAFE:
+            return False
+        air, imu, act = node.air.values, node.imu.values, node.act.values
+        trim = onboard_trim(node.ctl._veh[0], air[1], air[0] * RAD, imu[1] * RAD, act[1], act[2], act[0] * RAD)
+        lim = node.delta_limit
+        trim = lim if trim > lim else (-lim if trim < -lim else trim)
+        node.tx_elev.values[0] = trim / RAD
+        node.tx_elev.values[1] = pr.wire_tick(k)
+        row = node.ring.slot(k)
+        row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * node.period_s, trim
+        row[sc.F_ALPHA], row[sc.F_OMEGA] = air[0] * RAD, imu[0] * RAD
+        row[sc.F_ALPHA_REF] = alpha_reference(k * node.period_s)[0]
+        return True
+
+    # --- 1 Hz --------------------------------------------------------------------------------
+    def health(self, k: int) -> None:
+        """The health rate group."""
+        self._check_senders()
+        x = self.node.exec
+        n = x.ticks
+        lo = max(self._health_from, n - x.capacity)
+        if n > lo:                              # the ticks since the last call, around the wrap
+            c = x.compute_ns
+            a, b = lo % c.size, (n - 1) % c.size + 1
+            parts = (c[a:b],) if a < b else (c[a:], c[:b])
+            self.worst_cycle_us = max(float(p.max()) for p in parts if p.size) * 1e-3
+            self.loop_load = sum(float(p.sum()) for p in parts) / (n - lo) / x.period_ns
+        self._health_from = n
+        self.health_bits = self.sensor_health_bits()
+        self.rejected = self.frames_rejected()
+        r, rx = self.reasons, self.node.rx
+        r[0], r[1], r[2] = rx.invalid["checksum"], rx.invalid["length"], rx.invalid["range"]
+        r[3], r[4], r[5] = rx.lost(), rx.repeats(), rx.unknown
+        r[6] = sum(f.monitor.backward for f in rx.frames.values())
+
+    def _check_senders(self) -> None:
+        """Two senders on one id: many backward counter steps within the last second."""
+        for f in self.node.rx.frames.values():
+            new = f.monitor.backward - self._backward_seen.get(f.codec.name, 0)
+            self._backward_seen[f.codec.name] = f.monitor.backward
+            if new >= TWO_SENDERS_PER_S and f.codec.name not in self._two_senders:
+                self._two_senders.add(f.codec.name)
+                self.node.event("two-senders", f"{f.codec.name}: {new} backward counter steps in 1 s")
+
+    def sensor_health_bits(self) -> int:
+        node, now = self.node, time.monotonic()
+        ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
+        bits = 0
+        if ok(node.imu) and not node.imu.saturated_mask:        # a clipped reading is not a healthy one
+            bits |= sc.SENSOR_3D_GYRO
+        if ok(node.air) and not self.alpha_stuck and not node.air.saturated_mask:
+            bits |= sc.SENSOR_DIFFERENTIAL_PRESSURE
+        if ok(node.act):
+            bits |= sc.SENSOR_MOTOR_OUTPUTS
+        return bits
+
+    def frames_rejected(self) -> int:
+        rx = self.node.rx
+        return sum(rx.invalid.values()) + rx.lost() + rx.repeats()

@@ -1,0 +1,66 @@
+"""The flight software's settings record (link.runtime.settings): what `hmw fsw` flies with.
+Each default is written here once; `hmw run` and `hmw fsw` fill it and check it once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from link.errors import HmwError, SettingsError
+from link.model.scenarios import CONTROLLERS
+from link.runtime.settings import NodeSettings
+
+LAWS = ("flight", "paper")
+
+
+def parse_url(url: str) -> tuple[str, int]:
+    """The ground station's ``udpout:HOST:PORT`` (HOST must be the loopback) -> (host, port)."""
+    parts = url.split(":")
+    if len(parts) != 3 or parts[0] != "udpout":
+        raise HmwError(f"--mavlink: expected udpout:127.0.0.1:PORT or 'off', got {url!r}")
+    host, port = parts[1], parts[2]
+    if host not in ("127.0.0.1", "localhost"):
+        raise HmwError(f"--mavlink: the ground station must be on 127.0.0.1, got {host!r}")
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise HmwError(f"--mavlink: bad port {port!r}")
+    return "127.0.0.1", int(port)
+
+
+@dataclass
+class FswSettings(NodeSettings):
+    controller: str = "fixed-time"
+    law: str = "flight"             # flight | paper (CTL_MODE)
+    phase_us: float = 250.0         # realtime: the control tick's offset after the plant's
+    sensor_wait_us: float = 500.0   # realtime: the longest wait for the tick's own sample
+    params: dict | None = None      # law parameters by name (flightsw.params), e.g. {"FLT_K1": 5}
+    mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
+    sysid: int = 1                  # MAVLink system id
+    stale_periods: int = 3          # an input older than this many of its frame's periods is stale
+    failsafe_s: float = 0.010       # stale this long -> FAILSAFE
+    recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
+    stuck_samples: int = 25         # alpha bit-identical in this many air-data frames in a row -> stuck
+
+    def check(self) -> "FswSettings":
+        super().check()
+        if self.controller not in CONTROLLERS:
+            raise SettingsError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+        if self.law not in LAWS:
+            raise SettingsError(f"law: expected one of {', '.join(LAWS)}, got {self.law!r}")
+        if not (0 <= self.phase_us < 1e6 / self.rate_hz):
+            raise SettingsError(f"phase_us: expected 0 to one period ({1e6 / self.rate_hz:g} us), got {self.phase_us!r}")
+        if not (0 <= self.sensor_wait_us <= 1e6 / self.rate_hz):
+            raise SettingsError(f"sensor_wait_us: expected 0 to one period, got {self.sensor_wait_us!r}")
+        if not (isinstance(self.sysid, int) and 1 <= self.sysid <= 255):
+            raise SettingsError(f"sysid: expected 1-255, got {self.sysid!r}")
+        for name in ("stale_periods", "recover_ticks", "stuck_samples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "stuck_samples" else 1):
+                raise SettingsError(f"{name}: expected a whole number >= {0 if name == 'stuck_samples' else 1}, got {v!r}")
+        if not self.failsafe_s > 0:
+            raise SettingsError(f"failsafe_s: expected a positive number, got {self.failsafe_s!r}")
+        if self.mavlink != "off":
+            parse_url(self.mavlink)
+        if self.params:
+            from flightsw.params import ParameterSet
+
+            ParameterSet.for_variant(self.controller, dict(self.params))     # a bad name or value: named
+        return self

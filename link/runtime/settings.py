@@ -1,0 +1,107 @@
+"""A node's settings: one record, checked once, handed to the node process as one file.
+
+Each node has one dataclass (flightsw.settings.FswSettings, plant_sim.settings.PlantSettings)
+built on ``NodeSettings``: the fields every node has, units in the names, each default
+written once, here or in the node's record. The parent (`hmw run`, or `hmw fsw` / `hmw plant`
+started by hand) builds the record, ``check()``s it (a SettingsError naming the field), and
+a launcher writes it with ``save``; the child reads it back with ``load`` and flies it as
+it is: no value crosses a process boundary as a re-parsed command-line string.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from link.errors import HmwError, SettingsError
+from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
+
+_PATH_FIELDS = ("out", "ready_file", "start_file")
+
+
+@dataclass
+class NodeSettings:
+    scenario: int = 2
+    case: str | None = None              # the scenario's case: 1-based index or name; None: the first
+    mode: str = "lockstep"               # lockstep | realtime
+    rate_hz: float = DEFAULT_RATE_HZ
+    duration_s: float = 10.0             # 0: until stopped
+    out: Path = Path(".")
+    can_interface: str | None = None     # None: python-can's configuration, else the hub
+    can_channel: str | None = None
+    hub_port: int = DEFAULT_HUB_PORT
+    realtime_priority: int | None = None   # SCHED_FIFO priority (realtime mode), None: default scheduler
+    cpus: list[int] | None = None
+    ready_file: Path | None = None       # the launcher's start gate
+    start_file: Path | None = None
+    dispersion: dict | None = None       # a campaign run's dispersions
+    inject: list[str] = field(default_factory=list)   # link.runtime.faults specs
+
+    # --- checks ---------------------------------------------------------------------------
+    def check(self) -> "NodeSettings":
+        """Every field checked, once; SettingsError names the first bad one."""
+        from link.model.scenarios import resolve_case
+        from link.runtime.faults import parse_fault
+
+        if self.mode not in MODES:
+            raise SettingsError(f"mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        _positive("rate_hz", self.rate_hz)
+        try:
+            period_steps(self.rate_hz)
+        except ValueError as exc:
+            raise SettingsError(f"rate_hz: {str(exc).removeprefix('--rate: ')}") from None
+        if not (self.duration_s == 0 or (math.isfinite(self.duration_s) and self.duration_s > 0)):
+            raise SettingsError(f"duration_s: expected 0 (until stopped) or a positive number, got {self.duration_s!r}")
+        try:
+            resolve_case(self.scenario, self.case)
+        except HmwError as exc:
+            raise SettingsError(f"scenario/case: {exc}") from None
+        if not (isinstance(self.hub_port, int) and 0 <= self.hub_port < 65536):
+            raise SettingsError(f"hub_port: expected 0-65535, got {self.hub_port!r}")
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise SettingsError(f"realtime_priority: expected 1-99 or None, got {self.realtime_priority!r}")
+        for spec in self.inject:
+            try:
+                parse_fault(spec)
+            except HmwError as exc:
+                raise SettingsError(f"inject: {exc}") from None
+        return self
+
+    # --- one file per node ------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+    def save(self, path: Path) -> Path:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise SettingsError(f"{unknown[0]}: not a setting of {cls.__name__}")
+        d = {k: (Path(v) if k in _PATH_FIELDS and v is not None else v) for k, v in d.items()}
+        return cls(**d)
+
+    @classmethod
+    def load(cls, path: Path):
+        """The record a launcher saved, checked again (a hand-edited file is input too)."""
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise SettingsError(f"--settings: cannot read {str(path)!r}: {exc}") from None
+        if not isinstance(d, dict):
+            raise SettingsError(f"--settings: {str(path)!r}: expected a JSON object")
+        return cls.from_dict(d).check()
+
+
+def _positive(name: str, v) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise SettingsError(f"{name}: expected a positive number, got {v!r}")

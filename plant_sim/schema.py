@@ -1,0 +1,20 @@
+"""The plant's log channels: ``plant.arrows`` "truth", one row per control tick at the
+sample instant t_k; tools and the recorder read them from here, not from the node."""
+
+from plant_sim.dynamics import N_AUX, N_STATE
+from plant_sim.sensors import MEAS_NAMES, N_MEAS
+
+TRUTH_CHANNELS = (("t_s",) + tuple(f"x_{i}" for i in range(N_STATE)) + tuple(f"dx_{i}" for i in range(N_STATE))
+                  + tuple(f"aux_{i}" for i in range(N_AUX)) + ("elev_tv_cum_rad", "delta_applied_rad",
+                                                               "chi_left_cmd", "chi_right_cmd")
+                  + tuple(f"raw_{n}" for n in MEAS_NAMES) + tuple(f"sent_{n}" for n in MEAS_NAMES))
+TR_T = 0
+TR_X = 1
+TR_DX = TR_X + N_STATE
+TR_AUX = TR_DX + N_STATE
+TR_TV = TR_AUX + N_AUX
+TR_DELTA_APPLIED = TR_TV + 1
+TR_CHI_CMD = TR_TV + 2
+TR_RAW = TR_CHI_CMD + 2            # each sensor's sample before quantization (SI units)
+TR_SENT = TR_RAW + N_MEAS          # ... and as put on the bus: quantized, injected faults in
+N_TRUTH = len(TRUTH_CHANNELS)

@@ -1,0 +1,124 @@
+"""The rules of who imports whom (docs/architecture.md), checked on the sources."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("flightsw", "plant_sim", "link", "tools")
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).rglob("*.py"):
+            parts = f.relative_to(ROOT).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return mods
+
+
+def _imports(mods: dict[str, Path]) -> dict[str, set[str]]:
+    """Every project module each module imports, at module level or inside a function."""
+    graph = {}
+    for name, f in mods.items():
+        pkg = name if f.name == "__init__.py" else name.rpartition(".")[0]
+        deps = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(pkg.split(".")[:len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
+            else:
+                continue
+            deps |= {t for t in targets if t in mods and t != name}
+        graph[name] = deps
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out, n = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = n[0]
+        n[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    sys.setrecursionlimit(10_000)
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _is_package_init_edge(a: str, b: str) -> bool:
+    return b in ("flightsw", "plant_sim", "link", "tools") or a in ("flightsw", "plant_sim", "link", "tools")
+
+
+def test_no_import_cycle():
+    graph = _imports(_modules())
+    assert graph["flightsw.app"] and graph["tools.cli"], "the import graph was not read"
+    # a package's __init__ (numba's cache set-up) is imported by everything below it: not a cycle of code
+    pruned = {a: {b for b in deps if not _is_package_init_edge(a, b)} for a, deps in graph.items()}
+    assert _cycles(pruned) == []
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_the_nodes_share_only_link():
+    graph = _imports(_modules())
+    for name, deps in graph.items():
+        top = name.split(".")[0]
+        tops = {d.split(".")[0] for d in deps}
+        if top == "flightsw":
+            assert not tops & {"plant_sim", "tools"}, (name, deps)
+        elif top == "plant_sim":
+            assert not tops & {"flightsw", "tools"}, (name, deps)
+        elif top == "link":
+            assert tops <= {"link"}, (name, deps)
+
+
+def test_node_modules_are_wiring_sized():
+    for f in ("flightsw/app.py", "plant_sim/app.py"):
+        n = len((ROOT / f).read_text().splitlines())
+        assert n < 300, f"{f}: {n} lines"
+
+
+def test_the_control_process_never_loads_pymavlink():
+    code = ("import sys, flightsw.app, flightsw.settings, link.runtime.node; "
+            "assert 'flightsw.app' in sys.modules; print(sorted(m for m in sys.modules if 'mavlink' in m))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
+def test_sensor_health_bits_are_mavlinks():
+    from flightsw import schema
+    from flightsw.telemetry import mavlink
+
+    assert schema.SENSOR_3D_GYRO == mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    assert schema.SENSOR_DIFFERENTIAL_PRESSURE == mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    assert schema.SENSOR_MOTOR_OUTPUTS == mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS

@@ -1,0 +1,94 @@
+"""The node runtime: bounded events, the plant's catch-up executive, the settings records."""
+
+import json
+import time
+import tracemalloc
+
+import pytest
+
+from flightsw.settings import FswSettings
+from link.errors import SettingsError
+from link.runtime.events import EventLog
+from link.runtime.executive import Executive, RateGroup
+from plant_sim.settings import PlantSettings
+
+
+def test_a_slip_storm_is_bounded_and_counted():
+    log = EventLog(capacity=64, per_kind_per_s=10)
+    for k in range(200):                      # warm: the kinds' entries exist
+        log.admit("slip", k * 1e-3)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for k in range(200, 100_200):             # a slip every tick for 100 s of node time
+        t = k * 1e-3
+        if log.admit("slip", t):
+            log.record(t, "slip", "x")
+    grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(before, "filename") if s.size_diff > 0)
+    tracemalloc.stop()
+    r = log.report()
+    assert r["counts"]["slip"] == 100_200
+    assert log.seq <= 10 * 101 and log.seq >= 10 * 99          # 10 a second, recorded
+    assert r["suppressed"]["slip"] + log.seq + 10 == 100_200    # (10 admitted, not recorded, while warming)
+    assert len(log.kept()) == 64 and r["overwritten"] == log.seq - 64
+    assert grown < 64 * 1024, grown                           # the ring's slots, not the storm
+
+
+def test_events_of_other_kinds_still_get_through_a_storm():
+    log = EventLog(per_kind_per_s=5)
+    for k in range(1000):
+        log.add(k * 1e-3, "slip", "s")
+    assert log.add(0.5, "mode", "failsafe")
+    assert [e["kind"] for e in log.kept()].count("mode") == 1
+
+
+def test_the_plants_executive_runs_every_tick_and_counts_the_late_ones():
+    calls = []
+    ex = Executive(1000.0, [RateGroup("step", 1, calls.append)], capacity=1000, catch_up=True)
+    ex.slow_tick_at, ex.slow_tick_ns = 50, 5_000_000              # one tick takes 5 periods
+    assert ex.run_realtime(time.monotonic_ns() + 5_000_000, 200)
+    assert calls == list(range(200))                              # no period skipped
+    assert 3 <= ex.deadline_misses <= 60                          # the ones run back to back after it
+    assert ex.stats()["deadline_misses"] == ex.deadline_misses
+
+
+def test_settings_records_round_trip_through_one_file(tmp_path):
+    s = FswSettings(out=tmp_path, duration_s=3.0, law="paper", params={"FLT_K1": 5.0}, inject=["fsw:kill@2s"]).check()
+    path = s.save(tmp_path / "fsw.settings.json")
+    assert FswSettings.load(path) == s
+    p = PlantSettings(out=tmp_path, seed=7, uncertainty=-0.2).check()
+    assert PlantSettings.load(p.save(tmp_path / "plant.settings.json")) == p
+
+
+@pytest.mark.parametrize("field, value", [("rate_hz", 3000.0), ("mode", "fast"), ("duration_s", -1.0),
+                                          ("law", "magic"), ("sysid", 0), ("phase_us", 5000.0),
+                                          ("mavlink", "udpout:10.0.0.1:14550"), ("case", "nine")])
+def test_a_bad_setting_is_named(tmp_path, field, value):
+    s = FswSettings(out=tmp_path)
+    setattr(s, field, value)
+    with pytest.raises(Exception) as e:
+        s.check()
+    assert field.split("_")[0] in str(e.value) or "mavlink" in str(e.value), str(e.value)
+
+
+def test_a_hand_edited_settings_file_is_checked(tmp_path):
+    f = tmp_path / "plant.settings.json"
+    f.write_text(json.dumps({"seed": 1, "servo_wn_rad_s": -5}))
+    with pytest.raises(SettingsError, match="servo_wn_rad_s"):
+        PlantSettings.load(f)
+    f.write_text(json.dumps({"warp": 9}))
+    with pytest.raises(SettingsError, match="warp"):
+        PlantSettings.load(f)
+
+
+def test_a_realtime_flight_reports_the_plants_loop_like_the_fsws(tmp_path):
+    from tools.system.flight import Flight, FlightSpec
+
+    s = Flight(FlightSpec(out=tmp_path, mode="realtime", duration_s=1.0, quiet=True, rerun="off",
+                          fsw={"mavlink": "off"})).fly()
+    assert s["completed"], s["events"]
+    p = s["plant_loop"]
+    assert p["ticks"] == 1001 and p["deadline_misses"] >= 0 and p["wake_lateness_us"]["p50"] is not None
+    assert set(p["wake_lateness_us"]) == set(s["wake_lateness_us"]) and set(p["tick_compute_us"]) == set(s["tick_compute_us"])
+    for node in ("fsw", "plant"):
+        rec = json.loads((tmp_path / f"{node}.settings.json").read_text())
+        assert rec["mode"] == "realtime" and rec["rate_hz"] == 1000.0       # one record per node, one file
