@@ -286,7 +286,7 @@ def cmd_hub(args) -> int:
 
         apply_and_report("hub", 75, default_cpu("fsw"))
     return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
-                   append=args.append, sim_start_s=args.sim_start)
+                   append=args.append, sim_start_s=args.sim_start, transport=args.transport)
 
 
 def cmd_plant(args) -> int:
@@ -574,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "Serve a python-can virtual bus over python-can-remote's WebSocket protocol "
                            "on 127.0.0.1, with bounded per-client queues; optionally log every frame. "
                            "Clients: can.Bus(interface='remote', channel='ws://127.0.0.1:PORT/')."))
+    h.add_argument("--transport", choices=("remote", "ipc"), default="remote",
+                   help="remote: python-can-remote WebSocket hub; ipc: the hmw_ipc bus's log tap, clients "
+                        "can.Bus(interface='hmw_ipc', channel=CHANNEL) (default: remote)")
     h.add_argument("--port", type=int, default=54701, help="TCP port on 127.0.0.1; 0 picks a free one (default: 54701)")
     h.add_argument("--channel", default="hmw", help="virtual channel name (default: hmw)")
     h.add_argument("--log", type=Path, default=None, metavar="FILE", help="write every frame to FILE (python-can .log format)")

@@ -18,6 +18,10 @@ What it wraps (see docs/link.md):
 
 ``BoundedVirtualBus`` is registered with python-can as interface ``hmw_virtual`` (an entry
 point in pyproject.toml), so the remote server builds it from its ordinary config.
+
+``hmw hub --transport ipc`` runs ``IpcHub`` instead: the bus-log tap of the ``hmw_ipc`` bus
+(link/wire/ipc_bus.py), whose members send to each other with no relay. Both hubs write
+the same ``can.log`` (``BusLog``) and the same ready file (``write_ready``).
 """
 
 from __future__ import annotations
@@ -189,6 +193,63 @@ def _logger_placement(tid: int, move: bool) -> None:
             pass
 
 
+def write_ready(ready_file: Path | None, info: dict) -> None:
+    """The hub's ready file: whole or absent (the launcher reads it as soon as it exists)."""
+    if ready_file is not None:
+        tmp = ready_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(info))
+        tmp.replace(ready_file)
+
+
+class BusLog:
+    """The bus-log tap's writer: a thread that writes the frames a tap collected (a deque,
+    in bus order) to ``can.log`` (python-can ``CanutilsLogWriter``) in batches every 20 ms,
+    each batch flushed; in lockstep (``sim_rate_hz``) stamped with ``SimClock``."""
+
+    def __init__(self, tap: collections.deque, log_path: Path | None, channel: str,
+                 sim_rate_hz: float | None = None, sim_start_s: float = 0.0, append: bool = False):
+        self.tap = tap
+        self.path = log_path
+        self.channel = channel
+        self.clock = SimClock(sim_rate_hz, round(sim_start_s * sim_rate_hz)) if sim_rate_hz else None
+        self.append = append
+        self.running = True
+        self.logged = 0
+        self._thread = threading.Thread(target=self._loop, name="hub-log", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self.running = False
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        writer = (can.CanutilsLogWriter(self.path, channel=self.channel, append=self.append)
+                  if self.path else None)
+        tap = self.tap
+        _logger_placement(threading.get_native_id(), move=self.clock is not None)
+        try:
+            while True:
+                running = self.running
+                while tap:
+                    msg = tap.popleft()
+                    if writer is not None:
+                        if self.clock is not None:
+                            msg.timestamp = self.clock.stamp(msg)
+                        writer.on_message_received(msg)
+                        self.logged += 1
+                if writer is not None:
+                    writer.file.flush()
+                if not running:
+                    return
+                time.sleep(0.02)
+        finally:
+            if writer is not None:
+                writer.stop()
+
+
 class Hub:
     """The hub server and its logger tap, run until ``stop()``."""
 
@@ -207,61 +268,28 @@ class Hub:
                                     channel=channel, rx_queue_size=queue_size)
         self._server.RequestHandlerClass = _handler_class()
         self.port = self._server.server_port
-        self._log_path = log_path
-        self._clock = SimClock(sim_rate_hz, round(sim_start_s * sim_rate_hz)) if sim_rate_hz else None
-        self._append = append
-        self._running = True
-        self.logged = 0
-        self._log_thread = threading.Thread(target=self._log_loop, name="hub-log", daemon=True)
+        self.log = BusLog(self._tap.tap, log_path, channel, sim_rate_hz, sim_start_s, append)
 
     @property
     def url(self) -> str:
         return f"ws://{LOOPBACK}:{self.port}/"
 
-    def _log_loop(self) -> None:
-        """Write the tap's frames in batches every 20 ms; flush each batch."""
-        writer = (can.CanutilsLogWriter(self._log_path, channel=self.channel, append=self._append)
-                  if self._log_path else None)
-        tap = self._tap.tap
-        _logger_placement(threading.get_native_id(), move=self._clock is not None)
-        try:
-            while True:
-                running = self._running
-                while tap:
-                    msg = tap.popleft()
-                    if writer is not None:
-                        if self._clock is not None:
-                            msg.timestamp = self._clock.stamp(msg)
-                        writer.on_message_received(msg)
-                        self.logged += 1
-                if writer is not None:
-                    writer.file.flush()
-                if not running:
-                    return
-                time.sleep(0.02)
-        finally:
-            if writer is not None:
-                writer.stop()
-
     def serve(self, ready_file: Path | None = None) -> None:
         """Serve until stop() (or SIGTERM/SIGINT when run as the main thread)."""
-        self._log_thread.start()
-        if ready_file is not None:
-            tmp = ready_file.with_suffix(".tmp")    # whole or absent: the launcher reads it as soon as it exists
-            tmp.write_text(json.dumps({"url": self.url, "port": self.port}))
-            tmp.replace(ready_file)
+        self.log.start()
+        write_ready(ready_file, {"transport": "remote", "url": self.url, "port": self.port,
+                                 "interface": "remote", "channel": self.url})
         try:
             self._server.serve_forever(poll_interval=0.05)
         finally:
-            self._running = False
-            self._log_thread.join(5.0)
+            self.log.stop()
             self._server.server_close()
             self._tap.shutdown()
 
     def stop(self) -> None:
         """Stop serving: the clients' connections are closed at once (a restart is seen by
         the nodes now, not when this process has finished exiting), then the server."""
-        self._running = False
+        self.log.running = False
         for proto in list(getattr(self._server, "clients", ())):
             try:
                 proto._ws.socket.shutdown(socket.SHUT_RDWR)
@@ -270,17 +298,77 @@ class Hub:
         threading.Thread(target=self._server.shutdown, daemon=True).start()
 
 
+class IpcHub:
+    """The hub of the ``hmw_ipc`` bus (link.wire.ipc_bus). It relays nothing (the members send
+    to each other directly) and is never woken by a frame: it is the bus log, an
+    ``IpcTap`` read every ``TAP_POLL_S`` by one thread that hands the frames, in bus order,
+    to the log writer (``BusLog``). The nodes do not need it: they fly on while it is down,
+    and a new one joins the channel. Counts: ``frames`` (seen by the tap), ``dropped``
+    (frames the tap missed), ``late`` (frames written out of order), ``logged``."""
+
+    def __init__(self, channel: str = DEFAULT_CHANNEL, log_path: Path | None = None,
+                 sim_rate_hz: float | None = None, append: bool = False, sim_start_s: float = 0.0):
+        from link.wire.ipc_bus import IpcTap
+
+        self.tap = IpcTap(channel)
+        self.channel = str(self.tap.directory)
+        self.log = BusLog(collections.deque(), log_path, self.tap.name, sim_rate_hz, sim_start_s, append)
+        self._stopping = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="hub-tap", daemon=True)
+
+    def _read(self) -> None:
+        from link.wire.ipc_bus import TAP_POLL_S
+
+        out = self.log.tap
+        while not self._stopping.wait(TAP_POLL_S):
+            out.extend(self.tap.poll())
+        out.extend(self.tap.poll(final=True))
+
+    def counts(self) -> dict:
+        c = self.tap.counts()
+        return {"frames": c["frames"], "dropped": c["dropped"], "late": c["late"], "logged": self.log.logged}
+
+    def serve(self, ready_file: Path | None = None) -> None:
+        self._reader.start()
+        self.log.start()
+        write_ready(ready_file, {"transport": "ipc", "interface": "hmw_ipc", "channel": self.channel,
+                                 "url": None, "port": 0})
+        try:
+            while not self._stopping.wait(0.1):
+                pass
+        finally:
+            self._stopping.set()
+            self._reader.join(2.0)
+            self.log.stop()
+            self.tap.close()
+
+    def stop(self) -> None:
+        self._stopping.set()
+
+
+TRANSPORTS = ("remote", "ipc")
+DEFAULT_TRANSPORT = "remote"   # what `hmw run` flies on until its launcher opens hmw_ipc (docs/link.md)
+
+
 def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,
             stats_path: Path | None, ready_file: Path | None, append: bool = False,
-            sim_start_s: float = 0.0) -> int:
+            sim_start_s: float = 0.0, transport: str = DEFAULT_TRANSPORT) -> int:
     """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats."""
-    hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz,
-              append=append, sim_start_s=sim_start_s)
+    if transport == "ipc":
+        hub = IpcHub(channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz, append=append,
+                     sim_start_s=sim_start_s)
+        where = f"hmw_ipc channel {hub.channel} (Unix datagrams, no relay)"
+        counts = hub.counts
+    else:
+        hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz,
+                  append=append, sim_start_s=sim_start_s)
+        where = f"{hub.url} (python-can-remote, virtual channel {channel!r})"
+        counts = lambda: {"frames": stats["frames"], "dropped": stats["dropped"], "logged": hub.log.logged}  # noqa: E731
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: hub.stop())
-    print(f"hmw hub: serving {hub.url} (python-can-remote, virtual channel {channel!r})", flush=True)
+    print(f"hmw hub: serving {where}", flush=True)
     hub.serve(ready_file)
-    result = {"frames": stats["frames"], "dropped": stats["dropped"], "logged": hub.logged}
+    result = counts()
     if stats_path is not None:
         stats_path.write_text(json.dumps(result))
     print(f"hmw hub: stopped; {result['frames']} frames, {result['dropped']} dropped, "

@@ -4,6 +4,8 @@ A node opens its bus from python-can's ordinary configuration: ``--can-interface
 ``--can-channel`` when given, else python-can's config file or ``CAN_INTERFACE`` /
 ``CAN_CHANNEL`` environment, else the hub on 127.0.0.1 (``hmw hub``). A remote hub
 anywhere but the loopback address is refused: the project never sends traffic elsewhere.
+``hmw_ipc`` (link.wire.ipc_bus: Unix datagrams, no relay) takes a channel directory or
+name; its channel is resolved here to the directory, so both nodes name the same one.
 
 ``NodeBus`` is the bus a node flies on: when the bus goes away (the hub dies or restarts)
 it reopens it with back-off from a helper thread, so the loop never waits on a
@@ -26,7 +28,7 @@ import can
 
 from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.errors import HmwError
-from link.wire.hub import DEFAULT_PORT, LOOPBACK
+from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
 from link.runtime.rt import become_background
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
@@ -51,6 +53,13 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
             interface, channel = cfg["interface"], cfg.get("channel")
     if interface is None:
         interface, channel = "remote", channel or hub_url(port)
+    if interface == "hmw_ipc":
+        from link.wire.ipc_bus import channel_dir
+
+        try:
+            channel = str(channel_dir(channel or DEFAULT_CHANNEL))
+        except ValueError as exc:
+            raise HmwError(f"--can-channel: {exc}") from None
     if interface == "remote":
         channel = channel or hub_url(port)
         host = urlparse(channel if "://" in channel else "ws://" + channel).hostname
@@ -261,10 +270,16 @@ class NodeBus:
         return True
 
     def counts(self) -> dict:
-        return {"outages": self.outages, "reconnects": self.generation, "tx_lost": self.tx_lost,
-                "resends": self.resends,
-                "down_s": round(sum(up - down for down, up in self.history if up), 4),
-                "up": self.up, "history_monotonic_s": [list(h) for h in self.history]}
+        """The link's counts; with a bus that counts too (hmw_ipc), its counts as ``bus``
+        (of the bus now open: a reconnection starts them over)."""
+        c = {"outages": self.outages, "reconnects": self.generation, "tx_lost": self.tx_lost,
+             "resends": self.resends,
+             "down_s": round(sum(up - down for down, up in self.history if up), 4),
+             "up": self.up, "history_monotonic_s": [list(h) for h in self.history]}
+        bus_counts = getattr(self.bus, "counts", None)
+        if callable(bus_counts):
+            c["bus"] = bus_counts()
+        return c
 
     def shutdown(self) -> None:
         self._closing = True
