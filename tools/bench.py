@@ -140,6 +140,7 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
     rtt = probe_rtt([None, None, None], 500 if quick else 2000)
     rows.append(_row("hub_rtt_p50", "us", rtt["p50"], "control period", 1000.0, "one frame each way, two processes"))
     rows.append(_row("hub_rtt_p99", "us", rtt["p99"], "control period", 1000.0))
+    rows += bench_bus(500 if quick else 2000)
     d_ls = 2.0 if quick else 10.0
     for rate in (100, 250, 500, 1000, 2000):
         s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
@@ -171,6 +172,23 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
     rows.append(_row("lockstep_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
                      f"durations {durations}: loop wall {[round(w, 2) for w in walls]} s, intercept {icpt:.3f} s"))
     return rows
+
+
+def bench_bus(n: int) -> list[dict]:
+    """The bus's one-frame round trip (hmw_ipc, ping and pong on the nodes' CPUs) over a
+    plain Unix-socket round trip, in the same run (tools.bus_study); the python-can-remote
+    hub and the unpinned figures in the notes."""
+    from tools.bus_study import study
+
+    res = study(n, candidates=("raw", "remote", "ipc"), placements=("pinned", "unpinned"), progress=False)
+    by = {(r["candidate"], r["placement"]): r for r in res["rows"]}
+    ipc, raw, hub = by[("ipc", "pinned")], by[("raw", "pinned")], by[("remote", "pinned")]
+    un_ipc, un_raw = by[("ipc", "unpinned")], by[("raw", "unpinned")]
+    note = lambda q: (f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "   # noqa: E731
+                      f"remote hub {hub[q]:.1f} us; unpinned: hmw_ipc {un_ipc[q]:.1f} us, raw {un_raw[q]:.1f} us; "
+                      f"cpuidle {res['idle']}")
+    return [_row("bus_rtt_p50_vs_raw_socket", "us", ipc["p50"], "raw Unix-socket round trip p50", raw["p50"], note("p50")),
+            _row("bus_rtt_p99_vs_raw_socket", "us", ipc["p99"], "raw Unix-socket round trip p99", raw["p99"], note("p99"))]
 
 
 def _sizes(flight: Path) -> list[dict]:
