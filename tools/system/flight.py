@@ -109,6 +109,7 @@ class Flight:
         self.hub_restarts: list[dict] = []
         self._hub_args: list[str] = []
         self._hub_port = 0
+        self._interface = TOPOLOGY.interface
         self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}   # counts of the hubs before this one
         self._epoch_ns = 0
         self._plant_ring: Ring | None = None
@@ -140,7 +141,7 @@ class Flight:
 
     def _node_args(self, url: str, name: str) -> list[str]:
         """The node's record, with the bus and the start gate of this flight, as one file."""
-        rec = dataclasses.replace(self.settings[name], can_interface="remote", can_channel=url,
+        rec = dataclasses.replace(self.settings[name], can_interface=self._interface, can_channel=url,
                                   ready_file=self.out / f"{name}.ready", start_file=self.out / "start.json")
         return [name, "--settings", str(rec.save(self.out / f"{name}.settings.json"))]
 
@@ -186,8 +187,10 @@ class Flight:
         t0 = time.monotonic()
         self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
-            hub_args = ["hub", "--port", "0", "--log", str(self.out / "can.log"),
+            hub_args = ["hub", "--port", "0", "--log", str(self.out / TOPOLOGY.bus_log),
                         "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
+            if TOPOLOGY.interface == "hmw_ipc":      # the bus is the channel directory; the hub is its log tap
+                hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
@@ -197,7 +200,8 @@ class Flight:
             self._wait_files(["hub"], 30.0)
             self.stages["hub"] = time.monotonic()
             ready = json.loads((self.out / "hub.ready").read_text())
-            url, self._hub_port = ready["url"], ready["port"]
+            self._interface = ready.get("interface", "remote")
+            url, self._hub_port = ready.get("channel") or ready["url"], ready.get("port", 0)
             self._spawn("plant", self._node_args(url, "plant"))
             self._spawn("fsw", self._node_args(url, "fsw"))
             if s.rerun != "off":         # at the same time: it attaches to the nodes' rings when they exist
