@@ -27,7 +27,7 @@ from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
 from tools.offline import RunSpec, plant_config, run, warm_up
-from tools.bench_rows import per_call as _per_call, row as _row
+from tools.bench_rows import machine, per_call as _per_call, row as _row
 
 
 
@@ -205,20 +205,6 @@ def bench_offline_scaling() -> list[dict]:
     return [_row("offline_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
                  f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
                  f"intercept {icpt * 1e3:.1f} ms")]
-
-
-def machine() -> str:
-    import os
-
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.system()} {platform.release()}, {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}"
 
 
 def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:

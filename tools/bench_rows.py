@@ -3,6 +3,7 @@ theirs with these; a module of its own, so a benchmark never imports the bench).
 
 from __future__ import annotations
 
+import platform
 import time
 
 import numpy as np
@@ -24,3 +25,17 @@ def row(name, unit, project, reference_name, reference, note=""):
     ratio = project / reference if reference not in (None, 0) and project is not None else None
     return {"name": name, "unit": unit, "project": project, "reference_name": reference_name,
             "reference": reference, "ratio": ratio, "note": note}
+
+
+def machine() -> str:
+    import os
+
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.system()} {platform.release()}, {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}"

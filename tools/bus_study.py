@@ -403,7 +403,7 @@ def study(n: int = 2000, candidates=CANDIDATES, placements=("pinned", "unpinned"
             s = _stats(np.concatenate(samples[(kind, placement)]))
             rows.append({"candidate": kind, "placement": placement, **s,
                          "p50_vs_raw": s["p50"] / raw["p50"], "p99_vs_raw": s["p99"] / raw["p99"]})
-    from tools.bench import machine
+    from tools.bench_rows import machine
     return {"machine": machine(), "command": f"python -m tools.bus_study --n {n} --rounds {rounds}",
             "warmup": WARMUP, "chunk_warmup": CHUNK_WARMUP, "rounds": rounds, "idle": _cpuidle(), "skipped": skipped, "cpus": {p: _cpus(p) for p in placements}, "rows": rows}
 
