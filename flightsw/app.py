@@ -59,7 +59,8 @@ class FswNode(rn.Node):
         self.air, self.imu, self.act, self._sim = (self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL",
                                                                                 "PLANT_ACTUATORS", "SIM_TICK"))
         self.tx_elev, self.tx_morph, self.tx_status = (TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"))
-        self.telemetry = self.telemetry_counts = None
+        self.telemetry_counts = None
+        self.telemetry = TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
         self.PHASE_NS = round(s.phase_us * 1e3)
         super().__init__(s, sc.FSW_CHANNELS, tick_column=sc.F_TICK, bus=bus)
         self.s2a_ns = np.zeros(self.window, dtype=np.int64)
@@ -76,11 +77,8 @@ class FswNode(rn.Node):
         self._law_fault = FAULT_NONE
         self.law_fault_ticks = 0        # ticks whose command came from a law guard
         self.monitor = Monitor(self)
-        self._sim_fresh = lambda: self._sim.fresh    # the lockstep wait's condition, built once
-        self._next_beat = 0.0
-        if s.mavlink != "off":
-            self.telemetry = TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid)
-            self.exec.groups.insert(4, RateGroup("telemetry", 1, self.telemetry.service))
+        self._sim_fresh = lambda: self._sim.fresh    # the lockstep wait's condition and idle hook, built once
+        self._standby_hook, self._next_beat = self._standby, 0.0
         self.exec.on_tick_done = self._tick_done
         self._in = self.ctl.input_vector
         self._in[_I_DT] = self.period_s
@@ -88,10 +86,11 @@ class FswNode(rn.Node):
 
     def wire(self) -> list[RateGroup]:
         div = lambda frame_s: max(1, round(frame_s * self.s.rate_hz))  # noqa: E731
+        tm = [RateGroup("telemetry", 1, self.telemetry.service)] if self.telemetry is not None else []
         return [RateGroup("control", 1, self.control),
                 RateGroup("morph", div(self.tx_morph.codec.cycle_time_s), self.morph),
                 RateGroup("status", div(self.tx_status.codec.cycle_time_s), self.status),
-                RateGroup("output", 1, self.output),
+                RateGroup("output", 1, self.output), *tm,
                 RateGroup("health", div(1.0), lambda k: self.monitor.health(k))]
 
     # --- frames in ----------------------------------------------------------------------------
@@ -113,7 +112,7 @@ class FswNode(rn.Node):
     def next_lockstep_tick(self) -> int | None:
         """Lockstep: the tick SIM_TICK announces (after a reconnection the last tick's
         frames go again: NodeBus.resend_if_reconnected)."""
-        if not self.wait_lockstep("plant", self._sim_fresh, self._standby):
+        if not self.wait_lockstep("plant", self._sim_fresh, self._standby_hook):
             return None
         self._sim.fresh = False
         if self.mode == pr.NODE_STANDBY:
@@ -170,7 +169,8 @@ class FswNode(rn.Node):
         gap = self.sensor_tick - self.law_tick if self.law_tick >= 0 else 1
         if gap <= 0:                         # no new sample: the command it gave stands
             self.law_held_ticks += 1
-            row[sc.F_DELTA_CMD] = self.tx_elev.values[0] * RAD
+            row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
+            row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[0] * RAD, 0.0
             self.tx_elev.values[1] = pr.wire_tick(k)
             return
         if gap > MAX_DT_PERIODS:
@@ -241,7 +241,9 @@ class FswNode(rn.Node):
         imu, act = self.imu.values, self.act.values
         row[sc.F_THETA], row[sc.F_DELTA_MEAS], row[sc.F_CHI_L], row[sc.F_CHI_R] = imu[1] * RAD, act[0] * RAD, act[1], act[2]
         row[sc.F_WORST], row[sc.F_LOAD] = m.worst_cycle_us, m.loop_load
-        row[sc.F_RX_CHECKSUM:sc.F_RX_BACKWARD + 1] = m.reasons
+        r = m.reasons                        # element by element: a slice from a list builds an array
+        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
+        row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
         row[sc.F_RX_STALE] = self.sensor_misses
         self.ring.publish(k + 1)
 

@@ -56,12 +56,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
-from flightsw.settings import parse_url  # noqa: E402
+from flightsw.settings import FswSettings, parse_url  # noqa: E402
 from link.wire import protocol as pr  # noqa: E402
-from link.errors import HmwError  # noqa: E402
 
-DEFAULT_URL = "udpout:127.0.0.1:14550"
-DEFAULT_SYSID = 1
+DEFAULT_SYSID = FswSettings.sysid
 COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 STATUSTEXT_CHUNK = 50            # characters of one STATUSTEXT
 # AUTOPILOT_VERSION.capabilities: what this vehicle speaks (no MAVLink FTP, no missions)
@@ -527,9 +525,9 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m flightsw.telemetry", description=__doc__)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--url", default=DEFAULT_URL)
-    p.add_argument("--rate", type=float, default=1000.0)
-    p.add_argument("--sysid", type=int, default=DEFAULT_SYSID)
+    p.add_argument("--url", default=FswSettings.mavlink)        # the FSW passes its own settings'
+    p.add_argument("--rate", type=float, required=True)
+    p.add_argument("--sysid", type=int, default=FswSettings.sysid)
     p.add_argument("--ready-file", type=Path, default=None)
     p.add_argument("--node-cpus", default="", help="the FSW's CPUs, to stay off (comma list)")
     a = p.parse_args(argv)

@@ -143,7 +143,8 @@ class PlantNode(rn.Node):
                                            f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})")
 
     def _actuator_status(self) -> int:
-        x, (d_lim, rate_lim, chi1_max, chi2_max) = self.plant.x, self._limits
+        x = self.plant.x
+        d_lim, rate_lim, chi1_max, chi2_max = self._limits
         return ((pr.ACT_ELEVATOR_AT_LIMIT if abs(x[IDELTA]) >= d_lim - 1e-9 else 0)
                 | (pr.ACT_ELEVATOR_RATE_LIMITED if abs(x[IDELTA_DOT]) >= rate_lim - 1e-9 else 0)
                 | (pr.ACT_LEFT_AT_LIMIT if x[ICHI1] >= chi1_max - 1e-9 else 0)

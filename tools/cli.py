@@ -322,14 +322,6 @@ def cmd_fsw(args) -> int:
     return fsw_main(_node_settings_of_command("fsw", args))
 
 
-def _mavlink_url(url: str) -> str:
-    if url != "off":
-        from flightsw.telemetry import parse_url
-
-        parse_url(url)      # HmwError naming --mavlink: exit 2
-    return url
-
-
 def _rerun_mode(values: list[str]) -> list[str]:
     mode = values[0]
     if mode not in ("save", "spawn", "connect", "off") or (mode == "connect") != (len(values) == 2) or len(values) > 2:
@@ -413,13 +405,13 @@ def flight_spec(args, out: Path, **kw):
     """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments."""
     from tools.system.flight import FlightSpec
 
-    fsw = {k: getattr(args, a) for k, a in (("law", "law"), ("mavlink", "mavlink"), ("sysid", "sysid"),
-                                             ("stuck_samples", "stuck_samples")) if hasattr(args, a)}
-    return FlightSpec(scenario=args.scenario, case=args.case, controller=getattr(args, "controller", "fixed-time"),
-                      uncertainty=getattr(args, "uncertainty", None), mode=args.mode, rate_hz=args.rate,
-                      duration_s=args.duration, out=out, seed=getattr(args, "seed", 1),
-                      servo_wn_rad_s=getattr(args, "servo_wn", None), servo_rate_deg_s=getattr(args, "servo_rate", None),
-                      rt=not args.no_rt, inject=list(args.inject), fsw=fsw, **kw)
+    fsw = {k: getattr(args, k) for k in ("law", "mavlink", "sysid", "stuck_samples") if hasattr(args, k)}
+    node_only = {f: getattr(args, a) for f, a in (("controller", "controller"), ("uncertainty", "uncertainty"),
+                                                  ("seed", "seed"), ("servo_wn_rad_s", "servo_wn"),
+                                                  ("servo_rate_deg_s", "servo_rate")) if hasattr(args, a)}
+    return FlightSpec(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
+                      duration_s=args.duration, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw,
+                      **node_only, **kw)
 
 
 def cmd_run(args) -> int:
