@@ -171,7 +171,7 @@ class FswNode(rn.Node):
             self.law_held_ticks += 1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
             row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[0] * RAD, 0.0
-            self.tx_elev.values[1] = pr.wire_tick(k)
+            self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample
             return
         if gap > MAX_DT_PERIODS:
             self.dt_clamped += 1
@@ -192,7 +192,7 @@ class FswNode(rn.Node):
         lim = self.delta_limit
         d = lim if d > lim else (-lim if d < -lim else d)
         self.tx_elev.values[0] = d / RAD
-        self.tx_elev.values[1] = pr.wire_tick(k)      # the tick it answers (lockstep: the SIM_TICK)
+        self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample (DBC)
         if fault != self._law_fault:                 # an event on each change, not each tick
             self._law_fault = fault
             self.faults |= (1 << int(fault)) if fault != FAULT_NONE else 0

@@ -29,6 +29,7 @@ from link.runtime.executive import RateGroup
 from link.wire import protocol as pr
 from link.wire.transport import Burst, RxTable, TxFrame, poll
 from plant_sim import schema as sc
+from plant_sim.commands import CommandGate
 from plant_sim.dynamics import ICHI1, ICHI2, IDELTA, IDELTA_DOT
 from plant_sim.faults import PlantFaults
 from plant_sim.plant import Plant
@@ -72,7 +73,7 @@ class PlantNode(rn.Node):
         super().__init__(s, sc.TRUTH_CHANNELS, bus=bus)
         self.truth = self.ring.rows
         self.faults = PlantFaults(self, s.inject, s.seed)
-        self.commands_late = 0     # realtime: ticks that started without this tick's command
+        self.gate = CommandGate(s.rate_hz, s.command_max_age_periods, self.window)   # realtime
         self._burst = None
         self._want = 0
         self._command_ready = lambda: self._elev_for(self._want)   # the lockstep wait's condition, built once
@@ -152,20 +153,23 @@ class PlantNode(rn.Node):
 
     # --- rate groups ------------------------------------------------------------------------------
     def commands(self, k: int) -> None:
-        """Realtime: the newest commands, no waiting; a tick without its command is late."""
+        """Realtime: the newest commands, no waiting; a tick without its command is late. A
+        command is never acted on late: older than command_max_age_periods from the instant of
+        the sample it answers to now, it is refused and counted, and the last one stands."""
         self.tick = k
         self.drain()
+        gate = self.gate
         if self._elev.fresh:
             self._elev.fresh = False
-            self.plant.commands[0] = math.radians(self._elev.values[0])
-            self._last_command_tick = k
-            if self._fsw_silent:
-                self._fsw_silent = 0
-                self.event("fsw-back", "commands again")
-            if k and int(self._elev.values[1]) != pr.wire_tick(k - 1):
-                self.commands_late += 1
+            if gate.take(k, int(self._elev.values[1])):
+                self.plant.commands[0] = math.radians(self._elev.values[0])
+                self._last_command_tick = k
+                if self._fsw_silent:
+                    self._fsw_silent = 0
+                    self.event("fsw-back", "commands again")
         elif k:
-            self.commands_late += 1
+            gate.late += 1
+        if k and self._last_command_tick != k:
             self._watch_fsw()
 
     def inject(self, k: int) -> None:
@@ -208,6 +212,8 @@ class PlantNode(rn.Node):
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)
         row.fill(np.nan)                    # the slot's row of the last lap goes (the last tick flies no period)
+        if self._last_command_tick == self.tick and self.s.mode == "realtime":     # taken at this tick
+            row[sc.TR_CMD_S2A], row[sc.TR_CMD_AGE] = self.gate.last_s2a_us, self.gate.last_age
         row[sc.TR_T] = self.tick / self.s.rate_hz
         row[sc.TR_X:sc.TR_X + len(p.x)] = p.x
         row[sc.TR_TV] = p.tv[0]
@@ -257,6 +263,7 @@ class PlantNode(rn.Node):
         if self.s.mode == "lockstep" and self.s.start_file is None and not self._wait_for_fsw():
             self.event("fsw-silent", "no FSW heartbeat")
             return
+        self.gate.epoch_ns = epoch_ns
         super().fly(epoch_ns)
 
     def _wait_for_fsw(self) -> bool:
@@ -273,7 +280,7 @@ class PlantNode(rn.Node):
     def report(self) -> dict:
         return {"periods": self.tick, "uncertainty": self.uncertainty,
                 "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
-                "saturated": sum(f.saturated for f in self.tx.values()), "commands_late": self.commands_late,
+                "saturated": sum(f.saturated for f in self.tx.values()), **self.gate.report(),
                 "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted}}
 
 

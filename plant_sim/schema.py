@@ -7,7 +7,8 @@ from plant_sim.sensors import MEAS_NAMES, N_MEAS
 TRUTH_CHANNELS = (("t_s",) + tuple(f"x_{i}" for i in range(N_STATE)) + tuple(f"dx_{i}" for i in range(N_STATE))
                   + tuple(f"aux_{i}" for i in range(N_AUX)) + ("elev_tv_cum_rad", "delta_applied_rad",
                                                                "chi_left_cmd", "chi_right_cmd")
-                  + tuple(f"raw_{n}" for n in MEAS_NAMES) + tuple(f"sent_{n}" for n in MEAS_NAMES))
+                  + tuple(f"raw_{n}" for n in MEAS_NAMES) + tuple(f"sent_{n}" for n in MEAS_NAMES)
+                  + ("command_s2a_us", "command_age_ticks"))
 TR_T = 0
 TR_X = 1
 TR_DX = TR_X + N_STATE
@@ -17,4 +18,6 @@ TR_DELTA_APPLIED = TR_TV + 1
 TR_CHI_CMD = TR_TV + 2
 TR_RAW = TR_CHI_CMD + 2            # each sensor's sample before quantization (SI units)
 TR_SENT = TR_RAW + N_MEAS          # ... and as put on the bus: quantized, injected faults in
+TR_CMD_S2A = TR_SENT + N_MEAS      # realtime: the elevator command taken at this tick, its sample's instant to now (us)
+TR_CMD_AGE = TR_CMD_S2A + 1        # ... and the ticks since that sample; NaN: none taken (none came, or refused)
 N_TRUTH = len(TRUTH_CHANNELS)

@@ -18,6 +18,7 @@ class PlantSettings(NodeSettings):
     servo_rate_deg_s: float | None = None
     fsw_hold_s: float = 0.1              # realtime: FSW silent this long -> hold, then safe state
     fsw_safe_s: float = 0.3
+    command_max_age_periods: float = 3.0  # realtime: a command older than this (sample to actuator) is refused
 
     def check(self) -> "PlantSettings":
         super().check()
@@ -29,6 +30,10 @@ class PlantSettings(NodeSettings):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name}: expected a positive number or None, got {v!r}")
+        if isinstance(self.command_max_age_periods, bool) or not (
+                isinstance(self.command_max_age_periods, (int, float)) and 1.0 <= self.command_max_age_periods <= 100.0):
+            raise SettingsError(f"command_max_age_periods: expected a number of periods from 1 to 100, "
+                                f"got {self.command_max_age_periods!r}")
         if not 0 < self.fsw_hold_s <= self.fsw_safe_s:
             raise SettingsError(f"fsw_hold_s: expected 0 < fsw_hold_s <= fsw_safe_s ({self.fsw_safe_s!r}), "
                                  f"got {self.fsw_hold_s!r}")

@@ -121,34 +121,52 @@ def test_corrupt_frames_are_counted_and_ignored(tmp_path):
 
 
 def test_hub_restart_in_lockstep_resumes_on_the_same_trajectory(tmp_path, clean4):
-    """The hub stops at 2.5 s (past the 12-bit tick's half range, so the new hub's clock
-    has to start where the old one was) and comes back; the simulated clock waits, the
-    nodes resend their last frames, and the flight is the clean one, to the bit."""
+    """The hub (the bus log tap on hmw_ipc) stops at 2.5 s (past the 12-bit tick's half
+    range, so the new hub's clock has to start where the old one was) and comes back; a
+    lockstep node sends no frame the log would miss, so the simulated clock waits: the
+    node that sends next finds the tap gone, holds its frames until the new tap is up and
+    resends them; the log is complete and the flight is the clean one, to the bit."""
     s = _fly(tmp_path, "hub:restart@2.5s", duration_s=4.0)
     assert s["completed"], s["reason"]
     (restart,) = s["bus"]["hub_restarts"]
     assert restart["kind"] == "restart" and restart["exit_code"] == 0
-    assert 0 < restart["resumed_s"] < 2.0                       # target 1 s; CI machines are noisy
-    for node in ("fsw", "plant"):
-        assert s["bus"][node]["outages"] == 1 and s["bus"][node]["reconnects"] == 1
+    assert 0 < restart["hub_ready_s"] <= restart["resumed_s"] < 2.0    # target 1 s; CI machines are noisy
+    nodes = [s["bus"][n] for n in ("fsw", "plant")]
+    assert all(n["outages"] == n["reconnects"] <= 1 for n in nodes) and sum(n["outages"] for n in nodes) >= 1
+    assert all(n["resends"] >= 1 for n in nodes if n["outages"])
+    backs = [restart[f"{n}_back_s"] for n in ("fsw", "plant") if restart[f"{n}_back_s"] is not None]
+    assert backs and min(backs) >= restart["hub_ready_s"] - 0.05     # back once the new tap was
+    assert all(n["bus"]["tap_dropped"] == 0 for n in nodes)         # on the bus now: every copy taken
     clean_truth = read_array(log_path(clean4[1], "plant"))
     assert np.array_equal(read_array(log_path(tmp_path, "plant")), clean_truth, equal_nan=True)
     stamps = [m.timestamp for m in can.LogReader(tmp_path / "can.log") if m.arbitration_id == 0x020]
     assert len(stamps) >= 4001 and stamps == sorted(stamps) and stamps[-1] == pytest.approx(4.0)
     texts = _records_valid(tmp_path)
-    assert any(t.startswith("bus-up") for t in texts)
+    assert any(t.startswith("bus-up") for t in texts) == bool(s["bus"]["fsw"]["outages"])   # the FSW's events go to the ground
 
 
-def test_hub_death_in_realtime_fails_safe_and_recovers(tmp_path):
+def test_hub_death_in_realtime_costs_only_the_log(tmp_path):
+    """On hmw_ipc the hub is the bus log tap, off the frames' path: killed at 1 s and
+    restarted, it takes the log of its outage with it, and the vehicle does not notice:
+    no outage, no failsafe, the flight law's tracking unchanged (issue 11's 1 deg through a
+    hub restart); the new hub logs from its start on, after the old one's last lines."""
     s = _fly(tmp_path, "hub:kill@1s", mode="realtime", duration_s=2.5)
     assert s["completed"], s["reason"]
     (restart,) = s["bus"]["hub_restarts"]
     assert restart["kind"] == "kill" and restart["exit_code"] == -9
-    assert 0 < restart["resumed_s"] < 2.0
-    assert s["bus"]["tx_lost_bus_down"] > 0                   # sent while the bus was down, counted
-    failsafe, recovered = _events(s, "failsafe"), _events(s, "recovered")
-    assert failsafe and 0.0 < failsafe[0]["t_s"] - restart["t_s"] < 0.1    # sim seconds after the kill
-    assert recovered and recovered[-1]["t_s"] > failsafe[0]["t_s"]
+    assert 0 < restart["hub_ready_s"] == restart["resumed_s"] < 2.0
+    assert restart["fsw_back_s"] is None and restart["plant_back_s"] is None     # nobody lost the bus
+    for node in ("fsw", "plant"):
+        assert s["bus"][node]["outages"] == 0 and s["bus"][node]["bus"]["pruned"] >= 1   # the dead tap dropped
+    assert s["bus"]["tx_lost_bus_down"] == 0
+    fsw, plant = s["bus"]["fsw"]["bus"], s["bus"]["plant"]["bus"]      # a full queue (a stalled node) is counted twice
+    assert fsw["rx_dropped"] == plant["tx_dropped"] and plant["rx_dropped"] == fsw["tx_dropped"]
+    assert not _events(s, "failsafe") and not _events(s, "bus-down")
+    assert s["metrics"]["max_abs_err_deg"] < 0.2
+    t = np.array([m.timestamp for m in can.LogReader(tmp_path / "can.log") if m.arbitration_id == 0x101])
+    gaps = np.diff(t)
+    assert gaps.max() > 0.1 and np.sum(gaps > 0.1) == 1          # one hole: the outage of the log
+    assert t[-1] - t[0] > 2.0                                      # and the log goes on after it
     assert s["exit_codes"]["fsw"] == 0 and s["exit_codes"]["plant"] == 0
     _records_valid(tmp_path)
 

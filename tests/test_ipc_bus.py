@@ -158,6 +158,53 @@ def test_gone_members_are_dropped_from_the_channel(tmp_path):
         b.shutdown()
 
 
+def test_a_member_that_requires_the_log_sends_nothing_the_log_misses(tmp_path):
+    """require_tap (a lockstep node of hmw run): no tap, no bus; while a tap is up every
+    frame is in its log; once it stops, a send fails before any member gets the frame,
+    and a member without require_tap just drops the tap and goes on."""
+    from link.wire.ipc_bus import IpcTap
+
+    ch = tmp_path / "bus"
+    with pytest.raises(can.CanInitializationError, match="no bus log tap"):
+        can.Bus(interface="hmw_ipc", channel=str(ch), require_tap=True)
+    assert not list(ch.glob("node-*.member"))                  # it left no member behind
+    tap = IpcTap(str(ch))
+    logged, stop = [], threading.Event()
+
+    def poll():
+        while not stop.wait(0.002):
+            logged.extend(tap.poll())
+
+    t = threading.Thread(target=poll)
+    t.start()
+    strict = can.Bus(interface="hmw_ipc", channel=str(ch), require_tap=True)
+    loose, peer = _buses(ch, 2)
+    try:
+        got = []
+        for i in range(200):                                   # the peer reads as it goes (its queue: 10 frames)
+            strict.send(_frame(i))
+            loose.send(_frame(i, 0x200))
+            got += [peer.recv(1.0), peer.recv(1.0)]
+        assert sum(m.arbitration_id == 0x100 for m in got if m is not None) == 200
+        stop.set()
+        t.join()
+        logged.extend(tap.poll(final=True))                    # the tap stops: copies refused from now on
+        assert [bytes(m.data) for m in logged if m.arbitration_id == 0x100] == [bytes(_frame(i).data) for i in range(200)]
+        assert tap.counts()["dropped"] == 0 and strict.counts()["tap_dropped"] == 0
+        with pytest.raises(can.CanOperationError, match="tap"):
+            strict.send(_frame(999))
+        loose.send(_frame(1000, 0x200))                         # no require_tap: the dead tap is dropped
+        later = _drain(peer, 0.3)
+        assert [m.arbitration_id for m in later] == [0x200]    # frame 999 reached no member
+        assert loose.counts()["taps"] == 0 and loose.counts()["pruned"] >= 1
+    finally:
+        stop.set()
+        t.join()
+        tap.close()
+        for bus in (strict, loose, peer):
+            bus.shutdown()
+
+
 def _hub(channel: Path, log: Path, *extra: str) -> subprocess.Popen:
     ready = log.parent / "hub.ready"
     ready.unlink(missing_ok=True)

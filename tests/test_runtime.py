@@ -80,6 +80,33 @@ def test_a_hand_edited_settings_file_is_checked(tmp_path):
         PlantSettings.load(f)
 
 
+@pytest.mark.parametrize("field, value", [("command_max_age_periods", 0.5), ("command_max_age_periods", True),
+                                          ("bus_log_required", "yes")])
+def test_a_bad_plant_setting_is_named(tmp_path, field, value):
+    s = PlantSettings(out=tmp_path)
+    setattr(s, field, value)
+    with pytest.raises(SettingsError, match=field):
+        s.check()
+
+
+def test_the_command_gate_refuses_a_late_command_and_counts_it():
+    """A command is taken only within max_age of its sample's instant (plant_sim.commands);
+    the sample-to-actuator time of each one taken is kept, a refused one is counted."""
+    from plant_sim.commands import CommandGate
+
+    gate = CommandGate(1000.0, 3.0, window=16)
+    gate.epoch_ns = time.monotonic_ns() - 10_000_000          # tick 10 is now
+    assert gate.take(10, 9)                                    # the sample of tick 9: 1 ms ago
+    assert 0.99e3 <= gate.last_s2a_us < 3e3 and gate.last_age == 1.0 and gate.late == 0
+    assert not gate.take(10, 5)                                # 5 ms old: refused, and late
+    assert gate.stale == 1 and gate.late == 1 and gate.n == 1
+    gate.epoch_ns = time.monotonic_ns() - 4106_000_000       # past the 12-bit wrap: tick 4106 is now
+    assert gate.take(4106, 4105 % 4096) and gate.last_age == 1.0 and 0.99e3 <= gate.last_s2a_us < 3e3
+    r = gate.report()
+    assert r["commands_stale"] == 1 and r["command_max_age_us"] == 3000.0
+    assert r["sensor_to_actuator_us"]["max"] <= 3000.0
+
+
 def test_a_realtime_flight_reports_the_plants_loop_like_the_fsws(tmp_path):
     from tools.system.flight import Flight, FlightSpec
 

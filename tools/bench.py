@@ -130,6 +130,8 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
         s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
         rows.append(_row(f"lockstep_rtf_{rate}hz" if rate != 1000 else "lockstep_rtf_1khz", "sim s / wall s",
                          s["real_time_factor"], "real time", 1.0, f"{d_ls:g} s flight, completed={s['completed']}"))
+    rows.append(bench_lockstep_limit(json.loads((work / "lockstep-1000" / "summary.json").read_text()),
+                                     500 if quick else 2000, d_ls))
     rows += _sizes(work / "lockstep-1000")
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
@@ -173,6 +175,29 @@ def bench_bus(n: int) -> list[dict]:
                       f"cpuidle {res['idle']}")
     return [_row("bus_rtt_p50_vs_raw_socket", "us", ipc["p50"], "raw Unix-socket round trip p50", raw["p50"], note("p50")),
             _row("bus_rtt_p99_vs_raw_socket", "us", ipc["p99"], "raw Unix-socket round trip p99", raw["p99"], note("p99"))]
+
+
+def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
+    """Lockstep's real-time factor over the limit its parts imply, measured now: a tick
+    cannot take less than one raw Unix-socket round trip between two processes on the CPU
+    lockstep flies on (the plant's sensors out, the command back) plus the compute of a
+    tick as the offline closed loop does it (the same compiled plant and law, in one loop)."""
+    from tools.bus_study import study
+
+    res = study(n, candidates=("raw", "ipc"), placements=("one-cpu",), progress=False)
+    raw = next(r for r in res["rows"] if r["candidate"] == "raw")
+    ipc = next(r for r in res["rows"] if r["candidate"] == "ipc")
+    spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2, realistic=True,
+                   duration_s=duration_s)
+    run(spec)                                              # compiled and warm
+    ticks = duration_s * spec.control_rate_hz
+    compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
+    period_us = 1e6 / spec.control_rate_hz
+    limit = period_us / (raw["p50"] + compute_us)
+    return _row("lockstep_rtf_vs_limit", "sim s / wall s", flight["real_time_factor"], "limit RTF (raw round trip "
+                "+ offline tick compute)", limit,
+                f"1 kHz, {duration_s:g} s flight; raw round trip p50 {raw['p50']:.1f} us on CPU {res['cpus']['one-cpu']['ping']} "
+                f"(hmw_ipc {ipc['p50']:.1f} us), offline compute {compute_us:.1f} us per tick; target ratio >= 1/3")
 
 
 def _sizes(flight: Path) -> list[dict]:

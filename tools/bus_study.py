@@ -295,6 +295,9 @@ def _cpus(placement: str) -> dict[str, int | None]:
     if placement == "pinned" and default_cpu("fsw"):
         fsw, plant = default_cpu("fsw")[0], default_cpu("plant")[0]
         return {"ping": plant, "pong": fsw, "hub": fsw}
+    if placement == "one-cpu":               # as lockstep places hub, plant and FSW (link/data/topology.toml)
+        cpu = max(os.sched_getaffinity(0))
+        return {"ping": cpu, "pong": cpu, "hub": cpu}
     return {"ping": None, "pong": None, "hub": None}
 
 

@@ -33,6 +33,7 @@ class NodeSettings:
     out: Path = Path(".")
     can_interface: str | None = None     # None: python-can's configuration, else the hub
     can_channel: str | None = None
+    bus_log_required: bool = False       # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
     hub_port: int = DEFAULT_HUB_PORT
     realtime_priority: int | None = None   # SCHED_FIFO priority (realtime mode), None: default scheduler
     cpus: list[int] | None = None
@@ -62,6 +63,8 @@ class NodeSettings:
             raise SettingsError(f"scenario/case: {exc}") from None
         if not (isinstance(self.hub_port, int) and 0 <= self.hub_port < 65536):
             raise SettingsError(f"hub_port: expected 0-65535, got {self.hub_port!r}")
+        if not isinstance(self.bus_log_required, bool):
+            raise SettingsError(f"bus_log_required: expected true or false, got {self.bus_log_required!r}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise SettingsError(f"realtime_priority: expected 1-99 or None, got {self.realtime_priority!r}")
         for spec in self.inject:

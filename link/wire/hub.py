@@ -348,7 +348,7 @@ class IpcHub:
 
 
 TRANSPORTS = ("remote", "ipc")
-DEFAULT_TRANSPORT = "remote"   # what `hmw run` flies on until its launcher opens hmw_ipc (docs/link.md)
+DEFAULT_TRANSPORT = "remote"   # `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
 
 
 def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,

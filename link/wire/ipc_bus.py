@@ -28,7 +28,13 @@ How it works:
   just before sending them, holding each ``TAP_HOLD_S`` so that a frame sent in answer to
   another is always written after it: the log has the frames in the order they went on
   the bus;
-- CAN semantics: a member does not receive its own frames unless ``receive_own_messages``.
+- CAN semantics: a member does not receive its own frames unless ``receive_own_messages``;
+- a member opened with ``require_tap=True`` (a lockstep node of ``hmw run``) never sends a
+  frame the log would miss: it opens only once a tap is on the channel and has connected
+  to it, copies to the tap wait (up to ``TAP_BLOCK_S``) instead of dropping, and a send
+  that finds no tap raises ``can.CanOperationError`` before any member gets the frame, so
+  the node's ``NodeBus`` treats it as the bus going down (the simulated clock waits, the
+  last burst is resent on the new bus).
 
 Everything is local: Unix sockets only, nothing on any network address.
 """
@@ -58,6 +64,8 @@ SCAN_S = 0.05                            # a sender looks at the channel's direc
 TAP_POLL_S = 0.002                       # a tap reads its sockets this often
 TAP_HOLD_S = 0.010                       # ... and writes a frame out this long after it was sent
 TAP_SNDBUF = 1 << 20                     # asked for a member's socket to the taps (the kernel caps it)
+TAP_WAIT_S = 0.25                        # require_tap: how long opening waits for the taps to connect
+TAP_BLOCK_S = 1.0                        # require_tap: how long a copy waits for room at a tap
 SUFFIX = ".member"
 
 
@@ -102,10 +110,12 @@ class IpcBus(can.BusABC):
     Counters (``counts()``): tx, tx_dropped (copies a member did not get: its queue was
     full), rx, rx_dropped (frames this member missed, from the senders' sequence numbers),
     rx_invalid (datagrams that are not frames), members (the other nodes, now), taps,
-    tap_dropped (copies a tap did not get), pruned (members found gone)."""
+    tap_dropped (copies a tap did not get), pruned (members found gone).
+    ``require_tap``: no frame goes out unless the bus log gets it too (module docstring);
+    opening raises ``can.CanInitializationError`` while no tap is ready."""
 
     def __init__(self, channel: str = "hmw", receive_own_messages: bool = False, can_filters=None,
-                 role: str = "node", **kwargs):
+                 role: str = "node", require_tap: bool = False, **kwargs):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.channel_info = f"hmw_ipc {self.directory}"
@@ -137,10 +147,17 @@ class IpcBus(can.BusABC):
         self._next_scan = 0.0
         self.tx = self.tx_dropped = self.rx = self.rx_dropped = self.rx_invalid = self.pruned = 0
         self.tap_dropped = 0                 # copies a tap did not get (not there yet, or behind)
+        self._require_tap = bool(require_tap)
         self._write_marker()
         self._scan(time.monotonic(), force=True)
         self._hello()
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        if self._require_tap:
+            self._tap_sock.settimeout(TAP_BLOCK_S)
+            if not self._taps_ready(TAP_WAIT_S):
+                self.shutdown()
+                raise can.CanInitializationError(f"hmw_ipc: no bus log tap ready on {self.directory} "
+                                                 "(hmw hub --transport ipc); a frame sent now would be missing from the log")
 
     # --- membership -----------------------------------------------------------------------
     def _write_marker(self) -> None:
@@ -166,6 +183,23 @@ class IpcBus(can.BusABC):
         if self._own and self._stem not in stems:
             self._targets += (self._addr,)
 
+    def _taps_ready(self, wait_s: float) -> bool:
+        """Every tap on the channel has connected to us, within wait_s: an empty datagram
+        from our log socket reaches it (a tap ignores empty datagrams)."""
+        t_end = time.monotonic() + wait_s
+        while True:
+            self._scan(time.monotonic(), force=True)
+            try:
+                for addr in self._taps:
+                    self._tap_sock.sendto(b"", socket.MSG_DONTWAIT, addr)
+                if self._taps:
+                    return True
+            except OSError:
+                pass
+            if time.monotonic() >= t_end:
+                return False
+            time.sleep(TAP_POLL_S)
+
     def _hello(self) -> None:
         HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0)
         for addr in self._targets:
@@ -188,22 +222,26 @@ class IpcBus(can.BusABC):
 
     def _send_tap(self, view, addr: bytes) -> None:
         """A copy for a tap; refused: the tap has not connected our socket yet (a new tap or a
-        new member: it looks every TAP_POLL_S), or it is gone (then drop it)."""
+        new member: it looks every TAP_POLL_S), or it is gone (then drop it). With
+        require_tap the copy waits for room, and a copy the tap cannot get is an error."""
         try:
-            self._tap_sock.sendto(view, socket.MSG_DONTWAIT, addr)
+            self._tap_sock.sendto(view, 0 if self._require_tap else socket.MSG_DONTWAIT, addr)
             return
-        except (BlockingIOError, ConnectionRefusedError, FileNotFoundError) as exc:
-            self.tap_dropped += 1
-            refused = not isinstance(exc, BlockingIOError)
+        except (BlockingIOError, TimeoutError, ConnectionRefusedError, FileNotFoundError, BrokenPipeError) as exc:
+            self.tap_dropped += 1       # BrokenPipe: a tap closing (IpcTap._refuse)
+            refused = isinstance(exc, (ConnectionRefusedError, FileNotFoundError, BrokenPipeError))
         except OSError as exc:
             raise can.CanOperationError(f"hmw_ipc: sending to the bus log: {exc}", exc.errno) from None
         if refused and not self._alive(addr.split(b"/rx/")[0]):
             self._prune(addr)
+        if self._require_tap:
+            raise can.CanOperationError("hmw_ipc: the bus log tap did not take the frame (gone, restarting or "
+                                        "stalled); nothing sent")
 
     def _alive(self, addr: bytes) -> bool:
         try:
             self._tap_sock.sendto(b"", socket.MSG_DONTWAIT, addr)   # an empty datagram: counted invalid there
-        except (ConnectionRefusedError, FileNotFoundError):
+        except (ConnectionRefusedError, FileNotFoundError, BrokenPipeError):
             return False
         except OSError:
             pass
@@ -232,6 +270,8 @@ class IpcBus(can.BusABC):
         now = time.monotonic()
         if now >= self._next_scan:
             self._scan(now)
+        if self._require_tap and not self._taps:
+            raise can.CanOperationError("hmw_ipc: no bus log tap on the channel; nothing sent")
         data = msg.data
         n = len(data)
         if n > MAX_DATA:
@@ -377,7 +417,7 @@ class IpcTap:
             except OSError:
                 return
             if n < HEADER.size:
-                self.invalid += 1
+                self.invalid += n > 0            # empty: a member asking whether we are connected
                 continue
             kind, flags, dlc, length, arb, sender, seq, t, t_ns = HEADER.unpack_from(buf, 0)
             if kind != FRAME or length != n - HEADER.size or length > MAX_DATA:
@@ -389,7 +429,12 @@ class IpcTap:
             heapq.heappush(self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name)))
 
     def poll(self, final: bool = False) -> list[can.Message]:
-        self._scan()
+        """The frames due for the log; ``final``: the tap closes to new copies first (a
+        member's next copy fails at once, EPIPE), then everything it holds is returned."""
+        if final:
+            self._refuse()
+        else:
+            self._scan()
         try:
             while True:                  # the members' "are you there" datagrams (IpcBus._alive)
                 self._main.recv_into(self._buf, 0, socket.MSG_DONTWAIT)
@@ -408,6 +453,20 @@ class IpcTap:
                 self._written_ns = t_ns
             out.append(msg)
         return out
+
+    def _refuse(self) -> None:
+        """No copy is taken from now on: our marker goes, and each socket stops receiving,
+        so a member sending finds it at once (EPIPE) instead of its copy being lost when we
+        close; what is already queued is still read."""
+        try:
+            (self.directory / (self._stem + SUFFIX)).unlink()
+        except FileNotFoundError:
+            pass
+        for sock in (self._main, *self._socks.values()):
+            try:
+                sock.shutdown(socket.SHUT_RD)
+            except OSError:
+                pass
 
     def counts(self) -> dict:
         return {"frames": self.frames, "dropped": self.dropped, "late": self.late, "invalid": self.invalid,

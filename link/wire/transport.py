@@ -42,8 +42,12 @@ def hub_url(port: int = DEFAULT_PORT) -> str:
     return f"ws://{LOOPBACK}:{port}/"
 
 
-def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_PORT) -> dict:
-    """The python-can configuration a node will use (see the module docstring)."""
+def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
+               require_log: bool = False) -> dict:
+    """The python-can configuration a node will use (see the module docstring).
+    ``require_log``: every frame must reach the bus log too (lockstep under ``hmw run``);
+    a remote hub is the log by construction, hmw_ipc is told (``require_tap``), and a bus
+    whose log is not ours to know (socketcan, a user's interface) is left as it is."""
     if interface is None and channel is None:
         try:
             cfg = dict(can.util.load_config())
@@ -60,6 +64,8 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
             channel = str(channel_dir(channel or DEFAULT_CHANNEL))
         except ValueError as exc:
             raise HmwError(f"--can-channel: {exc}") from None
+        if require_log:
+            return {"interface": interface, "channel": channel, "require_tap": True}
     if interface == "remote":
         channel = channel or hub_url(port)
         host = urlparse(channel if "://" in channel else "ws://" + channel).hostname
@@ -69,9 +75,9 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
 
 
 def open_bus(interface: str | None = None, channel: str | None = None, port: int = DEFAULT_PORT,
-             connect_timeout_s: float = 10.0) -> can.BusABC:
+             connect_timeout_s: float = 10.0, require_log: bool = False) -> can.BusABC:
     """Open the node's bus, retrying for up to ``connect_timeout_s`` while the hub starts."""
-    cfg = bus_config(interface, channel, port)
+    cfg = bus_config(interface, channel, port, require_log)
     deadline = time.monotonic() + connect_timeout_s
     delay = 0.02
     while True:
@@ -207,9 +213,9 @@ class NodeBus:
 
     @classmethod
     def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-             on_change=None, connect_timeout_s: float = 10.0) -> "NodeBus":
-        cfg = bus_config(interface, channel, port)
-        return cls(open_bus(interface, channel, port, connect_timeout_s), cfg, on_change=on_change)
+             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False) -> "NodeBus":
+        cfg = bus_config(interface, channel, port, require_log)
+        return cls(open_bus(interface, channel, port, connect_timeout_s, require_log), cfg, on_change=on_change)
 
     # --- the loop's side ------------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:

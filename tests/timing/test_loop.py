@@ -78,7 +78,10 @@ def test_realtime_flight_timing(bounds, tmp_path):
     assert s["ticks"] + s["deadline_misses"] >= int(d * 1000) + 1
     assert s["deadline_misses"] <= bounds["misses_per_s"] * d
     assert s["wake_lateness_us"]["p999"] <= bounds["lateness_p999_us"]
-    assert 0 < s["sensor_to_actuator_us"]["p99"] <= bounds["s2a_p99_us"]
+    s2a = s["sensor_to_actuator_us"]           # the sample's instant to the plant taking its command
+    assert 0 < s2a["p50"] <= s2a["max"] <= s["command_max_age_us"] == 3000.0   # never acted on late
+    assert s["commands_stale"] <= bounds["stale_per_s"] * d                    # ... refused and counted instead
+    assert 0 < s["sensor_to_command_us"]["p99"] <= bounds["s2c_p99_us"]
     assert s["tick_compute_us"]["p99"] <= bounds["compute_p99_us"]
     if bounds["level"] == "strict":
         assert s["sched"]["policy"] == "SCHED_FIFO"

@@ -141,6 +141,7 @@ class Flight:
     def _node_args(self, url: str, name: str) -> list[str]:
         """The node's record, with the bus and the start gate of this flight, as one file."""
         rec = dataclasses.replace(self.settings[name], can_interface=self._interface, can_channel=url,
+                                  bus_log_required=self.spec.mode == "lockstep",   # the log is complete (hmw_ipc)
                                   ready_file=self.out / f"{name}.ready", start_file=self.out / "start.json")
         return [name, "--settings", str(rec.save(self.out / f"{name}.settings.json"))]
 
@@ -393,7 +394,11 @@ class Flight:
             "overruns": fsw.get("overruns", 0),
             "wake_lateness_us": fsw.get("wake_lateness_us", {}),
             "tick_compute_us": fsw.get("tick_compute_us", {}),
-            "sensor_to_actuator_us": fsw.get("sensor_to_actuator_us", {}),
+            # realtime: the sample's instant to the plant taking the command (a refused one is
+            # counted in commands_stale); lockstep: the sample's arrival to the command's send
+            "sensor_to_actuator_us": (plant.get("sensor_to_actuator_us", {}) if s.mode == "realtime"
+                                      else fsw.get("sensor_to_actuator_us", {})),
+            "sensor_to_command_us": fsw.get("sensor_to_actuator_us", {}),
             "plant_loop": {k: plant.get(k) for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us",
                                                      "tick_compute_us")},
             "event_counts": {"fsw": fsw.get("event_counts"), "plant": plant.get("event_counts")},
@@ -405,6 +410,7 @@ class Flight:
                        "invalid": invalid, "hub_routed": hub.get("frames", 0), "logged": hub.get("logged", 0),
                        "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)}},
             "commands_late": plant.get("commands_late", 0),
+            "commands_stale": plant.get("commands_stale", 0), "command_max_age_us": plant.get("command_max_age_us"),
             "sensor_waits": fsw.get("sensor_waits", 0), "sensor_misses": fsw.get("sensor_misses", 0),
             "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
             "events": events,
@@ -444,8 +450,9 @@ class Flight:
         return user_stop and not died and not lost
 
     def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
-        """Per hub restart: when the new hub was ready, and when each node was back on it
-        (wall seconds after the old hub was stopped; the monotonic clock is system-wide)."""
+        """Per hub restart: when the new hub was ready, and when each node that lost the bus
+        was back on it (None: it lost nothing), wall seconds after the old hub was stopped
+        (the monotonic clock is system-wide)."""
         report = []
         for r in self.hub_restarts:
             t0 = r["stop_monotonic_s"]
@@ -454,8 +461,10 @@ class Flight:
             for name, node in (("fsw", fsw), ("plant", plant)):
                 ups = [up for down, up in (node.get("bus") or {}).get("history_monotonic_s", []) if up and up > t0]
                 row[f"{name}_back_s"] = round(min(ups) - t0, 4) if ups else None
-            backs = [row["fsw_back_s"], row["plant_back_s"]]
-            row["resumed_s"] = max(backs) if None not in backs else None
+            # resumed: the log is back (the hub), and so is every node that lost the bus; on
+            # hmw_ipc a node may lose nothing (realtime: the nodes never needed the hub)
+            backs = [b for b in (row["hub_ready_s"], row["fsw_back_s"], row["plant_back_s"]) if b is not None]
+            row["resumed_s"] = max(backs) if row["hub_ready_s"] is not None else None
             report.append(row)
         return report
 
@@ -524,9 +533,12 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
         ("tick compute", f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "
                          f"max {fmt(comp.get('max'), '.1f')} us"),
         ("sensor->act", f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
-                        f"max {fmt(s2a.get('max'), '.1f')} us"),
+                        f"max {fmt(s2a.get('max'), '.1f')} us"
+                        + (f"; {summary.get('commands_stale', 0)} commands refused as older than "
+                           f"{fmt(summary.get('command_max_age_us'), '.0f')} us, {summary.get('commands_late', 0)} late"
+                           if summary["mode"] == "realtime" else "")),
         ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items() if k != "reasons")),
-        *([("hub", "; ".join(f"{r['kind']} @{r['t_s']:g}s, both nodes back after "
+        *([("hub", "; ".join(f"{r['kind']} @{r['t_s']:g}s, flight and log resumed after "
                               f"{fmt(r['resumed_s'], '.3f')} s" for r in summary["bus"]["hub_restarts"])
                    + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down")]
           if summary["bus"]["hub_restarts"] else []),
