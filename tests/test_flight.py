@@ -90,7 +90,12 @@ def test_lockstep_frame_counts_match_the_rates(lockstep):
 
 def test_lockstep_reruns_are_byte_identical(lockstep):
     base, a, b = lockstep
-    assert (base / "a" / "can.log").read_bytes() == (base / "b" / "can.log").read_bytes()
+    la, lb = ((base / r / "can.log").read_text().splitlines() for r in "ab")
+    first = next((i for i, (x, y) in enumerate(zip(la, lb)) if x != y), None)
+    assert la == lb, (f"{len(la)} / {len(lb)} lines; first difference at line {first}: "
+                      f"{la[first - 2:first + 3] if first is not None else la[len(lb):][:3] or lb[len(la):][:3]} / "
+                      f"{lb[first - 2:first + 3] if first is not None else ''}; "
+                      f"bus a {a['bus']['fsw']}, {a['bus']['plant']}; b {b['bus']['fsw']}, {b['bus']['plant']}")
     assert a["metrics"] == b["metrics"]
 
 

@@ -65,7 +65,7 @@ TAP_POLL_S = 0.002                       # a tap reads its sockets this often
 TAP_HOLD_S = 0.010                       # ... and writes a frame out this long after it was sent
 TAP_SNDBUF = 1 << 20                     # asked for a member's socket to the taps (the kernel caps it)
 TAP_WAIT_S = 0.25                        # require_tap: how long opening waits for the taps to connect
-TAP_BLOCK_S = 1.0                        # require_tap: how long a copy waits for room at a tap
+TAP_BLOCK_S = 5.0                        # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
 
 
