@@ -533,7 +533,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     from link.runtime.rt import become_background
 
-    become_background({int(c) for c in a.node_cpus.split(",") if c} or None)
     view = RingView(a.out, a.rate)
     tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate, a.sysid)
     tm.take_sysid_lock()
@@ -543,6 +542,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     if a.ready_file is not None:                     # the FSW waits for this before its SIGTERM
         a.ready_file.write_text(str(os.getpid()))
+    # set up at the FSW's priority (the FSW's start gate waits for it), then in the background
+    become_background({int(c) for c in a.node_cpus.split(",") if c} or None)
     done = 0
     while True:
         finishing = bool(stop)

@@ -156,8 +156,10 @@ def test_hub_death_in_realtime_costs_only_the_log(tmp_path):
     assert restart["kind"] == "kill" and restart["exit_code"] == -9
     assert 0 < restart["hub_ready_s"] == restart["resumed_s"] < 2.0
     assert restart["fsw_back_s"] is None and restart["plant_back_s"] is None     # nobody lost the bus
-    for node in ("fsw", "plant"):
-        assert s["bus"][node]["outages"] == 0 and s["bus"][node]["bus"]["pruned"] >= 1   # the dead tap dropped
+    nodes = [s["bus"][n] for n in ("fsw", "plant")]
+    assert all(n["outages"] == 0 for n in nodes)
+    # the dead tap dropped (by whichever node found it first: its marker goes with it)
+    assert sum(n["bus"]["pruned"] for n in nodes) >= 1
     assert s["bus"]["tx_lost_bus_down"] == 0
     fsw, plant = s["bus"]["fsw"]["bus"], s["bus"]["plant"]["bus"]      # a full queue (a stalled node) is counted twice
     assert fsw["rx_dropped"] == plant["tx_dropped"] and plant["rx_dropped"] == fsw["tx_dropped"]

@@ -119,3 +119,37 @@ def test_a_realtime_flight_reports_the_plants_loop_like_the_fsws(tmp_path):
     for node in ("fsw", "plant"):
         rec = json.loads((tmp_path / f"{node}.settings.json").read_text())
         assert rec["mode"] == "realtime" and rec["rate_hz"] == 1000.0       # one record per node, one file
+
+
+def test_the_topology_places_and_prioritises_and_names_a_bad_entry(tmp_path):
+    """link/data/topology.toml: the bus and the two nodes come first on a busy machine
+    (negative nice), their helpers do not; a bad value is named."""
+    from link.errors import DataFileError
+    from tools.system.topology import TOPOLOGY_FILE, load_topology
+
+    t = load_topology()
+    assert t.interface == "hmw_ipc" and t.bus_log == "can.log"
+    assert all(t[n].nice < 0 for n in ("hub", "plant", "fsw", "record"))
+    assert t["fsw"].realtime_priority("realtime", True) > t["plant"].realtime_priority("realtime", True) > 0
+    assert t["fsw"].realtime_priority("lockstep", True) is None
+    bad = tmp_path / "topology.toml"
+    bad.write_text(TOPOLOGY_FILE.read_text().replace("nice = -10", "nice = -30", 1))
+    with pytest.raises(DataFileError, match="process.hub.nice"):
+        load_topology(bad)
+
+
+def test_a_helper_goes_back_to_the_launchers_niceness():
+    """become_background: a node's helper (telemetry, log writer) runs at the niceness of
+    `hmw run` (HMW_BASE_NICE), never below the one it has; in a child 3 above ours."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os; os.nice(3); from link.runtime.rt import become_background; "
+            "become_background(); print(os.getpriority(os.PRIO_PROCESS, 0))")
+    ours = os.getpriority(os.PRIO_PROCESS, 0)
+    for base in (ours + 5, ours + 1):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                             env={**os.environ, "HMW_BASE_NICE": str(base)})
+        assert out.returncode == 0, out.stderr
+        assert int(out.stdout) == max(base, ours + 3)

@@ -1,5 +1,7 @@
 """The vehicle file: loads, and refuses bad data naming the field."""
 
+import importlib.metadata
+import json
 import math
 import re
 
@@ -54,3 +56,20 @@ def test_syntax_error_and_missing_file(tmp_path):
     bad.write_bytes(b"\x1f\x8b schema = 1\n")            # found by hmw fuzz: not UTF-8 at all
     with pytest.raises(DataFileError, match="encoding"):
         load_vehicle(bad)
+
+
+def test_the_air_density_is_ambiances_memoised_or_not(tmp_path, monkeypatch):
+    """load_vehicle's density is ambiance's US Standard Atmosphere 1976 value, read from the
+    memo when there is one, recomputed when the memo is missing or damaged."""
+    from ambiance import Atmosphere
+
+    import link.model.vehicle as vd
+
+    monkeypatch.setattr(vd, "_ATMOSPHERE_MEMO", tmp_path / "atmosphere.json")
+    want = float(Atmosphere(25_000.0).density[0])
+    assert vd.air_density(25_000.0) == want                       # computed, then memoised
+    assert json.loads((tmp_path / "atmosphere.json").read_text()) == {
+        f"ambiance {importlib.metadata.version('ambiance')}: 25000.0": want}
+    (tmp_path / "atmosphere.json").write_text("{not json")
+    assert vd.air_density(25_000.0) == want                       # a damaged memo: recomputed
+    assert vd.air_density(30_000.0) == float(Atmosphere(30_000.0).density[0])

@@ -244,7 +244,7 @@ def _decimate(entity: str, ticks, t, values, wall):
 
 
 def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
-    from link.runtime.rt import return_large_allocations
+    from link.runtime.rt import back_to_base_nice, return_large_allocations
 
     return_large_allocations()
     os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(1 << 20))
@@ -253,6 +253,7 @@ def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
         signal.signal(sig, lambda *_: setattr(rec, "stop_requested", True))
     if ready_file is not None:
         ready_file.write_text("{}")
+    back_to_base_nice()                  # started before others (the first tick waits for it); now in the background
     rec.run()
     print(f"hmw record: {rec.sent['fsw']} FSW rows, {rec.sent['plant']} plant rows"
           + (f", {rec.lost} rows the rings overwrote first" if any(rec.lost.values()) else "")

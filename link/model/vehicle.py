@@ -9,13 +9,14 @@ compiled kernels of both sides read (``link.model.aero`` evaluates the coefficie
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from dataclasses import dataclass
-from importlib import resources
+from importlib import metadata, resources
 from pathlib import Path
 
 import numpy as np
-from ambiance import Atmosphere
 
 from link.errors import DataFileError
 from link.model.toml_file import load_toml
@@ -145,6 +146,34 @@ def _matrix(doc: dict, key: str, source: str) -> np.ndarray:
     return m
 
 
+_ATMOSPHERE_MEMO = Path(__file__).resolve().parents[2] / ".numba-cache" / "atmosphere.json"
+
+
+def air_density(altitude_m: float) -> float:
+    """The US Standard Atmosphere 1976 density at ``altitude_m`` (ambiance), memoised on
+    disk per ambiance version: importing ambiance imports scipy.optimize, 0.2-0.8 s of
+    every node's start-up for one number. A memo that cannot be read or written is
+    recomputed; the value is ambiance's either way."""
+    key = f"ambiance {metadata.version('ambiance')}: {altitude_m!r}"
+    try:
+        memo = json.loads(_ATMOSPHERE_MEMO.read_text())
+        if isinstance(memo.get(key), float):
+            return memo[key]
+    except (OSError, ValueError, AttributeError):
+        memo = {}
+    from ambiance import Atmosphere
+
+    density = float(Atmosphere(altitude_m).density[0])
+    try:
+        _ATMOSPHERE_MEMO.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _ATMOSPHERE_MEMO.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({**(memo if isinstance(memo, dict) else {}), key: density}))
+        tmp.replace(_ATMOSPHERE_MEMO)
+    except OSError:
+        pass
+    return density
+
+
 def load_vehicle(path: str | Path | None = None) -> VehicleData:
     """Read and check a vehicle file; raises DataFileError naming the field."""
     path = Path(path) if path is not None else DEFAULT_VEHICLE_FILE
@@ -155,7 +184,7 @@ def load_vehicle(path: str | Path | None = None) -> VehicleData:
         raise DataFileError(source, "wing.span_max_m", "must be larger than wing.span_min_m")
     if 2.0 * s["mass_each_kg"] >= s["total_kg"]:
         raise DataFileError(source, "wing.mass_each_kg", "two wings outweigh the whole vehicle")
-    density = float(Atmosphere(s["altitude_m"]).density[0])
+    density = air_density(s["altitude_m"])
     deg = math.pi / 180.0
     return VehicleData(
         altitude_m=s["altitude_m"],

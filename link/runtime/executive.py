@@ -135,8 +135,8 @@ class Executive:
                 self.deadline_misses += 1
                 if self.on_slip is not None and (self.ticks == 0 or self.lateness_ns[(self.ticks - 1) % self.capacity] < period):
                     self.on_slip(k, 0)       # once per episode of lateness
-            elif late >= period:             # slipped: skip the deadlines already past
-                skipped = late // period
+            elif late >= period:             # slipped: skip the deadlines already past (none beyond the last)
+                skipped = min(late // period, n_ticks - k)
                 self.deadline_misses += skipped
                 if self.on_slip is not None:
                     self.on_slip(k, skipped)

@@ -96,16 +96,19 @@ def die_with_parent() -> None:
 
 
 ALLOWED_CPUS_ENV = "HMW_ALLOWED_CPUS"    # set by `hmw run`: the CPUs of the flight (a user's taskset)
+BASE_NICE_ENV = "HMW_BASE_NICE"          # set by `hmw run`: its own niceness, which helper processes go back to
 
 
 def become_background(node_cpus: set[int] | None = None) -> None:
-    """A helper process of a real-time node (telemetry): default policy, off the node's CPU
-    (``node_cpus``, else the CPUs it inherited) when the flight has another (``HMW_ALLOWED_CPUS``
-    from `hmw run`, else all), so it never takes time from the loop it serves."""
+    """A helper process (or thread) of a real-time node (telemetry, log writer): default
+    policy, the launcher's niceness (``HMW_BASE_NICE``), off the node's CPU (``node_cpus``,
+    else the CPUs it inherited) when the flight has another (``HMW_ALLOWED_CPUS`` from
+    `hmw run`, else all), so it never takes time from the loop it serves."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
+    back_to_base_nice()
     try:
         mine = set(node_cpus) if node_cpus else os.sched_getaffinity(0)
         allowed = {int(c) for c in os.environ.get(ALLOWED_CPUS_ENV, "").split(",") if c.strip().isdigit()}
@@ -114,6 +117,18 @@ def become_background(node_cpus: set[int] | None = None) -> None:
             os.sched_setaffinity(0, others)
     except OSError:
         pass
+
+
+def back_to_base_nice() -> None:
+    """The niceness of `hmw run` (``HMW_BASE_NICE``), never below the present one: a
+    process started at a lower niceness (topology: the nodes, the recorder's start) goes
+    back once what the flight waits for is done, and its helpers do not inherit it."""
+    base = os.environ.get(BASE_NICE_ENV, "")
+    if base.lstrip("-").isdigit():
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, max(int(base), os.getpriority(os.PRIO_PROCESS, 0)))
+        except OSError:
+            pass
 
 
 def process_start_monotonic() -> float:

@@ -294,6 +294,12 @@ class IpcBus(can.BusABC):
         if self._is_shutdown:
             raise can.CanOperationError("hmw_ipc: the bus is shut down")
         deadline = None if timeout is None else time.monotonic() + timeout
+        if self._require_tap:                # a node waiting on its peer learns the log is gone, too
+            now = time.monotonic()
+            if now >= self._next_scan:
+                self._scan(now)
+            if not self._taps:
+                raise can.CanOperationError("hmw_ipc: no bus log tap on the channel")
         while True:
             try:
                 n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)

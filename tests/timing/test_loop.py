@@ -60,6 +60,19 @@ def test_slow_tick_is_a_slip_and_the_phase_recovers(bounds):
     assert np.median(after) < bounds["recovered_lateness_us"]
 
 
+def test_a_slip_past_the_last_tick_counts_only_the_deadlines_of_the_flight():
+    """A slow tick two before the end: the deadlines it makes miss stop at the flight's
+    last one (a slip of 5 periods there used to count 5, ticks + misses > n)."""
+    calls = []
+    ex = _executive(calls)
+    n = 200
+    ex.slow_tick_at, ex.slow_tick_ns = n - 3, 5_500_000       # tick 197 ends 5.5 ms late
+    assert ex.run_realtime(time.monotonic_ns() + 5_000_000, n)
+    assert ex.ticks + ex.deadline_misses == n                # not n + 3
+    ran = {k for k, _ in calls}
+    assert n - 3 in ran and not {n - 2, n - 1} & ran
+
+
 def test_group_that_raises_is_counted_and_the_loop_goes_on():
     errors = []
     boom = RateGroup("boom", 2, lambda k: 1 / 0)

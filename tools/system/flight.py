@@ -29,7 +29,7 @@ from tools.system.topology import load_topology
 from link.runtime.faults import for_node
 from link.wire.protocol import LOCKSTEP_TIMEOUT_S
 from link.runtime.ring import Ring, ring_name
-from link.runtime.rt import ALLOWED_CPUS_ENV, die_with_parent, process_start_monotonic
+from link.runtime.rt import ALLOWED_CPUS_ENV, BASE_NICE_ENV, die_with_parent, process_start_monotonic
 from link.model.scenarios import resolve_case
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
@@ -121,8 +121,15 @@ class Flight:
         pin = mode == "lockstep" or name == "record" or self.spec.rt     # --no-rt: the nodes go unpinned
         cpus = (lambda avail: TOPOLOGY[name].cpus(mode, avail)) if pin and name in TOPOLOGY.processes else None
 
+        nice = TOPOLOGY[name].nice if name in TOPOLOGY.processes else 0
+
         def child_setup():
             die_with_parent()
+            if nice:
+                try:
+                    os.nice(nice)
+                except OSError:            # no CAP_SYS_NICE for a negative one: as it is
+                    pass
             placed = cpus(os.sched_getaffinity(0)) if cpus is not None else None
             if placed:
                 try:
@@ -131,7 +138,8 @@ class Flight:
                     pass
 
         # the CPUs this flight may use (the user's taskset), for helper processes placing themselves
-        env = {**os.environ, ALLOWED_CPUS_ENV: ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))}
+        env = {**os.environ, ALLOWED_CPUS_ENV: ",".join(str(c) for c in sorted(os.sched_getaffinity(0))),
+               BASE_NICE_ENV: str(os.getpriority(os.PRIO_PROCESS, 0))}
         p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=log, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, preexec_fn=child_setup, cwd=os.getcwd(), env=env)
         log.close()

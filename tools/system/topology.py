@@ -23,6 +23,7 @@ class Process:
     role: str
     cpu: dict[str, str]          # mode -> first | last | all | others
     priority: int                # SCHED_FIFO in realtime; 0: the default scheduler
+    nice: int = 0                # niceness added to the launcher's, both modes (a node's helpers go back)
 
     def cpus(self, mode: str, avail: set[int] | list[int], node_cpus: set[int] | None = None) -> list[int] | None:
         """The CPUs of this process among ``avail`` (None: no pinning)."""
@@ -66,9 +67,12 @@ def load_topology(path: Path | None = None) -> Topology:
         prio = p.get("priority", 0)
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
             raise DataFileError(src, f"{where}.priority", f"expected 0-99, got {prio!r}")
-        procs[name] = Process(name, str(p.get("role", "")), dict(cpu), prio)
+        nice = p.get("nice", 0)
+        if isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19:
+            raise DataFileError(src, f"{where}.nice", f"expected -20 to 19, got {nice!r}")
+        procs[name] = Process(name, str(p.get("role", "")), dict(cpu), prio, nice)
     for need in ("hub", "plant", "fsw", "record"):
         if need not in procs:
             raise DataFileError(src, f"process.{need}", "missing")
     bus = doc.get("bus", {})
-    return Topology(str(bus.get("interface", "remote")), str(bus.get("log", "can.log")), procs)
+    return Topology(str(bus.get("interface", "hmw_ipc")), str(bus.get("log", "can.log")), procs)
