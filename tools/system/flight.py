@@ -81,7 +81,10 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
                   duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject))
     proc = TOPOLOGY[node]
     common["realtime_priority"] = proc.realtime_priority(spec.mode, spec.rt)
-    common["cpus"] = proc.cpus(spec.mode, os.sched_getaffinity(0)) if common["realtime_priority"] else None
+    # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
+    # in lockstep the two would otherwise import and compile on the one CPU they fly on
+    pinned = spec.mode == "lockstep" or spec.rt                      # --no-rt: the nodes go unpinned
+    common["cpus"] = proc.cpus(spec.mode, os.sched_getaffinity(0)) if pinned else None
     if node == "plant":
         rec = PlantSettings(**common, uncertainty=spec.uncertainty, seed=spec.seed, servo_wn_rad_s=spec.servo_wn_rad_s,
                             servo_rate_deg_s=spec.servo_rate_deg_s)
@@ -118,7 +121,8 @@ class Flight:
     def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "a" if append_log else "w")
         mode = self.spec.mode
-        pin = mode == "lockstep" or name == "record" or self.spec.rt     # --no-rt: the nodes go unpinned
+        # the nodes pin themselves after their start-up (their settings' cpus); the others here
+        pin = name not in ("plant", "fsw") and (mode == "lockstep" or name == "record" or self.spec.rt)
         cpus = (lambda avail: TOPOLOGY[name].cpus(mode, avail)) if pin and name in TOPOLOGY.processes else None
 
         nice = TOPOLOGY[name].nice if name in TOPOLOGY.processes else 0
