@@ -46,6 +46,14 @@ LAW_STATE_DTYPE = np.dtype([
     ("cmd_hist", "f8", (N_DELAY_SLOTS,)), ("cmu_hist", "f8", (N_DELAY_SLOTS,)),
     ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"),
     ("r_alpha_hat", "f8"), ("r_omega_hat", "f8"),
+    # Flight law, F9: the elevator-effectiveness estimate theta_hat (share of the model's
+    # g1), the regressor's replica of the pitch observer (e, d, r), the high-pass filters'
+    # low-pass states of the regressor and of the target, the probe's phase, the lock-in's
+    # demodulated regressor and target (cos, sin parts), the hold after a (re)start (s).
+    ("theta_hat", "f8"), ("est_e", "f8"), ("est_d", "f8"), ("est_r", "f8"),
+    ("est_phi_lp", "f8"), ("est_phi_lpd", "f8"), ("est_y_lp", "f8"), ("est_y_lpd", "f8"),
+    ("probe_phase", "f8"), ("est_phi_c", "f8"), ("est_phi_s", "f8"), ("est_y_c", "f8"), ("est_y_s", "f8"),
+    ("est_hold", "f8"),
 ])
 LAW_OUTPUTS_DTYPE = np.dtype([
     ("delta_cmd", "f8"), ("omega_zc", "f8"), ("omega_zd", "f8"), ("omega_zd_dot", "f8"),
@@ -54,7 +62,7 @@ LAW_OUTPUTS_DTYPE = np.dtype([
     # Flight law only (0 in the paper law): compensating signals, the servo model's
     # predicted deflection, the unlimited command.
     ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"), ("delta_model", "f8"),
-    ("delta_demand", "f8"),
+    ("delta_demand", "f8"), ("theta_hat", "f8"),
 ])
 
 FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
@@ -278,6 +286,76 @@ def tracking_filter(q, q_dot, target, wn, magnitude_limit, rate_limit, dt):
 
 
 @njit(cache=True, error_model="numpy")
+def high_pass(x, lp, lpd, wn, dt):
+    """One step of dt of the second-order high-pass x - L(x), L a critically damped
+    low-pass at wn (lp'' = wn^2 (x - lp) - 2 wn lp'). Returns (x - lp, lp, lpd) with lp, lpd
+    advanced; started at lp = x, lpd = 0 it starts at zero (no step at engagement)."""
+    y = x - lp
+    lpd_next = lpd + dt * (wn * wn * y - 2.0 * wn * lpd)
+    return y, lp + dt * lpd, lpd_next
+
+
+@njit(cache=True, error_model="numpy")
+def effectiveness_update(p, state, g1_model_delta, d_omega_hat, in_layer, dt):
+    """F9: one step of the projection-bounded, normalised gradient estimator of theta, the
+    elevator effectiveness as a share of the onboard model's g1 (docs/control.md).
+    Regressor phi = H T[g1_model delta] (T: the pitch observer's own linear response from an
+    unmodelled pitch acceleration to d_omega_hat, run on a replica; H: high-pass at
+    FLT_EST_WH, which removes the slow disturbances); target
+    y = H[d_omega_hat + theta_hat T[g1_model delta]] = H T[omega' - f_omega], about theta phi.
+    Both are demodulated at the probe's frequency wp (a lock-in: Phi = LPF[phi e^(-j wp t)],
+    Y likewise, low-pass at EST_DEMOD_W), so the estimate rests on the probe's line and not
+    on the loop's broadband response to sensor noise:
+        epsilon = Y - theta_hat Phi,  theta_hat' = gamma Re(epsilon Phi*) / (nu + |Phi|^2),
+    held (lock-in included) while the pitch observer is outside its linear layer (in_layer
+    false) and for FLT_EST_HOLD after a (re)start, projected onto [FLT_EST_MIN,
+    FLT_EST_MAX]. Writes the advanced filters to ``state``; returns theta_hat's next value."""
+    w = p.obs_w
+    # Replica of the observer's linear dynamics (F8 inside the layer), input g1_model delta.
+    e, d, r = state.est_e, state.est_d, state.est_r
+    state.est_e = e + dt * (g1_model_delta - d - 3.0 * w * e)
+    state.est_d = d + dt * (3.0 * w * w * e + r)
+    state.est_r = r + dt * (w * w * w * e)
+    theta = state.theta_hat
+    phi, state.est_phi_lp, state.est_phi_lpd = high_pass(d, state.est_phi_lp, state.est_phi_lpd, p.est_wh, dt)
+    # d_omega_hat + theta_hat T[g1_model delta] = T[omega' - f_omega]: what the observer
+    # would hold with no elevator term at all, whatever theta_hat it was run with.
+    y, state.est_y_lp, state.est_y_lpd = high_pass(d_omega_hat + theta * d, state.est_y_lp, state.est_y_lpd,
+                                                   p.est_wh, dt)
+    if state.est_hold > 0.0:     # after a (re)start: the filters settle, nothing is learnt
+        state.est_hold -= dt
+        return theta
+    if not in_layer:
+        return theta
+    c, sn = math.cos(state.probe_phase), math.sin(state.probe_phase)
+    k = dt * EST_DEMOD_W
+    state.est_phi_c += k * (phi * c - state.est_phi_c)
+    state.est_phi_s += k * (phi * sn - state.est_phi_s)
+    state.est_y_c += k * (y * c - state.est_y_c)
+    state.est_y_s += k * (y * sn - state.est_y_s)
+    if p.est_gain > 0.0:
+        pc, ps = state.est_phi_c, state.est_phi_s
+        ec, es = state.est_y_c - theta * pc, state.est_y_s - theta * ps     # the lock-in's error
+        theta += dt * p.est_gain * (pc * ec + ps * es) / (p.est_nu + pc * pc + ps * ps)
+        theta = p.est_min if theta < p.est_min else (p.est_max if theta > p.est_max else theta)
+    return theta
+
+
+EST_DEMOD_W = 0.3   # rad/s: low-pass of the lock-in's products (F9)
+
+
+@njit(cache=True, error_model="numpy")
+def probe_signal(p, state, dt):
+    """F9: the probe added to the elevator command, FLT_PRB_AMP sin(phase), and the phase
+    advanced by FLT_PRB_W dt (kept in [0, 2 pi)). Off (0) while the estimator is off."""
+    value = p.prb_amp * math.sin(state.probe_phase) if p.est_gain > 0.0 else 0.0
+    phase = state.probe_phase + p.prb_w * dt
+    if phase >= 2.0 * math.pi:
+        phase -= 2.0 * math.pi
+    return value, phase
+
+
+@njit(cache=True, error_model="numpy")
 def flight_reset(p, state, inp):
     """Bumpless (re-)start from the measured state and the deflection the actuator holds:
     observers at the measurement; the pitch-rate command filters at the measured rate; the
@@ -310,6 +388,14 @@ def flight_reset(p, state, inp):
     state.xi2 = 0.0
     state.xi1s = 0.0
     state.xi2s = 0.0
+    # F9: what was learnt about the elevator survives a restart (a bus outage, FAILSAFE);
+    # an estimate outside its bounds (the zeroed record at start, a non-finite value) is
+    # replaced by FLT_EST_INIT. Its filters restart at rest on the first step.
+    if not (p.est_min <= state.theta_hat <= p.est_max):
+        state.theta_hat = p.est_min if p.est_init < p.est_min else (p.est_max if p.est_init > p.est_max else p.est_init)
+    state.probe_phase = 0.0
+    state.est_phi_c = state.est_phi_s = state.est_y_c = state.est_y_s = 0.0
+    state.est_hold = p.est_hold
     state.initialized = 0
 
 
@@ -332,12 +418,24 @@ def flight_step(p, veh, state, inp, out):
         flight_reset(p, state, inp)
     f_alpha, f_omega, g1_model = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega,
                                                inp.delta, inp.chi1, inp.chi2)
-    # F0: the elevator effectiveness the law designs with (FLT_G1_SCALE of the model's); the
-    # rest of the model's g1 delta goes to the pitch observer like any other model error.
-    g1 = p.g1_scale * g1_model
-    f_omega += (g1_model - g1) * inp.delta
+    # F9: the estimated effectiveness theta_hat g1_model, what the observer predicts with
+    # (f_omega + g1 delta below is f_model + theta_hat g1_model delta).
+    theta_hat = state.theta_hat
+    g1_hat_model = theta_hat * g1_model
+    # F0: the elevator effectiveness the law designs with (FLT_G1_SCALE of the estimate); the
+    # rest of the estimate's g1 delta goes to the pitch observer like any other model error.
+    g1 = p.g1_scale * g1_hat_model
+    f_omega += (g1_hat_model - g1) * inp.delta
     if first:
         state.d_omega_hat = -(f_omega + g1 * inp.delta)     # bumpless: first command = held deflection
+        # F9's filters at rest on the present signals (no step through the high-passes).
+        state.est_e = 0.0
+        state.est_d = g1_model * inp.delta
+        state.est_r = 0.0
+        state.est_phi_lp = state.est_d
+        state.est_phi_lpd = 0.0
+        state.est_y_lp = state.d_omega_hat + state.theta_hat * state.est_d
+        state.est_y_lpd = 0.0
         state.initialized = 1
     d_alpha_hat = state.d_alpha_hat
     d_omega_hat = state.d_omega_hat
@@ -370,8 +468,11 @@ def flight_step(p, veh, state, inp, out):
     delta_f, delta_f_dot = tracking_filter(state.delta_f, state.delta_f_dot, delta_demand, p.wfe,
                                            p.srv_limit, p.srv_rate, dt)
     dfu, dfu_dot = tracking_filter(state.dfu, state.dfu_dot, delta_demand, p.wfe, UNLIMITED, UNLIMITED, dt)
-    delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot, p.srv_limit)
-    cmd_unlimited = dfu + p.lead * lag_s * dfu_dot
+    # F9: the probe rides on both commands (the servo models see it, so the compensating
+    # signals take the pitch response it causes out of the tracking errors).
+    probe, probe_phase_next = probe_signal(p, state, dt)
+    delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot + probe, p.srv_limit)
+    cmd_unlimited = dfu + p.lead * lag_s * dfu_dot + probe
     # F6: the onboard servo model, driven by each command as the servo receives it (after
     # the transport delay): what the elevator will do, and what it would do unlimited.
     delta_model = state.srv_delta
@@ -406,9 +507,14 @@ def flight_step(p, veh, state, inp, out):
     d_omega_hat_next = d_omega_hat + dt * (idw + state.r_omega_hat)
     r_omega_hat = state.r_omega_hat + dt * irw
 
+    # F9: the effectiveness estimate, on the achieved deflection and the pitch observer's
+    # disturbance estimate; held outside the observer's linear layer.
+    in_layer = abs(inp.omega - state.omega_hat) < p.eps_w
+    theta_next = effectiveness_update(p, state, g1_model * inp.delta, d_omega_hat, in_layer, dt)
+
     if fault == FAULT_NONE and not math.isfinite(
             delta_cmd + alpha_hat + d_alpha_hat_next + r_alpha_hat + omega_hat + d_omega_hat_next
-            + r_omega_hat + wzd_next + wzd_dot_next + wzu_next + wzu_dot_next + xi1l + xi1s + xi2l
+            + r_omega_hat + theta_next + wzd_next + wzd_dot_next + wzu_next + wzu_dot_next + xi1l + xi1s + xi2l
             + xi2s + srv_delta + srv_rate + sru + sru_rate + dfu + dfu_dot + delta_f + delta_f_dot):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
@@ -423,6 +529,8 @@ def flight_step(p, veh, state, inp, out):
         state.omega_hat = omega_hat
         state.d_omega_hat = d_omega_hat_next
         state.r_omega_hat = r_omega_hat
+        state.theta_hat = theta_next
+        state.probe_phase = probe_phase_next
         state.omega_zd = wzd_next
         state.omega_zd_dot = wzd_dot_next
         state.wzu = wzu_next
@@ -441,14 +549,17 @@ def flight_step(p, veh, state, inp, out):
         state.xi2s = xi2s
         _push(state.cmd_hist, delta_cmd)
         _push(state.cmu_hist, cmd_unlimited)
-    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
-                  f_alpha, f_omega, g1)
+    # The pitch disturbance reported is the lumped d_omega of Eq. 28, i.e. against the nominal
+    # model's g1: the observer's estimate plus the effectiveness error it no longer carries.
+    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat,
+                  d_omega_hat + (theta_hat - 1.0) * g1_model * inp.delta, f_alpha, f_omega, g1)
     out.xi1 = xi1
     out.xi2 = xi2
     out.xi1s = xi1s_now
     out.xi2s = xi2s_now
     out.delta_model = delta_model
     out.delta_demand = delta_demand
+    out.theta_hat = theta_hat
 
 
 @njit(cache=True, error_model="numpy")

@@ -79,6 +79,16 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FLT_EPS_A", 0.002, "rad", 1e-6, 1.0, "alpha observer: layer of the homogeneous terms"),
     ParamSpec("FLT_EPS_W", 0.02, "rad/s", 1e-6, 10.0, "pitch-rate observer: layer of the homogeneous terms"),
     ParamSpec("FLT_RATE_USE", 0.9, "1", 0.1, 1.0, "share of the elevator rate limit the law plans with"),
+    # Flight law, F9: online estimate of the elevator effectiveness (docs/control.md).
+    ParamSpec("FLT_EST_GAIN", 1.0, "1/s", 0.0, 100.0, "effectiveness estimator: adaptation gain gamma (0: frozen at FLT_EST_INIT)"),
+    ParamSpec("FLT_EST_WH", 6.0, "rad/s", 1.0, 200.0, "effectiveness estimator: high-pass corner of regressor and target"),
+    ParamSpec("FLT_EST_NU", 2.5e-5, "rad^2/s^4", 1e-8, 10.0, "effectiveness estimator: excitation floor of the normalisation"),
+    ParamSpec("FLT_EST_MIN", 0.5, "1", 0.1, 1.0, "effectiveness estimator: lower projection bound (share of the model's g1)"),
+    ParamSpec("FLT_EST_MAX", 1.6, "1", 1.0, 5.0, "effectiveness estimator: upper projection bound"),
+    ParamSpec("FLT_EST_HOLD", 0.5, "s", 0.0, 10.0, "effectiveness estimator: hold after a (re)start (its filters settle)"),
+    ParamSpec("FLT_PRB_AMP", 0.1, "deg", 0.0, 2.0, "effectiveness estimator: probe amplitude on the elevator command"),
+    ParamSpec("FLT_PRB_W", 30.0, "rad/s", 1.0, 300.0, "effectiveness estimator: probe frequency"),
+    ParamSpec("FLT_EST_INIT", 1.0, "1", 0.1, 5.0, "effectiveness estimate at start (and the frozen value)"),
     ParamSpec("FLT_DELAY_TK", 1.0, "ticks", 0.0, 4.0, "transport delay of the elevator command, in control ticks"),
     # Morph manager.
     ParamSpec("MRPH_TS", 8.0, "s", 0.5, 100.0, "morph duration Ts of chi = t / Ts"),
@@ -145,6 +155,8 @@ LAW_PARAMS_DTYPE = np.dtype([
     # The onboard actuator model (nominal elevator servo of the vehicle file).
     ("srv_wn", "f8"), ("srv_zeta", "f8"), ("srv_rate", "f8"), ("srv_limit", "f8"),
     ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"), ("lam1", "f8"), ("lam2", "f8"),
+    ("est_gain", "f8"), ("est_wh", "f8"), ("est_nu", "f8"), ("est_min", "f8"), ("est_max", "f8"),
+    ("est_init", "f8"), ("prb_amp", "f8"), ("prb_w", "f8"), ("est_hold", "f8"),
 ])
 
 _RECORD_MAP = {
@@ -155,6 +167,9 @@ _RECORD_MAP = {
     "g1_min": "CTL_G1_MIN",
     "k1f": "FLT_K1", "k2f": "FLT_K2", "l1f": "FLT_L1", "l2f": "FLT_L2", "wf": "FLT_WF",
     "q_max": "FLT_Q_MAX", "qd_max": "FLT_QD_MAX", "obs_w": "FLT_OBS_W", "eps_a": "FLT_EPS_A", "eps_w": "FLT_EPS_W", "wfe": "FLT_WFE", "lead": "FLT_LEAD", "g1_scale": "FLT_G1_SCALE", "lam1": "FLT_LAM1", "lam2": "FLT_LAM2",
+    "est_gain": "FLT_EST_GAIN", "est_wh": "FLT_EST_WH", "est_nu": "FLT_EST_NU", "est_min": "FLT_EST_MIN",
+    "est_max": "FLT_EST_MAX", "est_init": "FLT_EST_INIT",
+    "prb_w": "FLT_PRB_W", "est_hold": "FLT_EST_HOLD",
 }
 LAW_MODES = {"paper": 0, "flight": 1}
 
@@ -168,6 +183,7 @@ def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
     r["delta_limit"] = math.radians(params["CTL_DLT_LIM"])
     r["mode"] = int(params["CTL_MODE"])
     r["delay_ticks"] = int(round(params["FLT_DELAY_TK"]))
+    r["prb_amp"] = math.radians(params["FLT_PRB_AMP"])
     r["srv_wn"] = vehicle.elevator_wn_rad_s
     r["srv_zeta"] = vehicle.elevator_zeta
     r["srv_rate"] = params["FLT_RATE_USE"] * vehicle.elevator_rate_limit_rad_s

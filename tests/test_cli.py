@@ -91,7 +91,7 @@ _OPTIONS = ["--scenario", "--case", "--mode", "--rate", "--duration", "--inject"
             "--servo-wn", "--servo-rate", "--controller", "--mavlink", "--sysid", "--stuck-samples", "--out",
             "--rerun", "--campaign", "--run", "--jobs", "--runs", "--workers", "--scheduler", "--config",
             "--target", "--seconds", "--json", "--port", "--channel", "--sim-rate", "--hub-port", "--phase-us",
-            "--dispersion", "--vehicle", "--law", "--param", "--realistic", "--quiet", "--no-rt", "--no-figures", "--nope", "-x"]
+            "--dispersion", "--vehicle", "--law", "--param", "--estimate", "--realistic", "--quiet", "--no-rt", "--no-figures", "--nope", "-x"]
 _VALUES = st.one_of(st.sampled_from(["", "0", "-1", "7", "1e400", "nan", "inf", "-0.5", "all", "1,9", "a-file",
                                      "a-file/x", "udpout:10.0.0.1:1", "udpout:127.0.0.1:99999", "connect", "paper",
                                      "FLT_K1=3", "FLT_K1=nan", "CTL_MODE=0.5",

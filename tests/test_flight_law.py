@@ -9,18 +9,56 @@ from tools.margins import margins_table
 from tools.offline import RunSpec, run
 
 
+def _meets_targets(m):
+    return m.gain_margin_db >= 6.0 and m.phase_margin_deg >= 45.0 and m.delay_margin_ms >= 20.0
+
+
 def test_margins_at_nominal_conditions_meet_the_budget():
     """Loop broken at the elevator command, chi = 0 and 1, nominal aerodynamics: gain
-    >= 6 dB, phase >= 45 deg, delay >= 20 ms; at +-40 % the closed loop stays stable
-    (its margins there are reported by hmw margins, docs/control.md)."""
+    >= 6 dB, phase >= 45 deg, delay >= 20 ms; at +-40 % the closed loop stays stable.
+    With the effectiveness estimate frozen at the nominal model (what the law holds before
+    it has learnt anything) the +-40 % conditions miss the gain-margin target: the estimate
+    (F9) is what meets it (next test)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows, _ = margins_table("fixed-time")
+        rows, _ = margins_table("fixed-time", estimate="nominal")
     for m in rows:
         assert m.closed_loop_stable, m
+        assert m.theta_hat == 1.0
         if m.uncertainty == 0.0:
-            assert m.gain_margin_db >= 6.0 and m.phase_margin_deg >= 45.0 and m.delay_margin_ms >= 20.0, m
+            assert _meets_targets(m), m
             assert 5.0 < m.crossover_rad_s < 40.0, m       # well below the 80 rad/s servo
+        else:
+            assert m.gain_margin_db < 6.0, m
+
+
+def test_margins_at_the_converged_effectiveness_estimate_meet_the_targets_everywhere():
+    """Each condition flown 20 s (realistic, Scenario 2's disturbances), the loop linearised
+    at the estimate the flight ended with: every target at chi 0 and 1, u 0 and +-40 %."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows, _ = margins_table("fixed-time", estimate="converged")
+    for m in rows:
+        assert m.closed_loop_stable and _meets_targets(m), m
+        assert abs(m.theta_hat - (1.0 + m.uncertainty)) < 0.07, m
+
+
+@pytest.mark.parametrize("u", [0.4, -0.4])
+def test_effectiveness_estimate_learns_the_elevator_and_rests_on_the_probe(u):
+    """F9: in 10 s of Scenario 2 the estimate reaches the true effectiveness 1 + u (the
+    onboard model's g1 is nominal); the tracking targets hold meanwhile. Without the probe
+    at +40 % it learns nothing (the loop's own elevator activity is no usable excitation);
+    with its upper bound at 1.2 the projection holds it there."""
+    r = run(RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=u, realistic=True, duration_s=10.0))
+    assert abs(r.law_state["theta_hat"] - (1.0 + u)) < 0.06
+    assert not r.metrics["lost"] and r.metrics["rms_err_deg"] <= 0.05, r.metrics
+    if u > 0:
+        quiet = run(RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=u, realistic=True,
+                            duration_s=10.0, params={"FLT_PRB_AMP": 0.0}))
+        assert abs(quiet.law_state["theta_hat"] - 1.0) < 0.05
+        capped = run(RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=u, realistic=True,
+                             duration_s=10.0, params={"FLT_EST_MAX": 1.2}))
+        assert capped.law_state["theta_hat"] == pytest.approx(1.2, abs=1e-12)
 
 
 def test_paper_law_loop_has_no_margin_on_the_vehicle_servo():

@@ -185,6 +185,28 @@ def test_flight_law_first_command_is_the_held_deflection():
     assert c.outputs[0]["delta_cmd"] == pytest.approx(math.radians(3.0), abs=1e-9)
 
 
+def test_flight_law_restart_keeps_the_effectiveness_estimate():
+    """F9: a restart (bus outage, FAILSAFE) keeps what was learnt; a non-finite estimate is
+    replaced by FLT_EST_INIT; with FLT_EST_GAIN = 0 the estimate never moves."""
+    c = _controller(law="flight")
+    c.step()
+    assert c.outputs[0]["theta_hat"] == 1.0
+    c.state[0]["theta_hat"] = 1.3
+    c.reset()
+    c.step()
+    assert c.outputs[0]["theta_hat"] == 1.3
+    c.state[0]["theta_hat"] = float("nan")
+    c.reset()
+    c.step()
+    assert c.outputs[0]["theta_hat"] == 1.0
+    frozen = AttitudeController(VEH, ParameterSet({"FLT_EST_GAIN": 0.0, "FLT_EST_INIT": 0.7, "FLT_EST_HOLD": 0.0}))
+    frozen.inputs[0] = c.inputs[0]
+    for k in range(2000):
+        frozen.inputs[0]["delta"] = math.radians(6.0 + 0.5 * math.sin(30e-3 * k))
+        frozen.step()
+    assert frozen.outputs[0]["theta_hat"] == 0.7
+
+
 def test_flight_law_commands_respect_the_servo_limits():
     """A demand far beyond the travel: the command stays within the travel and moves no
     faster than the servo can follow, while the unlimited demand is beyond the travel."""

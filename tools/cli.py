@@ -139,17 +139,25 @@ def cmd_margins(args) -> int:
 
     out = out_dir(args.out if args.out else _timestamp_dir("margins-"))
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")        # python-control's notes on its numerics
-        rows, loops = margins_table(args.controller, rate_hz=args.rate, **servo)
-    print(f"{'chi':>4} {'u':>5} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} {'w180 rad/s':>10} {'closed loop':>12}")
-    for m in rows:
-        print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.gain_margin_db:>7.1f} {m.phase_margin_deg:>7.1f} "
-              f"{m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} {m.phase_crossover_rad_s:>10.1f} "
-              f"{'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
-    plot(rows, loops, out / "margins.png")
-    (out / "margins.json").write_text(json.dumps([m.__dict__ for m in rows], indent=1))
-    print(f"-> {out}/margins.png, margins.json")
+    kinds = ("nominal", "converged") if args.estimate == "both" else (args.estimate,)
+    titles = {"nominal": "effectiveness estimate frozen at the nominal model (theta_hat = FLT_EST_INIT)",
+              "converged": "effectiveness estimate converged in flight (theta_hat after 20 s at the condition)"}
+    result = {}
+    for kind in kinds:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")        # python-control's notes on its numerics
+            rows, loops = margins_table(args.controller, rate_hz=args.rate, estimate=kind, **servo)
+        print(titles[kind] + ":")
+        print(f"{'chi':>4} {'u':>5} {'theta':>6} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} "
+              f"{'w180 rad/s':>10} {'closed loop':>12}")
+        for m in rows:
+            print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.theta_hat:>6.3f} {m.gain_margin_db:>7.1f} "
+                  f"{m.phase_margin_deg:>7.1f} {m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} "
+                  f"{m.phase_crossover_rad_s:>10.1f} {'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
+        plot(rows, loops, out / ("margins.png" if kind == "nominal" else f"margins-{kind}.png"), title=titles[kind])
+        result[kind] = [m.__dict__ for m in rows]
+    (out / "margins.json").write_text(json.dumps(result, indent=1))
+    print(f"-> {out}/margins*.png, margins.json")
     return 0
 
 
@@ -482,6 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                     help="the plant's servo natural frequency (default: the vehicle file's)")
     mg.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS)
+    mg.add_argument("--estimate", choices=("nominal", "converged", "both"), default="both",
+                    help="where the law's elevator-effectiveness estimate is held: frozen at the nominal model, "
+                         "converged in a 20 s flight at each condition, or both tables (default: both)")
     mg.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/margins-<timestamp>/)")
     mg.set_defaults(func=cmd_margins)
 

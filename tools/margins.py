@@ -48,13 +48,21 @@ class Margins:
     phase_crossover_rad_s: float
     closed_loop_stable: bool
     spectral_radius: float
+    theta_hat: float = 1.0      # the effectiveness estimate the loop was linearised at (F9)
+
+
+# Held at the operating point, not linearised: the effectiveness estimate (a parameter of
+# the loop at a given instant; its update is bilinear in the lock-in's signals, which are
+# zero at the operating point, so it does not move to first order) and the probe's phase
+# (the probe is an exogenous input, switched off for the margins: FLT_PRB_AMP = 0).
+HELD_STATES = ("initialized", "theta_hat", "probe_phase", "est_hold")
 
 
 def _state_fields() -> list[tuple[str, int | None]]:
-    """The law's continuous state as (field, index) pairs (the flag 'initialized' is not one)."""
+    """The law's continuous state as (field, index) pairs, without the HELD_STATES."""
     out = []
     for name in LAW_STATE_DTYPE.names:
-        if name == "initialized":
+        if name in HELD_STATES:
             continue
         shape = LAW_STATE_DTYPE[name].shape
         if shape:
@@ -177,6 +185,30 @@ def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertai
     return L, closed
 
 
+def converged_estimate(vehicle: VehicleData, params: ParameterSet, chi: float, uncertainty: float,
+                       duration_s: float = 20.0, **kw) -> float:
+    """The flight law's effectiveness estimate theta_hat (F9) at the end of a realistic
+    flight of ``duration_s`` at this condition: Scenario 2's reference and disturbances,
+    uncertainty u, the wings held at chi = 0 (morph off) or driven to chi = 1 at once
+    (Ts = 0.5 s; the wing drive's rate limit gets there in 2 s)."""
+    from tools.offline import RunSpec, run
+
+    over = dict(params.as_dict())
+    if chi == 0.0:
+        over["MRPH_ENABLE"] = 0.0
+    elif chi == 1.0:
+        over["MRPH_TS"] = 0.5
+    else:
+        raise ValueError(f"chi: the converged estimate is flown at chi 0 or 1, got {chi}")
+    r = run(RunSpec(scenario=2, case=f"margins chi={chi:g}", controller="fixed-time", uncertainty=uncertainty,
+                    realistic=True, duration_s=duration_s, params=over,
+                    servo_wn_rad_s=kw.get("servo_wn_rad_s"), servo_rate_deg_s=kw.get("servo_rate_deg_s"),
+                    control_rate_hz=kw.get("rate_hz", 1000.0)))
+    if r.metrics["lost"]:
+        raise RuntimeError(f"the flight for the converged estimate was lost at chi={chi}, u={uncertainty}")
+    return float(r.law_state["theta_hat"])
+
+
 def margins_at(vehicle: VehicleData, params: ParameterSet, chi: float, uncertainty: float,
                **kw) -> tuple[Margins, object]:
     import control
@@ -196,19 +228,33 @@ def margins_at(vehicle: VehicleData, params: ParameterSet, chi: float, uncertain
 
 
 def margins_table(controller: str = "fixed-time", overrides: dict | None = None,
-                  vehicle: VehicleData | None = None, conditions=CONDITIONS, **kw):
-    """Margins at every flight condition (chi, u); returns (rows, loops)."""
+                  vehicle: VehicleData | None = None, conditions=CONDITIONS, estimate: str = "nominal", **kw):
+    """Margins at every flight condition (chi, u); returns (rows, loops).
+
+    ``estimate``: where the effectiveness estimate theta_hat (F9) is held for the
+    linearisation: "nominal", frozen at FLT_EST_INIT (1: the onboard model's g1, what the
+    law has before it has learnt anything); "converged", the value a 20 s realistic flight
+    at that condition ends with (``converged_estimate``). The probe is an exogenous input and
+    is off for the margins (FLT_EST_GAIN = 0 holds theta_hat and switches it off)."""
     vehicle = vehicle or load_vehicle()
     params = ParameterSet.for_variant(controller, {"CTL_MODE": 1.0, **(overrides or {})})
+    if estimate not in ("nominal", "converged"):
+        raise ValueError(f"estimate: expected 'nominal' or 'converged', got {estimate!r}")
     rows, loops = [], []
     for chi, u in conditions:
-        m, L = margins_at(vehicle, params, chi, u, **kw)
+        theta = params["FLT_EST_INIT"]
+        if estimate == "converged":
+            theta = converged_estimate(vehicle, params, chi, u, **kw)
+        held = ParameterSet.for_variant(controller, {**params.as_dict(), "FLT_EST_GAIN": 0.0,
+                                                     "FLT_EST_INIT": theta})
+        m, L = margins_at(vehicle, held, chi, u, **kw)
+        m.theta_hat = theta
         rows.append(m)
         loops.append(L)
     return rows, loops
 
 
-def plot(rows: list[Margins], loops: list, path) -> None:
+def plot(rows: list[Margins], loops: list, path, title: str | None = None) -> None:
     """Bode (magnitude, phase) and Nichols chart of every loop, to ``path``."""
     import matplotlib
 
@@ -221,7 +267,7 @@ def plot(rows: list[Margins], loops: list, path) -> None:
         resp = L(np.exp(1j * w * L.dt))
         mag_db = 20 * np.log10(np.abs(resp).ravel())
         phase = np.degrees(np.unwrap(np.angle(resp).ravel()))
-        label = f"chi={m.chi:g}, u={m.uncertainty:+g}"
+        label = f"chi={m.chi:g}, u={m.uncertainty:+g}, theta_hat={m.theta_hat:.2f}"
         ax_m.semilogx(w, mag_db, label=label)
         ax_p.semilogx(w, phase)
         ax_n.plot(phase, mag_db)
@@ -234,6 +280,8 @@ def plot(rows: list[Margins], loops: list, path) -> None:
     ax_m.legend(fontsize=7)
     for a in (ax_m, ax_p, ax_n):
         a.grid(True, which="both", lw=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

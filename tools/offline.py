@@ -63,6 +63,7 @@ class RunResult:
     steps_flown: int
     wall_s: float
     params: dict
+    law_state: np.ndarray | None = None   # the law's state record at the end of the run
 
     def to_json(self) -> dict:
         return {"case": self.spec.case, "controller": self.spec.controller, "law": law_of(self.spec),
@@ -133,7 +134,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s,
                               rate_limit_rad_s=float(cfg[0]["delta_rate_limit"]) if spec.realistic else None)
     return RunResult(spec=spec, metrics=metrics, log=log, steps_flown=flown, wall_s=wall,
-                     params=params.as_dict())
+                     params=params.as_dict(), law_state=law_s[0].copy())
 
 
 def warm_up() -> None:
