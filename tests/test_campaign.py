@@ -71,3 +71,26 @@ def test_a_run_is_reflown_as_a_two_process_flight(tmp_path):
     offline = res["rows"][1]
     assert s["rate_hz"] == offline["control_rate_hz"] and s["duration_s"] == offline["duration_s"]
     assert s["metrics"]["rms_err_deg"] == pytest.approx(offline["rms_err_deg"], rel=0.10)
+
+
+def test_engagement_bound_separates_what_no_law_can_do_from_what_the_law_did():
+    """tools.engagement_bound: a run that meets the disturbance at its zero has a bound near 0;
+    run 139 of seed 7 (1.28 rad/s of alpha-rate disturbance at engagement, 15.5 deg of
+    travel, -31 % pitching moment) cannot get below 2 deg by any elevator history, and the
+    flight law flies above its bound; less travel never lowers the bound."""
+    from dataclasses import replace
+
+    from tools.campaign import DISPERSIONS, draw
+    from tools.engagement_bound import bound_of
+    from tools.offline import run
+
+    table = {k: dict(v) for k, v in DISPERSIONS.items()}
+    calm = draw(table, 7, 0, "fixed-time", 10.0)
+    hard = draw(table, 7, 139, "fixed-time", 10.0)
+    b_calm, b_hard = bound_of(calm), bound_of(hard)
+    assert b_calm["status"] == 0 and b_hard["status"] == 0
+    assert b_calm["bound_deg"] < 0.01
+    assert b_hard["bound_deg"] > 2.0
+    assert run(hard).metrics["max_abs_err_deg"] >= b_hard["bound_deg"]
+    tighter = bound_of(replace(hard, delta_limit_deg=hard.delta_limit_deg - 2.0))
+    assert tighter["bound_deg"] >= b_hard["bound_deg"] - 1e-6

@@ -70,6 +70,7 @@ def _patch_work(monkeypatch):
     import link.wire.hub
     import tools.bench
     import tools.campaign
+    import tools.engagement_bound
     import tools.system.flight
     import tools.fuzz
     import tools.margins
@@ -83,7 +84,7 @@ def _patch_work(monkeypatch):
                       (tools.fuzz, "run_fuzz"), (tools.bench, "main"), (link.wire.hub, "run_hub"),
                       (flightsw.app, "main"), (plant_sim.app, "main"), (tools.recorder, "main"),
                       (tools.trim_report, "print_trim_report"), (tools.margins, "margins_table"),
-                      (subprocess, "call")):
+                      (tools.engagement_bound, "bound_campaign"), (subprocess, "call")):
         monkeypatch.setattr(mod, name, started)
 
 
@@ -91,14 +92,14 @@ _OPTIONS = ["--scenario", "--case", "--mode", "--rate", "--duration", "--inject"
             "--servo-wn", "--servo-rate", "--controller", "--mavlink", "--sysid", "--stuck-samples", "--out",
             "--rerun", "--campaign", "--run", "--jobs", "--runs", "--workers", "--scheduler", "--config",
             "--target", "--seconds", "--json", "--port", "--channel", "--sim-rate", "--hub-port", "--phase-us",
-            "--dispersion", "--vehicle", "--law", "--param", "--estimate", "--realistic", "--quiet", "--no-rt", "--no-figures", "--nope", "-x"]
+            "--dispersion", "--vehicle", "--law", "--param", "--tolerance", "--estimate", "--realistic", "--quiet", "--no-rt", "--no-figures", "--nope", "-x"]
 _VALUES = st.one_of(st.sampled_from(["", "0", "-1", "7", "1e400", "nan", "inf", "-0.5", "all", "1,9", "a-file",
                                      "a-file/x", "udpout:10.0.0.1:1", "udpout:127.0.0.1:99999", "connect", "paper",
                                      "FLT_K1=3", "FLT_K1=nan", "CTL_MODE=0.5",
                                      "sensor.alpha:stuck@3s", "bus:drop=200%", "Ts=3", "9", "realtime"]),
                     st.text(alphabet="abc019.,:=@%-_ xyz\u00e9", max_size=12))
 _ARGV = st.tuples(st.sampled_from(["run", "reproduce", "campaign", "fuzz", "bench", "view", "hub", "plant", "fsw",
-                                   "trim", "record", "margins", "nope"]),
+                                   "trim", "record", "margins", "bound", "nope"]),
                   st.lists(st.tuples(st.sampled_from(_OPTIONS), _VALUES), max_size=4))
 
 

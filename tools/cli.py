@@ -409,6 +409,25 @@ def cmd_campaign(args) -> int:
     return 0
 
 
+def cmd_bound(args) -> int:
+    from tools.campaign import load_config
+    from tools.engagement_bound import bound_campaign, write_report
+
+    table = load_config(args.config)
+    out = out_dir(args.out if args.out else _timestamp_dir("bound-"))
+    if args.campaign is not None and not (Path(args.campaign) / "runs.parquet").exists():
+        raise HmwError(f"--campaign: no runs.parquet in {args.campaign}")
+    rows = bound_campaign(args.runs, args.seed, table, workers=args.workers, progress=not args.quiet)
+    command = " ".join(["hmw bound", *sys.argv[2:]])
+    s = write_report(rows, out, command, args.tolerance, args.campaign)
+    p = s["percentiles_deg"]
+    print(f"\n{s['runs']} runs: {s['above_tolerance']} cannot reach {args.tolerance:g} deg by any law "
+          f"(linearised truth, oracle disturbances); bound p50 {p.get('p50', float('nan')):.3g}, "
+          f"p95 {p.get('p95', float('nan')):.3g} deg; {s['unsolved']} LPs unsolved")
+    print(f"-> {out}")
+    return 0
+
+
 def flight_spec(args, out: Path, **kw):
     """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments."""
     from tools.system.flight import FlightSpec
@@ -541,6 +560,24 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_campaign)
+
+    bd = sub.add_parser("bound", help="what the physics allows each campaign run: least max error by any law (LP)",
+                        description=("For every run of `hmw campaign --runs N --seed S` (same draws), the least max "
+                                     "abs(alpha - alpha_ref) over t >= 1 s that any elevator command could reach with the "
+                                     "run's travel, rate, servo, aerodynamics and disturbances (known in advance), in the "
+                                     "truth model linearised about trim; a linear programme per run (scipy HiGHS). "
+                                     "Writes DIR/bound.json and DIR/report.md (tools/engagement_bound.py)."))
+    bd.add_argument("--runs", type=_positive_int, required=True, metavar="N")
+    bd.add_argument("--seed", type=int, default=1)
+    bd.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    bd.add_argument("--campaign", type=Path, default=None, metavar="DIR",
+                    help="a campaign's folder: report each bound beside the max error the run flew")
+    bd.add_argument("--tolerance", type=_positive_float, default=0.5, metavar="DEG",
+                    help="the target on max error (default: 0.5, the issue's p95 target)")
+    bd.add_argument("--workers", type=_positive_int, default=2, help="processes (default: 2)")
+    bd.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)")
+    bd.add_argument("--quiet", action="store_true", help="no progress bar")
+    bd.set_defaults(func=cmd_bound)
 
     fz = sub.add_parser("fuzz", help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
                         description=(
