@@ -139,17 +139,25 @@ def cmd_margins(args) -> int:
 
     out = out_dir(args.out if args.out else _timestamp_dir("margins-"))
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")        # python-control's notes on its numerics
-        rows, loops = margins_table(args.controller, rate_hz=args.rate, **servo)
-    print(f"{'chi':>4} {'u':>5} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} {'w180 rad/s':>10} {'closed loop':>12}")
-    for m in rows:
-        print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.gain_margin_db:>7.1f} {m.phase_margin_deg:>7.1f} "
-              f"{m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} {m.phase_crossover_rad_s:>10.1f} "
-              f"{'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
-    plot(rows, loops, out / "margins.png")
-    (out / "margins.json").write_text(json.dumps([m.__dict__ for m in rows], indent=1))
-    print(f"-> {out}/margins.png, margins.json")
+    kinds = ("nominal", "converged") if args.estimate == "both" else (args.estimate,)
+    titles = {"nominal": "effectiveness estimate frozen at the nominal model (theta_hat = FLT_EST_INIT)",
+              "converged": "effectiveness estimate converged in flight (theta_hat after 20 s at the condition)"}
+    result = {}
+    for kind in kinds:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")        # python-control's notes on its numerics
+            rows, loops = margins_table(args.controller, rate_hz=args.rate, estimate=kind, **servo)
+        print(titles[kind] + ":")
+        print(f"{'chi':>4} {'u':>5} {'theta':>6} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} "
+              f"{'w180 rad/s':>10} {'closed loop':>12}")
+        for m in rows:
+            print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.theta_hat:>6.3f} {m.gain_margin_db:>7.1f} "
+                  f"{m.phase_margin_deg:>7.1f} {m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} "
+                  f"{m.phase_crossover_rad_s:>10.1f} {'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
+        plot(rows, loops, out / ("margins.png" if kind == "nominal" else f"margins-{kind}.png"), title=titles[kind])
+        result[kind] = [m.__dict__ for m in rows]
+    (out / "margins.json").write_text(json.dumps(result, indent=1))
+    print(f"-> {out}/margins*.png, margins.json")
     return 0
 
 
@@ -401,6 +409,25 @@ def cmd_campaign(args) -> int:
     return 0
 
 
+def cmd_bound(args) -> int:
+    from tools.campaign import load_config
+    from tools.engagement_bound import bound_campaign, write_report
+
+    table = load_config(args.config)
+    out = out_dir(args.out if args.out else _timestamp_dir("bound-"))
+    if args.campaign is not None and not (Path(args.campaign) / "runs.parquet").exists():
+        raise HmwError(f"--campaign: no runs.parquet in {args.campaign}")
+    rows = bound_campaign(args.runs, args.seed, table, workers=args.workers, progress=not args.quiet)
+    command = " ".join(["hmw bound", *sys.argv[2:]])
+    s = write_report(rows, out, command, args.tolerance, args.campaign)
+    p = s["percentiles_deg"]
+    print(f"\n{s['runs']} runs: {s['above_tolerance']} cannot reach {args.tolerance:g} deg by any law "
+          f"(linearised truth, oracle disturbances); bound p50 {p.get('p50', float('nan')):.3g}, "
+          f"p95 {p.get('p95', float('nan')):.3g} deg; {s['unsolved']} LPs unsolved")
+    print(f"-> {out}")
+    return 0
+
+
 def flight_spec(args, out: Path, **kw):
     """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments."""
     from tools.system.flight import FlightSpec
@@ -482,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
     mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                     help="the plant's servo natural frequency (default: the vehicle file's)")
     mg.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS)
+    mg.add_argument("--estimate", choices=("nominal", "converged", "both"), default="both",
+                    help="where the law's elevator-effectiveness estimate is held: frozen at the nominal model, "
+                         "converged in a 20 s flight at each condition, or both tables (default: both)")
     mg.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/margins-<timestamp>/)")
     mg.set_defaults(func=cmd_margins)
 
@@ -530,6 +560,24 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_campaign)
+
+    bd = sub.add_parser("bound", help="what the physics allows each campaign run: least max error by any law (LP)",
+                        description=("For every run of `hmw campaign --runs N --seed S` (same draws), the least max "
+                                     "abs(alpha - alpha_ref) over t >= 1 s that any elevator command could reach with the "
+                                     "run's travel, rate, servo, aerodynamics and disturbances (known in advance), in the "
+                                     "truth model linearised about trim; a linear programme per run (scipy HiGHS). "
+                                     "Writes DIR/bound.json and DIR/report.md (tools/engagement_bound.py)."))
+    bd.add_argument("--runs", type=_positive_int, required=True, metavar="N")
+    bd.add_argument("--seed", type=int, default=1)
+    bd.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    bd.add_argument("--campaign", type=Path, default=None, metavar="DIR",
+                    help="a campaign's folder: report each bound beside the max error the run flew")
+    bd.add_argument("--tolerance", type=_positive_float, default=0.5, metavar="DEG",
+                    help="the target on max error (default: 0.5, the issue's p95 target)")
+    bd.add_argument("--workers", type=_positive_int, default=2, help="processes (default: 2)")
+    bd.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)")
+    bd.add_argument("--quiet", action="store_true", help="no progress bar")
+    bd.set_defaults(func=cmd_bound)
 
     fz = sub.add_parser("fuzz", help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
                         description=(
