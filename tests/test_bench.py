@@ -34,3 +34,14 @@ def test_soak_growth_is_the_slope_after_the_first_minute():
     mb = np.where(t < WARM_UP_S, 100.0 + t, 200.0 + 10.0 * t / 3600.0)   # warm-up jump, then 10 MB/h
     assert math.isclose(growth_per_hour(t, mb), 10.0, rel_tol=1e-9)
     assert growth_per_hour(t[:10], mb[:10]) is None                      # nothing after the first minute
+
+
+def test_lockstep_rtf_is_put_against_the_limit_its_parts_imply():
+    """lockstep_rtf_vs_limit: the flight's RTF over period / (raw Unix-socket round trip on
+    lockstep's CPU + the offline loop's compute per tick), both measured in the call."""
+    from tools.bench import bench_lockstep_limit
+
+    r = bench_lockstep_limit({"real_time_factor": 2.5}, 200, 1.0)
+    assert REQUIRED <= set(r) and r["name"] == "lockstep_rtf_vs_limit" and r["project"] == 2.5
+    assert r["reference"] > 1.0 and math.isclose(r["ratio"], 2.5 / r["reference"])
+    assert "raw round trip p50" in r["note"] and "offline compute" in r["note"]
