@@ -109,3 +109,70 @@ def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
         assert r["project"] == pytest.approx(log_path(out, node).stat().st_size / 1e6 / minutes)
         assert 0 < r["ratio"] < 1.0                     # zstd: smaller than the raw float64 rows
     assert rec["reference"] == pytest.approx(sum(rows[f"log_{n}_mb_per_sim_min"]["project"] for n in ("fsw", "plant")))
+
+
+def _feed(out: Path, ticks: int, step: int, chunk_points: int, monkeypatch) -> tuple[dict, int]:
+    """A Recorder in this process over two rings filled with ``ticks`` plausible rows,
+    ``step`` rows between its reads; returns what flight.rrd holds and the chunks sent."""
+    from multiprocessing import resource_tracker
+
+    import tools.recorder as recorder
+    from flightsw import schema as fsw_app
+    from link.runtime.ring import Ring, ring_name
+    from plant_sim import schema as plant_app
+    from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, ITHETA, IV
+
+    monkeypatch.setattr(recorder, "CHUNK_POINTS", chunk_points)
+    cap = 6_000
+    fsw = Ring.create(ring_name(out, "fsw"), cap, fsw_app.N_FSW, fsw_app.FSW_CHANNELS, tick_column=fsw_app.F_TICK)
+    plant = Ring.create(ring_name(out, "plant"), cap, plant_app.N_TRUTH, plant_app.TRUTH_CHANNELS)
+    rec = recorder.Recorder(out, "save")
+    try:
+        for lo in range(0, ticks, step):
+            k = np.arange(lo, min(ticks, lo + step))
+            f = np.zeros((len(k), fsw_app.N_FSW))
+            f[:, fsw_app.F_TICK], f[:, fsw_app.F_T] = k, k * 1e-3
+            f[:, fsw_app.F_ALPHA_REF] = f[:, fsw_app.F_ALPHA] = 0.02 + 1e-6 * k
+            f[:, fsw_app.F_WALL] = 1.8e9 + k * 1e-3
+            p = np.zeros((len(k), plant_app.N_TRUTH))
+            p[:, plant_app.TR_T] = k * 1e-3
+            p[:, plant_app.TR_X + IV], p[:, plant_app.TR_X + IALPHA] = 1800.0, 0.02
+            p[:, plant_app.TR_X + ITHETA], p[:, plant_app.TR_X + ICHI1], p[:, plant_app.TR_X + ICHI2] = 0.02, 0.5, 0.5
+            fsw.rows[k % cap], plant.rows[k % cap] = f, p
+            fsw.publish(k[-1] + 1)
+            plant.publish(k[-1] + 1)
+            rec.flush()
+        fsw.finish()
+        plant.finish()
+        rec.stop_requested = True
+        rec.run()
+    finally:
+        for ring in (fsw, plant):   # the recorder's attach in this process took the blocks off the tracker's list
+            resource_tracker.register(ring._shm._name, "shared_memory")
+        fsw.close()
+        plant.close()
+    assert rec.lost == {"fsw": 0, "plant": 0}
+    return _read(out / "flight.rrd"), rec.chunks
+
+
+def test_saving_sends_each_entity_in_chunks_of_fixed_size_whatever_the_read_cadence(tmp_path, monkeypatch):
+    """The .rrd footer holds an entry per chunk in the recorder's memory until the file is
+    closed: the chunks are CHUNK_POINTS points of one entity however the rings are read
+    (every few hundred rows, or thousands at once after a stall), and every tick of every
+    entity is recorded, across the chunk boundaries and in the partial chunks sent at the end."""
+    ticks, points = 25_000, 1_000
+    counts = set()
+    for step in (730, 5_900):
+        out = tmp_path / f"step{step}"
+        out.mkdir()
+        data, chunks = _feed(out, ticks, step, points, monkeypatch)
+        want_chunks = 0
+        for entity in list(FSW_SERIES) + list(PLANT_SERIES) + list(JOINED_SERIES):
+            want = np.arange(ticks) if entity in FULL_RATE else np.arange(0, ticks, DECIMATE)
+            assert np.array_equal(data[f"/{entity}"]["tick"], want), (step, entity)
+            want_chunks += -(-len(want) // points)
+        assert chunks == want_chunks, step
+        counts.add(chunks)
+        rerun = Path(sys.executable).with_name("rerun")
+        assert subprocess.run([str(rerun), "rrd", "verify", str(out / "flight.rrd")], capture_output=True).returncode == 0
+    assert len(counts) == 1

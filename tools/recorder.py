@@ -13,13 +13,16 @@ FULL_RATE) go at every tick; every other entity at one point per DECIMATE ticks 
 1 kHz), the timing ones as the worst value of those ticks, so a spike is never hidden.
 The full-rate data of every channel is in the logs (DIR/fsw.arrows, DIR/plant.arrows).
 
-Memory: a file sink keeps an index entry per chunk for the .rrd footer (rerun's
-re_log_encoding Encoder, FooterState: about 300 bytes a chunk measured, for the whole
-flight), and every send_columns call is a chunk per entity. Saving, the recorder therefore
-reads the rings SAVE_BATCH_TICKS rows at a time (20 s of flight at 1 kHz) and sends each
-entity's rows in one call: about 6 000 chunks per flown hour, instead of 600 000 at one
-call per entity every 200 ms. Streaming to a viewer (spawn,
-connect) it sends every 200 ms, as the rows come.
+Memory: a file sink keeps an index entry per chunk for the .rrd footer, in memory until the
+file is closed (rerun's file sink, `write_footer`: about 300-420 bytes a chunk measured), and
+every send_columns call is a chunk. Saving, the recorder therefore holds each entity's points
+in a preallocated buffer of CHUNK_POINTS (touched at start) and sends the buffer as one chunk
+when it is full: 30 s of flight for the FULL_RATE entities, 300 s for the decimated ones,
+about 1 000 chunks per flown hour (5 900 with one chunk per entity every 20 s, 600 000 at
+one per entity every 200 ms), and the recorder's memory does not depend on how far behind
+it reads. It reads the rings every FLUSH_S, so a ring never laps it. On SIGTERM it sends
+the partly filled buffers; a SIGKILL loses them (up to one chunk per entity; the logs have
+every row). Streaming to a viewer (spawn, connect) it sends every FLUSH_S, as the rows come.
 """
 
 from __future__ import annotations
@@ -41,8 +44,8 @@ from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD
                                 ICHI2, IDELTA, IOMEGA, ITHETA, IV)
 
 APPLICATION_ID = "hmw_flight"
-FLUSH_S = 0.2
-SAVE_BATCH_TICKS = 20_000     # saving: ticks per chunk (20 s at 1 kHz; the rings hold 60 s: link.runtime.logstream.RING_SECONDS)
+FLUSH_S = 0.2                 # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
+CHUNK_POINTS = 30_000         # saving: points per chunk of each entity (30 s at 1 kHz, 300 s decimated)
 DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
 FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "error/alpha_deg",
              "elevator/command_deg", "elevator/position_deg")
@@ -109,12 +112,50 @@ def blueprint():
     )
 
 
+class PendingPoints:
+    """One entity's points not sent yet, in preallocated arrays: ``tick``, ``sim_time`` (s),
+    ``wall_time`` (s since the epoch, FSW entities only) and the value. ``add`` calls ``send``
+    with the filled part each time the buffer fills, so a chunk holds ``capacity`` points."""
+
+    def __init__(self, entity: str, capacity: int, wall: bool):
+        self.entity = entity
+        self.capacity = capacity
+        # filled now, so every page is resident from the start: the recorder's memory is flat
+        self.ticks = np.full(capacity, -1, dtype=np.int64)
+        self.t = np.full(capacity, np.nan)
+        self.values = np.full(capacity, np.nan)
+        self.wall = np.full(capacity, np.nan) if wall else None
+        self.n = 0
+
+    def add(self, ticks, t, values, wall, send) -> None:
+        i = 0
+        while i < len(ticks):
+            k = min(self.capacity - self.n, len(ticks) - i)
+            a, b = self.n, self.n + k
+            self.ticks[a:b], self.t[a:b], self.values[a:b] = ticks[i:i + k], t[i:i + k], values[i:i + k]
+            if self.wall is not None:
+                self.wall[a:b] = wall[i:i + k]
+            self.n = b
+            i += k
+            if self.n == self.capacity:
+                self.drain(send)
+
+    def drain(self, send) -> None:
+        """``send`` the points held (copies: the recording stream encodes them later), then empty."""
+        if self.n:
+            n = self.n
+            send(self.entity, self.ticks[:n].copy(), self.t[:n].copy(), self.values[:n].copy(),
+                 self.wall[:n].copy() if self.wall is not None else None)
+            self.n = 0
+
+
 class Recorder:
     def __init__(self, out: Path, mode: str, url: str | None = None):
         import rerun as rr
 
         self.rr = rr
         self.out = out
+        self.mode = mode
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"hmw-{out.resolve().name}")
         bp = blueprint()
         if mode == "save":
@@ -128,7 +169,9 @@ class Recorder:
         self.lost = {"fsw": 0, "plant": 0}      # rows the rings overwrote before they were sent
         self.veh = vehicle_record(load_vehicle())[0]
         self.stop_requested = False
-        self.batch_ticks = SAVE_BATCH_TICKS if mode == "save" else 1
+        self.chunks = 0                          # send_columns calls: chunks in the recording
+        self.pending = {e: PendingPoints(e, CHUNK_POINTS, wall=e in FSW_SERIES)
+                        for e in (*FSW_SERIES, *PLANT_SERIES, *JOINED_SERIES)}
 
     def _attach(self) -> None:
         for node in self.rings:
@@ -138,31 +181,31 @@ class Recorder:
                 except (FileNotFoundError, ValueError):   # not there yet, or being created by its node
                     pass
 
-    def _send(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall=None) -> None:
+    def _add(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall=None) -> None:
         if entity not in FULL_RATE:
             ticks, t, values, wall = _decimate(entity, ticks, t, values, wall)
-            if not len(ticks):
-                return
+        self.pending[entity].add(ticks, t, values, wall, self._send)
+
+    def _send(self, entity: str, ticks: np.ndarray, t: np.ndarray, values: np.ndarray, wall) -> None:
         rr = self.rr
-        idx = [rr.TimeColumn("tick", sequence=ticks.astype(np.int64)), rr.TimeColumn("sim_time", duration=t)]
+        self.chunks += 1
+        idx = [rr.TimeColumn("tick", sequence=ticks), rr.TimeColumn("sim_time", duration=t)]
         if wall is not None:
             idx.append(rr.TimeColumn("wall_time", timestamp=wall))
         rr.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values), recording=self.rec)
 
     def flush(self, last: bool = False) -> None:
-        """Send the rows published since the last call; until the ``last`` call, only up to
-        a multiple of DECIMATE rows, so a decimation window never spans two calls."""
+        """Take the rows published since the last call into the entities' pending points
+        (a full buffer is sent as a chunk); until the ``last`` call, only up to a multiple of
+        DECIMATE rows, so a decimation window never spans two calls. Streaming, or on the
+        ``last`` call, every pending point is sent."""
         self._attach()
         fsw, plant = self.rings["fsw"], self.rings["plant"]
-        def upto(n: int, sent: int) -> int:
-            if last:
-                return n
-            if n - sent < self.batch_ticks:
-                return sent                   # not a whole batch yet
-            return n - n % DECIMATE
+        def upto(n: int) -> int:
+            return n if last else n - n % DECIMATE
 
         if fsw is not None:
-            n = upto(fsw.published, self.sent["fsw"])
+            n = upto(fsw.published)
             lo = self.sent["fsw"]
             if n > lo:
                 lo, f = fsw.read(lo, n)
@@ -171,10 +214,10 @@ class Recorder:
                 ticks, t, wall = f[:, fsw_app.F_TICK], f[:, fsw_app.F_T], f[:, fsw_app.F_WALL]
                 if len(f):
                     for entity, fn in FSW_SERIES.items():
-                        self._send(entity, ticks, t, fn(f, None), wall)
+                        self._add(entity, ticks, t, fn(f, None), wall)
                 self.sent["fsw"] = n
         if plant is not None:
-            n = upto(plant.published, self.sent["plant"])
+            n = upto(plant.published)
             lo = self.sent["plant"]
             if n > lo:
                 lo, p = plant.read(lo, n)
@@ -182,7 +225,7 @@ class Recorder:
                 ticks = np.arange(lo, n)
                 t = p[:, plant_app.TR_T]
                 for entity, fn in PLANT_SERIES.items():
-                    self._send(entity, ticks, t, fn(p))
+                    self._add(entity, ticks, t, fn(p))
                 self.sent["plant"] = n
         if fsw is not None and plant is not None:       # what needs both: error, true d
             n = min(self.sent["fsw"], self.sent["plant"])
@@ -197,12 +240,15 @@ class Recorder:
                 t = p[ok, plant_app.TR_T]
                 err = (p[ok, _X + IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
                 if len(ticks):
-                    self._send("error/alpha_deg", ticks, t, err)
+                    self._add("error/alpha_deg", ticks, t, err)
                     dec = ticks % DECIMATE == 0          # decimated entities: the model on their rows only
                     da, dw = self._true_disturbances(p[ok][dec])
-                    self._send("d_alpha/true", ticks[dec], t[dec], da)
-                    self._send("d_omega/true", ticks[dec], t[dec], dw)
+                    self._add("d_alpha/true", ticks[dec], t[dec], da)
+                    self._add("d_omega/true", ticks[dec], t[dec], dw)
                 self.sent["joined"] = n
+        if last or self.mode != "save":
+            for points in self.pending.values():
+                points.drain(self._send)
 
     def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The lumped disturbances as the observers see them: the true derivative minus

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 CHUNK_S = 0.5                 # wall seconds between batches
-RING_SECONDS = 60.0           # the ring holds this much flight time: its readers' slack (the recorder's 20 s batches)
+RING_SECONDS = 60.0           # the ring holds this much flight time: its readers' slack (the recorder reads it every 0.2 s)
 BATCH_ROWS = 2000             # rows per batch at most (a writer that fell behind writes several)
 COMPRESSION = "zstd"          # per buffer: a third of the FSW log's raw size, 3/4 of the plant's
 

@@ -368,7 +368,7 @@ class Flight:
         if rec is not None and rec.returncode is not None and rec.returncode < 0:
             self.events.append({"t_s": None, "kind": "recorder-died",
                                 "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
-                                        f"its last batch and its footer; the logs are complete"})
+                                        f"each entity's last chunk (up to tools.recorder.CHUNK_POINTS points) and its footer; the logs are complete"})
         events = sorted(plant.get("events", []) + fsw.get("events", []), key=lambda e: e["t_s"]) + self.events
         tm = fsw.get("telemetry") or {}
         if tm.get("sysid_conflicts"):            # another vehicle or flight on our MAVLink system id
