@@ -23,6 +23,9 @@ one per entity every 200 ms), and the recorder's memory does not depend on how f
 it reads. It reads the rings every FLUSH_S, so a ring never laps it. On SIGTERM it sends
 the partly filled buffers; a SIGKILL loses them (up to one chunk per entity; the logs have
 every row). Streaming to a viewer (spawn, connect) it sends every FLUSH_S, as the rows come.
+The small blocks each read allocates and frees leave holes in glibc's heap that it keeps:
+after sending, the recorder gives the free pages back (link.runtime.rt.release_free_heap,
+at most every RELEASE_S).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2                 # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
+RELEASE_S = 5.0               # at most this often, after chunks were sent: glibc's free heap pages returned
 CHUNK_POINTS = 30_000         # saving: points per chunk of each entity (30 s at 1 kHz, 300 s decimated)
 DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
 FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "error/alpha_deg",
@@ -265,8 +269,16 @@ class Recorder:
         return da, dw
 
     def run(self) -> None:
+        from link.runtime.rt import release_free_heap
+
+        released = self.chunks
+        t_release = time.monotonic()
         while not self.stop_requested:
             self.flush()
+            now = time.monotonic()
+            if self.chunks != released and now - t_release >= RELEASE_S:
+                release_free_heap()                 # what sending the chunks freed
+                released, t_release = self.chunks, now
             time.sleep(FLUSH_S)
         self.flush(last=True)
         for ring in self.rings.values():

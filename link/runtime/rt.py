@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import time
@@ -131,6 +132,12 @@ def process_start_monotonic() -> float:
         return time.monotonic()
 
 
+@functools.lru_cache(maxsize=1)
+def _libc():
+    """The C library, found once (ctypes.util.find_library runs ldconfig)."""
+    return ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+
+
 def return_large_allocations() -> None:
     """A helper process that copies large blocks each batch (the log writer, the recorder):
     have glibc serve every allocation above 128 KiB with its own mapping, returned to the
@@ -138,6 +145,18 @@ def return_large_allocations() -> None:
     far, and later blocks of that size come from the heap, which does not shrink: resident
     memory that climbs with the batches (measured: docs/performance.md, long flights)."""
     try:
-        ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).mallopt(-3, 128 * 1024)   # M_MMAP_THRESHOLD
+        _libc().mallopt(-3, 128 * 1024)   # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def release_free_heap() -> None:
+    """Give the free pages inside glibc's heap back to the system (malloc_trim(0)). A helper
+    that allocates and frees many small blocks as it goes (the recorder: a few kB per
+    entity and read) leaves free holes between the blocks still in use; glibc keeps them,
+    and they add up to resident memory that climbs with the flight (docs/performance.md,
+    60-minute soak). Costs a walk of the free lists: call it every few seconds, not per tick."""
+    try:
+        _libc().malloc_trim(0)
     except (OSError, AttributeError):
         pass
