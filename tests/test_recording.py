@@ -112,45 +112,18 @@ def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
 
 
 def _feed(out: Path, ticks: int, step: int, chunk_points: int, monkeypatch) -> tuple[dict, int]:
-    """A Recorder in this process over two rings filled with ``ticks`` plausible rows,
-    ``step`` rows between its reads; returns what flight.rrd holds and the chunks sent."""
-    from multiprocessing import resource_tracker
-
+    """A Recorder in this process over two rings filled with ``ticks`` rows, ``step`` rows
+    between its reads; returns what flight.rrd holds and the chunks sent."""
     import tools.recorder as recorder
-    from flightsw import schema as fsw_app
-    from link.runtime.ring import Ring, ring_name
-    from plant_sim import schema as plant_app
-    from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, ITHETA, IV
+    from tools.recorder_memory import finish, node_rings, publish, synthetic_rows
 
     monkeypatch.setattr(recorder, "CHUNK_POINTS", chunk_points)
-    cap = 6_000
-    fsw = Ring.create(ring_name(out, "fsw"), cap, fsw_app.N_FSW, fsw_app.FSW_CHANNELS, tick_column=fsw_app.F_TICK)
-    plant = Ring.create(ring_name(out, "plant"), cap, plant_app.N_TRUTH, plant_app.TRUTH_CHANNELS)
-    rec = recorder.Recorder(out, "save")
-    try:
+    with node_rings(out, 6_000) as rings:
+        rec = recorder.Recorder(out, "save")
         for lo in range(0, ticks, step):
-            k = np.arange(lo, min(ticks, lo + step))
-            f = np.zeros((len(k), fsw_app.N_FSW))
-            f[:, fsw_app.F_TICK], f[:, fsw_app.F_T] = k, k * 1e-3
-            f[:, fsw_app.F_ALPHA_REF] = f[:, fsw_app.F_ALPHA] = 0.02 + 1e-6 * k
-            f[:, fsw_app.F_WALL] = 1.8e9 + k * 1e-3
-            p = np.zeros((len(k), plant_app.N_TRUTH))
-            p[:, plant_app.TR_T] = k * 1e-3
-            p[:, plant_app.TR_X + IV], p[:, plant_app.TR_X + IALPHA] = 1800.0, 0.02
-            p[:, plant_app.TR_X + ITHETA], p[:, plant_app.TR_X + ICHI1], p[:, plant_app.TR_X + ICHI2] = 0.02, 0.5, 0.5
-            fsw.rows[k % cap], plant.rows[k % cap] = f, p
-            fsw.publish(k[-1] + 1)
-            plant.publish(k[-1] + 1)
+            publish(rings, np.arange(lo, min(ticks, lo + step)), synthetic_rows)
             rec.flush()
-        fsw.finish()
-        plant.finish()
-        rec.stop_requested = True
-        rec.run()
-    finally:
-        for ring in (fsw, plant):   # the recorder's attach in this process took the blocks off the tracker's list
-            resource_tracker.register(ring._shm._name, "shared_memory")
-        fsw.close()
-        plant.close()
+        finish(rec, rings)
     assert rec.lost == {"fsw": 0, "plant": 0}
     return _read(out / "flight.rrd"), rec.chunks
 
