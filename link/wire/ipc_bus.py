@@ -200,6 +200,14 @@ class IpcBus(can.BusABC):
                 return False
             time.sleep(TAP_POLL_S)
 
+    def _look(self, sending: bool) -> None:
+        """The channel's directory again when due; with require_tap, no tap is an error."""
+        now = time.monotonic()
+        if now >= self._next_scan:
+            self._scan(now)
+        if self._require_tap and not self._taps:
+            raise can.CanOperationError("hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else ""))
+
     def _hello(self) -> None:
         HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0)
         for addr in self._targets:
@@ -267,11 +275,7 @@ class IpcBus(can.BusABC):
         """Send to every member without waiting (``timeout`` is not used: nothing blocks)."""
         if self._is_shutdown:
             raise can.CanOperationError("hmw_ipc: the bus is shut down")
-        now = time.monotonic()
-        if now >= self._next_scan:
-            self._scan(now)
-        if self._require_tap and not self._taps:
-            raise can.CanOperationError("hmw_ipc: no bus log tap on the channel; nothing sent")
+        self._look(True)
         data = msg.data
         n = len(data)
         if n > MAX_DATA:
@@ -295,11 +299,7 @@ class IpcBus(can.BusABC):
             raise can.CanOperationError("hmw_ipc: the bus is shut down")
         deadline = None if timeout is None else time.monotonic() + timeout
         if self._require_tap:                # a node waiting on its peer learns the log is gone, too
-            now = time.monotonic()
-            if now >= self._next_scan:
-                self._scan(now)
-            if not self._taps:
-                raise can.CanOperationError("hmw_ipc: no bus log tap on the channel")
+            self._look(False)
         while True:
             try:
                 n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)
