@@ -74,7 +74,8 @@ class FswNode(rn.Node):
         self.chi_cmd, self.inputs_ready, self._law_fault = 0.0, False, FAULT_NONE
         self.law_fault_ticks = 0        # ticks whose command came from a law guard
         self.monitor = Monitor(self)
-        self._sim_fresh = lambda: self._sim.fresh    # the lockstep wait's condition and idle hook, built once
+        self._sim_fresh = lambda: self._sim.fresh    # the lockstep waits' conditions and idle hook, built once
+        self._sample_in = lambda: self.sensor_tick >= self.exec.tick
         self._standby_hook, self._next_beat = self._standby, 0.0
         self._in = self.ctl.input_vector
         self._in[_I_DT] = self.period_s
@@ -107,15 +108,20 @@ class FswNode(rn.Node):
 
     def next_lockstep_tick(self) -> int | None:
         """Lockstep: the tick SIM_TICK announces (after a reconnection the last tick's
-        frames go again: NodeBus.resend_if_reconnected)."""
-        if not self.wait_lockstep("plant", self._sim_fresh, self._standby_hook):
+        frames go again: NodeBus.resend_if_reconnected); on CAN's timing, the next tick at
+        its phase after the plant's in bus time (what crossed by then taken)."""
+        if self.bus.timed:
+            k = self.exec.ticks
+            if not self.wait_bus_time(k * self.period_ns + self.PHASE_NS, "plant"):
+                return None
+        elif not self.wait_lockstep("plant", self._sim_fresh, self._standby_hook):
             return None
         self._sim.fresh = False
         if self.mode == pr.NODE_STANDBY:
             self.mode = pr.NODE_RUN          # the first tick; later ones leave the mode to the watchdog
         k = self.exec.ticks
         self.bus.mark()                      # this tick's frames are the burst to resend
-        return k + ((int(self._sim.values[0]) - k) % pr.TICK_MOD)
+        return k if self.bus.timed else k + ((int(self._sim.values[0]) - k) % pr.TICK_MOD)
 
     def _standby(self) -> bool:
         """Lockstep, nothing heard: before the first tick a standalone FSW beats 10 Hz."""
@@ -133,11 +139,15 @@ class FswNode(rn.Node):
         self.event("failsafe", f"lockstep: {lapse[0]}")
 
     def _wait_sample(self, k: int) -> None:
-        """Realtime: this tick's sample, for at most sensor_wait_us (declared as I/O wait)."""
+        """Realtime (and lockstep on CAN's timing, in bus time): this tick's sample, for at
+        most sensor_wait_us (declared as I/O wait)."""
         self.sensor_waits += 1
         t_wait = time.monotonic_ns()
         t_end = t_wait + round(self.s.sensor_wait_us * 1e3)
-        while self.sensor_tick < k:
+        if self.s.mode == "lockstep":
+            if not self.wait_bus_for(self._sample_in, self.bus.time_ns + round(self.s.sensor_wait_us * 1e3), "plant"):
+                self.sensor_misses += 1
+        while self.sensor_tick < k and self.s.mode == "realtime":
             left = t_end - time.monotonic_ns()
             if left <= 0:
                 self.sensor_misses += 1
@@ -152,7 +162,7 @@ class FswNode(rn.Node):
         row = self.ring.slot(k)
         row.fill(np.nan)                     # the slot's row of the last lap goes; a tick that returns early stays NaN
         self.drain()
-        if self.s.mode == "realtime" and self.sensor_tick < k and self.bus.up:
+        if (self.s.mode == "realtime" or self.bus.timed) and self.sensor_tick < k and self.bus.up:
             self._wait_sample(k)
         if not self.inputs_ready:
             if not (self.air.received and self.imu.received and self.act.received):
@@ -220,6 +230,8 @@ class FswNode(rn.Node):
     def output(self, k: int) -> None:
         if not self.inputs_ready:
             return
+        if self.s.mode == "lockstep" and self.bus.timed:     # the tick's last frame: the plant may fly on
+            self.bus.promise_next((k + 1) * self.period_ns + self.PHASE_NS)
         self.tx_elev.send(self.bus)
         now = time.monotonic_ns()
         if self.sensor_tick >= 0:

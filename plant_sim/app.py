@@ -182,19 +182,29 @@ class PlantNode(rn.Node):
         lockstep = self.s.mode == "lockstep"
         if lockstep:
             self.bus.mark()                  # the frames a reconnection resends
+            if self.bus.timed:               # CAN's timing: the burst queued at t_k in bus time
+                self.bus.set_time_ns(k * self.period_ns)
         with self._burst:
             self.send_sensors()
             if lockstep:
                 f = self.tx["SIM_TICK"]
                 f.values[0] = pr.wire_tick(k)
+                if self.bus.timed:           # the burst's last: nothing more before t_k+1
+                    self.bus.promise_next((k + 1) * self.period_ns)
                 f.send(self.bus)
 
     def dynamics(self, k: int) -> None:
         if k >= self.n_ticks:                # the last sample is out: the flight is flown
+            if self.bus.timed and self.s.mode == "lockstep":
+                self.bus.advance((k + 1) * self.period_ns)   # the FSW's last tick is in bus time too
             self.ring.publish(k + 1)
             self.completed = True
             return
-        if self.s.mode == "lockstep":
+        if self.s.mode == "lockstep" and self.bus.timed:
+            if not self._timed_command(k):
+                self.exec.stop()
+                return
+        elif self.s.mode == "lockstep":
             self._want = pr.wire_tick(k)
             t_wait = time.monotonic_ns()
             ok = self.wait_lockstep("fsw", self._command_ready)
@@ -209,6 +219,23 @@ class PlantNode(rn.Node):
             self.exec.stop()
             return
         self.tick = k + 1
+
+    def _timed_command(self, k: int) -> bool:
+        """Lockstep on CAN's timing: [t_k, t_k+1) flies the newest command that had crossed
+        the bus by t_k; the newest by t_k+1 (the one answering tick k, unless it is late,
+        counted in commands_late) flies the next period."""
+        t_wait = time.monotonic_ns()
+        ok = self.wait_bus_time((k + 1) * self.period_ns, "fsw")
+        self.exec.io_wait_ns += time.monotonic_ns() - t_wait
+        self.plant.commands[0] = self.pending_delta
+        if self._elev.fresh:
+            self._elev.fresh = False
+            self.pending_delta = math.radians(self._elev.values[0])
+            if int(self._elev.values[1]) != pr.wire_tick(k):
+                self.gate.late += 1
+        elif k:
+            self.gate.late += 1
+        return ok
 
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)

@@ -219,6 +219,23 @@ def _scenario_id(text: str) -> int:
     return ids[0]
 
 
+def _bitrate(text: str) -> float:
+    """--bitrate: 0 (no bus timing) or 10 kbit/s to 10 Mbit/s."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of bit/s, e.g. 1e6 or 500000, got {text!r}") from None
+    if not (v == 0 or 1e4 <= v <= 1e7):
+        raise argparse.ArgumentTypeError(f"expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {text!r}")
+    return v
+
+
+def TOPOLOGY_BITRATE() -> float:  # noqa: N802 - read when the parser is built
+    from tools.system.topology import load_topology
+
+    return load_topology().bitrate
+
+
 def _rate(text: str) -> float:
     from link.wire.protocol import period_steps
 
@@ -244,6 +261,10 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     p.add_argument("--rate", type=_rate, default=F.rate_hz, metavar="HZ", help=f"control rate; must divide 10 kHz (default: {F.rate_hz:g})")
     p.add_argument("--duration", type=_flight_duration, default=F.duration_s, metavar="S",
                    help=f"simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: {F.duration_s:g})")
+    p.add_argument("--bitrate", type=_bitrate, default=TOPOLOGY_BITRATE(), metavar="BIT_S",
+                   help="CAN's timing on the bus (link.wire.bus_model): each frame on the bus for its exact bits at this "
+                        "rate, arbitration by identifier; 0: none (default: link/data/topology.toml's, "
+                        f"{TOPOLOGY_BITRATE():g})")
     p.add_argument("--no-rt", action="store_true",
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
     p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
@@ -345,7 +366,8 @@ def cmd_hub(args) -> int:
         hub = load_topology()["hub"]
         apply_and_report("hub", hub.priority, hub.cpus("realtime", os.sched_getaffinity(0)))
     return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
-                   append=args.append, sim_start_s=args.sim_start, transport=args.transport)
+                   append=args.append, sim_start_s=args.sim_start, transport=args.transport,
+                   bitrate=args.bitrate or None)
 
 
 def _fly_node(node: str, args) -> int:
@@ -508,8 +530,11 @@ def flight_spec(args, out: Path, **kw):
     node_only = {f: getattr(args, a) for f, a in (("controller", "controller"), ("uncertainty", "uncertainty"),
                                                   ("seed", "seed"), ("servo_wn_rad_s", "servo_wn"),
                                                   ("servo_rate_deg_s", "servo_rate")) if hasattr(args, a)}
+    if getattr(args, "phase_us", None) is not None:
+        fsw["phase_us"] = args.phase_us
     return FlightSpec(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw,
+                      bitrate=args.bitrate,
                       **node_only, **kw)
 
 
@@ -612,6 +637,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
                         "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    from flightsw.settings import FswSettings as F
+
+    f.add_argument("--phase-us", type=float, default=None,
+                   help=f"the FSW's tick phase after the plant's (realtime; lockstep with --bitrate) (default: {F.phase_us:g})")
     f.add_argument("--verbose", action="store_true", help="the summary also shows each start-up stage's seconds")
     f.add_argument("--fail-on", action="append", choices=("failsafe", "problems"), default=[],
                    help="exit 1 also when the flight completed but the FSW entered FAILSAFE ('failsafe') or "
@@ -739,6 +768,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--append", action="store_true", help="append to the --log file instead of replacing it (a restarted hub)")
     h.add_argument("--sim-start", type=float, default=0.0, metavar="S",
                    help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)")
+    h.add_argument("--bitrate", type=_bitrate, default=0.0, metavar="BIT_S",
+                   help="with --transport ipc: CAN's timing, the log stamped with each frame's last bit (default: 0, none)")
     h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
     h.add_argument("--rt", action="store_true", help="SCHED_FIFO at the hub's priority and CPU of link/data/topology.toml (the FSW's CPU: same-CPU wake-ups are cheaper)")
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)

@@ -184,6 +184,53 @@ class Node:
                 return True
         return False
 
+    def wait_bus_time(self, t_ns: int, peer: str) -> bool:
+        """Lockstep on CAN's timing (link.wire.bus_model): the bus's simulated time to
+        ``t_ns`` (promised to the other node, unless it has promised past it already:
+        nothing is sent here before it), then frames taken until the other node has
+        promised that far, so every frame whose last bit has
+        crossed by ``t_ns`` is taken. False as ``wait_lockstep``: stopped, or the other node
+        (or the bus) gone."""
+        bus = self.bus
+        if bus.reached(t_ns):                # within the other's promise already: nothing to say
+            bus.set_time_ns(t_ns)
+            self.drain()
+            return True
+        bus.advance(t_ns)
+        watch = pr.LockstepWatch(bus)
+        known = bus.bus.known_ns() if bus.up else 0
+        while not self.stop_requested:
+            if bus.reached(t_ns):
+                self.drain()
+                return True
+            msg = watch.recv(0.05)
+            if msg is not None:
+                self.take(msg)
+                continue
+            if bus.up and bus.bus.known_ns() != known:       # a promise came: the other node is there
+                known, watch.last = bus.bus.known_ns(), time.monotonic()
+                continue
+            lapse = watch.expired(peer)
+            if lapse is not None:
+                self._lapse_tick = self.exec.ticks
+                self.on_lapse(lapse)
+                return False
+            bus.advance(t_ns)                # again: a reopened bus has not heard it
+        return False
+
+    def wait_bus_for(self, done, t_end_ns: int, peer: str) -> bool:
+        """Lockstep on CAN's timing: the bus's time forward, one crossing at a time, until
+        ``done()`` (True) or ``t_end_ns`` (False, the bus's time then at ``t_end_ns``)."""
+        bus = self.bus
+        while not done():
+            nxt = bus.next_crossing_ns()
+            if nxt is None or nxt > t_end_ns:
+                self.wait_bus_time(t_end_ns, peer)
+                return done()
+            if not self.wait_bus_time(max(nxt, bus.time_ns), peer):
+                return False
+        return True
+
     def on_lapse(self, lapse: tuple[str, str]) -> None:
         self.event(lapse[0], f"tick {self.exec.tick}: {lapse[1]}")
 
@@ -215,8 +262,10 @@ class Node:
         t_loop = None
         try:
             if self.bus is None:
+                timing = ({"bitrate": s.bus_bitrate, "bus_clock": "sim" if s.mode == "lockstep" else "monotonic"}
+                          if s.bus_bitrate else None)
                 self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change,
-                                       require_log=s.bus_log_required)
+                                       require_log=s.bus_log_required, timing=timing)
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
             self.log_writer = LogWriter(s.out, self.name, ring_name(s.out, self.name))

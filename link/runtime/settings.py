@@ -35,6 +35,7 @@ class NodeSettings:
     can_channel: str | None = None
     bus_log_required: bool = False       # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
     hub_port: int = DEFAULT_HUB_PORT
+    bus_bitrate: float = 0.0             # CAN's timing on the bus, bit/s (0: none; hmw_ipc; link.wire.bus_model)
     realtime_priority: int | None = None   # SCHED_FIFO priority (realtime mode), None: default scheduler
     cpus: list[int] | None = None
     ready_file: Path | None = None       # the launcher's start gate
@@ -65,6 +66,9 @@ class NodeSettings:
             raise SettingsError(f"hub_port: expected 0-65535, got {self.hub_port!r}")
         if not isinstance(self.bus_log_required, bool):
             raise SettingsError(f"bus_log_required: expected true or false, got {self.bus_log_required!r}")
+        if isinstance(self.bus_bitrate, bool) or not isinstance(self.bus_bitrate, (int, float)) \
+                or not (self.bus_bitrate == 0 or 1e4 <= self.bus_bitrate <= 1e7):
+            raise SettingsError(f"bus_bitrate: expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {self.bus_bitrate!r}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise SettingsError(f"realtime_priority: expected 1-99 or None, got {self.realtime_priority!r}")
         for spec in self.inject:

@@ -16,6 +16,12 @@ def database() -> cantools.database.can.Database:
     return cantools.database.load_file(str(DBC_FILE))
 
 
+@lru_cache(maxsize=1)
+def frame_names() -> dict[int, str]:
+    """Frame id -> the DBC's name."""
+    return {m.frame_id: m.name for m in database().messages}
+
+
 def signal_resolution(frame: str, signal: str) -> float:
     """Scale (one LSB, in the signal's unit) of a signal of the DBC."""
     return float(database().get_message_by_name(frame).get_signal_by_name(signal).scale)

@@ -170,3 +170,75 @@ def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
         lines.append(f"the FSW's phase offset, {fsw_phase_s * 1e6:.0f} us, is {'long enough' if ok else 'TOO SHORT'}")
     lines.append("frames that miss their deadlines: " + (", ".join(s["missing"]) if s["missing"] else "none"))
     return lines
+
+
+# --- the same exact length, table-driven (the bus timing model's per-frame cost) ----------------
+def _crc_byte(i: int) -> int:
+    """The CRC-15 register after shifting in byte ``i`` from 0 (MSB first)."""
+    crc = 0
+    for b in _bits_of(i, 8):
+        top = ((crc >> 14) & 1) ^ b
+        crc = (crc << 1) & 0x7FFF
+        if top:
+            crc ^= CRC15_POLY
+    return crc
+
+
+def _stuff_next(state: int, bit: int) -> tuple[int, int]:
+    """The stuffing state machine: state 0 nothing sent yet, else 1 + 4 * last + (run - 1) with
+    run 1-4 equal bits of value last; returns (state after bit, stuff bits inserted)."""
+    if state == 0:
+        return 1 + 4 * bit, 0
+    last, run = divmod(state - 1, 4)
+    if bit != last:
+        return 1 + 4 * bit, 0
+    if run + 2 == 5:                      # the fifth equal bit: a stuff bit of the other value follows
+        return 1 + 4 * (1 - bit), 1
+    return 1 + 4 * bit + run + 1, 0
+
+
+def _stuff_table(nbits: int, states: range = range(9)) -> list[tuple[int, int]]:
+    """(state after, stuff bits) for each state and each ``nbits``-bit chunk, MSB first."""
+    table = []
+    for state in states:
+        for chunk in range(1 << nbits):
+            s, n = state, 0
+            for b in _bits_of(chunk, nbits):
+                s, c = _stuff_next(s, b)
+                n += c
+            table.append((s, n))
+    return table
+
+
+_CRC_T = [_crc_byte(i) for i in range(256)]
+_STUFF_T = _stuff_table(8)              # index state * 256 + byte
+_STUFF_HEAD = _stuff_table(3, range(1))  # the first 3 bits, from nothing sent
+_STUFF_TAIL = _stuff_table(7)           # the CRC's last 7 bits: state * 128 + chunk
+
+
+def frame_bits_fast(can_id: int, data) -> int:
+    """``frame_bits`` by tables (a byte at a time): the same number, several times faster.
+    The CRC over SOF..data is computed with 5 leading zero bits (which leave CRC-15 from 0
+    unchanged) so that it falls on byte boundaries."""
+    n = len(data)
+    if not 0 <= can_id < 2048 or n > 8:
+        raise ValueError(f"classic CAN frame: id {can_id} (11 bits) and {n} data bytes (at most 8)")
+    head = (can_id << 7) | n              # SOF (0), 11 id bits, RTR, IDE, r0 (0), 4 DLC: 19 bits
+    crc_t, stuff_t = _CRC_T, _STUFF_T
+    b1, b2 = (head >> 8) & 0xFF, head & 0xFF
+    crc = crc_t[head >> 16]
+    crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ b1) & 0xFF]
+    crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ b2) & 0xFF]
+    state, stuff = _STUFF_HEAD[head >> 16]
+    state, c = stuff_t[state * 256 + b1]
+    stuff += c
+    state, c = stuff_t[state * 256 + b2]
+    stuff += c
+    for byte in data:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ byte) & 0xFF]
+        state, c = stuff_t[state * 256 + byte]
+        stuff += c
+    state, c = stuff_t[state * 256 + (crc >> 7)]
+    stuff += c
+    stuff += _STUFF_TAIL[state * 128 + (crc & 0x7F)][1]
+    return 34 + 8 * n + stuff + TAIL_BITS

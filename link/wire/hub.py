@@ -308,12 +308,15 @@ class IpcHub:
     (frames the tap missed), ``late`` (frames written out of order), ``logged``."""
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, log_path: Path | None = None,
-                 sim_rate_hz: float | None = None, append: bool = False, sim_start_s: float = 0.0):
+                 sim_rate_hz: float | None = None, append: bool = False, sim_start_s: float = 0.0,
+                 bitrate: float | None = None):
         from link.wire.ipc_bus import IpcTap
 
-        self.tap = IpcTap(channel)
+        # with a bitrate the tap stamps each frame itself (its last bit's instant, bus_model)
+        self.tap = IpcTap(channel, bitrate, sim=sim_rate_hz is not None)
         self.channel = str(self.tap.directory)
-        self.log = BusLog(collections.deque(), log_path, self.tap.name, sim_rate_hz, sim_start_s, append)
+        self.log = BusLog(collections.deque(), log_path, self.tap.name, None if bitrate else sim_rate_hz,
+                          sim_start_s, append)
         self._stopping = threading.Event()
         self._reader = threading.Thread(target=self._read, name="hub-tap", daemon=True)
 
@@ -327,7 +330,8 @@ class IpcHub:
 
     def counts(self) -> dict:
         c = self.tap.counts()
-        return {"frames": c["frames"], "dropped": c["dropped"], "late": c["late"], "logged": self.log.logged}
+        return {"frames": c["frames"], "dropped": c["dropped"], "late": c["late"], "logged": self.log.logged,
+                **({"timing": c["timing"]} if "timing" in c else {})}
 
     def serve(self, ready_file: Path | None = None) -> None:
         self._reader.start()
@@ -353,13 +357,18 @@ DEFAULT_TRANSPORT = "remote"   # `hmw hub` alone: nodes started by hand find it 
 
 def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,
             stats_path: Path | None, ready_file: Path | None, append: bool = False,
-            sim_start_s: float = 0.0, transport: str = DEFAULT_TRANSPORT) -> int:
-    """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats."""
+            sim_start_s: float = 0.0, transport: str = DEFAULT_TRANSPORT, bitrate: float | None = None) -> int:
+    """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats.
+    ``bitrate``: CAN's timing (hmw_ipc only): the log in the order the frames' last bits
+    left the bus, each stamped with that instant."""
     if transport == "ipc":
         hub = IpcHub(channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz, append=append,
-                     sim_start_s=sim_start_s)
+                     sim_start_s=sim_start_s, bitrate=bitrate)
         where = f"hmw_ipc channel {hub.channel} (Unix datagrams, no relay)"
         counts = hub.counts
+    elif bitrate:
+        print("hmw hub: --bitrate: CAN's timing is modelled on the hmw_ipc bus only (--transport ipc)", file=sys.stderr)
+        return 2
     else:
         hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz,
                   append=append, sim_start_s=sim_start_s)

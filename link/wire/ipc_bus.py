@@ -34,7 +34,17 @@ How it works:
   to it, copies to the tap wait (up to ``TAP_BLOCK_S``) instead of dropping, and a send
   that finds no tap raises ``can.CanOperationError`` before any member gets the frame, so
   the node's ``NodeBus`` treats it as the bus going down (the simulated clock waits, the
-  last burst is resent on the new bus).
+  last burst is resent on the new bus);
+- CAN's own timing (issue 25; ``bitrate=``, link.wire.bus_model): every frame carries the
+  instant its sender queued it (``bus_clock="sim"``: the node's simulated time, set with
+  ``set_time_ns``; else the monotonic clock), every member runs the same bus model over
+  every frame of the channel, its own included, and ``recv`` hands a frame over when its
+  last bit has crossed (exact bit length, arbitration by identifier). On the simulated
+  clock a member also says how far its time has gone (``advance``: a TIME datagram, a
+  promise to queue nothing earlier), and a frame is handed over only once every other
+  member has promised past its start, so the schedule is the same on every member and in
+  every rerun (the conservative rule of parallel discrete-event simulation). The tap runs
+  the model too and stamps each frame with the instant its last bit left the bus.
 
 Everything is local: Unix sockets only, nothing on any network address.
 """
@@ -55,9 +65,13 @@ from pathlib import Path
 
 import can
 
-FRAME, HELLO = 1, 2
-HEADER = struct.Struct("<BBBBIIIdq")    # kind, flags, dlc, length, arbitration id, sender, sequence,
-                                         # time.time(), time.monotonic_ns()
+from link.wire.bus_model import BusModel
+
+NEVER = -(1 << 62)
+FRAME, HELLO, TIME = 1, 2, 3
+HEADER = struct.Struct("<BBBBIIIdqqIq")  # kind, flags, dlc, length, arbitration id, sender, sequence,
+                                         # time.time(), time.monotonic_ns(), bus time (queued at; TIME: promised), ns,
+                                         # time on the bus, ns (its sender's model; 0: none), promise carried, ns
 MAX_DATA = 64
 F_EXTENDED, F_REMOTE, F_ERROR, F_FD, F_BRS, F_ESI = 1, 2, 4, 8, 16, 32
 SCAN_S = 0.05                            # a sender looks at the channel's directory at most this often
@@ -103,6 +117,12 @@ def _message(buf, flags: int, dlc: int, length: int, arb: int, t: float, channel
                        data=buf[HEADER.size:HEADER.size + length], channel=channel, is_rx=True, check=False)
 
 
+def _duration(ns: int) -> int:
+    """A frame's time on the bus as its sender's model said (0: compute it; beyond 100 ms,
+    no frame at 10 kbit/s is that long: not trusted, computed)."""
+    return ns if 0 < ns <= 100_000_000 else 0
+
+
 class IpcBus(can.BusABC):
     """A python-can bus on a local channel (see the module docstring).
 
@@ -110,12 +130,14 @@ class IpcBus(can.BusABC):
     Counters (``counts()``): tx, tx_dropped (copies a member did not get: its queue was
     full), rx, rx_dropped (frames this member missed, from the senders' sequence numbers),
     rx_invalid (datagrams that are not frames), members (the other nodes, now), taps,
-    tap_dropped (copies a tap did not get), pruned (members found gone).
+    tap_dropped (copies a tap did not get), pruned (members found gone); with a bitrate,
+    ``timing``: the model's schedule and this member's latencies (queued to handed over).
     ``require_tap``: no frame goes out unless the bus log gets it too (module docstring);
     opening raises ``can.CanInitializationError`` while no tap is ready."""
 
     def __init__(self, channel: str = "hmw", receive_own_messages: bool = False, can_filters=None,
-                 role: str = "node", require_tap: bool = False, **kwargs):
+                 role: str = "node", require_tap: bool = False, bitrate: float | None = None,
+                 data_bitrate: float | None = None, bus_clock: str = "monotonic", **kwargs):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.channel_info = f"hmw_ipc {self.directory}"
@@ -148,6 +170,16 @@ class IpcBus(can.BusABC):
         self.tx = self.tx_dropped = self.rx = self.rx_dropped = self.rx_invalid = self.pruned = 0
         self.tap_dropped = 0                 # copies a tap did not get (not there yet, or behind)
         self._require_tap = bool(require_tap)
+        if bus_clock not in ("monotonic", "sim"):
+            raise ValueError(f"hmw_ipc: bus_clock {bus_clock!r}: expected 'monotonic' or 'sim'")
+        self._model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self._sim = bus_clock == "sim"
+        self.time_ns = 0                     # the simulated clock (bus_clock "sim"), set by the node
+        self.promised_ns = NEVER             # sim: how far we promised
+        self._carry = NEVER                  # sim: the promise the next frame carries (promise_next)
+        self._horizon: dict[int, int] = {}   # sim: each other member's promise (sender id -> ns)
+        self._horizon_moved = False
+        self._lat: dict[int, list] = {}      # can_id -> [n, sum, min, max] ns, queued to handed over
         self._write_marker()
         self._scan(time.monotonic(), force=True)
         self._hello()
@@ -209,7 +241,7 @@ class IpcBus(can.BusABC):
             raise can.CanOperationError("hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else ""))
 
     def _hello(self) -> None:
-        HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0)
+        HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0, 0, 0, NEVER)
         for addr in self._targets:
             if addr != self._addr:
                 self._sendto(self._views[0], addr)
@@ -282,9 +314,20 @@ class IpcBus(can.BusABC):
             raise can.CanOperationError(f"hmw_ipc: {n} data bytes, at most {MAX_DATA}")
         flags = (F_EXTENDED * msg.is_extended_id | F_REMOTE * msg.is_remote_frame | F_ERROR * msg.is_error_frame
                  | F_FD * msg.is_fd | F_BRS * msg.bitrate_switch | F_ESI * msg.error_state_indicator)
-        HEADER.pack_into(self._tx, 0, FRAME, flags, msg.dlc, n, msg.arbitration_id, self._id, self._seq,
-                         time.time(), time.monotonic_ns())
+        mono = time.monotonic_ns()
+        bus_ns = self.time_ns if self._sim else mono
         self._tx[HEADER.size:HEADER.size + n] = data
+        dur = 0
+        if self._model is not None:          # our own frame occupies our copy of the bus too
+            own = (_message(self._tx, flags, msg.dlc, n, msg.arbitration_id, time.time(), self._name), bus_ns) \
+                if self._own else None
+            dur = self._model.add(bus_ns, msg.arbitration_id, data, self._id, self._seq, own, msg.is_fd,
+                                  msg.bitrate_switch, msg.is_extended_id, msg.is_error_frame)
+        carry, self._carry = self._carry, NEVER
+        if carry > self.promised_ns:
+            self.promised_ns = carry
+        HEADER.pack_into(self._tx, 0, FRAME, flags, msg.dlc, n, msg.arbitration_id, self._id, self._seq,
+                         time.time(), mono, bus_ns, dur, carry)
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         self.tx += 1
         view = self._views[n]
@@ -300,6 +343,8 @@ class IpcBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         if self._require_tap:                # a node waiting on its peer learns the log is gone, too
             self._look(False)
+        if self._model is not None:
+            return self._recv_timed(deadline)
         while True:
             try:
                 n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)
@@ -318,6 +363,144 @@ class IpcBus(can.BusABC):
             if msg is not None and (self._filters is None or self._matches_filters(msg)):
                 return msg
 
+    # --- CAN's timing (module docstring) -----------------------------------------------------
+    @property
+    def timed(self) -> bool:
+        return self._model is not None
+
+    def set_time_ns(self, t_ns: int) -> None:
+        """The simulated clock: frames sent from now on are queued at ``t_ns``."""
+        self.time_ns = t_ns
+
+    def advance(self, t_ns: int) -> None:
+        """The simulated clock to ``t_ns``, and the promise that nothing will be queued here
+        before it (``promise``)."""
+        self.time_ns = t_ns
+        self.promise(t_ns)
+
+    def promise(self, t_ns: int) -> None:
+        """Tell the other members that nothing will be queued here before ``t_ns`` (a TIME
+        datagram; none if already promised that far)."""
+        if t_ns <= self.promised_ns:
+            return
+        self.promised_ns = t_ns
+        self._look(True)
+        HEADER.pack_into(self._tx, 0, TIME, 0, 0, 0, 0, self._id, 0, 0.0, 0, t_ns, 0, NEVER)
+        for addr in self._targets:
+            if addr != self._addr:
+                self._sendto(self._views[0], addr)
+
+    def promise_next(self, t_ns: int) -> None:
+        """``promise``, carried by the next frame sent (a burst's last: no datagram, no
+        wake-up of its own)."""
+        self._carry = t_ns
+
+    def known_ns(self) -> int:
+        """Sim: how far every other member has promised (NEVER while none has been heard): it
+        queues nothing before that instant, but may still queue frames at it."""
+        return min(self._horizon.values()) if self._horizon else NEVER
+
+    def reached(self, t_ns: int) -> bool:
+        """Sim: every frame crossing by ``t_ns`` is known (the others promised that far)."""
+        if self.known_ns() >= t_ns:
+            return True
+        self._read_all()
+        return self.known_ns() >= t_ns
+
+    def next_crossing_ns(self) -> int | None:
+        """The instant the next frame known finishes crossing the bus (None: none pending)."""
+        self._read_all()
+        return self._model.next_end_ns()
+
+    def _read_all(self) -> int:
+        """Every datagram waiting, into the model (frames) or the promises (TIME); how many."""
+        count = 0
+        while True:
+            try:
+                n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return count
+            except OSError as exc:
+                raise can.CanOperationError(f"hmw_ipc: receiving: {exc}", exc.errno) from None
+            count += 1
+            msg = self._decode(n)
+            if msg is not None:
+                fields = HEADER.unpack_from(self._rx, 0)
+                sender, seq, bus_ns = fields[5], fields[6], fields[9]
+                self._model.add(bus_ns, msg.arbitration_id, msg.data, sender, seq, (msg, bus_ns), msg.is_fd,
+                                msg.bitrate_switch, msg.is_extended_id, msg.is_error_frame, _duration(fields[10]))
+                self._promise(sender, max(bus_ns, fields[11]))
+
+    def _promise(self, sender: int, t_ns: int) -> None:
+        if t_ns > self._horizon.get(sender, NEVER):
+            self._horizon[sender] = t_ns
+            self._horizon_moved = True
+
+    def _recv_timed(self, deadline: float | None) -> can.Message | None:
+        """recv on the timed bus: the next frame whose last bit has crossed by now (the
+        simulated clock, within the others' promises; or the monotonic clock), else wait for
+        a datagram (realtime: or the next crossing); sim returns None early when a promise
+        moved, so a node waiting for one sees it."""
+        model = self._model
+        read = False                         # what is known already first: a syscall only when that is spent
+        while True:
+            now = self.time_ns if self._sim else time.monotonic_ns()
+            got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
+            while got is not None:
+                queued, end, arb, payload = got
+                if payload is not None:
+                    msg, _ = payload
+                    if self._filters is None or self._matches_filters(msg):
+                        self._took(arb, queued, end)
+                        msg.timestamp = end * 1e-9 if self._sim else msg.timestamp + (end - queued) * 1e-9
+                        return msg
+                got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
+            if not read:
+                read = True
+                if self._read_all():
+                    continue
+            if self._sim and self._horizon_moved:
+                self._horizon_moved = False
+                return None
+            left = None if deadline is None else deadline - time.monotonic()
+            if not self._sim:
+                nxt = model.next_end_ns()
+                if nxt is not None:
+                    until = (nxt - time.monotonic_ns()) * 1e-9
+                    left = until if left is None else min(left, until)
+            if left is not None and left <= 0:
+                if deadline is not None and deadline - time.monotonic() <= 0:
+                    return None
+                read = False
+                continue
+            select.select([self._sock], [], [], left)
+            read = False
+
+    def _took(self, arb: int, queued: int, end: int) -> None:
+        lat = (end if self._sim else time.monotonic_ns()) - queued
+        s = self._lat.get(arb)
+        if s is None:
+            self._lat[arb] = [1, lat, lat, lat]
+            return
+        s[0] += 1
+        s[1] += lat
+        if lat < s[2]:
+            s[2] = lat
+        if lat > s[3]:
+            s[3] = lat
+
+    def timing(self, names: dict[int, str] | None = None) -> dict | None:
+        """The model's schedule (link.wire.bus_model.BusModel.report) and, per frame this
+        member took, the latency from queued to handed over, us (realtime: wake-up included)."""
+        if self._model is None:
+            return None
+        names = names or {}
+        return {**self._model.report(names), "clock": "sim" if self._sim else "monotonic",
+                "taken_us": {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3),
+                                                           "mean": round(s[1] / s[0] * 1e-3, 3),
+                                                           "max": round(s[3] * 1e-3, 3)}
+                             for i, s in sorted(self._lat.items())}}
+
     def _recv_internal(self, timeout):        # BusABC's abstract hook; recv above is used instead
         return self.recv(timeout), True
 
@@ -326,10 +509,16 @@ class IpcBus(can.BusABC):
         if n < HEADER.size:
             self.rx_invalid += 1
             return None
-        kind, flags, dlc, length, arb, sender, seq, t, _ = HEADER.unpack_from(buf, 0)
+        kind, flags, dlc, length, arb, sender, seq, t, _, bus_ns, _, _ = HEADER.unpack_from(buf, 0)
         if kind == HELLO:
             self._next_scan = 0.0            # a new member: look at the directory at the next send
             return None
+        if kind == TIME:
+            if self._model is not None:
+                self._promise(sender, bus_ns)
+            return None
+        if sender == self._id and self._model is not None:
+            return None                      # our own, on the model since we sent it
         if kind != FRAME or length != n - HEADER.size or length > MAX_DATA:
             self.rx_invalid += 1
             return None
@@ -341,9 +530,14 @@ class IpcBus(can.BusABC):
         return self._sock.fileno()
 
     def counts(self) -> dict:
-        return {"tx": self.tx, "tx_dropped": self.tx_dropped, "rx": self.rx, "rx_dropped": self.rx_dropped,
-                "rx_invalid": self.rx_invalid, "members": len([a for a in self._targets if a != self._addr]),
-                "taps": len(self._taps), "tap_dropped": self.tap_dropped, "pruned": self.pruned}
+        c = {"tx": self.tx, "tx_dropped": self.tx_dropped, "rx": self.rx, "rx_dropped": self.rx_dropped,
+             "rx_invalid": self.rx_invalid, "members": len([a for a in self._targets if a != self._addr]),
+             "taps": len(self._taps), "tap_dropped": self.tap_dropped, "pruned": self.pruned}
+        if self._model is not None:
+            from link.wire.can_db import frame_names
+
+            c["timing"] = self.timing(frame_names())
+        return c
 
     def shutdown(self) -> None:
         if self._is_shutdown:
@@ -368,9 +562,16 @@ class IpcTap:
     returns, in the order they went on the bus, the frames sent ``TAP_HOLD_S`` ago or
     earlier; ``poll(final=True)`` returns all the rest. Counters: frames, dropped (frames
     it missed, from the senders' sequence numbers), late (frames that arrived after a
-    later frame had been written: written as they came), invalid, members."""
+    later frame had been written: written as they came), invalid, members.
 
-    def __init__(self, channel: str = "hmw"):
+    With a ``bitrate`` the tap runs the bus model (link.wire.bus_model) over every frame
+    and returns them in the order their last bits left the bus, each stamped with that
+    instant (``sim``: the senders' simulated time, seconds; else wall-clock time). A
+    frame is decided once every sender has queued a later one (their clocks only go
+    forward), in realtime also once it was queued ``TAP_HOLD_S`` ago."""
+
+    def __init__(self, channel: str = "hmw", bitrate: float | None = None, sim: bool = False,
+                 data_bitrate: float | None = None):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.name = "_".join(self.directory.name.split()) or "hmw"
@@ -385,6 +586,9 @@ class IpcTap:
         self._dir_mtime = -1
         self._buf = bytearray(HEADER.size + MAX_DATA + 1)
         self.frames = self.dropped = self.late = self.invalid = 0
+        self.model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self._sim = bool(sim)
+        self._sender_ns: dict[int, int] = {}     # each sender's latest queue instant
         (self.directory / (self._stem + SUFFIX)).touch()
 
     def _scan(self) -> None:
@@ -425,13 +629,20 @@ class IpcTap:
             if n < HEADER.size:
                 self.invalid += n > 0            # empty: a member asking whether we are connected
                 continue
-            kind, flags, dlc, length, arb, sender, seq, t, t_ns = HEADER.unpack_from(buf, 0)
+            kind, flags, dlc, length, arb, sender, seq, t, t_ns, bus_ns, dur, _ = HEADER.unpack_from(buf, 0)
             if kind != FRAME or length != n - HEADER.size or length > MAX_DATA:
                 self.invalid += 1
                 continue
             self.dropped += _gap(self._last_seq, sender, seq)
             self.frames += 1
             self._order += 1
+            if self.model is not None:
+                msg = _message(buf, flags, dlc, length, arb, t, self.name)
+                self.model.add(bus_ns, arb, msg.data, sender, seq, msg, msg.is_fd, msg.bitrate_switch,
+                               msg.is_extended_id, msg.is_error_frame, _duration(dur))
+                if bus_ns > self._sender_ns.get(sender, NEVER):
+                    self._sender_ns[sender] = bus_ns
+                continue
             heapq.heappush(self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name)))
 
     def poll(self, final: bool = False) -> list[can.Message]:
@@ -448,6 +659,8 @@ class IpcTap:
             pass
         for sock in self._socks.values():
             self._drain(sock)
+        if self.model is not None:
+            return self._timed(final)
         limit = None if final else time.monotonic_ns() - round(TAP_HOLD_S * 1e9)
         out = []
         held = self._held
@@ -457,6 +670,21 @@ class IpcTap:
                 self.late += 1
             else:
                 self._written_ns = t_ns
+            out.append(msg)
+        return out
+
+    def _timed(self, final: bool) -> list[can.Message]:
+        known = min(self._sender_ns.values()) if self._sender_ns else NEVER
+        if final:
+            known = 1 << 62
+        elif self._sim:
+            known -= 1                   # a sender may have more frames queued at its latest instant
+        else:
+            known = max(known, time.monotonic_ns() - round(TAP_HOLD_S * 1e9))
+        out = []
+        while (got := self.model.pop(1 << 62, known)) is not None:
+            queued, end, _, msg = got
+            msg.timestamp = end * 1e-9 if self._sim else msg.timestamp + (end - queued) * 1e-9
             out.append(msg)
         return out
 
@@ -475,8 +703,13 @@ class IpcTap:
                 pass
 
     def counts(self) -> dict:
-        return {"frames": self.frames, "dropped": self.dropped, "late": self.late, "invalid": self.invalid,
-                "members": len(self._socks)}
+        c = {"frames": self.frames, "dropped": self.dropped, "late": self.late, "invalid": self.invalid,
+             "members": len(self._socks)}
+        if self.model is not None:
+            from link.wire.can_db import frame_names
+
+            c["timing"] = self.model.report(frame_names())
+        return c
 
     def close(self) -> None:
         try:

@@ -43,11 +43,13 @@ def hub_url(port: int = DEFAULT_PORT) -> str:
 
 
 def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-               require_log: bool = False) -> dict:
+               require_log: bool = False, timing: dict | None = None) -> dict:
     """The python-can configuration a node will use (see the module docstring).
     ``require_log``: every frame must reach the bus log too (lockstep under ``hmw run``);
     a remote hub is the log by construction, hmw_ipc is told (``require_tap``), and a bus
-    whose log is not ours to know (socketcan, a user's interface) is left as it is."""
+    whose log is not ours to know (socketcan, a user's interface) is left as it is.
+    ``timing``: CAN's timing on the virtual bus (``bitrate``, ``bus_clock``; hmw_ipc only,
+    link.wire.bus_model)."""
     if interface is None and channel is None:
         try:
             cfg = dict(can.util.load_config())
@@ -64,8 +66,11 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
             channel = str(channel_dir(channel or DEFAULT_CHANNEL))
         except ValueError as exc:
             raise HmwError(f"--can-channel: {exc}") from None
-        if require_log:
-            return {"interface": interface, "channel": channel, "require_tap": True}
+        cfg = {"interface": interface, "channel": channel, **(timing or {})}
+        return {**cfg, "require_tap": True} if require_log else cfg
+    if timing:
+        raise HmwError(f"--bitrate: CAN's timing is modelled on the hmw_ipc bus only, not on {interface!r} "
+                       "(link/data/topology.toml [bus] interface)")
     if interface == "remote":
         channel = channel or hub_url(port)
         host = urlparse(channel if "://" in channel else "ws://" + channel).hostname
@@ -75,9 +80,9 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
 
 
 def open_bus(interface: str | None = None, channel: str | None = None, port: int = DEFAULT_PORT,
-             connect_timeout_s: float = 10.0, require_log: bool = False) -> can.BusABC:
+             connect_timeout_s: float = 10.0, require_log: bool = False, timing: dict | None = None) -> can.BusABC:
     """Open the node's bus, retrying for up to ``connect_timeout_s`` while the hub starts."""
-    cfg = bus_config(interface, channel, port, require_log)
+    cfg = bus_config(interface, channel, port, require_log, timing)
     deadline = time.monotonic() + connect_timeout_s
     delay = 0.02
     while True:
@@ -213,9 +218,54 @@ class NodeBus:
 
     @classmethod
     def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False) -> "NodeBus":
-        cfg = bus_config(interface, channel, port, require_log)
-        return cls(open_bus(interface, channel, port, connect_timeout_s, require_log), cfg, on_change=on_change)
+             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False,
+             timing: dict | None = None) -> "NodeBus":
+        cfg = bus_config(interface, channel, port, require_log, timing)
+        return cls(open_bus(interface, channel, port, connect_timeout_s, require_log, timing), cfg, on_change=on_change)
+
+    # --- CAN's timing (hmw_ipc with a bitrate; link.wire.bus_model) ---------------------------
+    @property
+    def timed(self) -> bool:
+        return bool(getattr(self.bus, "timed", False))
+
+    @property
+    def time_ns(self) -> int:
+        return self.bus.time_ns
+
+    def set_time_ns(self, t_ns: int) -> None:
+        self.bus.set_time_ns(t_ns)
+
+    def advance(self, t_ns: int) -> None:
+        """The simulated bus time to t_ns, promised to the others (IpcBus.advance)."""
+        try:
+            self.bus.advance(t_ns)
+        except BUS_ERRORS as exc:
+            self._down(f"sending: {exc}")
+
+    def promise(self, t_ns: int) -> None:
+        """Nothing will be sent before t_ns (IpcBus.promise): the other node may go on."""
+        try:
+            self.bus.promise(t_ns)
+        except BUS_ERRORS as exc:
+            self._down(f"sending: {exc}")
+
+    def promise_next(self, t_ns: int) -> None:
+        """The next frame sent carries the promise (IpcBus.promise_next)."""
+        self.bus.promise_next(t_ns)
+
+    def reached(self, t_ns: int) -> bool:
+        try:
+            return self.up and self.bus.reached(t_ns)
+        except BUS_ERRORS as exc:
+            self._down(f"receiving: {exc}")
+            return False
+
+    def next_crossing_ns(self) -> int | None:
+        try:
+            return self.bus.next_crossing_ns() if self.up else None
+        except BUS_ERRORS as exc:
+            self._down(f"receiving: {exc}")
+            return None
 
     # --- the loop's side ------------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -72,13 +73,14 @@ class FlightSpec:
     fsw: dict = field(default_factory=dict)             # FswSettings fields, e.g. {"mavlink": "off"}
     plant: dict = field(default_factory=dict)           # PlantSettings fields
     inject: list[str] = field(default_factory=list)     # link.runtime.faults specs, to both nodes
+    bitrate: float = 0.0             # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
 
 
 def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``
     on top: the one place a flight's options become a node's settings."""
     common = dict(scenario=spec.scenario, case=spec.case, mode=spec.mode, rate_hz=spec.rate_hz,
-                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject))
+                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject), bus_bitrate=spec.bitrate)
     proc = TOPOLOGY[node]
     common["realtime_priority"] = proc.realtime_priority(spec.mode, spec.rt)
     # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
@@ -223,6 +225,8 @@ class Flight:
                         "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
             if TOPOLOGY.interface == "hmw_ipc":      # the bus is the channel directory; the hub is its log tap
                 hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
+                if s.bitrate:
+                    hub_args += ["--bitrate", repr(s.bitrate)]
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
@@ -382,6 +386,7 @@ class Flight:
         s = self.spec
         read = lambda n: json.loads((self.out / n).read_text()) if (self.out / n).exists() else {}  # noqa: E731
         plant, fsw, hub = read("plant.json"), read("fsw.json"), read("hub.json")
+        hub_timing = hub.get("timing")
         if standalone is not None:
             plant, fsw = (plant, {}) if standalone == "plant" else ({}, fsw)
         hub = {k: v + hub.get(k, 0) for k, v in self._hub_prior.items()}    # every hub of the flight
@@ -464,6 +469,7 @@ class Flight:
                     "tx_lost_bus_down": sum((n.get("bus") or {}).get("tx_lost", 0) for n in (fsw, plant)),
                     "hub_restarts": self._restart_report(fsw, plant),
                     "hub_counts_lost": self._hub_counts_lost},
+            "bus_timing": bus_timing(s, hub_timing, fsw, plant),
             "wall_s": round(wall_s, 3),
             "startup_s": self._startup()[0], "startup_stages_s": self._startup()[1],
             "startup_fsw_s": fsw.get("startup_s", {}),
@@ -523,6 +529,33 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
                       controller=getattr(settings, "controller", FlightSpec.controller),
                       uncertainty=getattr(settings, "uncertainty", None))
     return Flight(spec).collect(wall_s, standalone=node)
+
+
+def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict) -> dict | None:
+    """summary.json bus_timing (with --bitrate): the bus model's schedule as the log tap
+    computed it (per frame: latency from queued to its last bit, us), beside each frame's
+    bounds by the analysis (best case: its bits with no stuffing, alone on the bus; worst
+    case: Davis et al. 2007, link.wire.can_db.schedule), and what each node took (queued to
+    handed over: in realtime the receiver's wake-up included)."""
+    if not spec.bitrate:
+        return None
+    from link.wire.can_db import database, schedule
+
+    sch = schedule(spec.bitrate, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz)
+    dlc = {m.name: m.length for m in database().messages}
+    bounds = {r["name"]: {"best_us": round((47 + 8 * dlc[r["name"]]) / spec.bitrate * 1e6, 3),
+                          "worst_us": round(r["response_s"] * 1e6, 3) if math.isfinite(r["response_s"]) else None,
+                          "deadline_us": round(r["deadline_s"] * 1e6, 3)} for r in sch["rows"]}
+    took = {n: ((d.get("bus") or {}).get("bus") or {}).get("timing") or {} for n, d in (("fsw", fsw), ("plant", plant))}
+    model = hub_timing or {}
+    frames = {}
+    for name, lat in model.get("latency_us", {}).items():
+        frames[name] = {"model_us": lat, "analysis_us": bounds.get(name),
+                        **{f"{n}_took_us": t.get("taken_us", {}).get(name) for n, t in took.items()
+                           if t.get("taken_us", {}).get(name)}}
+    return {"bitrate": spec.bitrate, "utilisation": model.get("utilisation"), "analysis_utilisation": round(sch["utilisation"], 4),
+            "analysis_missing": sch["missing"], "frames": frames,
+            "late_knowledge": {"hub": model.get("late_knowledge"), **{n: t.get("late_knowledge") for n, t in took.items()}}}
 
 
 def _reasons(frames: dict) -> dict:

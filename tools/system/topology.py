@@ -49,6 +49,7 @@ class Topology:
     interface: str
     bus_log: str
     processes: dict[str, Process]
+    bitrate: float = 0.0         # CAN's timing on the bus, bit/s (0: none)
 
     def __getitem__(self, name: str) -> Process:
         return self.processes[name]
@@ -75,4 +76,7 @@ def load_topology(path: Path | None = None) -> Topology:
         if need not in procs:
             raise DataFileError(src, f"process.{need}", "missing")
     bus = doc.get("bus", {})
-    return Topology(str(bus.get("interface", "hmw_ipc")), str(bus.get("log", "can.log")), procs)
+    bitrate = bus.get("bitrate", 0)
+    if isinstance(bitrate, bool) or not isinstance(bitrate, (int, float)) or not (bitrate == 0 or 1e4 <= bitrate <= 1e7):
+        raise DataFileError(src, "bus.bitrate", f"expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {bitrate!r}")
+    return Topology(str(bus.get("interface", "hmw_ipc")), str(bus.get("log", "can.log")), procs, float(bitrate))

@@ -1,0 +1,149 @@
+"""CAN's own timing on the virtual bus (issue 25): each frame occupies the bus for its exact
+length in bits, the frames waiting when the bus goes idle win it by identifier, and a
+receiver gets a frame when its last bit has crossed.
+
+``BusModel`` is the bus as a pure function of what was put on it: every member of an
+``hmw_ipc`` channel (both nodes and the log tap) feeds its own model with every frame of
+the channel, its own included, each stamped by its sender with the instant it was queued
+(``queue_ns``: simulated time in lockstep, the monotonic clock in realtime), and every
+model computes the same schedule: the frame that wins the bus next is, among the frames
+queued at or before the instant the bus is idle again (``free_ns``, or the earliest
+queued frame if later), the one with the lowest identifier (then the earliest queued,
+then sender and sequence, so that equal keys never depend on arrival order). It starts
+then and ends ``bits * bit time`` later; nothing preempts it.
+
+A frame is decided only once every frame queued up to its start is known; the caller says
+how far its knowledge goes (``pop``'s ``known_ns``): in lockstep, the other members'
+promises (link.wire.ipc_bus, TIME datagrams), so the schedule is exact and the same on
+every member; in realtime, the present instant (a frame queued by another member just
+before, still in its socket, may then arbitrate a little late: counted in
+``late_knowledge``).
+
+Frame lengths: classic frames with an 11-bit identifier from their own bits
+(``can_timing.frame_bits_fast``: CRC-15 and stuff bits computed, interframe space
+included); CAN FD frames and 29-bit identifiers at their worst-case length.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import insort
+
+from link.wire.can_timing import fd_worst_case_bits, frame_bits_fast, worst_case_bits
+
+EXT_EXTRA_BITS = 20          # a 29-bit identifier: SRR, IDE and 18 more identifier bits
+ERROR_FRAME_BITS = 17        # an error frame: 6 flag bits, 8 delimiter bits, 3 interframe space
+
+
+def transmission_ns(can_id: int, data, bitrate: float, data_bitrate: float | None = None,
+                    fd: bool = False, brs: bool = False, extended: bool = False, error: bool = False) -> int:
+    """Time a frame occupies the bus, ns (interframe space included)."""
+    bit_ns = 1e9 / bitrate
+    if error:
+        return round(ERROR_FRAME_BITS * bit_ns)
+    if fd:
+        nominal, data_bits = fd_worst_case_bits(len(data))
+        rate = data_bitrate if (brs and data_bitrate) else bitrate
+        return round(nominal * bit_ns + data_bits * 1e9 / rate + (EXT_EXTRA_BITS * bit_ns if extended else 0))
+    if extended or can_id >= 2048 or len(data) > 8:
+        return round((worst_case_bits(min(len(data), 8)) + EXT_EXTRA_BITS) * bit_ns)
+    return round(frame_bits_fast(can_id, data) * bit_ns)
+
+
+class BusModel:
+    """One member's copy of the bus (module docstring). ``add`` a frame as it becomes known,
+    ``pop`` the frames that have crossed. Per-identifier latency (queue to last bit) and the
+    bus's busy time are kept as it goes (``report``)."""
+
+    def __init__(self, bitrate: float, data_bitrate: float | None = None):
+        if not (math.isfinite(bitrate) and bitrate > 0):
+            raise ValueError(f"bitrate: expected a positive number of bit/s, got {bitrate!r}")
+        self.bitrate = float(bitrate)
+        self.data_bitrate = float(data_bitrate) if data_bitrate else None
+        self.free_ns = -(1 << 62)          # the bus is idle from this instant
+        self.pending: list[tuple] = []     # (key, queue_ns, duration_ns, payload), by key: priority order
+        self._n = 0                        # key: (can_id, queue_ns, sender, seq, n)
+        self.frames = 0                    # frames that crossed
+        self.busy_ns = 0                   # their total time on the bus
+        self.first_ns: int | None = None   # the first frame's start (utilisation's span)
+        self.last_end_ns = 0
+        self.late_knowledge = 0            # frames learnt after a later frame had been decided
+        self.max_pending = 0
+        self.latency: dict[int, list] = {}  # can_id -> [n, sum ns, min ns, max ns]
+
+    def add(self, queue_ns: int, can_id: int, data, sender: int, seq: int, payload=None,
+            fd: bool = False, brs: bool = False, extended: bool = False, error: bool = False,
+            duration_ns: int = 0) -> int:
+        """A frame queued at ``queue_ns``; its time on the bus (ns) returned. ``duration_ns``:
+        as its sender computed it (0: computed here)."""
+        dur = duration_ns or transmission_ns(can_id, data, self.bitrate, self.data_bitrate, fd, brs, extended, error)
+        if queue_ns < self.free_ns and self.frames:
+            self.late_knowledge += 1       # it would have competed for a frame already decided
+        self._n += 1
+        insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload))
+        if len(self.pending) > self.max_pending:
+            self.max_pending = len(self.pending)
+        return dur
+
+    def peek(self) -> tuple[int, int, tuple] | None:
+        """(start, end, entry) of the frame that wins the bus next, given what is known."""
+        p = self.pending
+        if not p:
+            return None
+        q = p[0][1]
+        for e in p:
+            if e[1] < q:
+                q = e[1]
+        start = q if q > self.free_ns else self.free_ns
+        for e in p:                        # by priority: the first queued by then wins
+            if e[1] <= start:
+                return start, start + e[2], e
+        return None                        # not reached: the earliest queued is always eligible
+
+    def next_end_ns(self) -> int | None:
+        nxt = self.peek()
+        return None if nxt is None else nxt[1]
+
+    def pop(self, until_ns: int, known_ns: int | None = None) -> tuple[int, int, int, object] | None:
+        """The next frame whose last bit has crossed by ``until_ns`` and whose start is no later
+        than ``known_ns`` (every frame queued up to there is known; default ``until_ns``):
+        (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None."""
+        nxt = self.peek()
+        if nxt is None:
+            return None
+        start, end, e = nxt
+        if end > until_ns or start > (until_ns if known_ns is None else known_ns):
+            return None
+        self.pending.remove(e)
+        self.free_ns = end
+        self.frames += 1
+        self.busy_ns += e[2]
+        if self.first_ns is None:
+            self.first_ns = start
+        self.last_end_ns = end
+        can_id, queued = e[0][0], e[1]
+        lat = end - queued
+        s = self.latency.get(can_id)
+        if s is None:
+            self.latency[can_id] = [1, lat, lat, lat]
+        else:
+            s[0] += 1
+            s[1] += lat
+            if lat < s[2]:
+                s[2] = lat
+            if lat > s[3]:
+                s[3] = lat
+        return queued, end, can_id, e[3]
+
+    def report(self, names: dict[int, str] | None = None) -> dict:
+        """Bitrate, frames, utilisation over the span flown, and per frame (by name when
+        ``names`` has it) the latency from queued to its last bit, us."""
+        span = self.last_end_ns - self.first_ns if self.first_ns is not None else 0
+        names = names or {}
+        return {"bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "frames": self.frames,
+                "utilisation": round(self.busy_ns / span, 4) if span > 0 else None,
+                "late_knowledge": self.late_knowledge, "max_pending": self.max_pending,
+                "latency_us": {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3),
+                                                             "mean": round(s[1] / s[0] * 1e-3, 3),
+                                                             "max": round(s[3] * 1e-3, 3)}
+                               for i, s in sorted(self.latency.items())}}
