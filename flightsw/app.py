@@ -110,11 +110,8 @@ class FswNode(rn.Node):
         """Lockstep: the tick SIM_TICK announces (after a reconnection the last tick's
         frames go again: NodeBus.resend_if_reconnected); on CAN's timing, the next tick at
         its phase after the plant's in bus time (what crossed by then taken)."""
-        if self.bus.timed:
-            k = self.exec.ticks
-            if not self.wait_bus_time(k * self.period_ns + self.PHASE_NS, "plant"):
-                return None
-        elif not self.wait_lockstep("plant", self._sim_fresh, self._standby_hook):
+        if not (self.wait_bus_time(self.exec.ticks * self.period_ns + self.PHASE_NS, "plant") if self.bus.timed
+                else self.wait_lockstep("plant", self._sim_fresh, self._standby_hook)):
             return None
         self._sim.fresh = False
         if self.mode == pr.NODE_STANDBY:
@@ -143,18 +140,8 @@ class FswNode(rn.Node):
         most sensor_wait_us (declared as I/O wait)."""
         self.sensor_waits += 1
         t_wait = time.monotonic_ns()
-        t_end = t_wait + round(self.s.sensor_wait_us * 1e3)
-        if self.s.mode == "lockstep":
-            if not self.wait_bus_for(self._sample_in, self.bus.time_ns + round(self.s.sensor_wait_us * 1e3), "plant"):
-                self.sensor_misses += 1
-        while self.sensor_tick < k and self.s.mode == "realtime":
-            left = t_end - time.monotonic_ns()
-            if left <= 0:
-                self.sensor_misses += 1
-                break
-            msg = poll(self.bus, left * 1e-9)
-            if msg is not None:
-                self.take(msg)
+        if not self.wait_input(self._sample_in, round(self.s.sensor_wait_us * 1e3), "plant"):
+            self.sensor_misses += 1
         self.exec.io_wait_ns += time.monotonic_ns() - t_wait
 
     # --- rate groups --------------------------------------------------------------------------

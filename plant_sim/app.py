@@ -195,47 +195,26 @@ class PlantNode(rn.Node):
 
     def dynamics(self, k: int) -> None:
         if k >= self.n_ticks:                # the last sample is out: the flight is flown
-            if self.bus.timed and self.s.mode == "lockstep":
-                self.bus.advance((k + 1) * self.period_ns)   # the FSW's last tick is in bus time too
             self.ring.publish(k + 1)
             self.completed = True
             return
-        if self.s.mode == "lockstep" and self.bus.timed:
-            if not self._timed_command(k):
-                self.exec.stop()
-                return
-        elif self.s.mode == "lockstep":
+        if self.s.mode == "lockstep":
             self._want = pr.wire_tick(k)
             t_wait = time.monotonic_ns()
-            ok = self.wait_lockstep("fsw", self._command_ready)
+            ok = (self.wait_bus_time((k + 1) * self.period_ns, "fsw") if self.bus.timed   # CAN's timing: what crossed by t_k+1
+                  else self.wait_lockstep("fsw", self._command_ready))
             self.exec.io_wait_ns += time.monotonic_ns() - t_wait
             if not ok:
                 self.exec.stop()
                 return
             self.plant.commands[0] = self.pending_delta
-            self.pending_delta = math.radians(self._elev.values[0])
+            self.pending_delta = (self.gate.lockstep(self._elev, k, self.pending_delta) if self.bus.timed
+                                  else math.radians(self._elev.values[0]))
         self.faults.before_period()
         if not self.fly_period():
             self.exec.stop()
             return
         self.tick = k + 1
-
-    def _timed_command(self, k: int) -> bool:
-        """Lockstep on CAN's timing: [t_k, t_k+1) flies the newest command that had crossed
-        the bus by t_k; the newest by t_k+1 (the one answering tick k, unless it is late,
-        counted in commands_late) flies the next period."""
-        t_wait = time.monotonic_ns()
-        ok = self.wait_bus_time((k + 1) * self.period_ns, "fsw")
-        self.exec.io_wait_ns += time.monotonic_ns() - t_wait
-        self.plant.commands[0] = self.pending_delta
-        if self._elev.fresh:
-            self._elev.fresh = False
-            self.pending_delta = math.radians(self._elev.values[0])
-            if int(self._elev.values[1]) != pr.wire_tick(k):
-                self.gate.late += 1
-        elif k:
-            self.gate.late += 1
-        return ok
 
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)

@@ -11,6 +11,7 @@ preallocated window for the node's report.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -46,6 +47,17 @@ class CommandGate:
         self.n += 1
         self.last_s2a_us, self.last_age = s2a * 1e-3, float(age)
         return True
+
+    def lockstep(self, elev, k: int, last_rad: float) -> float:
+        """Lockstep on CAN's timing, at t_k+1: the newest command that has crossed the bus by
+        then flies [t_k+1, t_k+2) (rad); none, or one that does not answer tick k, is late
+        (counted), and with none the last one stands."""
+        if not elev.fresh:
+            self.late += k > 0
+            return last_rad
+        elev.fresh = False
+        self.late += int(elev.values[1]) != pr.wire_tick(k)
+        return math.radians(elev.values[0])
 
     def report(self) -> dict:
         return {"commands_late": self.late, "commands_stale": self.stale, "command_max_age_us": self.max_age_ns * 1e-3,

@@ -173,16 +173,22 @@ class Node:
             if msg is None:
                 if on_idle is not None and on_idle():
                     continue
-                lapse = watch.expired(peer)
-                if lapse is not None:
-                    self._lapse_tick = self.exec.ticks
-                    self.on_lapse(lapse)
+                if self._lapsed(watch, peer):
                     return False
                 continue
             self.take(msg)
             if ready():
                 return True
         return False
+
+    def _lapsed(self, watch: pr.LockstepWatch, peer: str) -> bool:
+        """The other node (or the bus) gone for the watchdog: on_lapse, True."""
+        lapse = watch.expired(peer)
+        if lapse is None:
+            return False
+        self._lapse_tick = self.exec.ticks
+        self.on_lapse(lapse)
+        return True
 
     def wait_bus_time(self, t_ns: int, peer: str) -> bool:
         """Lockstep on CAN's timing (link.wire.bus_model): the bus's simulated time to
@@ -210,13 +216,25 @@ class Node:
             if bus.up and bus.bus.known_ns() != known:       # a promise came: the other node is there
                 known, watch.last = bus.bus.known_ns(), time.monotonic()
                 continue
-            lapse = watch.expired(peer)
-            if lapse is not None:
-                self._lapse_tick = self.exec.ticks
-                self.on_lapse(lapse)
+            if self._lapsed(watch, peer):
                 return False
             bus.advance(t_ns)                # again: a reopened bus has not heard it
         return False
+
+    def wait_input(self, done, wait_ns: int, peer: str) -> bool:
+        """Frames taken until ``done()`` (True), for at most ``wait_ns`` (False): realtime on
+        the monotonic clock, lockstep on CAN's timing in bus time (``wait_bus_for``)."""
+        if self.s.mode == "lockstep":
+            return self.wait_bus_for(done, self.bus.time_ns + wait_ns, peer)
+        t_end = time.monotonic_ns() + wait_ns
+        while not done():
+            left = t_end - time.monotonic_ns()
+            if left <= 0:
+                return False
+            msg = poll(self.bus, left * 1e-9)
+            if msg is not None:
+                self.take(msg)
+        return True
 
     def wait_bus_for(self, done, t_end_ns: int, peer: str) -> bool:
         """Lockstep on CAN's timing: the bus's time forward, one crossing at a time, until

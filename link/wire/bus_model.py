@@ -10,7 +10,10 @@ model computes the same schedule: the frame that wins the bus next is, among the
 queued at or before the instant the bus is idle again (``free_ns``, or the earliest
 queued frame if later), the one with the lowest identifier (then the earliest queued,
 then sender and sequence, so that equal keys never depend on arrival order). It starts
-then and ends ``bits * bit time`` later; nothing preempts it.
+then and ends ``bits * bit time`` later; nothing preempts it. A sender holds one frame
+per identifier (a controller's transmit mailbox): a frame still waiting when its
+successor is queued is replaced by it (``overwritten``), so an overloaded bus drops its
+lowest-priority frames instead of queueing without bound.
 
 A frame is decided only once every frame queued up to its start is known; the caller says
 how far its knowledge goes (``pop``'s ``known_ns``): in lockstep, the other members'
@@ -50,6 +53,26 @@ def transmission_ns(can_id: int, data, bitrate: float, data_bitrate: float | Non
     return round(frame_bits_fast(can_id, data) * bit_ns)
 
 
+def count_latency(table: dict[int, list], can_id: int, lat_ns: int) -> None:
+    """One more latency of a frame: table[can_id] = [n, sum, min, max] ns."""
+    s = table.get(can_id)
+    if s is None:
+        table[can_id] = [1, lat_ns, lat_ns, lat_ns]
+        return
+    s[0] += 1
+    s[1] += lat_ns
+    if lat_ns < s[2]:
+        s[2] = lat_ns
+    if lat_ns > s[3]:
+        s[3] = lat_ns
+
+
+def latency_report(table: dict[int, list], names: dict[int, str]) -> dict:
+    """Per frame (by name when ``names`` has it): n, min, mean, max latency, us."""
+    return {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3), "mean": round(s[1] / s[0] * 1e-3, 3),
+                                         "max": round(s[3] * 1e-3, 3)} for i, s in sorted(table.items())}
+
+
 class BusModel:
     """One member's copy of the bus (module docstring). ``add`` a frame as it becomes known,
     ``pop`` the frames that have crossed. Per-identifier latency (queue to last bit) and the
@@ -70,6 +93,7 @@ class BusModel:
         self.late_knowledge = 0            # frames learnt after a later frame had been decided
         self.max_pending = 0
         self.latency: dict[int, list] = {}  # can_id -> [n, sum ns, min ns, max ns]
+        self.overwritten: dict[int, int] = {}  # can_id -> frames replaced before they could start
 
     def add(self, queue_ns: int, can_id: int, data, sender: int, seq: int, payload=None,
             fd: bool = False, brs: bool = False, extended: bool = False, error: bool = False,
@@ -108,12 +132,15 @@ class BusModel:
         """The next frame whose last bit has crossed by ``until_ns`` and whose start is no later
         than ``known_ns`` (every frame queued up to there is known; default ``until_ns``):
         (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None."""
-        nxt = self.peek()
-        if nxt is None:
-            return None
-        start, end, e = nxt
-        if end > until_ns or start > (until_ns if known_ns is None else known_ns):
-            return None
+        while True:
+            nxt = self.peek()
+            if nxt is None:
+                return None
+            start, end, e = nxt
+            if end > until_ns or start > (until_ns if known_ns is None else known_ns):
+                return None
+            if not self._overwritten(e, start):
+                break
         self.pending.remove(e)
         self.free_ns = end
         self.frames += 1
@@ -122,18 +149,25 @@ class BusModel:
             self.first_ns = start
         self.last_end_ns = end
         can_id, queued = e[0][0], e[1]
-        lat = end - queued
-        s = self.latency.get(can_id)
-        if s is None:
-            self.latency[can_id] = [1, lat, lat, lat]
-        else:
-            s[0] += 1
-            s[1] += lat
-            if lat < s[2]:
-                s[2] = lat
-            if lat > s[3]:
-                s[3] = lat
+        count_latency(self.latency, can_id, end - queued)
         return queued, end, can_id, e[3]
+
+    def _overwritten(self, e: tuple, start: int) -> bool:
+        """A sender's controller holds one frame per identifier (a transmit mailbox): a newer
+        frame of the same identifier from the same sender, queued before this one could
+        start, replaces it. Then it is dropped (counted in ``overwritten``; its receivers
+        see the gap in its counter) and True."""
+        p = self.pending
+        i = p.index(e)
+        can_id, sender = e[0][0], e[0][2]
+        for f in p[i + 1:]:
+            if f[0][0] != can_id:
+                break
+            if f[0][2] == sender and f[1] <= start:
+                p.pop(i)
+                self.overwritten[can_id] = self.overwritten.get(can_id, 0) + 1
+                return True
+        return False
 
     def report(self, names: dict[int, str] | None = None) -> dict:
         """Bitrate, frames, utilisation over the span flown, and per frame (by name when
@@ -143,7 +177,5 @@ class BusModel:
         return {"bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "frames": self.frames,
                 "utilisation": round(self.busy_ns / span, 4) if span > 0 else None,
                 "late_knowledge": self.late_knowledge, "max_pending": self.max_pending,
-                "latency_us": {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3),
-                                                             "mean": round(s[1] / s[0] * 1e-3, 3),
-                                                             "max": round(s[3] * 1e-3, 3)}
-                               for i, s in sorted(self.latency.items())}}
+                "overwritten": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.overwritten.items())},
+                "latency_us": latency_report(self.latency, names)}

@@ -65,7 +65,7 @@ from pathlib import Path
 
 import can
 
-from link.wire.bus_model import BusModel
+from link.wire.bus_model import BusModel, count_latency, latency_report
 
 NEVER = -(1 << 62)
 FRAME, HELLO, TIME = 1, 2, 3
@@ -442,7 +442,11 @@ class IpcBus(can.BusABC):
         a datagram (realtime: or the next crossing); sim returns None early when a promise
         moved, so a node waiting for one sees it."""
         model = self._model
-        read = False                         # what is known already first: a syscall only when that is spent
+        # sim: what is known already first (a syscall only when that is spent: the promises keep
+        # it exact); realtime: the socket first, so that what was queued before now is known
+        read = False
+        if not self._sim:
+            self._read_all()
         while True:
             now = self.time_ns if self._sim else time.monotonic_ns()
             got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
@@ -477,17 +481,7 @@ class IpcBus(can.BusABC):
             read = False
 
     def _took(self, arb: int, queued: int, end: int) -> None:
-        lat = (end if self._sim else time.monotonic_ns()) - queued
-        s = self._lat.get(arb)
-        if s is None:
-            self._lat[arb] = [1, lat, lat, lat]
-            return
-        s[0] += 1
-        s[1] += lat
-        if lat < s[2]:
-            s[2] = lat
-        if lat > s[3]:
-            s[3] = lat
+        count_latency(self._lat, arb, (end if self._sim else time.monotonic_ns()) - queued)
 
     def timing(self, names: dict[int, str] | None = None) -> dict | None:
         """The model's schedule (link.wire.bus_model.BusModel.report) and, per frame this
@@ -496,10 +490,7 @@ class IpcBus(can.BusABC):
             return None
         names = names or {}
         return {**self._model.report(names), "clock": "sim" if self._sim else "monotonic",
-                "taken_us": {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3),
-                                                           "mean": round(s[1] / s[0] * 1e-3, 3),
-                                                           "max": round(s[3] * 1e-3, 3)}
-                             for i, s in sorted(self._lat.items())}}
+                "taken_us": latency_report(self._lat, names)}
 
     def _recv_internal(self, timeout):        # BusABC's abstract hook; recv above is used instead
         return self.recv(timeout), True
