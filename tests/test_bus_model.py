@@ -147,7 +147,7 @@ def test_a_lockstep_flight_on_can_timing_logs_the_bus_as_it_was(tmp_path):
     instant, tick by tick the schedule worked out from first principles from the plant's
     frames (queued at t_k) and the FSW's (queued when its inertial sample had crossed);
     summary.json has every frame's latency within the analysis' bounds, and what each node
-    took equals the model's."""
+    took is the model's schedule."""
     out = tmp_path / "f"
     r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--duration", "0.3", "--quiet", "--rerun", "off",
                         "--mavlink", "off", "--bitrate", "1e6", "--out", str(out)], capture_output=True, text=True,
@@ -170,8 +170,9 @@ def test_a_lockstep_flight_on_can_timing_logs_the_bus_as_it_was(tmp_path):
     for name, f in bt["frames"].items():
         a = f["analysis_us"]
         assert a["best_us"] <= f["model_us"]["min"] and f["model_us"]["max"] <= a["worst_us"], name
-        for took in (v for k, v in f.items() if k.endswith("_took_us")):
-            assert (took["min"], took["max"]) == (f["model_us"]["min"], f["model_us"]["max"]), name
+        for took in (v for k, v in f.items() if k.endswith("_took_us")):      # the same schedule (the last
+            m = f["model_us"]                                                 # tick's frames not taken)
+            assert m["min"] <= took["min"] <= took["max"] <= m["max"] and took["n"] >= m["n"] - 2, name
     assert s["metrics"]["rms_err_deg"] is not None
 
 
@@ -187,3 +188,18 @@ def test_an_overloaded_bus_drops_a_waiting_frame_for_its_successor():
         got.append(x[3])
     assert got[:5] == [("hi", k) for k in range(5)] and got[5:] == [("lo", 4)]
     assert m.report()["overwritten"] == {"0x700": 4}
+
+
+def test_a_frame_that_never_wins_keeps_one_mailbox_not_a_queue():
+    """A bus over-full with high-priority frames: the starved identifier holds one frame,
+    the newest, however long the flight (each older one replaced, counted)."""
+    m = BusModel(2.5e5)                                  # 4 us a bit: 0x010 with 8 bytes takes > 440 us
+    for k in range(200):
+        for j in range(3):                               # three every 1 ms: more than the bus carries
+            m.add(k * 1000 * US + j, 0x010 + j, b"\x00" * 8, 1, 4 * k + j)
+        m.add(k * 1000 * US, 0x700, b"\x00" * 8, 2, 4 * k + 3)
+        while m.pop(k * 1000 * US) is not None:
+            pass
+        ids = [e[0][0] for e in m.pending]
+        assert all(ids.count(i) <= 2 for i in ids), ids     # the newest, and one still undecided at most
+    assert m.report()["overwritten"]["0x700"] >= 190

@@ -84,6 +84,7 @@ class BusModel:
         self.bitrate = float(bitrate)
         self.data_bitrate = float(data_bitrate) if data_bitrate else None
         self.free_ns = -(1 << 62)          # the bus is idle from this instant
+        self._last_start = -(1 << 62)      # the start of the last frame decided
         self.pending: list[tuple] = []     # (key, queue_ns, duration_ns, payload), by key: priority order
         self._n = 0                        # key: (can_id, queue_ns, sender, seq, n)
         self.frames = 0                    # frames that crossed
@@ -101,7 +102,7 @@ class BusModel:
         """A frame queued at ``queue_ns``; its time on the bus (ns) returned. ``duration_ns``:
         as its sender computed it (0: computed here)."""
         dur = duration_ns or transmission_ns(can_id, data, self.bitrate, self.data_bitrate, fd, brs, extended, error)
-        if queue_ns < self.free_ns and self.frames:
+        if queue_ns <= self._last_start:
             self.late_knowledge += 1       # it would have competed for a frame already decided
         self._n += 1
         insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload))
@@ -132,6 +133,7 @@ class BusModel:
         """The next frame whose last bit has crossed by ``until_ns`` and whose start is no later
         than ``known_ns`` (every frame queued up to there is known; default ``until_ns``):
         (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None."""
+        self._purge()
         while True:
             nxt = self.peek()
             if nxt is None:
@@ -143,6 +145,7 @@ class BusModel:
                 break
         self.pending.remove(e)
         self.free_ns = end
+        self._last_start = start
         self.frames += 1
         self.busy_ns += e[2]
         if self.first_ns is None:
@@ -151,6 +154,21 @@ class BusModel:
         can_id, queued = e[0][0], e[1]
         count_latency(self.latency, can_id, end - queued)
         return queued, end, can_id, e[3]
+
+    def _purge(self) -> None:
+        """Mailboxes of frames that cannot win (a busy bus starves them): a waiting frame
+        whose successor was queued while the bus was still busy with decided frames
+        (before ``free_ns``) never started before it, and is replaced (``_overwritten``'s
+        rule, for any frame, not only the next winner: the pending list stays bounded)."""
+        p, free = self.pending, self.free_ns
+        i = 0
+        while i + 1 < len(p):
+            e, f = p[i], p[i + 1]
+            if e[0][0] == f[0][0] and e[0][2] == f[0][2] and f[1] <= free:
+                p.pop(i)
+                self.overwritten[e[0][0]] = self.overwritten.get(e[0][0], 0) + 1
+                continue
+            i += 1
 
     def _overwritten(self, e: tuple, start: int) -> bool:
         """A sender's controller holds one frame per identifier (a transmit mailbox): a newer
