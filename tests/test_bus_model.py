@@ -173,7 +173,7 @@ def test_a_lockstep_flight_on_can_timing_logs_the_bus_as_it_was(tmp_path):
         for took in (v for k, v in f.items() if k.endswith("_took_us")):      # the same schedule (the last
             m = f["model_us"]                                                 # tick's frames not taken)
             assert m["min"] <= took["min"] <= took["max"] <= m["max"] and took["n"] >= m["n"] - 2, name
-    assert s["metrics"]["rms_err_deg"] is not None
+    assert s["completed"] and s["frames"]["dropped"] == 0
 
 
 def test_an_overloaded_bus_drops_a_waiting_frame_for_its_successor():
