@@ -40,7 +40,9 @@ LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite
 MAX_DT_PERIODS = 4          # a longer gap between samples is flown as this many periods (counted)
 
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT, _I_DT) = (
-    INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt"))
+    INPUT_INDEX[n]
+    for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt")
+)
 
 
 class FswNode(rn.Node):
@@ -55,13 +57,24 @@ class FswNode(rn.Node):
         self.ctl = AttitudeController(self.vehicle, self.params)
         self.delta_limit = self.vehicle.elevator_limit_rad
         self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
-        self.air, self.imu, self.act, self._sim = (self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL",
-                                                                                "PLANT_ACTUATORS", "SIM_TICK"))
-        self.tx_elev, self.tx_morph, self.tx_status = (TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"))
+        self.air, self.imu, self.act, self._sim = (
+            self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
+        )
+        self.tx_elev, self.tx_morph, self.tx_status = (
+            TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
+        )
         self.telemetry_counts = None
-        self.telemetry = TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
+        self.telemetry = (
+            TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
+        )
         self.PHASE_NS, self.SPIN_NS = round(s.phase_us * 1e3), round(s.spin_us * 1e3)
-        super().__init__(s, sc.FSW_CHANNELS, tick_column=sc.F_TICK, bus=bus, group_columns=(sc.F_GROUP_COMPUTE, sc.FSW_GROUPS))
+        super().__init__(
+            s,
+            sc.FSW_CHANNELS,
+            tick_column=sc.F_TICK,
+            bus=bus,
+            group_columns=(sc.F_GROUP_COMPUTE, sc.FSW_GROUPS),
+        )
         self.s2a_ns = np.zeros(self.window, dtype=np.int64)
         self.s2a_ns.fill(0)            # pages touched now, not as the flight goes
         self.n_s2a = self.faults = self.epoch_ns = 0
@@ -150,7 +163,7 @@ class FswNode(rn.Node):
     # --- rate groups --------------------------------------------------------------------------
     def control(self, k: int) -> None:
         row = self.ring.slot(k)
-        row.fill(np.nan)                     # the slot's row of the last lap goes; a tick that returns early stays NaN
+        row.fill(np.nan)  # the slot's row of the last lap goes; a tick that returns early stays NaN
         self.drain()
         if self.s.mode == "realtime" and self.sensor_tick < k and self.bus.up:
             self._wait_sample(k)
@@ -167,7 +180,9 @@ class FswNode(rn.Node):
             self.law_held_ticks += 1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
             row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[0] * RAD, 0.0
-            self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample
+            self.tx_elev.values[1] = pr.wire_tick(
+                k if self.s.mode == "lockstep" else self.law_tick
+            )  # its sample
             return
         if gap > MAX_DT_PERIODS:
             self.dt_clamped += 1
@@ -188,17 +203,33 @@ class FswNode(rn.Node):
         lim = self.delta_limit
         d = lim if d > lim else (-lim if d < -lim else d)
         self.tx_elev.values[0] = d / RAD
-        self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample (DBC)
+        self.tx_elev.values[1] = pr.wire_tick(
+            k if self.s.mode == "lockstep" else self.law_tick
+        )  # its sample (DBC)
         if fault != self._law_fault:                 # an event on each change, not each tick
             self._law_fault = fault
             self.faults |= (1 << int(fault)) if fault != FAULT_NONE else 0
-            self.event(*(("law-fault", f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, law state "
-                                       "re-initialised") if fault != FAULT_NONE else ("law-ok", "the law computes again")))
+            self.event(
+                *(
+                    (
+                        "law-fault",
+                        f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, law state "
+                        "re-initialised",
+                    )
+                    if fault != FAULT_NONE
+                    else ("law-ok", "the law computes again")
+                )
+            )
         self.law_fault_ticks += int(fault != FAULT_NONE)
         row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK], row[sc.F_DT] = k, t, self.sensor_tick, v[_I_DT]
         row[sc.F_ALPHA], row[sc.F_OMEGA], row[sc.F_ALPHA_REF], row[sc.F_DELTA_CMD] = alpha, omega, a_c, d
         row[sc.F_DA_HAT], row[sc.F_DW_HAT] = out["d_alpha_hat"], out["d_omega_hat"]
-        row[sc.F_WZC], row[sc.F_WZD], row[sc.F_FAULT], row[sc.F_CHI_CMD] = out["omega_zc"], out["omega_zd"], fault, self.chi_cmd
+        row[sc.F_WZC], row[sc.F_WZD], row[sc.F_FAULT], row[sc.F_CHI_CMD] = (
+            out["omega_zc"],
+            out["omega_zd"],
+            fault,
+            self.chi_cmd,
+        )
         row[sc.F_DELTA_MODEL] = self.monitor.actuator(out["delta_model"])
         row[sc.F_THETA_HAT], row[sc.F_PLANNER] = out["theta_hat"], out["mpc_on"]
 
@@ -206,7 +237,9 @@ class FswNode(rn.Node):
         if self.mode == pr.NODE_FAILSAFE:       # wings held where they are
             chi = self.act.values[1], self.act.values[2]
         else:
-            self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
+            self.chi_cmd = morph_command(
+                k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"])
+            )
             chi = self.chi_cmd, self.chi_cmd
         v = self.tx_morph.values
         v[0], v[1], v[2] = chi[0], chi[1], self.params["MRPH_ENABLE"]
@@ -234,13 +267,28 @@ class FswNode(rn.Node):
     def tick_done(self, row: np.ndarray, k: int, late_ns: int, compute_ns: int) -> None:
         """The executive's accounting of tick k: completes its log row and publishes it."""
         m = self.monitor
-        row[sc.F_LATE], row[sc.F_COMPUTE], row[sc.F_WALL], row[sc.F_MODE] = late_ns * 1e-3, compute_ns * 1e-3, time.time(), self.mode
+        row[sc.F_LATE], row[sc.F_COMPUTE], row[sc.F_WALL], row[sc.F_MODE] = (
+            late_ns * 1e-3,
+            compute_ns * 1e-3,
+            time.time(),
+            self.mode,
+        )
         row[sc.F_RX], row[sc.F_REJECTED], row[sc.F_HEALTH] = self.rx.rx, m.rejected, m.health_bits
         imu, act = self.imu.values, self.act.values
-        row[sc.F_THETA], row[sc.F_DELTA_MEAS], row[sc.F_CHI_L], row[sc.F_CHI_R] = imu[1] * RAD, act[0] * RAD, act[1], act[2]
+        row[sc.F_THETA], row[sc.F_DELTA_MEAS], row[sc.F_CHI_L], row[sc.F_CHI_R] = (
+            imu[1] * RAD,
+            act[0] * RAD,
+            act[1],
+            act[2],
+        )
         row[sc.F_WORST], row[sc.F_LOAD] = m.worst_cycle_us, m.loop_load
-        r = m.reasons                        # element by element: a slice from a list builds an array
-        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
+        r = m.reasons  # element by element: a slice from a list builds an array
+        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = (
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+        )
         row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
         row[sc.F_RX_STALE] = self.sensor_misses
         self.ring.publish(k + 1)
@@ -285,13 +333,21 @@ class FswNode(rn.Node):
 
     def report(self) -> dict:
         n = min(self.n_s2a, self.s2a_ns.size)
-        return {"sensor_to_actuator_us": percentiles_us(self.s2a_ns[:n]),
-                "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
-                "law_held_ticks": self.law_held_ticks, "dt_clamped": self.dt_clamped,
-                "law_fault_ticks": self.law_fault_ticks, "params": self.params.as_dict(),
-                "actuator_monitor": self.monitor.actuator_report(),
-                "telemetry": self.telemetry_counts,
-                "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent, **self.rx.counts()}}
+        return {
+            "sensor_to_actuator_us": percentiles_us(self.s2a_ns[:n]),
+            "sensor_waits": self.sensor_waits,
+            "sensor_misses": self.sensor_misses,
+            "law_held_ticks": self.law_held_ticks,
+            "dt_clamped": self.dt_clamped,
+            "law_fault_ticks": self.law_fault_ticks,
+            "params": self.params.as_dict(),
+            "actuator_monitor": self.monitor.actuator_report(),
+            "telemetry": self.telemetry_counts,
+            "frames": {
+                "tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
+                **self.rx.counts(),
+            },
+        }
 
 
 def main(settings: FswSettings) -> int:

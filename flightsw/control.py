@@ -11,8 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
-                          control_step_context)
+from flightsw.laws import (
+    LAW_INPUTS_DTYPE,
+    LAW_OUTPUTS_DTYPE,
+    LAW_STATE_DTYPE,
+    control_reset,
+    control_step_context,
+)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
 

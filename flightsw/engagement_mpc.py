@@ -155,19 +155,19 @@ def cholesky_in_place(k):
 
 
 @njit(cache=True, error_model="numpy")
-def cholesky_solve(l, b):
-    """Solve (L L') x = b in place of b, L the lower triangle of l."""
-    n = l.shape[0]
+def cholesky_solve(lo, b):
+    """Solve (L L') x = b in place of b, L the lower triangle of lo."""
+    n = lo.shape[0]
     for i in range(n):
         s = b[i]
         for m in range(i):
-            s -= l[i, m] * b[m]
-        b[i] = s / l[i, i]
+            s -= lo[i, m] * b[m]
+        b[i] = s / lo[i, i]
     for i in range(n - 1, -1, -1):
         s = b[i]
         for m in range(i + 1, n):
-            s -= l[m, i] * b[m]
-        b[i] = s / l[i, i]
+            s -= lo[m, i] * b[m]
+        b[i] = s / lo[i, i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -189,8 +189,12 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate):
     h = p.mpc_h
     f_a, f_w, _ = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2)
     da = 1e-4
-    f_ap, f_wp, _ = onboard_terms(veh, inp.v, inp.alpha + da, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2)
-    f_aw, f_ww, _ = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega + da, inp.delta, inp.chi1, inp.chi2)
+    f_ap, f_wp, _ = onboard_terms(
+        veh, inp.v, inp.alpha + da, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2
+    )
+    f_aw, f_ww, _ = onboard_terms(
+        veh, inp.v, inp.alpha, inp.theta, inp.omega + da, inp.delta, inp.chi1, inp.chi2
+    )
     m = st.mpc_M
     for i in range(MPC_NX + 1):
         for j in range(MPC_NX + 1):
@@ -280,7 +284,10 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
         # The deflection and its rate, from the second sample on (the first is what the servo
         # does already); a free motion past a limit is given the limit's width around itself.
         slack = UNLIMITED_ROW if k == 0 else 0.0
-        lo[n + k], hi[n + k] = -lim - delta0 - st.mpc_fd[k + 1] - slack, lim - delta0 - st.mpc_fd[k + 1] + slack
+        lo[n + k], hi[n + k] = (
+            -lim - delta0 - st.mpc_fd[k + 1] - slack,
+            lim - delta0 - st.mpc_fd[k + 1] + slack,
+        )
         lo[2 * n + k], hi[2 * n + k] = -rate - st.mpc_fr[k + 1] - slack, rate - st.mpc_fr[k + 1] + slack
     for r in range(MPC_NC):
         if lo[r] > hi[r]:       # the free motion already past a limit: the row asks the nearest

@@ -26,7 +26,15 @@ import math
 import numpy as np
 from numba import njit
 
-from flightsw.engagement_mpc import MPC_PLAN_MAX_AGE_S, MPC_REST_S, MPC_STATE_FIELDS, plan, plan_command, plan_error_bound, plan_pitch_rate
+from flightsw.engagement_mpc import (
+    MPC_PLAN_MAX_AGE_S,
+    MPC_REST_S,
+    MPC_STATE_FIELDS,
+    plan,
+    plan_command,
+    plan_error_bound,
+    plan_pitch_rate,
+)
 from flightsw.onboard_model import onboard_terms
 
 LAW_INPUTS_DTYPE = np.dtype([
@@ -396,7 +404,9 @@ def flight_reset(p, state, inp):
     # an estimate outside its bounds (the zeroed record at start, a non-finite value) is
     # replaced by FLT_EST_INIT. Its filters restart at rest on the first step.
     if not (p.est_min <= state.theta_hat <= p.est_max):
-        state.theta_hat = p.est_min if p.est_init < p.est_min else (p.est_max if p.est_init > p.est_max else p.est_init)
+        state.theta_hat = (
+            p.est_min if p.est_init < p.est_min else (p.est_max if p.est_init > p.est_max else p.est_init)
+        )
     state.probe_phase = 0.0
     state.est_phi_c = state.est_phi_s = state.est_y_c = state.est_y_s = 0.0
     state.est_hold = p.est_hold
@@ -576,9 +586,31 @@ def flight_step(p, veh, state, inp, out):
     theta_next = effectiveness_update(p, state, g1_model * inp.delta, d_omega_hat, in_layer, dt)
 
     if fault == FAULT_NONE and not math.isfinite(
-            delta_cmd + alpha_hat + d_alpha_hat_next + r_alpha_hat + omega_hat + d_omega_hat_next
-            + r_omega_hat + theta_next + wzd_next + wzd_dot_next + wzu_next + wzu_dot_next + xi1l + xi1s + xi2l
-            + xi2s + srv_delta + srv_rate + sru + sru_rate + dfu + dfu_dot + delta_f + delta_f_dot):
+        delta_cmd
+        + alpha_hat
+        + d_alpha_hat_next
+        + r_alpha_hat
+        + omega_hat
+        + d_omega_hat_next
+        + r_omega_hat
+        + theta_next
+        + wzd_next
+        + wzd_dot_next
+        + wzu_next
+        + wzu_dot_next
+        + xi1l
+        + xi1s
+        + xi2l
+        + xi2s
+        + srv_delta
+        + srv_rate
+        + sru
+        + sru_rate
+        + dfu
+        + dfu_dot
+        + delta_f
+        + delta_f_dot
+    ):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
         out.delta_cmd = state.last_good_delta

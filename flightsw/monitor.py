@@ -71,8 +71,11 @@ class Monitor:
         f.reported_mask |= new
         for i, name in enumerate(f.codec.signals):
             if new >> i & 1:
-                self.node.event("input-saturated", f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
-                                                   f"DBC range: the measurement was clipped by the sender")
+                self.node.event(
+                    "input-saturated",
+                    f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
+                    f"DBC range: the measurement was clipped by the sender",
+                )
 
     def flatline(self, alpha_deg: float) -> None:
         """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
@@ -117,9 +120,12 @@ class Monitor:
             self.elevator_failed = True
             self.latched = self.latched or "elevator mismatch (latched)"
             self.node.faults |= sc.FAULT_BIT_ELEVATOR
-            self.node.event("actuator-mismatch", f"elevator at {act.values[0]:.2f} deg, the servo model at "
-                                                 f"{delta_model_rad / RAD:.2f} deg: {self._act_over} actuator frames "
-                                                 f"beyond the limit (jammed or running away)")
+            self.node.event(
+                "actuator-mismatch",
+                f"elevator at {act.values[0]:.2f} deg, the servo model at "
+                f"{delta_model_rad / RAD:.2f} deg: {self._act_over} actuator frames "
+                f"beyond the limit (jammed or running away)",
+            )
         return delta_model_rad
 
     def actuator_report(self) -> dict:
@@ -137,7 +143,9 @@ class Monitor:
         for f, limit in self._stale_limits:          # no list per tick: names only when stale
             if k - f.rx_tick > limit:
                 any_stale = True
-        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
+        stale = (
+            [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
+        )
         if self.latched:                             # no alpha to fly on, no elevator to trust: latched
             if node.mode != pr.NODE_FAILSAFE:
                 node.mode = pr.NODE_FAILSAFE
@@ -164,7 +172,9 @@ class Monitor:
         if node.mode != pr.NODE_FAILSAFE:
             return False
         air, imu, act = node.air.values, node.imu.values, node.act.values
-        trim = onboard_trim(node.ctl._veh[0], air[1], air[0] * RAD, imu[1] * RAD, act[1], act[2], act[0] * RAD)
+        trim = onboard_trim(
+            node.ctl._veh[0], air[1], air[0] * RAD, imu[1] * RAD, act[1], act[2], act[0] * RAD
+        )
         lim = node.delta_limit
         trim = lim if trim > lim else (-lim if trim < -lim else trim)
         node.tx_elev.values[0] = trim / RAD

@@ -72,36 +72,108 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FLT_QD_MAX", 3.0, "rad/s^2", 0.1, 100.0, "pitch-rate command rate limit"),
     ParamSpec("FLT_WFE", 100.0, "rad/s", 1.0, 1000.0, "elevator command filter natural frequency"),
     ParamSpec("FLT_LEAD", 0.5, "1", 0.0, 2.0, "share of the servo lag and delay the elevator lead cancels"),
-    ParamSpec("FLT_OBS_W", 120.0, "rad/s", 1.0, 1000.0, "observers: bandwidth (triple pole inside the layer)"),
-    ParamSpec("FLT_G1_SCALE", 0.92, "1", 0.2, 2.0, "elevator effectiveness the law designs with, share of the model's"),
+    ParamSpec(
+        "FLT_OBS_W", 120.0, "rad/s", 1.0, 1000.0, "observers: bandwidth (triple pole inside the layer)"
+    ),
+    ParamSpec(
+        "FLT_G1_SCALE",
+        0.92,
+        "1",
+        0.2,
+        2.0,
+        "elevator effectiveness the law designs with, share of the model's",
+    ),
     ParamSpec("FLT_LAM1", 4.5, "rad/s", 0.0, 100.0, "alpha loop: decay of what the limits took away"),
     ParamSpec("FLT_LAM2", 6.0, "rad/s", 0.0, 200.0, "pitch-rate loop: decay of what the limits took away"),
     ParamSpec("FLT_EPS_A", 0.002, "rad", 1e-6, 1.0, "alpha observer: layer of the homogeneous terms"),
     ParamSpec("FLT_EPS_W", 0.02, "rad/s", 1e-6, 10.0, "pitch-rate observer: layer of the homogeneous terms"),
     ParamSpec("FLT_RATE_USE", 0.9, "1", 0.1, 1.0, "share of the elevator rate limit the law plans with"),
     # Flight law, F9: online estimate of the elevator effectiveness (docs/control.md).
-    ParamSpec("FLT_EST_GAIN", 1.0, "1/s", 0.0, 100.0, "effectiveness estimator: adaptation gain gamma (0: frozen at FLT_EST_INIT)"),
-    ParamSpec("FLT_EST_WH", 6.0, "rad/s", 1.0, 200.0, "effectiveness estimator: high-pass corner of regressor and target"),
-    ParamSpec("FLT_EST_NU", 2.5e-5, "rad^2/s^4", 1e-8, 10.0, "effectiveness estimator: excitation floor of the normalisation"),
-    ParamSpec("FLT_EST_MIN", 0.5, "1", 0.1, 1.0, "effectiveness estimator: lower projection bound (share of the model's g1)"),
+    ParamSpec(
+        "FLT_EST_GAIN",
+        1.0,
+        "1/s",
+        0.0,
+        100.0,
+        "effectiveness estimator: adaptation gain gamma (0: frozen at FLT_EST_INIT)",
+    ),
+    ParamSpec(
+        "FLT_EST_WH",
+        6.0,
+        "rad/s",
+        1.0,
+        200.0,
+        "effectiveness estimator: high-pass corner of regressor and target",
+    ),
+    ParamSpec(
+        "FLT_EST_NU",
+        2.5e-5,
+        "rad^2/s^4",
+        1e-8,
+        10.0,
+        "effectiveness estimator: excitation floor of the normalisation",
+    ),
+    ParamSpec(
+        "FLT_EST_MIN",
+        0.5,
+        "1",
+        0.1,
+        1.0,
+        "effectiveness estimator: lower projection bound (share of the model's g1)",
+    ),
     ParamSpec("FLT_EST_MAX", 1.6, "1", 1.0, 5.0, "effectiveness estimator: upper projection bound"),
-    ParamSpec("FLT_EST_HOLD", 0.5, "s", 0.0, 10.0, "effectiveness estimator: hold after a (re)start (its filters settle)"),
-    ParamSpec("FLT_PRB_AMP", 0.1, "deg", 0.0, 2.0, "effectiveness estimator: probe amplitude on the elevator command"),
+    ParamSpec(
+        "FLT_EST_HOLD",
+        0.5,
+        "s",
+        0.0,
+        10.0,
+        "effectiveness estimator: hold after a (re)start (its filters settle)",
+    ),
+    ParamSpec(
+        "FLT_PRB_AMP",
+        0.1,
+        "deg",
+        0.0,
+        2.0,
+        "effectiveness estimator: probe amplitude on the elevator command",
+    ),
     ParamSpec("FLT_PRB_W", 30.0, "rad/s", 1.0, 300.0, "effectiveness estimator: probe frequency"),
     ParamSpec("FLT_EST_INIT", 1.0, "1", 0.1, 5.0, "effectiveness estimate at start (and the frozen value)"),
     # Flight law, F10: the engagement planner (flightsw/engagement_mpc.py, docs/control.md).
-    ParamSpec("FLT_MPC", 0.0, "bool", 0.0, 1.0, "engagement planner: 1 on (a QP over the elevator at engagement)"),
-    ParamSpec("FLT_MPC_DT", 0.01, "s", 1e-3, 0.1, "engagement planner: period of its solutions (its rate group)"),
-    ParamSpec("FLT_MPC_H", 0.02, "s", 2e-3, 0.1, "engagement planner: prediction sample (horizon 25 of them)"),
+    ParamSpec(
+        "FLT_MPC", 0.0, "bool", 0.0, 1.0, "engagement planner: 1 on (a QP over the elevator at engagement)"
+    ),
+    ParamSpec(
+        "FLT_MPC_DT", 0.01, "s", 1e-3, 0.1, "engagement planner: period of its solutions (its rate group)"
+    ),
+    ParamSpec(
+        "FLT_MPC_H", 0.02, "s", 2e-3, 0.1, "engagement planner: prediction sample (horizon 25 of them)"
+    ),
     ParamSpec("FLT_MPC_Q", 1.0, "1/rad^2", 1e-3, 1e3, "engagement planner: weight on the alpha error"),
     ParamSpec("FLT_MPC_R", 8.0, "1/rad^2", 0.0, 1e3, "engagement planner: weight on command changes"),
-    ParamSpec("FLT_MPC_ARHO", 0.1, "1", 1e-4, 1e3, "engagement planner: first ADMM step of the equilibrated QP (adapted)"),
-    ParamSpec("FLT_MPC_ITER", 200.0, "count", 1.0, 500.0, "engagement planner: ADMM iterations per solution (fixed)"),
+    ParamSpec(
+        "FLT_MPC_ARHO",
+        0.1,
+        "1",
+        1e-4,
+        1e3,
+        "engagement planner: first ADMM step of the equilibrated QP (adapted)",
+    ),
+    ParamSpec(
+        "FLT_MPC_ITER", 200.0, "count", 1.0, 500.0, "engagement planner: ADMM iterations per solution (fixed)"
+    ),
     ParamSpec("FLT_MPC_EON", 0.035, "rad", 1e-3, 1.0, "engagement planner: alpha error that engages it"),
-    ParamSpec("FLT_MPC_EOFF", 0.01, "rad", 1e-4, 1.0, "engagement planner: error bound below which it hands over"),
+    ParamSpec(
+        "FLT_MPC_EOFF", 0.01, "rad", 1e-4, 1.0, "engagement planner: error bound below which it hands over"
+    ),
     ParamSpec("FLT_MPC_TMIN", 0.2, "s", 0.0, 10.0, "engagement planner: least time engaged"),
-    ParamSpec("FLT_MPC_AUTH", 0.9, "1", 0.1, 1.0, "engagement planner: share of travel and rate it plans with"),
-    ParamSpec("FLT_DELAY_TK", 1.0, "ticks", 0.0, 4.0, "transport delay of the elevator command, in control ticks"),
+    ParamSpec(
+        "FLT_MPC_AUTH", 0.9, "1", 0.1, 1.0, "engagement planner: share of travel and rate it plans with"
+    ),
+    ParamSpec(
+        "FLT_DELAY_TK", 1.0, "ticks", 0.0, 4.0, "transport delay of the elevator command, in control ticks"
+    ),
     # Morph manager.
     ParamSpec("MRPH_TS", 8.0, "s", 0.5, 100.0, "morph duration Ts of chi = t / Ts"),
     ParamSpec("MRPH_ENABLE", 1.0, "bool", 0.0, 1.0, "1: run the morph schedule; 0: hold the wings"),
@@ -147,7 +219,9 @@ class ParameterSet:
     @classmethod
     def for_variant(cls, variant: str, overrides: dict[str, float] | None = None) -> "ParameterSet":
         if variant not in VARIANTS:
-            raise ParameterError("controller", f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
+            raise ParameterError(
+                "controller", f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}"
+            )
         r1, r2 = VARIANTS[variant]
         merged = {"CTL_R1": r1, "CTL_R2": r2}
         merged.update(overrides or {})
@@ -175,19 +249,58 @@ LAW_PARAMS_DTYPE = np.dtype([
 ])
 
 _RECORD_MAP = {
-    "a1": "CTL_A1", "c1": "CTL_C1", "b1": "CTL_B1", "a2": "CTL_A2", "c2": "CTL_C2", "b2": "CTL_B2",
-    "r1": "CTL_R1", "r2": "CTL_R2", "tau": "CTL_TAU",
-    "k1": "DOB_K1", "k2": "DOB_K2", "eps1": "DOB_EPS1", "a1o": "DOB_A1", "b1o": "DOB_B1",
-    "k3": "DOB_K3", "k4": "DOB_K4", "eps2": "DOB_EPS2", "a2o": "DOB_A2", "b2o": "DOB_B2",
+    "a1": "CTL_A1",
+    "c1": "CTL_C1",
+    "b1": "CTL_B1",
+    "a2": "CTL_A2",
+    "c2": "CTL_C2",
+    "b2": "CTL_B2",
+    "r1": "CTL_R1",
+    "r2": "CTL_R2",
+    "tau": "CTL_TAU",
+    "k1": "DOB_K1",
+    "k2": "DOB_K2",
+    "eps1": "DOB_EPS1",
+    "a1o": "DOB_A1",
+    "b1o": "DOB_B1",
+    "k3": "DOB_K3",
+    "k4": "DOB_K4",
+    "eps2": "DOB_EPS2",
+    "a2o": "DOB_A2",
+    "b2o": "DOB_B2",
     "g1_min": "CTL_G1_MIN",
-    "k1f": "FLT_K1", "k2f": "FLT_K2", "l1f": "FLT_L1", "l2f": "FLT_L2", "wf": "FLT_WF",
-    "q_max": "FLT_Q_MAX", "qd_max": "FLT_QD_MAX", "obs_w": "FLT_OBS_W", "eps_a": "FLT_EPS_A", "eps_w": "FLT_EPS_W", "wfe": "FLT_WFE", "lead": "FLT_LEAD", "g1_scale": "FLT_G1_SCALE", "lam1": "FLT_LAM1", "lam2": "FLT_LAM2",
-    "est_gain": "FLT_EST_GAIN", "est_wh": "FLT_EST_WH", "est_nu": "FLT_EST_NU", "est_min": "FLT_EST_MIN",
-    "est_max": "FLT_EST_MAX", "est_init": "FLT_EST_INIT",
-    "prb_w": "FLT_PRB_W", "est_hold": "FLT_EST_HOLD",
-    "mpc_dt": "FLT_MPC_DT", "mpc_h": "FLT_MPC_H", "mpc_q": "FLT_MPC_Q", "mpc_rho": "FLT_MPC_R",
-    "mpc_admm_rho": "FLT_MPC_ARHO", "mpc_eon": "FLT_MPC_EON", "mpc_eoff": "FLT_MPC_EOFF",
-    "mpc_tmin": "FLT_MPC_TMIN", "mpc_auth": "FLT_MPC_AUTH",
+    "k1f": "FLT_K1",
+    "k2f": "FLT_K2",
+    "l1f": "FLT_L1",
+    "l2f": "FLT_L2",
+    "wf": "FLT_WF",
+    "q_max": "FLT_Q_MAX",
+    "qd_max": "FLT_QD_MAX",
+    "obs_w": "FLT_OBS_W",
+    "eps_a": "FLT_EPS_A",
+    "eps_w": "FLT_EPS_W",
+    "wfe": "FLT_WFE",
+    "lead": "FLT_LEAD",
+    "g1_scale": "FLT_G1_SCALE",
+    "lam1": "FLT_LAM1",
+    "lam2": "FLT_LAM2",
+    "est_gain": "FLT_EST_GAIN",
+    "est_wh": "FLT_EST_WH",
+    "est_nu": "FLT_EST_NU",
+    "est_min": "FLT_EST_MIN",
+    "est_max": "FLT_EST_MAX",
+    "est_init": "FLT_EST_INIT",
+    "prb_w": "FLT_PRB_W",
+    "est_hold": "FLT_EST_HOLD",
+    "mpc_dt": "FLT_MPC_DT",
+    "mpc_h": "FLT_MPC_H",
+    "mpc_q": "FLT_MPC_Q",
+    "mpc_rho": "FLT_MPC_R",
+    "mpc_admm_rho": "FLT_MPC_ARHO",
+    "mpc_eon": "FLT_MPC_EON",
+    "mpc_eoff": "FLT_MPC_EOFF",
+    "mpc_tmin": "FLT_MPC_TMIN",
+    "mpc_auth": "FLT_MPC_AUTH",
 }
 LAW_MODES = {"paper": 0, "flight": 1}
 

@@ -30,27 +30,33 @@ class FswSettings(NodeSettings):
     controller: str = "fixed-time"
     law: str = "flight"             # flight | paper (CTL_MODE)
     phase_us: float = 250.0         # realtime: the control tick's offset after the plant's
-    sensor_wait_us: float = 500.0   # realtime: the longest wait for the tick's own sample
-    spin_us: float = 300.0          # realtime: the last part of the wait for a deadline, spun rather than slept
+    sensor_wait_us: float = 500.0  # realtime: the longest wait for the tick's own sample
+    spin_us: float = 300.0  # realtime: the last part of the wait for a deadline, spun rather than slept
     params: dict | None = None      # law parameters by name (flightsw.params), e.g. {"FLT_K1": 5}
     mavlink: str = "udpout:127.0.0.1:14550"     # or "off"
     sysid: int = 1                  # MAVLink system id
     stale_periods: int = 3          # an input older than this many of its frame's periods is stale
     failsafe_s: float = 0.010       # stale this long -> FAILSAFE
     recover_ticks: int = 20         # every input fresh for this many ticks -> back to RUN
-    stuck_samples: int = 25         # alpha bit-identical in this many air-data frames in a row -> stuck
-    actuator_residual_deg: float = 0.1  # |measured - onboard servo model| above this plus ... (0: monitor off)
+    stuck_samples: int = 25  # alpha bit-identical in this many air-data frames in a row -> stuck
+    actuator_residual_deg: float = (
+        0.1  # |measured - onboard servo model| above this plus ... (0: monitor off)
+    )
     actuator_lag_s: float = 0.008   # ... this many seconds of the model's rate (the servos' spread of lag)
     actuator_samples: int = 2       # ... in this many actuator frames in a row -> elevator failed
 
     def check(self) -> "FswSettings":
         super().check()
         if self.controller not in CONTROLLERS:
-            raise SettingsError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+            raise SettingsError(
+                f"controller: expected one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
+            )
         if self.law not in LAWS:
             raise SettingsError(f"law: expected one of {', '.join(LAWS)}, got {self.law!r}")
         if not (0 <= self.phase_us < 1e6 / self.rate_hz):
-            raise SettingsError(f"phase_us: expected 0 to one period ({1e6 / self.rate_hz:g} us), got {self.phase_us!r}")
+            raise SettingsError(
+                f"phase_us: expected 0 to one period ({1e6 / self.rate_hz:g} us), got {self.phase_us!r}"
+            )
         for name in ("sensor_wait_us", "spin_us"):
             if not (0 <= getattr(self, name) <= 1e6 / self.rate_hz):
                 raise SettingsError(f"{name}: expected 0 to one period, got {getattr(self, name)!r}")
@@ -59,9 +65,13 @@ class FswSettings(NodeSettings):
         for name in ("stale_periods", "recover_ticks", "stuck_samples", "actuator_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "stuck_samples" else 1):
-                raise SettingsError(f"{name}: expected a whole number >= {0 if name == 'stuck_samples' else 1}, got {v!r}")
+                raise SettingsError(
+                    f"{name}: expected a whole number >= {0 if name == 'stuck_samples' else 1}, got {v!r}"
+                )
         if not (0 <= self.actuator_residual_deg < 1e3):
-            raise SettingsError(f"actuator_residual_deg: expected 0 (off) to 1000 deg, got {self.actuator_residual_deg!r}")
+            raise SettingsError(
+                f"actuator_residual_deg: expected 0 (off) to 1000 deg, got {self.actuator_residual_deg!r}"
+            )
         if not (0 <= self.actuator_lag_s <= 1):
             raise SettingsError(f"actuator_lag_s: expected 0 to 1 s, got {self.actuator_lag_s!r}")
         if not self.failsafe_s > 0:

@@ -16,12 +16,21 @@ flight time, in lockstep as in realtime.
 | SYSTEM_TIME | 1 Hz |
 | ATTITUDE (pitch = theta, pitch rate) | 50 Hz |
 | SERVO_OUTPUT_RAW (elevator, both wings, as 1500 +- 500 us over their travel) | 10 Hz |
-| NAMED_VALUE_FLOAT alpha, alpha_cmd, d_alpha, d_omega, chi_left, chi_right, elev_cmd, worst_tick, elev_eff, planner (names, units: docs/link.md) | 10 Hz each |
-| NAMED_VALUE_INT rx_cksum, rx_length, rx_range, rx_lost, rx_repeat, rx_unknown, rx_2send (frames refused, by reason; rx_2send: backward counter steps, the sign of two senders) | 1 Hz each |
-| DEBUG_VECT named after each rate group (control, morph, status, output, telemetry, health): x, y, z = its mean, p99 and max compute over the last second of ticks (us) | 1 Hz each |
-| NAMED_VALUE_FLOAT named after each rate group with a `%` (control%, ...): its share of the CPU over the last second of ticks, i.e. its mean compute over its period (divider / rate), in % | 1 Hz each |
+| NAMED_VALUE_FLOAT alpha, alpha_cmd, d_alpha, d_omega, chi_left, ... (1) | 10 Hz each |
+| NAMED_VALUE_INT rx_cksum, rx_length, rx_range, rx_lost, ... (2) | 1 Hz each |
+| DEBUG_VECT named after each rate group (3) | 1 Hz each |
+| NAMED_VALUE_FLOAT named after each rate group with a `%` (4) | 1 Hz each |
 | STATUSTEXT | one per event; a text longer than 50 characters in chunks (MAVLink 2 `id`, `chunk_seq`) |
 | AUTOPILOT_VERSION (capabilities MAVLINK2, PARAM_FLOAT, COMMAND_INT; no FTP) | at start and on request |
+
+(1) alpha, alpha_cmd, d_alpha, d_omega, chi_left, chi_right, elev_cmd, worst_tick, elev_eff,
+planner (names, units: docs/link.md).
+(2) rx_cksum, rx_length, rx_range, rx_lost, rx_repeat, rx_unknown, rx_2send: frames refused,
+by reason; rx_2send: backward counter steps, the sign of two senders.
+(3) control, morph, status, output, telemetry, health: x, y, z = the group's mean, p99 and
+max compute over the last second of ticks (us).
+(4) control%, ...: the group's share of the CPU over the last second of ticks, i.e. its mean
+compute over its period (divider / rate), in %.
 
 Rates can be changed by the ground station (MAV_CMD_SET_MESSAGE_INTERVAL); every command
 (COMMAND_LONG, COMMAND_INT) addressed to this system is answered with a COMMAND_ACK: ACCEPTED
@@ -73,12 +82,26 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV    # 0.1.0 dev
 # periodic message kind (the slot table) -> its MAVLink message id
-_MSG_ID_OF_KIND = {"attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE, "servo": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
-                   "heartbeat": mavlink.MAVLINK_MSG_ID_HEARTBEAT, "sys_status": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
-                   "system_time": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, "nvf": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
-                   "nvi": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT, "cpu": mavlink.MAVLINK_MSG_ID_DEBUG_VECT}
-DEFAULT_RATES_HZ = {"attitude": 50, "servo": 10, "nvf": 10, "heartbeat": 1, "sys_status": 1, "system_time": 1, "nvi": 1,
-                    "cpu": 1}
+_MSG_ID_OF_KIND = {
+    "attitude": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    "servo": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    "heartbeat": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    "sys_status": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    "system_time": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "nvf": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+    "nvi": mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT,
+    "cpu": mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
+}
+DEFAULT_RATES_HZ = {
+    "attitude": 50,
+    "servo": 10,
+    "nvf": 10,
+    "heartbeat": 1,
+    "sys_status": 1,
+    "system_time": 1,
+    "nvi": 1,
+    "cpu": 1,
+}
 FREE_SLOTS = 0.25                # SET_MESSAGE_INTERVAL keeps this share of the ticks for queued messages
 _FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 129, 7     # MAVLink FTP: opcode Nak, error UnknownCommand
 # NAMED_VALUE_FLOAT, 10 Hz each (names of at most 10 characters; units in docs/link.md): alpha
@@ -101,11 +124,18 @@ _SYSTEM_STATUS = {pr.NODE_INIT: mavlink.MAV_STATE_BOOT, pr.NODE_STANDBY: mavlink
                   pr.NODE_FAILSAFE: mavlink.MAV_STATE_CRITICAL, pr.NODE_LOST: mavlink.MAV_STATE_EMERGENCY,
                   pr.NODE_DEGRADED: mavlink.MAV_STATE_ACTIVE}
 # event kind -> STATUSTEXT severity
-_SEVERITY = {"vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL, "bus-down": mavlink.MAV_SEVERITY_WARNING, "bus-lost": mavlink.MAV_SEVERITY_CRITICAL,
-             "plant-silent": mavlink.MAV_SEVERITY_CRITICAL, "group-error": mavlink.MAV_SEVERITY_ERROR,
-             "param-refused": mavlink.MAV_SEVERITY_WARNING, "stale-input": mavlink.MAV_SEVERITY_WARNING,
-             "failsafe": mavlink.MAV_SEVERITY_CRITICAL, "sensor-stuck": mavlink.MAV_SEVERITY_CRITICAL,
-             "law-fault": mavlink.MAV_SEVERITY_ERROR}
+_SEVERITY = {
+    "vehicle-lost": mavlink.MAV_SEVERITY_CRITICAL,
+    "bus-down": mavlink.MAV_SEVERITY_WARNING,
+    "bus-lost": mavlink.MAV_SEVERITY_CRITICAL,
+    "plant-silent": mavlink.MAV_SEVERITY_CRITICAL,
+    "group-error": mavlink.MAV_SEVERITY_ERROR,
+    "param-refused": mavlink.MAV_SEVERITY_WARNING,
+    "stale-input": mavlink.MAV_SEVERITY_WARNING,
+    "failsafe": mavlink.MAV_SEVERITY_CRITICAL,
+    "sensor-stuck": mavlink.MAV_SEVERITY_CRITICAL,
+    "law-fault": mavlink.MAV_SEVERITY_ERROR,
+}
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
 
@@ -155,17 +185,25 @@ class Telemetry:
         """For each tick of a second, the periodic message it sends (or None)."""
         slots: list = [None] * n
         r = self.rates_hz
-        want = [("attitude", r["attitude"]), ("servo", r["servo"])] + \
-               [(("nvf", i), r["nvf"]) for i in range(len(NAMED_VALUES))] + \
-               [("heartbeat", r["heartbeat"]), ("sys_status", r["sys_status"]), ("system_time", r["system_time"])] + \
-               [(("nvi", i), r["nvi"]) for i in range(len(RX_COUNTERS))] + \
-               [(("cpu", i), r["cpu"]) for i in range(len(self._cpu_names))]
+        want = (
+            [("attitude", r["attitude"]), ("servo", r["servo"])]
+            + [(("nvf", i), r["nvf"]) for i in range(len(NAMED_VALUES))]
+            + [
+                ("heartbeat", r["heartbeat"]),
+                ("sys_status", r["sys_status"]),
+                ("system_time", r["system_time"]),
+            ]
+            + [(("nvi", i), r["nvi"]) for i in range(len(RX_COUNTERS))]
+            + [(("cpu", i), r["cpu"]) for i in range(len(self._cpu_names))]
+        )
         for kind, hz in want:
             if hz <= 0:
                 continue
             hz = min(hz, n)
             step = n // hz
-            start = n // 2 if kind[0] == "cpu" else 0    # half a second after the other 1 Hz ones: free ticks stay
+            start = (
+                n // 2 if kind[0] == "cpu" else 0
+            )  # half a second after the other 1 Hz ones: free ticks stay
             for j in range(hz):
                 k = start + j * step
                 while slots[k % n] is not None:   # next free tick
@@ -235,21 +273,29 @@ class Telemetry:
                                                     us(n.delta_meas_rad, lim), us(2 * n.chi_meas[0] - 1, 1.0),
                                                     us(2 * n.chi_meas[1] - 1, 1.0), 0, 0, 0, 0, 0)
         if kind == "heartbeat":
-            return self.mav.heartbeat_encode(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_GENERIC,
-                                             mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
-                                             n.mode, _SYSTEM_STATUS.get(n.mode, mavlink.MAV_STATE_UNINIT))
+            return self.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_FIXED_WING,
+                mavlink.MAV_AUTOPILOT_GENERIC,
+                mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED,
+                n.mode,
+                _SYSTEM_STATUS.get(n.mode, mavlink.MAV_STATE_UNINIT),
+            )
         if kind == "sys_status":
             health = n.sensor_health_bits()
             return self.mav.sys_status_encode(_SENSORS, _SENSORS, health, min(1000, int(n.loop_load * 1000)),
                                               0, -1, -1, 0, n.frames_rejected() & 0xFFFF, 0, 0, 0, 0)
         if kind == "system_time":
-            return self.mav.system_time_encode(int(time.time() * 1e6), int((time.monotonic() - self._t0) * 1e3))
+            return self.mav.system_time_encode(
+                int(time.time() * 1e6), int((time.monotonic() - self._t0) * 1e3)
+            )
         i = kind[1]
         if kind[0] == "cpu":             # the group's budget over the last second of ticks
             g = i % len(CPU_GROUPS)
             mean, p99, mx, share = n.group_budget(k, self.ticks_per_s)[g]
             if i < len(CPU_GROUPS):
-                return self.mav.debug_vect_encode(self._cpu_names[i], int(k * n.period_s * 1e6), mean, p99, mx)
+                return self.mav.debug_vect_encode(
+                    self._cpu_names[i], int(k * n.period_s * 1e6), mean, p99, mx
+                )
             return self.mav.named_value_float_encode(ms, self._cpu_names[i], share * 100.0)
         if kind[0] == "nvi":
             return self.mav.named_value_int_encode(ms, self._counter_names[i], n.rx_reason(i) & 0x7FFFFFFF)
@@ -363,9 +409,13 @@ class Telemetry:
             result = self._set_interval(int(m.param1), m.param2)
         elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
             result = self._request_message(mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL, m.param1)
-        key = {mavlink.MAV_RESULT_ACCEPTED: "accepted", mavlink.MAV_RESULT_DENIED: "denied"}.get(result, "unsupported")
+        key = {mavlink.MAV_RESULT_ACCEPTED: "accepted", mavlink.MAV_RESULT_DENIED: "denied"}.get(
+            result, "unsupported"
+        )
         self.commands[key] += 1
-        self.replies.append(self.mav.command_ack_encode(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        self.replies.append(
+            self.mav.command_ack_encode(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        )
 
     def _kind_of(self, msg_id: int) -> str | None:
         return next((k for k, i in _MSG_ID_OF_KIND.items() if i == msg_id), None)
@@ -402,15 +452,19 @@ class Telemetry:
         else:
             hz = max(1, min(self.ticks_per_s, int(round(1e6 / interval_us))))
         rates = dict(self.rates_hz, **{kind: hz})
-        if sum(v * self._per_kind.get(k, 1) for k, v in rates.items()) > (1.0 - FREE_SLOTS) * self.ticks_per_s:
+        if (
+            sum(v * self._per_kind.get(k, 1) for k, v in rates.items())
+            > (1.0 - FREE_SLOTS) * self.ticks_per_s
+        ):
             return mavlink.MAV_RESULT_DENIED
         self.rates_hz = rates
         self.slots = self._slot_table(self.ticks_per_s)
         return mavlink.MAV_RESULT_ACCEPTED
 
     def autopilot_version(self):
-        return self.mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, bytes(8), bytes(8), bytes(8),
-                                                 0, 0, 0)
+        return self.mav.autopilot_version_encode(
+            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 0
+        )
 
     def _ftp_nak(self, m) -> None:
         """No MAVLink FTP here: NAK (UnknownCommand) whatever the request, at once."""
@@ -434,11 +488,15 @@ class Telemetry:
     def _param_value(self, i: int, value: float | None = None):
         name = self._param_names[i]
         v = float(self.node.params[name]) if value is None else float(value)
-        return self.mav.param_value_encode(name.encode(), v, mavlink.MAV_PARAM_TYPE_REAL32, len(self._param_names), i)
+        return self.mav.param_value_encode(
+            name.encode(), v, mavlink.MAV_PARAM_TYPE_REAL32, len(self._param_names), i
+        )
 
     def _param_set(self, raw_name, value: float) -> None:
         """Ask the FSW; it checks and applies between ticks and answers (poll -> PARAM_VALUE)."""
-        name = (raw_name.decode(errors="replace") if isinstance(raw_name, bytes) else str(raw_name)).rstrip("\x00")
+        name = (raw_name.decode(errors="replace") if isinstance(raw_name, bytes) else str(raw_name)).rstrip(
+            "\x00"
+        )
         index = self._param_names.index(name) if name in self._param_names else -1
         self.node.request_param_set(index, name, float(value))
 
@@ -457,10 +515,20 @@ class Telemetry:
             self._lock = None
 
     def counts(self) -> dict:
-        return {"sent": self.sent, "received": self.received, "bad_bytes": self.bad_bytes, "errors": self.errors,
-                "params_set": self.params_set, "params_refused": self.params_refused, "foreign": self.foreign,
-                "commands": dict(self.commands), "ftp_refused": self.ftp_refused, "sysid": self.sysid,
-                "sysid_conflicts": self.sysid_conflicts, "rows_skipped": self.rows_skipped}
+        return {
+            "sent": self.sent,
+            "received": self.received,
+            "bad_bytes": self.bad_bytes,
+            "errors": self.errors,
+            "params_set": self.params_set,
+            "params_refused": self.params_refused,
+            "foreign": self.foreign,
+            "commands": dict(self.commands),
+            "ftp_refused": self.ftp_refused,
+            "sysid": self.sysid,
+            "sysid_conflicts": self.sysid_conflicts,
+            "rows_skipped": self.rows_skipped,
+        }
 
 
 class RingView:
@@ -469,8 +537,8 @@ class RingView:
     def __init__(self, out: Path, rate_hz: float):
         from flightsw import schema as fa
         from flightsw import telemetry_link as tl
-        from link.runtime.ring import Ring, ring_name
         from link.model.vehicle import load_vehicle
+        from link.runtime.ring import Ring, ring_name
 
         self._fa, self._tl = fa, tl
         names = tl.mailbox_names(out)
@@ -519,9 +587,18 @@ class RingView:
 
     def named_value(self, i: int) -> float:
         deg = 180.0 / 3.141592653589793
-        return (self._c("F_ALPHA") * deg, self._c("F_ALPHA_REF") * deg, self._c("F_DA_HAT") * deg, self._c("F_DW_HAT") * deg,
-                self._c("F_CHI_L"), self._c("F_CHI_R"), self._c("F_DELTA_CMD") * deg, self._c("F_WORST"),
-                self._c("F_THETA_HAT"), self._c("F_PLANNER"))[i]
+        return (
+            self._c("F_ALPHA") * deg,
+            self._c("F_ALPHA_REF") * deg,
+            self._c("F_DA_HAT") * deg,
+            self._c("F_DW_HAT") * deg,
+            self._c("F_CHI_L"),
+            self._c("F_CHI_R"),
+            self._c("F_DELTA_CMD") * deg,
+            self._c("F_WORST"),
+            self._c("F_THETA_HAT"),
+            self._c("F_PLANNER"),
+        )[i]
 
     def group_budget(self, k: int, n: int) -> list[tuple[float, float, float, float]]:
         """Per rate group (FSW_GROUPS), over ticks k - n + 1 .. k: mean, p99, max compute (us)

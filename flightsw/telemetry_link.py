@@ -44,12 +44,15 @@ def name_of_row(row: np.ndarray) -> str:
 
 def text_to_row(t_s: float, text: str, row: np.ndarray) -> None:
     row[0] = t_s
-    row.view(np.uint8)[8:8 + EVENT_TEXT] = np.frombuffer(text.encode(errors="replace")[:EVENT_TEXT].ljust(EVENT_TEXT, b"\0"),
-                                                         dtype=np.uint8)
+    row.view(np.uint8)[8 : 8 + EVENT_TEXT] = np.frombuffer(
+        text.encode(errors="replace")[:EVENT_TEXT].ljust(EVENT_TEXT, b"\0"), dtype=np.uint8
+    )
 
 
 def text_of_row(row: np.ndarray) -> tuple[float, str]:
-    return float(row[0]), row.view(np.uint8)[8:8 + EVENT_TEXT].tobytes().rstrip(b"\0").decode(errors="replace")
+    return float(row[0]), row.view(np.uint8)[8 : 8 + EVENT_TEXT].tobytes().rstrip(b"\0").decode(
+        errors="replace"
+    )
 
 
 def mailbox_names(out: Path) -> dict[str, str]:
@@ -147,8 +150,10 @@ class TelemetryLink:
             self.ack.publish(self.ack.published + 1)
 
     def _write_events(self) -> None:
-        events = self.node.events                  # link.runtime.events.EventLog
-        self._events_written = max(self._events_written, events.seq - events.capacity)   # what the ring still has
+        events = self.node.events  # link.runtime.events.EventLog
+        self._events_written = max(
+            self._events_written, events.seq - events.capacity
+        )  # what the ring still has
         while self._events_written < events.seq:
             t_s, kind, text = events.get(self._events_written)
             self._events_written += 1

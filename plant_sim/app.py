@@ -33,8 +33,19 @@ from plant_sim.commands import CommandGate
 from plant_sim.dynamics import ICHI1, ICHI2, IDELTA, IDELTA_DOT
 from plant_sim.faults import PlantFaults
 from plant_sim.plant import Plant
-from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS, sampled,
-                               seed_noise, sensor_record)
+from plant_sim.sensors import (
+    M_ALPHA,
+    M_CHI1,
+    M_CHI2,
+    M_DELTA,
+    M_OMEGA,
+    M_THETA,
+    M_V,
+    N_MEAS,
+    sampled,
+    seed_noise,
+    sensor_record,
+)
 from plant_sim.settings import PlantSettings
 from plant_sim.setup import aero_scales, disperse_plant, disperse_sensors, initial_state, plant_config
 
@@ -62,12 +73,19 @@ class PlantNode(rn.Node):
         disperse_sensors(sens, d)
         self.plant = Plant(veh, aero_scales(d, self.uncertainty), cfg, sens, x0)
         self._sens = self.plant._sens[0]
-        self.pending_delta = self._trim_delta = x0[IDELTA]   # lockstep: the command that acts from the next tick
+        self.pending_delta = self._trim_delta = x0[
+            IDELTA
+        ]  # lockstep: the command that acts from the next tick
         self._last_command_tick = 0
         self._fsw_silent = 0
-        self.tx = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")}
+        self.tx = {
+            n: TxFrame(n)
+            for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
+        }
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
-        self._elev, self._morph, self._fsw_status = (self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"))
+        self._elev, self._morph, self._fsw_status = (
+            self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
+        )
         self._status_div = max(1, round(self.tx["PLANT_STATUS"].codec.cycle_time_s * s.rate_hz))
         self.tick = 0              # the tick being flown; periods flown when the flight ends
         super().__init__(s, sc.TRUTH_CHANNELS, bus=bus)
@@ -126,7 +144,12 @@ class PlantNode(rn.Node):
                 self._saturated(f)
         if sampled(cfg, M_DELTA, k):
             f = self.tx["PLANT_ACTUATORS"]
-            f.values[0], f.values[1], f.values[2], f.values[3] = m[M_DELTA] * DEG, m[M_CHI1], m[M_CHI2], self._actuator_status()
+            f.values[0], f.values[1], f.values[2], f.values[3] = (
+                m[M_DELTA] * DEG,
+                m[M_CHI1],
+                m[M_CHI2],
+                self._actuator_status(),
+            )
             faults.send(f, self.bus)
             if f.last_saturated:
                 sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = f.values[0] / DEG, f.values[1], f.values[2]
@@ -140,8 +163,11 @@ class PlantNode(rn.Node):
         """A measurement beyond its DBC range went out as the range end: counted per frame
         (plant.json saturated), an event the first time per frame."""
         if f.saturated == 1:
-            self.event("output-saturated", f"{f.codec.name}: a value beyond its DBC range was sent as the range end "
-                                           f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})")
+            self.event(
+                "output-saturated",
+                f"{f.codec.name}: a value beyond its DBC range was sent as the range end "
+                f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})",
+            )
 
     def _actuator_status(self) -> int:
         x = self.plant.x
@@ -212,7 +238,7 @@ class PlantNode(rn.Node):
 
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)
-        row.fill(np.nan)                    # the slot's row of the last lap goes (the last tick flies no period)
+        row.fill(np.nan)  # the slot's row of the last lap goes (the last tick flies no period)
         if self._last_command_tick == self.tick and self.s.mode == "realtime":     # taken at this tick
             row[sc.TR_CMD_S2A], row[sc.TR_CMD_AGE] = self.gate.last_s2a_us, self.gate.last_age
         row[sc.TR_T] = self.tick / self.s.rate_hz

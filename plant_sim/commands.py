@@ -20,7 +20,17 @@ from link.wire import protocol as pr
 
 
 class CommandGate:
-    __slots__ = ("period_ns", "max_age_ns", "epoch_ns", "s2a_ns", "n", "stale", "late", "last_s2a_us", "last_age")
+    __slots__ = (
+        "period_ns",
+        "max_age_ns",
+        "epoch_ns",
+        "s2a_ns",
+        "n",
+        "stale",
+        "late",
+        "last_s2a_us",
+        "last_age",
+    )
 
     def __init__(self, rate_hz: float, max_age_periods: float, window: int):
         self.period_ns = round(1e9 / rate_hz)
@@ -48,5 +58,9 @@ class CommandGate:
         return True
 
     def report(self) -> dict:
-        return {"commands_late": self.late, "commands_stale": self.stale, "command_max_age_us": self.max_age_ns * 1e-3,
-                "sensor_to_actuator_us": percentiles_us(self.s2a_ns[:min(self.n, self.s2a_ns.size)])}
+        return {
+            "commands_late": self.late,
+            "commands_stale": self.stale,
+            "command_max_age_us": self.max_age_ns * 1e-3,
+            "sensor_to_actuator_us": percentiles_us(self.s2a_ns[: min(self.n, self.s2a_ns.size)]),
+        }

@@ -18,12 +18,18 @@ class PlantSettings(NodeSettings):
     servo_rate_deg_s: float | None = None
     fsw_hold_s: float = 0.1              # realtime: FSW silent this long -> hold, then safe state
     fsw_safe_s: float = 0.3
-    command_max_age_periods: float = 3.0  # realtime: a command older than this (sample to actuator) is refused
+    command_max_age_periods: float = (
+        3.0  # realtime: a command older than this (sample to actuator) is refused
+    )
 
     def check(self) -> "PlantSettings":
         super().check()
-        if self.uncertainty is not None and not (math.isfinite(self.uncertainty) and -0.9 <= self.uncertainty <= 0.9):
-            raise SettingsError(f"uncertainty: expected a number between -0.9 and 0.9, got {self.uncertainty!r}")
+        if self.uncertainty is not None and not (
+            math.isfinite(self.uncertainty) and -0.9 <= self.uncertainty <= 0.9
+        ):
+            raise SettingsError(
+                f"uncertainty: expected a number between -0.9 and 0.9, got {self.uncertainty!r}"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SettingsError(f"seed: expected a whole number, got {self.seed!r}")
         for name in ("servo_wn_rad_s", "servo_rate_deg_s"):
@@ -31,7 +37,9 @@ class PlantSettings(NodeSettings):
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise SettingsError(f"{name}: expected a positive number or None, got {v!r}")
         if isinstance(self.command_max_age_periods, bool) or not (
-                isinstance(self.command_max_age_periods, (int, float)) and 1.0 <= self.command_max_age_periods <= 100.0):
+            isinstance(self.command_max_age_periods, (int, float))
+            and 1.0 <= self.command_max_age_periods <= 100.0
+        ):
             raise SettingsError(f"command_max_age_periods: expected a number of periods from 1 to 100, "
                                 f"got {self.command_max_age_periods!r}")
         if not 0 < self.fsw_hold_s <= self.fsw_safe_s:

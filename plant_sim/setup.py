@@ -46,7 +46,7 @@ def plant_config(veh: VehicleData, realistic: bool, disturbance: bool, chi1: flo
     return cfg
 
 
-# The dispersions a campaign draws (tools.campaign), as the plant applies them.
+# The dispersions a campaign draws (tools.analysis.campaign), as the plant applies them.
 DISPERSION_FIELDS = ("aero_lift", "aero_drag", "aero_moment", "d_alpha_scale", "d_omega_scale", "d_phase_rad",
                      "noise_scale", "alpha_bias_deg", "omega_bias_deg_s", "delta_limit_deg")
 

@@ -4,8 +4,20 @@ import math
 
 import numpy as np
 
-from plant_sim.dynamics import (AUX_NAMES, IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV,
-                                N_AUX, N_STATE, PLANT_DTYPE, derivatives)
+from plant_sim.dynamics import (
+    AUX_NAMES,
+    IALPHA,
+    ICHI1,
+    ICHI2,
+    IDELTA,
+    IOMEGA,
+    ITHETA,
+    IV,
+    N_AUX,
+    N_STATE,
+    PLANT_DTYPE,
+    derivatives,
+)
 
 
 def _ideal_cfg(chi: float) -> np.ndarray:
@@ -40,7 +52,9 @@ def trim_point(veh_rec: np.ndarray, v_m_s: float, alpha_rad: float, chi: float,
     lo, hi = -math.radians(45.0), math.radians(45.0)
     f_lo, f_hi = omega_dot(lo), omega_dot(hi)
     if f_lo * f_hi > 0.0:
-        raise ValueError(f"no elevator trim within +-45 deg at alpha={math.degrees(alpha_rad):.2f} deg, chi={chi}")
+        raise ValueError(
+            f"no elevator trim within +-45 deg at alpha={math.degrees(alpha_rad):.2f} deg, chi={chi}"
+        )
     for _ in range(80):  # bisection: the moment is monotonic in delta over +-45 deg
         mid = 0.5 * (lo + hi)
         f_mid = omega_dot(mid)

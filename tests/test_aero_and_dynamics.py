@@ -7,9 +7,25 @@ import pytest
 
 from link.model.aero import aero_forces, poly_alpha, poly_delta, wing_centroid_x
 from link.model.vehicle import load_vehicle, vehicle_record
-from plant_sim.dynamics import (A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA,
-                                ITHETA, IV, N_AUX, N_STATE, PLANT_DTYPE, WORK_COLS, WORK_ROWS, derivatives,
-                                rk4_step)
+from plant_sim.dynamics import (
+    A_FSX,
+    A_FSY,
+    A_MSD,
+    A_MSG,
+    IALPHA,
+    ICHI1,
+    ICHI2,
+    IOMEGA,
+    ITHETA,
+    IV,
+    N_AUX,
+    N_STATE,
+    PLANT_DTYPE,
+    WORK_COLS,
+    WORK_ROWS,
+    derivatives,
+    rk4_step,
+)
 from plant_sim.trim import trim_point
 
 VEH = load_vehicle()
@@ -86,7 +102,9 @@ def test_rigid_derivatives_by_hand():
     assert dx[IV] == pytest.approx(ax * math.cos(a) - ay * math.sin(a))
     assert dx[IALPHA] == pytest.approx(-(ax * math.sin(a) + ay * math.cos(a)) / x[IV])
     # Equivalent textbook form when F_Sy is small: alpha' ~ -L/(mV) + g cos(theta - alpha)/V
-    assert dx[IALPHA] == pytest.approx(-lift / (m * x[IV]) + g * math.cos(th - a) / x[IV] + fsy * math.cos(a) / (m * x[IV]))
+    assert dx[IALPHA] == pytest.approx(
+        -lift / (m * x[IV]) + g * math.cos(th - a) / x[IV] + fsy * math.cos(a) / (m * x[IV])
+    )
     assert dx[ITHETA] == 0.0
 
 

@@ -30,7 +30,9 @@ def _imports(mods: dict[str, Path]) -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom):
                 base = node.module or ""
                 if node.level:
-                    base = ".".join(pkg.split(".")[:len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                    base = ".".join(
+                        pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else [])
+                    )
                 targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
             else:
                 continue
@@ -102,9 +104,20 @@ def test_the_nodes_share_only_link():
 
 
 def test_node_modules_are_wiring_sized():
+    """A node's module is its wiring and its rate groups: under 400 lines as the formatter
+    lays them out (one statement a line, no packing), the rest lives in link.runtime."""
     for f in ("flightsw/app.py", "plant_sim/app.py"):
         n = len((ROOT / f).read_text().splitlines())
-        assert n < 300, f"{f}: {n} lines"
+        assert n < 400, f"{f}: {n} lines"
+
+
+def test_tools_has_floors():
+    """tools/ keeps the command at its top and the rest in subpackages: the product composed
+    (system), analyses of flights (analysis), studies and benchmarks (studies)."""
+    top = sorted(p.name for p in (ROOT / "tools").glob("*.py"))
+    assert len(top) <= 12, top
+    assert {p.name for p in (ROOT / "tools").iterdir() if (p / "__init__.py").is_file()} >= {
+        "system", "analysis", "studies"}
 
 
 def test_the_control_process_never_loads_pymavlink():
@@ -122,3 +135,12 @@ def test_sensor_health_bits_are_mavlinks():
     assert schema.SENSOR_3D_GYRO == mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
     assert schema.SENSOR_DIFFERENTIAL_PRESSURE == mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
     assert schema.SENSOR_MOTOR_OUTPUTS == mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+
+
+def test_the_code_is_clean_under_the_linter():
+    """ruff, configured in pyproject.toml (pyflakes, pycodestyle at 110 characters, isort,
+    bugbear), finds nothing: `make test` runs it through this test."""
+    ruff = Path(sys.executable).with_name("ruff")
+    res = subprocess.run([str(ruff), "check", "--no-cache", "--output-format", "concise", str(ROOT)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr

@@ -4,7 +4,7 @@ import math
 import re
 import time
 
-from tools.bench import _row, bench_codecs, bench_steps
+from tools.studies.bench import _row, bench_codecs, bench_steps
 
 REQUIRED = {"name", "unit", "project", "reference_name", "reference", "ratio"}
 
@@ -30,7 +30,7 @@ def test_step_and_codec_rows():
 def test_soak_growth_is_the_slope_after_the_first_minute():
     import numpy as np
 
-    from tools.soak import WARM_UP_S, growth_per_hour
+    from tools.studies.soak import WARM_UP_S, growth_per_hour
 
     t = np.arange(0.0, 1800.0, 5.0)
     mb = np.where(t < WARM_UP_S, 100.0 + t, 200.0 + 10.0 * t / 3600.0)   # warm-up jump, then 10 MB/h
@@ -41,7 +41,7 @@ def test_soak_growth_is_the_slope_after_the_first_minute():
 def test_lockstep_rtf_is_put_against_the_limit_its_parts_imply():
     """lockstep_rtf_vs_limit: the flight's RTF over period / (raw Unix-socket round trip on
     lockstep's CPU + the offline loop's compute per tick), both measured in the call."""
-    from tools.bench import bench_lockstep_limit
+    from tools.studies.bench import bench_lockstep_limit
 
     r = bench_lockstep_limit({"real_time_factor": 2.5}, 200, 1.0)
     assert REQUIRED <= set(r) and r["name"] == "lockstep_rtf_vs_limit" and r["project"] == 2.5
@@ -67,12 +67,22 @@ _CYCLICTEST_OUT = """# /dev/cpu_dma_latency set to 0us
 
 
 def test_cyclictest_histogram_is_read_and_counted():
-    from tools.cyclictest import HIST_MAX_US, parse, pooled
+    from tools.studies.cyclictest import HIST_MAX_US, parse, pooled
 
     h = parse(_CYCLICTEST_OUT, 1, 80)
     assert h.total == 1000 and h.overflows == 1 and h.max_us == 12000
-    assert h.later_than(835.0) == 4 + 1 and h.later_than(799.5) == 5 + 4 + 1 and h.later_than(3) == 100 and h.later_than(0) == 1000
-    assert h.percentile(50) == 3.0 and h.percentile(99) == 4.0 and h.percentile(99.5) == 800.0 and h.percentile(99.95) == HIST_MAX_US
+    assert (
+        h.later_than(835.0) == 4 + 1
+        and h.later_than(799.5) == 5 + 4 + 1
+        and h.later_than(3) == 100
+        and h.later_than(0) == 1000
+    )
+    assert (
+        h.percentile(50) == 3.0
+        and h.percentile(99) == 4.0
+        and h.percentile(99.5) == 800.0
+        and h.percentile(99.95) == HIST_MAX_US
+    )
     two = pooled([h, h])
     assert two.total == 2000 and two.later_than(835.0) == 10 and two.percentile(99.5) == 800.0
 
@@ -85,8 +95,8 @@ def _not_installed(rows):
 
 
 def test_without_cyclictest_the_rows_say_so(monkeypatch, tmp_path):
-    from tools import cyclictest
-    from tools.cyclictest import vs_cyclictest as bench_vs_cyclictest
+    from tools.studies import cyclictest
+    from tools.studies.cyclictest import vs_cyclictest as bench_vs_cyclictest
 
     monkeypatch.setattr(cyclictest.shutil, "which", lambda name: None)
     t0 = time.monotonic()
@@ -98,8 +108,8 @@ def test_realtime_flight_against_cyclictest(tmp_path):
     """A short interleaved run (a 2 s realtime flight, then cyclictest as long on the FSW's
     and the plant's CPUs): the rows' structure, and bounds no machine that runs the
     flight misses. Without cyclictest (CI), the rows that say so."""
-    from tools import cyclictest
-    from tools.cyclictest import vs_cyclictest as bench_vs_cyclictest
+    from tools.studies import cyclictest
+    from tools.studies.cyclictest import vs_cyclictest as bench_vs_cyclictest
 
     rows = bench_vs_cyclictest(2.0, 1, tmp_path)
     if cyclictest.path() is None:
@@ -119,4 +129,6 @@ def test_realtime_flight_against_cyclictest(tmp_path):
     assert ticks + n_miss >= 2001 and n_miss <= ticks // 10           # generous: a loaded 2-core machine
     assert 1000 <= wakeups <= 2100 and 0 < threshold < 1000         # 2 s at 1 ms; period less the tick's p99
     assert 0 <= lateness["project"] < 100_000 and 0 <= lateness["reference"] <= cyclictest.HIST_MAX_US
-    assert lateness["ratio"] is None or math.isclose(lateness["ratio"], lateness["project"] / lateness["reference"])
+    assert lateness["ratio"] is None or math.isclose(
+        lateness["ratio"], lateness["project"] / lateness["reference"]
+    )

@@ -10,14 +10,20 @@ import pyarrow.parquet as pq
 import pytest
 
 from link.errors import DataFileError
-from tools.campaign import DISPERSIONS, campaign, draw, load_config, write_outputs, write_report
+from tools.analysis.campaign import DISPERSIONS, campaign, draw, load_config, write_outputs, write_report
 
 
 def test_run_depends_only_on_seed_and_index():
     table = load_config(None)
-    a, b, c = draw(table, 3, 5, "fixed-time", 10.0), draw(table, 3, 5, "fixed-time", 10.0), draw(table, 3, 6, "fixed-time", 10.0)
+    a, b, c = (
+        draw(table, 3, 5, "fixed-time", 10.0),
+        draw(table, 3, 5, "fixed-time", 10.0),
+        draw(table, 3, 6, "fixed-time", 10.0),
+    )
     assert a == b and a != c
-    assert 0.0 <= a.alpha0_deg <= 10.0 and 3.0 <= a.ts_s <= 10.0 and a.control_rate_hz in (500.0, 1000.0, 2000.0)
+    assert (
+        0.0 <= a.alpha0_deg <= 10.0 and 3.0 <= a.ts_s <= 10.0 and a.control_rate_hz in (500.0, 1000.0, 2000.0)
+    )
     assert all(0.6 <= s <= 1.4 for s in a.aero_scales)
 
 
@@ -83,9 +89,27 @@ def test_a_run_is_reflown_as_a_two_process_flight(tmp_path):
     res = campaign(2, 5, 1, None, "fixed-time", load_config(None), 2.0, progress=False)
     write_outputs(res, tmp_path / "c", 5, "test")
     out = tmp_path / "flight"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--campaign", str(tmp_path / "c"), "--run", "1",
-                        "--out", str(out), "--quiet", "--rerun", "off", "--mavlink", "off"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "run",
+            "--campaign",
+            str(tmp_path / "c"),
+            "--run",
+            "1",
+            "--out",
+            str(out),
+            "--quiet",
+            "--rerun",
+            "off",
+            "--mavlink",
+            "off",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((out / "summary.json").read_text())
     offline = res["rows"][1]
@@ -97,15 +121,15 @@ def test_a_run_is_reflown_as_a_two_process_flight(tmp_path):
 
 
 def test_engagement_bound_separates_what_no_law_can_do_from_what_the_law_did():
-    """tools.engagement_bound: a run that meets the disturbance at its zero has a bound near 0;
+    """tools.analysis.engagement_bound: a run that meets the disturbance at its zero has a bound near 0;
     run 139 of seed 7 (1.28 rad/s of alpha-rate disturbance at engagement, 15.5 deg of
     travel, -31 % pitching moment) cannot get below 2 deg by any elevator history, and the
     flight law flies above its bound; less travel never lowers the bound."""
     from dataclasses import replace
 
-    from tools.campaign import DISPERSIONS, draw
-    from tools.engagement_bound import bound_of
-    from tools.offline import run
+    from tools.analysis.campaign import DISPERSIONS, draw
+    from tools.analysis.engagement_bound import bound_of
+    from tools.system.offline import run
 
     table = {k: dict(v) for k, v in DISPERSIONS.items()}
     calm = draw(table, 7, 0, "fixed-time", 10.0)
@@ -120,14 +144,14 @@ def test_engagement_bound_separates_what_no_law_can_do_from_what_the_law_did():
 
 
 def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolved_run(tmp_path):
-    """tools.engagement_bound: gap = flown - bound per run with issue 22's figures (written
+    """tools.analysis.engagement_bound: gap = flown - bound per run with issue 22's figures (written
     into bound.json and report.md, each missing run with what it met at engagement); an LP
     that HiGHS' time limit stops is reported unsolved, its bound None, and holds up nothing."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from tools.campaign import DISPERSIONS, draw
-    from tools.engagement_bound import bound_of, gap_summary, write_report
+    from tools.analysis.campaign import DISPERSIONS, draw
+    from tools.analysis.engagement_bound import bound_of, gap_summary, write_report
 
     flown = {0: 0.10, 1: 0.40, 2: 2.0, 3: 1.2}
     rows = [{"run": 0, "bound_deg": 0.0, "status": 0}, {"run": 1, "bound_deg": 0.0, "status": 0},
@@ -148,6 +172,8 @@ def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolv
     assert s["unsolved"] == 1 and s["unsolved_runs"] == [4] and s["gap"]["runs_over_gap"] == [3, 1]
     report = (tmp_path / "bound" / "report.md").read_text()
     assert "| 3 | 0.2 | 1.2 | 1 | d_alpha(0)" in report and "moment -20%" in report
-    assert json.loads((tmp_path / "bound" / "bound.json").read_text())["rows"][3]["gap_deg"] == pytest.approx(1.0)
+    assert json.loads((tmp_path / "bound" / "bound.json").read_text())["rows"][3]["gap_deg"] == pytest.approx(
+        1.0
+    )
     stopped = bound_of(draw(table, 7, 0, "fixed-time", 10.0), time_limit_s=1e-6)
     assert stopped["status"] == 1 and stopped["bound_deg"] is None

@@ -9,8 +9,15 @@ import sys
 import pytest
 
 from link.wire.can_db import bus_load, schedule
-from link.wire.can_timing import (Frame, crc15, fd_worst_case_bits, frame_bits, response_times, stuff_count,
-                                  worst_case_bits)
+from link.wire.can_timing import (
+    Frame,
+    crc15,
+    fd_worst_case_bits,
+    frame_bits,
+    response_times,
+    stuff_count,
+    worst_case_bits,
+)
 
 
 def _bits(data: bytes) -> list[int]:
@@ -34,7 +41,9 @@ def test_frame_lengths_lie_between_no_stuffing_and_the_worst_case():
             bits = frame_bits(0x101, data)
             assert 47 + 8 * n <= bits <= worst_case_bits(n)
     assert worst_case_bits(8) == 135 and worst_case_bits(0) == 55
-    assert frame_bits(0x000, bytes(8)) > frame_bits(0x2AA, bytes([0x55] * 8))   # zeros stuff, alternation does not
+    assert frame_bits(0x000, bytes(8)) > frame_bits(
+        0x2AA, bytes([0x55] * 8)
+    )  # zeros stuff, alternation does not
     with pytest.raises(ValueError, match="11 bits"):
         frame_bits(0x800, b"")
     nominal, data = fd_worst_case_bits(64)
@@ -57,7 +66,10 @@ def test_schedule_of_the_dbc_against_the_bus_load_budget_and_the_bitrates():
     assert s["utilisation"] == pytest.approx(bus_load(1000.0, lockstep=False)["load"])
     assert s["missing"] == [] and all(r["response_s"] >= r["c_s"] for r in s["rows"])
     assert s["sensor_offset_s"] >= s["sensor_burst_s"] == pytest.approx((125 + 135 + 135) * 1e-6)
-    assert schedule(5e5)["missing"] and set(schedule(2.5e5)["missing"]) >= {"PLANT_AIR_DATA", "PLANT_INERTIAL"}
+    assert schedule(5e5)["missing"] and set(schedule(2.5e5)["missing"]) >= {
+        "PLANT_AIR_DATA",
+        "PLANT_INERTIAL",
+    }
     assert schedule(1e6, lockstep=True)["utilisation"] > s["utilisation"]
     fd = schedule(1e6, fd=True, data_bitrate=5e6)
     assert fd["utilisation"] < 0.5 * s["utilisation"] and fd["sensor_burst_s"] < s["sensor_burst_s"]

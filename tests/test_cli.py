@@ -4,7 +4,6 @@ no traceback, nothing started; Ctrl-C during start-up is reported as the stop it
 import contextlib
 import io
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -44,8 +43,12 @@ def _one_line_error(rc, err, *words):
 
 
 def test_argparse_errors_name_the_option_once():
-    for argv, option in ((["run", "--scenario", "7"], "--scenario"), (["run", "--rate", "3000"], "--rate"),
-                         (["reproduce", "--scenario", "x"], "--scenario"), (["run", "--sysid", "256"], "--sysid")):
+    for argv, option in (
+        (["run", "--scenario", "7"], "--scenario"),
+        (["run", "--rate", "3000"], "--rate"),
+        (["reproduce", "--scenario", "x"], "--scenario"),
+        (["run", "--sysid", "256"], "--sysid"),
+    ):
         rc, err = _run_main(argv)
         _one_line_error(rc, err, option)
         assert err.count(option) == 1, err
@@ -56,7 +59,11 @@ def test_unwritable_out_is_one_line_and_nothing_starts(tmp_path, command, monkey
     monkeypatch.chdir(tmp_path)
     afile = tmp_path / "a-file"
     afile.write_text("x")
-    for out, words in ((afile, "is a file"), (afile / "below", "is a file"), ("/proc/hmw-no-such", "cannot write")):
+    for out, words in (
+        (afile, "is a file"),
+        (afile / "below", "is a file"),
+        ("/proc/hmw-no-such", "cannot write"),
+    ):
         rc, err = _run_main([*command, "--out", str(out)])
         _one_line_error(rc, err, "--out", str(out), words)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]      # no runs/ folder, no logs
@@ -67,40 +74,134 @@ def _patch_work(monkeypatch):
     def started(*_a, **_k):
         raise _Started
 
-    import link.wire.hub
-    import tools.bench
-    import tools.campaign
-    import tools.engagement_bound
-    import tools.system.flight
-    import tools.fuzz
-    import tools.margins
-    import tools.recorder
-    import tools.reproduce
-    import tools.trim_report
     import flightsw.app
+    import link.wire.hub
     import plant_sim.app
+    import tools.analysis.campaign
+    import tools.analysis.engagement_bound
+    import tools.analysis.margins
+    import tools.analysis.reproduce
+    import tools.analysis.trim_report
+    import tools.studies.bench
+    import tools.studies.fuzz
+    import tools.system.flight
+    import tools.system.recorder
 
-    for mod, name in ((tools.system.flight.Flight, "fly"), (tools.reproduce, "reproduce"), (tools.campaign, "campaign"),
-                      (tools.fuzz, "run_fuzz"), (tools.bench, "main"), (link.wire.hub, "run_hub"),
-                      (flightsw.app, "main"), (plant_sim.app, "main"), (tools.recorder, "main"),
-                      (tools.trim_report, "print_trim_report"), (tools.margins, "margins_table"),
-                      (tools.engagement_bound, "bound_campaign"), (subprocess, "call")):
+    for mod, name in (
+        (tools.system.flight.Flight, "fly"),
+        (tools.analysis.reproduce, "reproduce"),
+        (tools.analysis.campaign, "campaign"),
+        (tools.studies.fuzz, "run_fuzz"),
+        (tools.studies.bench, "main"),
+        (link.wire.hub, "run_hub"),
+        (flightsw.app, "main"),
+        (plant_sim.app, "main"),
+        (tools.system.recorder, "main"),
+        (tools.analysis.trim_report, "print_trim_report"),
+        (tools.analysis.margins, "margins_table"),
+        (tools.analysis.engagement_bound, "bound_campaign"),
+        (subprocess, "call"),
+    ):
         monkeypatch.setattr(mod, name, started)
 
 
-_OPTIONS = ["--scenario", "--case", "--mode", "--rate", "--duration", "--inject", "--uncertainty", "--seed",
-            "--servo-wn", "--servo-rate", "--controller", "--mavlink", "--sysid", "--stuck-samples", "--out",
-            "--rerun", "--campaign", "--run", "--jobs", "--runs", "--workers", "--scheduler", "--config",
-            "--target", "--seconds", "--json", "--port", "--channel", "--sim-rate", "--hub-port", "--phase-us",
-            "--dispersion", "--vehicle", "--law", "--param", "--tolerance", "--estimate", "--realistic", "--quiet", "--no-rt", "--no-figures", "--nope", "-x"]
-_VALUES = st.one_of(st.sampled_from(["", "0", "-1", "7", "1e400", "nan", "inf", "-0.5", "all", "1,9", "a-file",
-                                     "a-file/x", "udpout:10.0.0.1:1", "udpout:127.0.0.1:99999", "connect", "paper",
-                                     "FLT_K1=3", "FLT_K1=nan", "CTL_MODE=0.5",
-                                     "sensor.alpha:stuck@3s", "bus:drop=200%", "Ts=3", "9", "realtime"]),
-                    st.text(alphabet="abc019.,:=@%-_ xyz\u00e9", max_size=12))
-_ARGV = st.tuples(st.sampled_from(["run", "reproduce", "campaign", "fuzz", "bench", "view", "hub", "plant", "fsw",
-                                   "trim", "record", "margins", "bound", "nope"]),
-                  st.lists(st.tuples(st.sampled_from(_OPTIONS), _VALUES), max_size=4))
+_OPTIONS = [
+    "--scenario",
+    "--case",
+    "--mode",
+    "--rate",
+    "--duration",
+    "--inject",
+    "--uncertainty",
+    "--seed",
+    "--servo-wn",
+    "--servo-rate",
+    "--controller",
+    "--mavlink",
+    "--sysid",
+    "--stuck-samples",
+    "--out",
+    "--rerun",
+    "--campaign",
+    "--run",
+    "--jobs",
+    "--runs",
+    "--workers",
+    "--scheduler",
+    "--config",
+    "--target",
+    "--seconds",
+    "--json",
+    "--port",
+    "--channel",
+    "--sim-rate",
+    "--hub-port",
+    "--phase-us",
+    "--dispersion",
+    "--vehicle",
+    "--law",
+    "--param",
+    "--tolerance",
+    "--estimate",
+    "--realistic",
+    "--quiet",
+    "--no-rt",
+    "--no-figures",
+    "--nope",
+    "-x",
+]
+_VALUES = st.one_of(
+    st.sampled_from(
+        [
+            "",
+            "0",
+            "-1",
+            "7",
+            "1e400",
+            "nan",
+            "inf",
+            "-0.5",
+            "all",
+            "1,9",
+            "a-file",
+            "a-file/x",
+            "udpout:10.0.0.1:1",
+            "udpout:127.0.0.1:99999",
+            "connect",
+            "paper",
+            "FLT_K1=3",
+            "FLT_K1=nan",
+            "CTL_MODE=0.5",
+            "sensor.alpha:stuck@3s",
+            "bus:drop=200%",
+            "Ts=3",
+            "9",
+            "realtime",
+        ]
+    ),
+    st.text(alphabet="abc019.,:=@%-_ xyz\u00e9", max_size=12),
+)
+_ARGV = st.tuples(
+    st.sampled_from(
+        [
+            "run",
+            "reproduce",
+            "campaign",
+            "fuzz",
+            "bench",
+            "view",
+            "hub",
+            "plant",
+            "fsw",
+            "trim",
+            "record",
+            "margins",
+            "bound",
+            "nope",
+        ]
+    ),
+    st.lists(st.tuples(st.sampled_from(_OPTIONS), _VALUES), max_size=4),
+)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -135,7 +236,12 @@ def test_events_are_merged_in_causal_order_and_collapsed_for_the_table():
         ("plant", "mode", 0.0), ("plant", "mode", 0.0), ("fsw", "mode", 0.0), ("fsw", "mode", 0.0),
         ("fsw", "slip", 4.5), ("plant", "fault", 5.0), ("fsw", "plant-silent", 5.0), ("flight", "stop", None)]
     assert collapse_events(events[:4]) == ["plant, fsw mode @0s: standby, run"]
-    assert collapse_events(events[4:]) == ["fsw slip @4.5s", "plant fault @5s", "fsw plant-silent @5s", "flight stop"]
+    assert collapse_events(events[4:]) == [
+        "fsw slip @4.5s",
+        "plant fault @5s",
+        "fsw plant-silent @5s",
+        "flight stop",
+    ]
 
 
 def test_summary_says_more_events_exist():
@@ -145,8 +251,12 @@ def test_summary_says_more_events_exist():
 
 def test_ctrl_c_during_start_up_is_a_stop(tmp_path):
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--out", str(out), "--quiet", "--mavlink", "off"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", "--out", str(out), "--quiet", "--mavlink", "off"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     t_end = time.monotonic() + 120
     while not (out / "hub.log").exists() and time.monotonic() < t_end:    # the hub is starting
         time.sleep(0.01)
@@ -173,9 +283,13 @@ def test_view_without_a_display_points_to_web(tmp_path, monkeypatch):
 def test_refused_arguments_leave_no_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "EMPTY").mkdir()
-    for argv, words in ((["run", "--case", "7"], "--case"), (["run", "--campaign", "EMPTY", "--run", "1"], "--campaign"),
-                        (["bound", "--runs", "2", "--seed", "1", "--campaign", "EMPTY"], "--campaign"),
-                        (["fsw", "--case", "7"], "--case"), (["plant", "--case", "7"], "--case")):
+    for argv, words in (
+        (["run", "--case", "7"], "--case"),
+        (["run", "--campaign", "EMPTY", "--run", "1"], "--campaign"),
+        (["bound", "--runs", "2", "--seed", "1", "--campaign", "EMPTY"], "--campaign"),
+        (["fsw", "--case", "7"], "--case"),
+        (["plant", "--case", "7"], "--case"),
+    ):
         rc, err = _run_main(argv)
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)
         assert sorted(p.name for p in tmp_path.iterdir()) == ["EMPTY"], argv     # no runs/<timestamp>/
@@ -184,7 +298,9 @@ def test_refused_arguments_leave_no_folder(tmp_path, monkeypatch):
 def test_trim_of_an_empty_vehicle_file_prints_only_the_error(tmp_path):
     empty = tmp_path / "EMPTY.toml"
     empty.write_text("")
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "trim", "--vehicle", str(empty)], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "trim", "--vehicle", str(empty)], capture_output=True, text=True
+    )
     assert r.returncode == 2 and r.stdout == "" and r.stderr.count("\n") == 1, (r.stdout, r.stderr)
     ok = subprocess.run([sys.executable, "-m", "tools.cli", "trim"], capture_output=True, text=True).stdout
     budget = ok.split("Pitch-authority budget")[1].splitlines()[1:]
@@ -206,7 +322,7 @@ def test_help_lists_the_user_commands_only_and_reads_as_written():
 
 
 def test_bench_table_names_each_column_once(capsys):
-    from tools.bench import print_table
+    from tools.studies.bench import print_table
 
     print_table({"command": "hmw bench", "machine": "m", "date": "d", "wall_s": 1,
                  "rows": [{"name": "x", "unit": "us", "project": 1.0, "reference": 2.0, "ratio": 0.5,
@@ -220,15 +336,38 @@ def test_run_takes_law_parameters(tmp_path):
     rc, err = _run_main(["run", "--param", "NOPE=1", "--out", str(tmp_path / "bad")])
     _one_line_error(rc, err, "--param")
     out = tmp_path / "ok"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--duration", "0.2", "--param", "FLT_LAM1=6",
-                        "--out", str(out), "--rerun", "off", "--mavlink", "off", "--quiet"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "run",
+            "--duration",
+            "0.2",
+            "--param",
+            "FLT_LAM1=6",
+            "--out",
+            str(out),
+            "--rerun",
+            "off",
+            "--mavlink",
+            "off",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads((out / "fsw.json").read_text())["params"]["FLT_LAM1"] == 6.0     # flown with it
 
 
 def test_a_standalone_node_prints_the_summary_and_the_cause(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "plant", "--out", str(tmp_path), "--hub-port", "1"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "plant", "--out", str(tmp_path), "--hub-port", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 1
     rows = {line.strip().split("  ")[0]: line for line in r.stdout.splitlines() if "  " in line.strip()}
     assert "bus-lost" in rows["result"] and "Connection refused" in rows["result"], r.stdout

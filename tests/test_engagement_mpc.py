@@ -45,12 +45,15 @@ def _reference_qp(st, p, delta0, u_prev):
         dv = np.diff(np.r_[u_prev - delta0, v])
         return float(np.sum(w * e * e) + rho * np.sum(dv * dv))
 
-    big = np.r_[1e3, np.zeros(n - 1)]           # the first sample's deflection and rate are free
-    cons = [{"type": "ineq", "fun": lambda v: lim - delta0 - v}, {"type": "ineq", "fun": lambda v: v + lim + delta0},
-            {"type": "ineq", "fun": lambda v: lim - delta0 - st["mpc_fd"][1:] + big - Gd @ v},
-            {"type": "ineq", "fun": lambda v: Gd @ v + lim + delta0 + st["mpc_fd"][1:] + big},
-            {"type": "ineq", "fun": lambda v: rate - st["mpc_fr"][1:] + big - Gr @ v},
-            {"type": "ineq", "fun": lambda v: Gr @ v + rate + st["mpc_fr"][1:] + big}]
+    big = np.r_[1e3, np.zeros(n - 1)]  # the first sample's deflection and rate are free
+    cons = [
+        {"type": "ineq", "fun": lambda v: lim - delta0 - v},
+        {"type": "ineq", "fun": lambda v: v + lim + delta0},
+        {"type": "ineq", "fun": lambda v: lim - delta0 - st["mpc_fd"][1:] + big - Gd @ v},
+        {"type": "ineq", "fun": lambda v: Gd @ v + lim + delta0 + st["mpc_fd"][1:] + big},
+        {"type": "ineq", "fun": lambda v: rate - st["mpc_fr"][1:] + big - Gr @ v},
+        {"type": "ineq", "fun": lambda v: Gr @ v + rate + st["mpc_fr"][1:] + big},
+    ]
     r = minimize(cost, np.zeros(n), constraints=cons, method="SLSQP", options={"maxiter": 500, "ftol": 1e-12})
     return r, cost
 
@@ -93,8 +96,8 @@ def test_the_planner_allocates_nothing():
 
 
 def test_the_planner_is_off_by_default_and_then_changes_nothing():
-    from tools.campaign import DISPERSIONS, draw
-    from tools.offline import run
+    from tools.analysis.campaign import DISPERSIONS, draw
+    from tools.system.offline import run
 
     assert ParameterSet()["FLT_MPC"] == 0
     spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
@@ -108,8 +111,8 @@ def test_the_planner_recovers_an_engagement_the_backstepping_rings_through():
     9.3 deg of max error after t = 1 s; with the planner (measured: 0.14 deg) it is under 1 deg."""
     from dataclasses import replace
 
-    from tools.campaign import DISPERSIONS, draw
-    from tools.offline import run
+    from tools.analysis.campaign import DISPERSIONS, draw
+    from tools.system.offline import run
 
     spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
     alone = run(spec).metrics["max_abs_err_deg"]

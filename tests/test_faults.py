@@ -93,10 +93,17 @@ def test_plant_death_in_lockstep_is_seen_on_the_wall_clock(tmp_path, capsys):
     silent, failsafe = _events(s, "plant-silent"), _events(s, "failsafe")
     assert silent and failsafe and "wall clock" in silent[0]["text"]
     order = [(e["node"], e["kind"]) for e in s["events"]]
-    assert order.index(("plant", "fault")) < order.index(("fsw", "plant-silent")) < order.index(("fsw", "failsafe"))
-    assert silent[0]["t_s"] == 1.0                 # stamped with the tick the FSW waited for
-    assert [(e["node"], e["kind"]) for e in s["problems"]][:3] == [("plant", "fault"), ("fsw", "plant-silent"),
-                                                                   ("fsw", "failsafe")]   # then the launcher's
+    assert (
+        order.index(("plant", "fault"))
+        < order.index(("fsw", "plant-silent"))
+        < order.index(("fsw", "failsafe"))
+    )
+    assert silent[0]["t_s"] == 1.0  # stamped with the tick the FSW waited for
+    assert [(e["node"], e["kind"]) for e in s["problems"]][:3] == [
+        ("plant", "fault"),
+        ("fsw", "plant-silent"),
+        ("fsw", "failsafe"),
+    ]   # then the launcher's
     assert s["failsafe"] == {"t_s": 1.0, "text": "lockstep: plant-silent"}
     from tools.system.flight import print_summary
     print_summary(s, tmp_path)
@@ -123,13 +130,15 @@ def test_five_percent_frame_loss_keeps_tracking(tmp_path, clean4):
 
 def test_corrupt_frames_are_counted_and_ignored(tmp_path):
     s = _fly(tmp_path, "bus:corrupt=1%", duration_s=2.0)
-    assert s["completed"], (s["reason"], s["events"])         # once under cpu-hog 2: not completed (why unknown)
+    assert s["completed"], (s["reason"], s["events"])  # once under cpu-hog 2: not completed (why unknown)
     assert s["frames"]["invalid"] > 20, s["frames"]
     fsw = json.loads((tmp_path / "fsw.json").read_text())
     bad = fsw["frames"]["invalid"]["checksum"]
     assert bad > 20 and s["frames"]["reasons"]["fsw"]["checksum"] == bad      # by reason in summary.json
     log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
-    told = [m.value for m in iter(lambda: log.recv_match(type="NAMED_VALUE_INT"), None) if m.name == "rx_cksum"]
+    told = [
+        m.value for m in iter(lambda: log.recv_match(type="NAMED_VALUE_INT"), None) if m.name == "rx_cksum"
+    ]
     assert told == sorted(told) and 0.5 * bad <= told[-1] <= bad             # and in telemetry (1 Hz)
 
 
@@ -155,7 +164,9 @@ def test_hub_restart_in_lockstep_resumes_on_the_same_trajectory(tmp_path, clean4
     stamps = [m.timestamp for m in can.LogReader(tmp_path / "can.log") if m.arbitration_id == 0x020]
     assert len(stamps) >= 4001 and stamps == sorted(stamps) and stamps[-1] == pytest.approx(4.0)
     texts = _records_valid(tmp_path)
-    assert any(t.startswith("bus-up") for t in texts) == bool(s["bus"]["fsw"]["outages"])   # the FSW's events go to the ground
+    assert any(t.startswith("bus-up") for t in texts) == bool(
+        s["bus"]["fsw"]["outages"]
+    )  # the FSW's events go to the ground
 
 
 def test_hub_death_in_realtime_costs_only_the_log(tmp_path):
@@ -174,7 +185,10 @@ def test_hub_death_in_realtime_costs_only_the_log(tmp_path):
     # the dead tap dropped (by whichever node found it first: its marker goes with it)
     assert sum(n["bus"]["pruned"] for n in nodes) >= 1
     assert s["bus"]["tx_lost_bus_down"] == 0
-    fsw, plant = s["bus"]["fsw"]["bus"], s["bus"]["plant"]["bus"]      # a full queue (a stalled node) is counted twice
+    fsw, plant = (
+        s["bus"]["fsw"]["bus"],
+        s["bus"]["plant"]["bus"],
+    )  # a full queue (a stalled node) is counted twice
     assert fsw["rx_dropped"] == plant["tx_dropped"] and plant["rx_dropped"] == fsw["tx_dropped"]
     assert not _events(s, "failsafe") and not _events(s, "bus-down")
     assert s["metrics"]["max_abs_err_deg"] < 0.2
@@ -241,7 +255,7 @@ def test_coverage_guided_fuzzing_finds_no_crash(tmp_path):
     """A short atheris run of every target (the long one is `hmw fuzz`, docs/reliability.md):
     every input executed (libFuzzer counts the seed inputs it loads too: at least ``runs``),
     coverage gained beyond the seeds, no crash."""
-    from tools.fuzz import TARGETS, fuzz_target
+    from tools.studies.fuzz import TARGETS, fuzz_target
 
     for target in TARGETS:
         runs = 300 if target == "files" else 3000
@@ -285,9 +299,29 @@ def test_a_jammed_elevator_is_caught_within_50_ms_and_fails_the_run_on_request(t
     law's onboard servo model. A jam trips it within 50 ms, latches FAILSAFE with the fault
     bit, and `hmw run --fail-on failsafe` exits 1; the clean flight never comes near it."""
     out = tmp_path / "jam"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--duration", "3.5", "--inject", "elevator:jam@3s",
-                        "--fail-on", "failsafe", "--out", str(out), "--rerun", "off", "--mavlink", "off", "--quiet"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "run",
+            "--duration",
+            "3.5",
+            "--inject",
+            "elevator:jam@3s",
+            "--fail-on",
+            "failsafe",
+            "--out",
+            str(out),
+            "--rerun",
+            "off",
+            "--mavlink",
+            "off",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     s = json.loads((out / "summary.json").read_text())
     assert s["completed"] and r.returncode == 1 and "--fail-on failsafe: FAILSAFE from" in r.stdout, r.stdout
     trip = _events(s, "actuator-mismatch")
@@ -298,8 +332,8 @@ def test_a_jammed_elevator_is_caught_within_50_ms_and_fails_the_run_on_request(t
     assert "went wrong  plant fault @3s (injected elevator:jam@3s); fsw actuator-mismatch" in r.stdout
     clean = json.loads((clean4[1] / "fsw.json").read_text())["actuator_monitor"]
     assert clean["on"] and not clean["tripped"] and clean["frames_beyond"] == 0
-    assert clean["residual_max_deg"] < clean["limit_deg"]        # under the limit even without its rate allowance
-    from link.wire.can_db import database         # the fault bit went out in FSW_STATUS, named by the DBC
+    assert clean["residual_max_deg"] < clean["limit_deg"]  # under the limit even without its rate allowance
+    from link.wire.can_db import database  # the fault bit went out in FSW_STATUS, named by the DBC
     status = database().get_message_by_name("FSW_STATUS")
     with can.LogReader(str(out / "can.log")) as log:
         faults = {str(status.decode(m.data)["faults"]) for m in log if m.arbitration_id == status.frame_id}

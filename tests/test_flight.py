@@ -25,12 +25,12 @@ from pymavlink import mavutil  # noqa: E402
 from flightsw.app import FswNode
 from flightsw.schema import F_DELTA_CMD, F_FAULT
 from flightsw.settings import FswSettings
+from link.runtime.logstream import log_path, read_array, read_table
 from link.wire.can_db import database
 from link.wire.hub import BoundedVirtualBus
 from link.wire.transport import TxFrame
-from link.runtime.logstream import log_path, read_array, read_table
 from tools.system.flight import Flight, FlightSpec, flight_log
-from tools.offline import RunSpec, run
+from tools.system.offline import RunSpec, run
 
 DURATION = 2.0
 
@@ -60,8 +60,8 @@ def test_lockstep_flight_completes_in_three_processes(lockstep):
 def test_plant_logs_each_sample_before_and_after_quantization(lockstep):
     """plant.arrows holds every sensor's sample before quantization and as sent: the first is
     the truth plus the sensor's noise, the second that rounded to the frame's LSB."""
-    from plant_sim.schema import TR_RAW, TR_SENT, TR_X
     from plant_sim.dynamics import IALPHA
+    from plant_sim.schema import TR_RAW, TR_SENT, TR_X
     from plant_sim.sensors import DEFAULT_NOISE, can_resolutions
 
     base, _, _ = lockstep
@@ -93,10 +93,12 @@ def test_lockstep_reruns_are_byte_identical(lockstep):
     base, a, b = lockstep
     la, lb = ((base / r / "can.log").read_text().splitlines() for r in "ab")
     first = next((i for i, (x, y) in enumerate(zip(la, lb)) if x != y), None)
-    assert la == lb, (f"{len(la)} / {len(lb)} lines; first difference at line {first}: "
-                      f"{la[first - 2:first + 3] if first is not None else la[len(lb):][:3] or lb[len(la):][:3]} / "
-                      f"{lb[first - 2:first + 3] if first is not None else ''}; "
-                      f"bus a {a['bus']['fsw']}, {a['bus']['plant']}; b {b['bus']['fsw']}, {b['bus']['plant']}")
+    assert la == lb, (
+        f"{len(la)} / {len(lb)} lines; first difference at line {first}: "
+        f"{la[first - 2 : first + 3] if first is not None else la[len(lb) :][:3] or lb[len(la) :][:3]} / "
+        f"{lb[first - 2 : first + 3] if first is not None else ''}; "
+        f"bus a {a['bus']['fsw']}, {a['bus']['plant']}; b {b['bus']['fsw']}, {b['bus']['plant']}"
+    )
     assert a["metrics"] == b["metrics"]
 
 
@@ -124,8 +126,11 @@ def test_flight_log_joins_the_two_nodes(lockstep):
 
     assert all(n in plant.column_names for n in STATE_NAMES) and "x_1" not in plant.column_names
     assert plant.schema.field("omega_z_rad_s").metadata == {b"unit": b"rad/s"}
-    assert np.allclose(plant.column("alpha_rad").to_numpy()[:len(alpha_deg)], log.column("alpha_rad").to_numpy(),
-                       equal_nan=True)
+    assert np.allclose(
+        plant.column("alpha_rad").to_numpy()[: len(alpha_deg)],
+        log.column("alpha_rad").to_numpy(),
+        equal_nan=True,
+    )
 
 
 def test_each_rate_group_reports_its_cpu_budget(lockstep, capsys):
@@ -147,7 +152,9 @@ def test_each_rate_group_reports_its_cpu_budget(lockstep, capsys):
             assert g["calls"] == -(-n // g["divider"]), (name, g)
             assert g["period_us"] == pytest.approx(1000.0 * g["divider"])
             assert 0 < c["mean"] <= c["max"] and 0 < c["p99"] <= c["max"], (name, c)
-            assert all(sh[q] == pytest.approx(c[q] / g["period_us"], rel=1e-3) for q in ("mean", "p99", "max"))
+            assert all(
+                sh[q] == pytest.approx(c[q] / g["period_us"], rel=1e-3) for q in ("mean", "p99", "max")
+            )
     log = read_table(log_path(base / "a", "fsw"))
     for name, g in fsw.items():
         col = log.column(f"compute_{name}_us").to_numpy()
@@ -178,9 +185,11 @@ def test_realtime_flight_with_generous_bounds(tmp_path):
 
 
 def test_sigterm_stops_all_three_and_leaves_records(tmp_path):
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--duration", "60", "--out", str(tmp_path),
-                          "--quiet"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", "--duration", "60", "--out", str(tmp_path), "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     t_end = time.monotonic() + 120
     while not (tmp_path / "start.json").exists():
         assert p.poll() is None and time.monotonic() < t_end
@@ -259,7 +268,11 @@ def test_duration_0_flies_until_stopped_then_exits_0(tmp_path, start_run):
     assert s["completed"] and s["reason"] == "stopped" and s["duration_s"] == 0
     assert b"stopped after" in out
     fsw, truth = read_array(log_path(tmp_path, "fsw")), read_array(log_path(tmp_path, "plant"))
-    assert len(truth) >= seen and len(truth) == s["logs"]["plant"]["rows"] and s["logs"]["plant"]["rows_lost"] == 0
+    assert (
+        len(truth) >= seen
+        and len(truth) == s["logs"]["plant"]["rows"]
+        and s["logs"]["plant"]["rows_lost"] == 0
+    )
     assert len(fsw) == s["logs"]["fsw"]["rows"] == s["ticks"] and s["logs"]["fsw"]["rows_lost"] == 0
     assert np.array_equal(fsw[:, 0], np.arange(len(fsw)))      # one row per tick, in order
     assert s["metrics"]["rms_err_deg"] < 0.5
@@ -286,7 +299,7 @@ def test_a_killed_launcher_leaves_logs_up_to_the_kill(tmp_path, start_run):
 
 
 def test_a_killed_recorder_costs_the_recording_not_the_logs(tmp_path, start_run):
-    from tools.soak import processes
+    from tools.studies.soak import processes
 
     p = start_run(tmp_path, "--duration", "3")
     _rows_while_flying(tmp_path, 500)
@@ -341,7 +354,9 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
 
     def inputs(k):
         sensors["PLANT_INERTIAL"].values[:] = [0.5 * np.sin(k * 1e-3), 5.0, k % 4096]
-        sensors["PLANT_AIR_DATA"].values[0] = 5.0 + 0.002 * (k % 2)     # alive: never 25 equal samples (flatline)
+        sensors["PLANT_AIR_DATA"].values[0] = 5.0 + 0.002 * (
+            k % 2
+        )  # alive: never 25 equal samples (flatline)
         # an elevator that does what the law's servo model says: the actuator monitor compares
         # every tick and never trips, so its hot path is in what is measured
         sensors["PLANT_ACTUATORS"].values[0] = math.degrees(node.ctl.outputs[0]["delta_model"]) if k else 6.0
@@ -373,7 +388,9 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
         plant.shutdown()
     assert node.exec.ticks == 31_000 and node.ctl.outputs[0]["fault"] == 0
     mon = node.monitor.actuator_report()
-    assert mon["on"] and not mon["tripped"] and node.mode != 4 and mon["residual_max_deg"] > 0   # no FAILSAFE: the law ran
+    assert (
+        mon["on"] and not mon["tripped"] and node.mode != 4 and mon["residual_max_deg"] > 0
+    )  # no FAILSAFE: the law ran
     # one retained object per tick would be >= 300 kB over 10 000 ticks
     assert grown[0] < 64 * 1024 and grown[1] < 64 * 1024, grown
 
@@ -417,7 +434,11 @@ def test_warm_up_leaves_nothing_to_load_in_the_loop(tmp_path):
     """A compiled function first called inside the loop is loaded from numba's cache there,
     milliseconds of one tick: after the warm-up no tick of either node may load one. In a
     fresh interpreter (this one has called them all by now): tests/warm_check.py."""
-    r = subprocess.run([sys.executable, "-m", "tests.warm_check", str(tmp_path)], capture_output=True, text=True,
-                       cwd=Path(__file__).resolve().parents[1])
+    r = subprocess.run(
+        [sys.executable, "-m", "tests.warm_check", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "no compiled function first called in 300 ticks" in r.stdout

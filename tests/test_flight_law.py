@@ -5,8 +5,8 @@ import warnings
 
 import pytest
 
-from tools.margins import margins_table
-from tools.offline import RunSpec, run
+from tools.analysis.margins import margins_table
+from tools.system.offline import RunSpec, run
 
 
 def _meets_targets(m):
@@ -49,7 +49,9 @@ def test_effectiveness_estimate_learns_the_elevator_and_rests_on_the_probe(u):
     onboard model's g1 is nominal); the tracking targets hold meanwhile. Without the probe
     at +40 % it learns nothing (the loop's own elevator activity is no usable excitation);
     with its upper bound at 1.2 the projection holds it there."""
-    r = run(RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=u, realistic=True, duration_s=10.0))
+    r = run(
+        RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=u, realistic=True, duration_s=10.0)
+    )
     assert abs(r.law_state["theta_hat"] - (1.0 + u)) < 0.06
     assert not r.metrics["lost"] and r.metrics["rms_err_deg"] <= 0.05, r.metrics
     if u > 0:
@@ -87,6 +89,15 @@ def test_flight_law_recovers_from_initial_errors_at_minus_40_percent(alpha0):
                     realistic=True)).metrics
     assert not m["lost"] and m["rms_err_deg"] <= 0.06 and m["max_abs_err_deg"] <= 0.2, m
     if alpha0 == 0.0:
-        farrell = run(RunSpec(scenario=3, case="a", controller="fixed-time", uncertainty=-0.4, alpha0_deg=0.0,
-                              realistic=True, params={"FLT_LAM1": 6.0, "FLT_LAM2": 12.0, "FLT_QD_MAX": 8.0})).metrics
+        farrell = run(
+            RunSpec(
+                scenario=3,
+                case="a",
+                controller="fixed-time",
+                uncertainty=-0.4,
+                alpha0_deg=0.0,
+                realistic=True,
+                params={"FLT_LAM1": 6.0, "FLT_LAM2": 12.0, "FLT_QD_MAX": 8.0},
+            )
+        ).metrics
         assert farrell["rms_err_deg"] > 5.0, farrell

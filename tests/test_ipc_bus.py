@@ -16,7 +16,6 @@ import can
 import pytest
 
 from link.wire.can_db import database
-from link.wire.hub import IpcHub
 from link.wire.ipc_bus import IpcBus, channel_dir
 from link.wire.transport import NodeBus, TxFrame, bus_config
 
@@ -181,19 +180,21 @@ def test_a_member_that_requires_the_log_sends_nothing_the_log_misses(tmp_path):
     loose, peer = _buses(ch, 2)
     try:
         got = []
-        for i in range(200):                                   # the peer reads as it goes (its queue: 10 frames)
+        for i in range(200):  # the peer reads as it goes (its queue: 10 frames)
             strict.send(_frame(i))
             loose.send(_frame(i, 0x200))
             got += [peer.recv(1.0), peer.recv(1.0)]
         assert sum(m.arbitration_id == 0x100 for m in got if m is not None) == 200
         stop.set()
         t.join()
-        logged.extend(tap.poll(final=True))                    # the tap stops: copies refused from now on
-        assert [bytes(m.data) for m in logged if m.arbitration_id == 0x100] == [bytes(_frame(i).data) for i in range(200)]
+        logged.extend(tap.poll(final=True))  # the tap stops: copies refused from now on
+        assert [bytes(m.data) for m in logged if m.arbitration_id == 0x100] == [
+            bytes(_frame(i).data) for i in range(200)
+        ]
         assert tap.counts()["dropped"] == 0 and strict.counts()["tap_dropped"] == 0
         with pytest.raises(can.CanOperationError, match="tap"):
             strict.send(_frame(999))
-        loose._next_scan = float("inf")      # no directory look before this send (a slow machine may be due one):
+        loose._next_scan = float("inf")  # no directory look before this send (a slow machine may be due one):
         loose.send(_frame(1000, 0x200))      # no require_tap: the send itself finds the tap dead and drops it
         later = _drain(peer, 0.3)
         assert [m.arbitration_id for m in later] == [0x200]    # frame 999 reached no member
@@ -209,9 +210,26 @@ def test_a_member_that_requires_the_log_sends_nothing_the_log_misses(tmp_path):
 def _hub(channel: Path, log: Path, *extra: str) -> subprocess.Popen:
     ready = log.parent / "hub.ready"
     ready.unlink(missing_ok=True)
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "hub", "--transport", "ipc", "--channel", str(channel),
-                          "--log", str(log), "--stats", str(log.parent / "hub.json"), "--ready-file", str(ready),
-                          *extra], stdout=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "hub",
+            "--transport",
+            "ipc",
+            "--channel",
+            str(channel),
+            "--log",
+            str(log),
+            "--stats",
+            str(log.parent / "hub.json"),
+            "--ready-file",
+            str(ready),
+            *extra,
+        ],
+        stdout=subprocess.DEVNULL,
+    )
     _until(lambda: ready.exists() or p.poll() is not None, 60.0)
     assert p.poll() is None
     info = json.loads(ready.read_text())
@@ -399,7 +417,10 @@ def test_only_unix_sockets_no_network_address(tmp_path):
 
 
 def test_bus_config_names_the_channel_directory(tmp_path):
-    assert bus_config("hmw_ipc", str(tmp_path / "x")) == {"interface": "hmw_ipc", "channel": str(tmp_path / "x")}
+    assert bus_config("hmw_ipc", str(tmp_path / "x")) == {
+        "interface": "hmw_ipc",
+        "channel": str(tmp_path / "x"),
+    }
     assert bus_config("hmw_ipc", "hmw")["channel"] == str(channel_dir("hmw"))
     assert channel_dir("hmw").name == "hmw" and channel_dir("hmw").parent.name == f"hmw-ipc-{os.getuid()}"
     with pytest.raises(Exception, match="channel"):
@@ -407,7 +428,7 @@ def test_bus_config_names_the_channel_directory(tmp_path):
 
 
 def test_the_study_measures_each_candidate_against_raw():
-    from tools.bus_study import study
+    from tools.studies.bus_study import study
 
     res = study(n=60, candidates=("raw", "ipc"), placements=("unpinned",), rounds=2, progress=False)
     rows = {r["candidate"]: r for r in res["rows"]}

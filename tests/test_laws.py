@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from flightsw.control import AttitudeController
-from flightsw.laws import (FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, capped_sig, filter_rate, homogeneous,
-                           sig)
+from flightsw.laws import (
+    FAULT_LOW_G1,
+    FAULT_NON_FINITE,
+    FAULT_NONE,
+    capped_sig,
+    filter_rate,
+    homogeneous,
+    sig,
+)
 from flightsw.onboard_model import onboard_terms
 from flightsw.params import LAW_MODES, PARAMS, ParameterSet
 from link.errors import ParameterError
@@ -186,7 +193,9 @@ def test_flight_law_restart_keeps_the_effectiveness_estimate():
     c.reset()
     c.step()
     assert c.outputs[0]["theta_hat"] == 1.0
-    frozen = AttitudeController(VEH, ParameterSet({"FLT_EST_GAIN": 0.0, "FLT_EST_INIT": 0.7, "FLT_EST_HOLD": 0.0}))
+    frozen = AttitudeController(
+        VEH, ParameterSet({"FLT_EST_GAIN": 0.0, "FLT_EST_INIT": 0.7, "FLT_EST_HOLD": 0.0})
+    )
     frozen.inputs[0] = c.inputs[0]
     for k in range(2000):
         frozen.inputs[0]["delta"] = math.radians(6.0 + 0.5 * math.sin(30e-3 * k))

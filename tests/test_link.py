@@ -5,14 +5,13 @@ import math
 import time
 
 import can
-import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from link.errors import HmwError
 from link.wire.can_db import bus_load, database, worst_case_bits
 from link.wire.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
-from link.errors import HmwError
 from link.wire.hub import BoundedVirtualBus, SimClock, stats
 from link.wire.transport import RxTable, TxFrame, bus_config
 
@@ -27,7 +26,9 @@ def test_every_frame_follows_the_conventions():
     # priority: commands before the tick before sensors before status
     assert max(kinds["FSW_ELEVATOR_CMD"], kinds["FSW_MORPH_CMD"]) < kinds["SIM_TICK"]
     assert kinds["SIM_TICK"] < min(kinds["PLANT_AIR_DATA"], kinds["PLANT_INERTIAL"], kinds["PLANT_ACTUATORS"])
-    assert max(kinds["PLANT_AIR_DATA"], kinds["PLANT_ACTUATORS"]) < min(kinds["FSW_STATUS"], kinds["PLANT_STATUS"])
+    assert max(kinds["PLANT_AIR_DATA"], kinds["PLANT_ACTUATORS"]) < min(
+        kinds["FSW_STATUS"], kinds["PLANT_STATUS"]
+    )
     for m in MESSAGES:
         assert m.cycle_time and m.cycle_time > 0, m.name
         names = [s.name for s in m.signals]
@@ -71,8 +72,12 @@ def test_codecs_are_byte_identical_to_cantools(frame):
     assert bytes(msg.data) == m.encode(data)
     out = [0.0] * len(c.signals)
     ends = [_raw_ends(m.get_signal_by_name(n)) for n in c.signals]
-    saturated = sum(1 << i for i, (n, v) in enumerate(zip(c.signals, physical))
-                    if n in c.saturating and round((v - m.get_signal_by_name(n).offset) / m.get_signal_by_name(n).scale) in ends[i])
+    saturated = sum(
+        1 << i
+        for i, (n, v) in enumerate(zip(c.signals, physical))
+        if n in c.saturating
+        and round((v - m.get_signal_by_name(n).offset) / m.get_signal_by_name(n).scale) in ends[i]
+    )
     assert c.decode(msg.data, out) == counter | saturated << SATURATED_SHIFT
     ref = m.decode(bytes(msg.data), decode_choices=False)
     assert out == pytest.approx([ref[n] for n in c.signals], rel=0, abs=1e-12)
@@ -92,8 +97,12 @@ def test_every_enumerated_signal_has_a_val_table_that_decodes_the_codes_the_soft
 
     assert all(s.choices for m in MESSAGES for s in _enumerated(m)), \
         [f"{m.name}.{s.name}" for m in MESSAGES for s in _enumerated(m) if not s.choices]
-    act_bits = {pr.ACT_ELEVATOR_AT_LIMIT: "elevator_at_limit", pr.ACT_ELEVATOR_RATE_LIMITED: "elevator_rate_limited",
-                pr.ACT_LEFT_AT_LIMIT: "left_wing_at_limit", pr.ACT_RIGHT_AT_LIMIT: "right_wing_at_limit"}
+    act_bits = {
+        pr.ACT_ELEVATOR_AT_LIMIT: "elevator_at_limit",
+        pr.ACT_ELEVATOR_RATE_LIMITED: "elevator_rate_limited",
+        pr.ACT_LEFT_AT_LIMIT: "left_wing_at_limit",
+        pr.ACT_RIGHT_AT_LIMIT: "right_wing_at_limit",
+    }
     from flightsw.schema import FAULT_BIT_ELEVATOR
 
     fault_bits = {1 << FAULT_LOW_G1: "law_low_g1", 1 << FAULT_NON_FINITE: "law_non_finite",
@@ -108,7 +117,7 @@ def test_every_enumerated_signal_has_a_val_table_that_decodes_the_codes_the_soft
         cases.append((frame, sig, every))
     for frame, sig, names in cases:
         c, m = codec(frame), MESSAGES_BY_NAME[frame]
-        for value, name in names.items():          # the frame as the software encodes it, as cantools reads it
+        for value, name in names.items():  # the frame as the software encodes it, as cantools reads it
             values = [0.0] * len(c.signals)
             values[c.signals.index(sig)] = value
             msg = c.new_message()
@@ -187,7 +196,9 @@ def test_a_saturated_value_is_sent_as_the_range_end_and_known_to_the_receiver():
             assert tx.values[1] == pytest.approx(max(-4194.302, min(4194.302, theta)))   # as sent
             rx.feed(bus_b.recv(1.0))
             f = rx.by_name["PLANT_INERTIAL"]
-            assert f.values[1] == pytest.approx(tx.values[1]) and f.saturated_mask == (2 if tx.last_saturated else 0)
+            assert f.values[1] == pytest.approx(tx.values[1]) and f.saturated_mask == (
+                2 if tx.last_saturated else 0
+            )
     finally:
         bus_a.shutdown()
         bus_b.shutdown()
@@ -354,10 +365,10 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
 def test_every_scenario_fits_the_dbc_ranges(realistic):
     """The plant's truth over every case of the paper's five scenarios (all controllers, both
     signs of the uncertainty; lost runs up to the loss), plus 6 sigma of sensor noise, stays
-    strictly inside the range of the signal that carries it (tools.signal_ranges), so no
+    strictly inside the range of the signal that carries it (tools.analysis.signal_ranges), so no
     frame of a flight is clipped; the elevator's travel is inside delta's range."""
     from link.model.vehicle import load_vehicle
-    from tools.signal_ranges import extremes
+    from tools.analysis.signal_ranges import extremes
 
     worst, runs = extremes(realistic)
     assert runs == 33 and len(worst) == (9 if realistic else 7)

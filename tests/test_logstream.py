@@ -26,8 +26,10 @@ def test_ring_wraps_and_reads_what_it_still_holds(ring):
     _write(ring, range(21))
     assert ring.rows.shape == (8, 3) and ring.names == ("tick", "a", "b")
     first, rows = ring.read(0, 21)
-    assert first == 14                                   # 21 - 8 + 1: the slot being refilled is not read
-    assert np.array_equal(rows[:, 0], np.arange(14, 21)) and np.array_equal(rows[:, 1], 10.0 * np.arange(14, 21))
+    assert first == 14  # 21 - 8 + 1: the slot being refilled is not read
+    assert np.array_equal(rows[:, 0], np.arange(14, 21)) and np.array_equal(
+        rows[:, 1], 10.0 * np.arange(14, 21)
+    )
     first, rows = ring.read(17, 21)
     assert first == 17 and np.array_equal(rows[:, 0], [17, 18, 19, 20])
 
@@ -92,9 +94,22 @@ def test_every_log_column_is_named_and_carries_its_unit(tmp_path):
     assert len(set(TRUTH_CHANNELS)) == len(TRUTH_CHANNELS) and len(set(FSW_CHANNELS)) == len(FSW_CHANNELS)
     assert not any(n.startswith(("x_", "dx_")) or n[4:].isdigit() for n in TRUTH_CHANNELS)    # no x_0, aux_0
     assert set(STATE_NAMES) <= set(TRUTH_CHANNELS) and {"f_sx_n", "m_sg_n_m", "q_pa"} <= set(AUX_NAMES)
-    expected = {"alpha_rad": "rad", "omega_z_rad_s": "rad/s", "d_omega_hat_rad_s2": "rad/s^2", "v_m_s": "m/s",
-                "dv_dt_m_s2": "m/s^2", "f_sx_n": "N", "m_sg_n_m": "N m", "q_pa": "Pa", "s2a_us": "us", "t_s": "s",
-                "command_age_ticks": "tick", "chi_left": "1", "mode": "1", "dchi_left_dt_1_s": "1/s"}
+    expected = {
+        "alpha_rad": "rad",
+        "omega_z_rad_s": "rad/s",
+        "d_omega_hat_rad_s2": "rad/s^2",
+        "v_m_s": "m/s",
+        "dv_dt_m_s2": "m/s^2",
+        "f_sx_n": "N",
+        "m_sg_n_m": "N m",
+        "q_pa": "Pa",
+        "s2a_us": "us",
+        "t_s": "s",
+        "command_age_ticks": "tick",
+        "chi_left": "1",
+        "mode": "1",
+        "dchi_left_dt_1_s": "1/s",
+    }
     assert {n: unit_of(n) for n in expected} == expected
     names = ("t_s", "alpha_rad", "m_sg_n_m", "chi_left")
     r = Ring.create("hmw_test_units", 4, len(names), names, tick_column=0)

@@ -22,7 +22,9 @@ from flightsw.params import PARAMS  # noqa: E402
 from tools.system.flight import Flight, FlightSpec  # noqa: E402
 
 MAVPROXY = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
-pytestmark = pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed (pip install -e '.[test]')")
+pytestmark = pytest.mark.skipif(
+    MAVPROXY is None, reason="MAVProxy is not installed (pip install -e '.[test]')"
+)
 
 
 def _free_port() -> int:
@@ -137,7 +139,9 @@ def test_mavproxy_session_during_a_lockstep_flight(tmp_path):
     names = {m.param_id for m in kinds("PARAM_VALUE")}
     assert names == {p.name for p in PARAMS} and after(got[len(PARAMS) - 1]) - before(ask) <= 1000
     # no FTP wait: every FTP request of MAVProxy's addressed to the vehicle is NAKed at once
-    ftp_out = [m for m in kinds("FILE_TRANSFER_PROTOCOL") if m.get_srcSystem() == 255 and m.target_system == 1]
+    ftp_out = [
+        m for m in kinds("FILE_TRANSFER_PROTOCOL") if m.get_srcSystem() == 255 and m.target_system == 1
+    ]
     ftp_in = [m for m in kinds("FILE_TRANSFER_PROTOCOL") if m.get_srcSystem() == 1]
     assert ftp_in and len(ftp_in) >= len(ftp_out)
     assert all(bytes(m.payload)[3] == 129 for m in ftp_in)
@@ -146,9 +150,15 @@ def test_mavproxy_session_during_a_lockstep_flight(tmp_path):
     assert any(m.param_id == "CTL_A1" and m.param_value == 12.0 for m in kinds("PARAM_VALUE"))
     acks = {(m.command, m.result) for m in kinds("COMMAND_ACK")}
     M = mavutil.mavlink
-    assert {(M.MAV_CMD_GET_HOME_POSITION, M.MAV_RESULT_UNSUPPORTED), (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED),
-            (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED)} <= acks
+    assert {
+        (M.MAV_CMD_GET_HOME_POSITION, M.MAV_RESULT_UNSUPPORTED),
+        (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED),
+        (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED),
+    } <= acks
     assert kinds("AUTOPILOT_VERSION")
     tm = summary["telemetry"]
-    assert tm["foreign"] >= 1 and tm["commands"]["accepted"] >= 2      # the one for system 42: ignored, counted
-    assert len(kinds("COMMAND_ACK")) == tm["commands"]["accepted"] + tm["commands"]["denied"] + tm["commands"]["unsupported"]
+    assert tm["foreign"] >= 1 and tm["commands"]["accepted"] >= 2  # the one for system 42: ignored, counted
+    assert (
+        len(kinds("COMMAND_ACK"))
+        == tm["commands"]["accepted"] + tm["commands"]["denied"] + tm["commands"]["unsupported"]
+    )

@@ -11,7 +11,7 @@ import rerun as rr
 from flightsw.schema import F_COMPUTE
 from link.runtime.logstream import log_path, read_array
 from tools.system.flight import Flight, FlightSpec
-from tools.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
+from tools.system.recorder import DECIMATE, FSW_SERIES, FULL_RATE, JOINED_SERIES, PLANT_SERIES
 
 DURATION = 3.0
 
@@ -33,7 +33,9 @@ def _read(path: Path) -> dict[str, dict]:
         e = out.setdefault(chunk.entity_path, {"tick": [], "value": []})
         e["tick"].extend(batch.column("tick").to_pylist())
         e["value"].extend(v[0] for v in batch.column("Scalars:scalars").to_pylist())
-    return {k: {"tick": np.array(v["tick"]), "value": np.array(v["value"], dtype=float)} for k, v in out.items()}
+    return {
+        k: {"tick": np.array(v["tick"]), "value": np.array(v["value"], dtype=float)} for k, v in out.items()
+    }
 
 
 def test_recording_holds_each_entity_at_its_rate(flight):
@@ -86,8 +88,8 @@ def test_recording_verifies_and_carries_a_blueprint(flight):
 def test_the_web_viewer_shows_the_blueprint_in_chromium(flight, tmp_path):
     """The recording served by `hmw view --web`'s server, in headless Chromium: the viewer
     runs without crashing and its active blueprint has every view of ours."""
-    from tools.browser_check import _views, check
-    from tools.recorder import blueprint
+    from tools.studies.browser_check import _views, check
+    from tools.system.recorder import blueprint
 
     out, s = flight
     r = check(out, tmp_path / "viewer.png", timeout_s=240.0)
@@ -97,7 +99,7 @@ def test_the_web_viewer_shows_the_blueprint_in_chromium(flight, tmp_path):
 
 
 def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
-    from tools.bench import _sizes
+    from tools.studies.bench import _sizes
 
     out, s = flight
     rows = {r["name"]: r for r in _sizes(out)}
@@ -107,15 +109,17 @@ def test_bench_reports_recording_and_log_size_per_simulated_minute(flight):
     for node in ("fsw", "plant"):
         r = rows[f"log_{node}_mb_per_sim_min"]
         assert r["project"] == pytest.approx(log_path(out, node).stat().st_size / 1e6 / minutes)
-        assert 0 < r["ratio"] < 1.0                     # zstd: smaller than the raw float64 rows
-    assert rec["reference"] == pytest.approx(sum(rows[f"log_{n}_mb_per_sim_min"]["project"] for n in ("fsw", "plant")))
+        assert 0 < r["ratio"] < 1.0  # zstd: smaller than the raw float64 rows
+    assert rec["reference"] == pytest.approx(
+        sum(rows[f"log_{n}_mb_per_sim_min"]["project"] for n in ("fsw", "plant"))
+    )
 
 
 def _feed(out: Path, ticks: int, step: int, chunk_points: int, monkeypatch) -> tuple[dict, int]:
     """A Recorder in this process over two rings filled with ``ticks`` rows, ``step`` rows
     between its reads; returns what flight.rrd holds and the chunks sent."""
-    import tools.recorder as recorder
-    from tools.recorder_memory import finish, node_rings, publish, synthetic_rows
+    import tools.system.recorder as recorder
+    from tools.studies.recorder_memory import finish, node_rings, publish, synthetic_rows
 
     monkeypatch.setattr(recorder, "CHUNK_POINTS", chunk_points)
     with node_rings(out, 6_000) as rings:
@@ -147,7 +151,12 @@ def test_saving_sends_each_entity_in_chunks_of_fixed_size_whatever_the_read_cade
         assert chunks == want_chunks, step
         counts.add(chunks)
         rerun = Path(sys.executable).with_name("rerun")
-        assert subprocess.run([str(rerun), "rrd", "verify", str(out / "flight.rrd")], capture_output=True).returncode == 0
+        assert (
+            subprocess.run(
+                [str(rerun), "rrd", "verify", str(out / "flight.rrd")], capture_output=True
+            ).returncode
+            == 0
+        )
     assert len(counts) == 1
 
 
@@ -168,7 +177,7 @@ def test_rerun_spawn_streams_to_the_venvs_viewer_on_the_loopback_and_still_saves
     import os
     import signal
 
-    from tools.viewer import HEADLESS_ENV, viewer_command
+    from tools.system.viewer import HEADLESS_ENV, viewer_command
 
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", HEADLESS_ENV)}
     cmd = [sys.executable, "-m", "tools.cli", "run", "--rerun", "spawn", "--mavlink", "off", "--quiet"]
@@ -176,17 +185,29 @@ def test_rerun_spawn_streams_to_the_venvs_viewer_on_the_loopback_and_still_saves
     assert r.returncode == 2 and "no display" in r.stderr and "hmw view DIR --web" in r.stderr, r.stderr
     assert not (tmp_path / "refused").exists()                    # refused before anything started
     exe = Path(viewer_command(1)[0])
-    assert exe.is_file() and exe.resolve().is_relative_to(Path(sys.prefix).resolve())   # the venv's, not PATH's
-    out = tmp_path / "live"                   # no display in CI: the viewer's gRPC server without its window
-    r = subprocess.run([*cmd, "--duration", "1", "--out", str(out)], capture_output=True, text=True,
-                       env={**env, HEADLESS_ENV: "1", "PATH": "/usr/bin:/bin"})      # nothing of the venv on PATH
+    assert exe.is_file() and exe.resolve().is_relative_to(
+        Path(sys.prefix).resolve()
+    )  # the venv's, not PATH's
+    out = tmp_path / "live"  # no display in CI: the viewer's gRPC server without its window
+    r = subprocess.run(
+        [*cmd, "--duration", "1", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env={**env, HEADLESS_ENV: "1", "PATH": "/usr/bin:/bin"},
+    )      # nothing of the venv on PATH
     info = json.loads((out / "viewer.json").read_text())
     try:
         assert r.returncode == 0, r.stdout + (out / "record.log").read_text()
         port = int(info["url"].rsplit(":", 1)[1].split("/")[0])
         assert info["url"].startswith("rerun+http://127.0.0.1:") and _listening(port) == {"0100007F"}
-        assert subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(out / "flight.rrd")],
-                              capture_output=True, env={**env, "CI": "1"}).returncode == 0
+        assert (
+            subprocess.run(
+                [str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(out / "flight.rrd")],
+                capture_output=True,
+                env={**env, "CI": "1"},
+            ).returncode
+            == 0
+        )
         assert "streaming to the viewer at rerun+http://127.0.0.1:" in (out / "record.log").read_text()
     finally:
         os.kill(info["pid"], signal.SIGTERM)
@@ -195,7 +216,7 @@ def test_rerun_spawn_streams_to_the_venvs_viewer_on_the_loopback_and_still_saves
 def test_each_line_has_its_own_colour_within_a_view_and_chi_a_fixed_range(flight):
     """Measured and sent alpha, the disturbances' true and estimated parts: told apart by
     colour (the recording's static SeriesLines); chi's view does not zoom a constant."""
-    from tools.recorder import SERIES_COLORS, blueprint
+    from tools.system.recorder import SERIES_COLORS, blueprint
 
     colours = {}
     for chunk in rr.chunk.RrdReader(str(flight[0] / "flight.rrd")).stream():
@@ -204,7 +225,7 @@ def test_each_line_has_its_own_colour_within_a_view_and_chi_a_fixed_range(flight
         if col is not None:
             colours[chunk.entity_path.lstrip("/")] = batch.column(col).to_pylist()[0][0]
     assert set(colours) == set(SERIES_COLORS)
-    from tools.browser_check import _views
+    from tools.studies.browser_check import _views
 
     for entity, rgba in colours.items():
         r, g, b = SERIES_COLORS[entity]

@@ -9,10 +9,10 @@ import pytest
 
 from link.errors import DataFileError
 from link.model.scenarios import load_scenarios
-from tools.claims import evaluate_claims
+from tools.analysis.claims import evaluate_claims
+from tools.analysis.reproduce import build_specs, reproduce, run_all
 from tools.cli import main
-from tools.offline import RunSpec, run
-from tools.reproduce import build_specs, reproduce, run_all
+from tools.system.offline import RunSpec, run
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,9 @@ def test_backstepping_tracks_worst(ideal_all):
 
 
 def test_same_settings_give_identical_results():
-    spec = RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=0.2, realistic=True, duration_s=0.5)
+    spec = RunSpec(
+        scenario=2, case="s", controller="fixed-time", uncertainty=0.2, realistic=True, duration_s=0.5
+    )
     a, b = run(spec), run(spec)
     assert np.array_equal(a.log, b.log)
     c = run(RunSpec(scenario=2, case="s", controller="fixed-time", uncertainty=0.2, realistic=True,
@@ -64,7 +66,11 @@ def test_same_settings_give_identical_results():
 
 
 def test_realistic_mode_samples_at_1khz_with_limits():
-    r = run(RunSpec(scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True, duration_s=0.3))
+    r = run(
+        RunSpec(
+            scenario=2, case="s", controller="backstepping", uncertainty=0.2, realistic=True, duration_s=0.3
+        )
+    )
     log = r.log
     from tools.system import closed_loop as cl
     cmd = log[:, cl.L_DELTA_CMD]
@@ -85,8 +91,14 @@ def test_reproduce_writes_results_figures_report(tmp_path):
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["fig03.png", "fig04.png", "fig05.png"]
     report = (tmp_path / "report.md").read_text()
     assert "Claims" in report
-    assert "Figures (3): `figures/fig03.png`, `figures/fig04.png`, `figures/fig05.png`." in report   # what it wrote
-    assert "fig27" not in report and doc["figures"] == ["figures/fig03.png", "figures/fig04.png", "figures/fig05.png"]
+    assert (
+        "Figures (3): `figures/fig03.png`, `figures/fig04.png`, `figures/fig05.png`." in report
+    )  # what it wrote
+    assert "fig27" not in report and doc["figures"] == [
+        "figures/fig03.png",
+        "figures/fig04.png",
+        "figures/fig05.png",
+    ]
     assert res["claims"] == {}      # C1 needs Scenario 2 as well
 
 
@@ -97,9 +109,14 @@ def test_scenario_table_checks_fields(tmp_path):
                    'uncertainty = 0.2\ndisturbance = true\ncases = []\n')
     with pytest.raises(DataFileError, match=r"scenario\[0\]\.controllers"):
         load_scenarios(bad)
-    for text, field in (('scenario = 3\n', r"scenario: expected an array"),      # found by hmw fuzz
-                        ('[[scenario]]\nid = 1\ntitle = "x"\ncontrollers = ["fixed-time"]\nuncertainty = 0.2\n'
-                         'disturbance = true\ncases = [1]\n', r"scenario\[0\]\.cases\[0\]: expected a table")):
+    for text, field in (
+        ('scenario = 3\n', r"scenario: expected an array"),  # found by hmw fuzz
+        (
+            '[[scenario]]\nid = 1\ntitle = "x"\ncontrollers = ["fixed-time"]\nuncertainty = 0.2\n'
+            'disturbance = true\ncases = [1]\n',
+            r"scenario\[0\]\.cases\[0\]: expected a table",
+        ),
+    ):
         bad.write_text("schema = 1\n" + text)
         with pytest.raises(DataFileError, match=field):
             load_scenarios(bad)
@@ -128,7 +145,9 @@ def test_bad_vehicle_file_exit_2_naming_field(tmp_path):
 
 
 def test_help_explains_itself():
-    proc = subprocess.run([sys.executable, "-m", "tools.cli", "reproduce", "--help"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "reproduce", "--help"], capture_output=True, text=True
+    )
     assert proc.returncode == 0
     assert "--realistic" in proc.stdout and "Figures" in proc.stdout
 

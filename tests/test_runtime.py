@@ -23,7 +23,9 @@ def test_a_slip_storm_is_bounded_and_counted():
         t = k * 1e-3
         if log.admit("slip", t):
             log.record(t, "slip", "x")
-    grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(before, "filename") if s.size_diff > 0)
+    grown = sum(
+        s.size_diff for s in tracemalloc.take_snapshot().compare_to(before, "filename") if s.size_diff > 0
+    )
     tracemalloc.stop()
     r = log.report()
     assert r["counts"]["slip"] == 100_200
@@ -66,16 +68,29 @@ def test_the_plants_catch_up_on_a_simulated_clock_counts_exactly_the_ticks_behin
 
 
 def test_settings_records_round_trip_through_one_file(tmp_path):
-    s = FswSettings(out=tmp_path, duration_s=3.0, law="paper", params={"FLT_K1": 5.0}, inject=["fsw:kill@2s"]).check()
+    s = FswSettings(
+        out=tmp_path, duration_s=3.0, law="paper", params={"FLT_K1": 5.0}, inject=["fsw:kill@2s"]
+    ).check()
     path = s.save(tmp_path / "fsw.settings.json")
     assert FswSettings.load(path) == s
     p = PlantSettings(out=tmp_path, seed=7, uncertainty=-0.2).check()
     assert PlantSettings.load(p.save(tmp_path / "plant.settings.json")) == p
 
 
-@pytest.mark.parametrize("field, value", [("rate_hz", 3000.0), ("mode", "fast"), ("duration_s", -1.0),
-                                          ("law", "magic"), ("sysid", 0), ("phase_us", 5000.0), ("spin_us", 2000.0),
-                                          ("mavlink", "udpout:10.0.0.1:14550"), ("case", "nine")])
+BAD_SETTINGS = [
+    ("rate_hz", 3000.0),
+    ("mode", "fast"),
+    ("duration_s", -1.0),
+    ("law", "magic"),
+    ("sysid", 0),
+    ("phase_us", 5000.0),
+    ("spin_us", 2000.0),
+    ("mavlink", "udpout:10.0.0.1:14550"),
+    ("case", "nine"),
+]
+
+
+@pytest.mark.parametrize("field, value", BAD_SETTINGS)
 def test_a_bad_setting_is_named(tmp_path, field, value):
     s = FswSettings(out=tmp_path)
     setattr(s, field, value)
@@ -129,7 +144,9 @@ def test_a_realtime_flight_reports_the_plants_loop_like_the_fsws(tmp_path):
     assert s["completed"], s["events"]
     p = s["plant_loop"]
     assert p["ticks"] == 1001 and p["deadline_misses"] >= 0 and p["wake_lateness_us"]["p50"] is not None
-    assert set(p["wake_lateness_us"]) == set(s["wake_lateness_us"]) and set(p["tick_compute_us"]) == set(s["tick_compute_us"])
+    assert set(p["wake_lateness_us"]) == set(s["wake_lateness_us"]) and set(p["tick_compute_us"]) == set(
+        s["tick_compute_us"]
+    )
     for node in ("fsw", "plant"):
         rec = json.loads((tmp_path / f"{node}.settings.json").read_text())
         assert rec["mode"] == "realtime" and rec["rate_hz"] == 1000.0       # one record per node, one file

@@ -1,4 +1,4 @@
-"""The slow-target check (tools.slow_target): the FSW confined to a fraction of one CPU by
+"""The slow-target check (tools.studies.slow_target): the FSW confined to a fraction of one CPU by
 real-time group scheduling, or a clear reason why this machine cannot do it."""
 
 import subprocess
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from tools import slow_target as st
+from tools.studies import slow_target as st
 
 _BUSY = """
 import os, sys, time
@@ -35,7 +35,9 @@ def test_the_group_gives_a_fifo_task_its_fraction_of_a_cpu():
     root, why = st.rt_bandwidth_root()
     if root is None:
         pytest.skip(why)
-    p = subprocess.Popen([sys.executable, "-c", _BUSY], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-c", _BUSY], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     group = st.RtGroup(root, 0.25, 1000)
     try:
         if p.stdout.readline().strip() != "ready":

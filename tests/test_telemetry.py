@@ -11,14 +11,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
-from flightsw.schema import F_GROUP_COMPUTE  # noqa: E402
 from flightsw.telemetry import CPU_GROUPS, CPU_SHARE_NAMES, NAMED_VALUES, RX_COUNTERS, Telemetry, parse_url  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 from link.runtime.logstream import read_table  # noqa: E402
@@ -29,7 +27,9 @@ MAVLOSS = str(Path(sys.executable).with_name("mavloss.py"))
 
 def mavloss(tlog: Path) -> tuple[int, int]:
     """(packets, lost) as pymavlink's mavloss.py reports them for a tlog."""
-    out = subprocess.run([sys.executable, MAVLOSS, str(tlog)], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, MAVLOSS, str(tlog)], capture_output=True, text=True, check=True
+    ).stdout
     m = re.search(r"Total: (\d+) packets, (\d+) lost", out)
     assert m, out
     return int(m[1]), int(m[2])
@@ -88,7 +88,9 @@ class GroundStation(threading.Thread):
             self.set_at = time.monotonic()
             self.conn.mav.param_set_send(1, 1, b"MRPH_ENABLE", 0.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
             self._pump(5, lambda: any(a[0] == "MRPH_ENABLE" for a in self.acks))
-            self.conn.mav.param_set_send(1, 1, b"CTL_TAU", float("nan"), mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            self.conn.mav.param_set_send(
+                1, 1, b"CTL_TAU", float("nan"), mavutil.mavlink.MAV_PARAM_TYPE_REAL32
+            )
             self.conn.mav.param_set_send(1, 1, b"NO_SUCH", 1.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
             self._pump(30)
         finally:
@@ -122,7 +124,9 @@ def test_ground_station_downloads_sets_and_is_refused(tmp_path):
 
 def test_tlog_has_the_rates_of_the_table(tmp_path):
     duration = 4.0
-    spec = FlightSpec(out=tmp_path, duration_s=duration, quiet=True, fsw={"mavlink": f"udpout:127.0.0.1:{_free_port()}"})
+    spec = FlightSpec(
+        out=tmp_path, duration_s=duration, quiet=True, fsw={"mavlink": f"udpout:127.0.0.1:{_free_port()}"}
+    )
     summary = Flight(spec).fly()
     assert summary["completed"] and summary["artifacts"]["tlog"] == "telemetry.tlog"
     log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
@@ -153,13 +157,16 @@ def test_tlog_has_the_rates_of_the_table(tmp_path):
     for g, msgs in budget.items():
         col = fsw.column(f"compute_{g}_us").to_numpy()
         assert col[np.isfinite(col)].size > 0, g
-        window = lambda k: col[max(0, k - 999):k + 1][np.isfinite(col[max(0, k - 999):k + 1])]  # noqa: E731
+        window = lambda k, col=col: col[max(0, k - 999):k + 1][np.isfinite(col[max(0, k - 999):k + 1])]  # noqa: E731
         for t_us, mean, p99, mx in msgs:
             a = window(round(t_us / 1000))
             assert 0 < mean <= p99 <= mx, (g, mean, p99, mx)
             assert mean == pytest.approx(a.mean(), rel=1e-5) and mx == pytest.approx(a.max(), rel=1e-5)
-        for ms, pct in share[g]:                               # the sum of its compute over the second's time
-            assert pct == pytest.approx(100 * window(ms).sum() / (min(ms + 1, 1000) * 1000.0), rel=1e-4), (g, ms)
+        for ms, pct in share[g]:  # the sum of its compute over the second's time
+            assert pct == pytest.approx(100 * window(ms).sum() / (min(ms + 1, 1000) * 1000.0), rel=1e-4), (
+                g,
+                ms,
+            )
     assert stamps == sorted(stamps) and stamps[0] > 1.6e9     # UNIX seconds, in order
     assert mavloss(tmp_path / "telemetry.tlog") == (len(stamps), 0)
 
@@ -178,7 +185,9 @@ def test_malformed_bytes_are_counted_not_fatal(tmp_path):
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             rng = np.random.default_rng(3)
-            blobs = [b"\xfd\x09garbage", b"\xfe" * 40] + [bytes(rng.integers(0, 256, 300, dtype="uint8")) for _ in range(20)]
+            blobs = [b"\xfd\x09garbage", b"\xfe" * 40] + [
+                bytes(rng.integers(0, 256, 300, dtype="uint8")) for _ in range(20)
+            ]
             for blob in blobs:
                 s.sendto(blob, tm.sock.getsockname())
         time.sleep(0.05)
@@ -192,7 +201,9 @@ def test_slot_table_spreads_the_messages():
     tm = Telemetry(object(), f"udpout:127.0.0.1:{_free_port()}", None, 1000.0)
     try:
         used = [s for s in tm.slots if s is not None]
-        assert len(used) == 50 + 10 * (1 + len(NAMED_VALUES)) + 3 + len(RX_COUNTERS) + 2 * len(CPU_GROUPS)   # one message per tick at most
+        assert len(used) == 50 + 10 * (1 + len(NAMED_VALUES)) + 3 + len(RX_COUNTERS) + 2 * len(
+            CPU_GROUPS
+        )  # one message per tick at most
         assert sum(1 for s in tm.slots if s == "attitude") == 50
     finally:
         tm.close()
@@ -296,13 +307,17 @@ def test_messages_for_another_system_are_ignored_and_counted(tmp_path):
         link.run(5)
         link.to_vehicle(mav.param_set_encode(42, 1, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
         link.to_vehicle(mav.param_set_encode(1, 77, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
-        link.to_vehicle(mav.command_long_encode(42, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+        link.to_vehicle(
+            mav.command_long_encode(42, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+        )
         time.sleep(0.02)
         got = link.run(50)
         assert link.node.sets == [] and link.tm.foreign == 3
         assert not [m for m in got if m.get_type() == "COMMAND_ACK"]
         link.to_vehicle(mav.param_set_encode(1, 1, b"CTL_A1", 3.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))
-        link.to_vehicle(mav.param_set_encode(0, 0, b"CTL_C1", 4.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32))   # broadcast
+        link.to_vehicle(
+            mav.param_set_encode(0, 0, b"CTL_C1", 4.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        )  # broadcast
         time.sleep(0.02)
         link.run(5)
         assert [s[1:] for s in link.node.sets] == [("CTL_A1", 3.0), ("CTL_C1", 4.0)]
@@ -317,13 +332,19 @@ def test_commands_are_acknowledged(tmp_path):
     try:
         mav = link.gcs.mav
         link.run(5)
-        cmds = [(M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0), M.MAV_RESULT_ACCEPTED),
-                (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_ATTITUDE, 0), M.MAV_RESULT_ACCEPTED),
-                (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_GPS_RAW_INT, 0), M.MAV_RESULT_DENIED),
-                (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, 10_000), M.MAV_RESULT_ACCEPTED),
-                (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, 100), M.MAV_RESULT_DENIED),   # 10 kHz: no room
-                (M.MAV_CMD_GET_HOME_POSITION, (0, 0), M.MAV_RESULT_UNSUPPORTED),
-                (M.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0), M.MAV_RESULT_UNSUPPORTED)]
+        cmds = [
+            (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0), M.MAV_RESULT_ACCEPTED),
+            (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_ATTITUDE, 0), M.MAV_RESULT_ACCEPTED),
+            (M.MAV_CMD_REQUEST_MESSAGE, (M.MAVLINK_MSG_ID_GPS_RAW_INT, 0), M.MAV_RESULT_DENIED),
+            (M.MAV_CMD_SET_MESSAGE_INTERVAL, (M.MAVLINK_MSG_ID_ATTITUDE, 10_000), M.MAV_RESULT_ACCEPTED),
+            (
+                M.MAV_CMD_SET_MESSAGE_INTERVAL,
+                (M.MAVLINK_MSG_ID_ATTITUDE, 100),
+                M.MAV_RESULT_DENIED,
+            ),  # 10 kHz: no room
+            (M.MAV_CMD_GET_HOME_POSITION, (0, 0), M.MAV_RESULT_UNSUPPORTED),
+            (M.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0), M.MAV_RESULT_UNSUPPORTED),
+        ]
         for cmd, (p1, p2), _ in cmds:
             link.to_vehicle(mav.command_long_encode(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0))
         link.to_vehicle(mav.command_int_encode(1, 1, 0, M.MAV_CMD_REQUEST_MESSAGE, 0, 0,
@@ -331,7 +352,9 @@ def test_commands_are_acknowledged(tmp_path):
         time.sleep(0.02)
         got = link.run(1000)
         acks = [(m.command, m.result, m.target_system) for m in got if m.get_type() == "COMMAND_ACK"]
-        assert acks == [(c, r, 255) for c, _, r in cmds] + [(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED, 255)]
+        assert acks == [(c, r, 255) for c, _, r in cmds] + [
+            (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED, 255)
+        ]
         versions = [m for m in got if m.get_type() == "AUTOPILOT_VERSION"]
         assert versions and versions[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
         assert versions[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -353,7 +376,7 @@ def test_ftp_is_refused_at_once(tmp_path):
         got = [m for m in link.run(20) if m.get_type() == "FILE_TRANSFER_PROTOCOL"]   # 20 ms
         assert len(got) == 1 and got[0].target_system == 255
         seq, _, opcode, size, req_opcode = struct.unpack_from("<HBBBB", bytes(got[0].payload))
-        assert (seq, opcode, size, req_opcode, got[0].payload[12]) == (8, 129, 1, 4, 7)   # Nak, UnknownCommand
+        assert (seq, opcode, size, req_opcode, got[0].payload[12]) == (8, 129, 1, 4, 7)  # Nak, UnknownCommand
     finally:
         link.close()
 
@@ -363,7 +386,7 @@ def test_long_statustext_goes_in_chunks(tmp_path):
     try:
         text = "param-refused: CTL_TAU = nan: " + "x" * 90          # 120 characters
         link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_WARNING, text)
-        link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_INFO, "y" * 100)     # two full chunks and an empty one
+        link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_INFO, "y" * 100)  # two full chunks and an empty one
         link.tm.statustext(mavutil.mavlink.MAV_SEVERITY_INFO, "short")
         got = [m for m in link.run(100) if m.get_type() == "STATUSTEXT"]
         assert [(m.id, m.chunk_seq) for m in got] == [(1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2), (0, 0)]
@@ -389,7 +412,9 @@ def test_same_sysid_twice_is_warned(tmp_path, capsys):
         c.close()
         # a HEARTBEAT from another vehicle on our id
         other = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        hb = other.heartbeat_encode(mavutil.mavlink.MAV_TYPE_FIXED_WING, mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
+        hb = other.heartbeat_encode(
+            mavutil.mavlink.MAV_TYPE_FIXED_WING, mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0
+        )
         a.gcs.port.sendto(hb.pack(other), a.tm.sock.getsockname())
         time.sleep(0.02)
         got = a.run(100)

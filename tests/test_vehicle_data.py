@@ -31,7 +31,9 @@ def _write_variant(tmp_path, pattern, replacement):
 
 @pytest.mark.parametrize("pattern, replacement, field, words", [
     (r"^total_kg = .*$", "", "mass.total_kg", "missing"),
-    (r'total_kg = \{ value = 669.0, unit = "kg"', 'total_kg = { value = 669.0, unit = "lb"', "mass.total_kg", "unit"),
+    (r'total_kg = \{ value = 669.0, unit = '
+     r'"kg"', 'total_kg = { value = 669.0, unit = '
+                                                  '"lb"', "mass.total_kg", "unit"),
     (r"total_kg = \{ value = 669.0", "total_kg = { value = nan", "mass.total_kg", "not finite"),
     (r"total_kg = \{ value = 669.0", "total_kg = { value = -3.0", "mass.total_kg", "outside"),
     (r"s0_m2 = \{ value = 0.837", 's0_m2 = { value = "big"', "reference.s0_m2", "number"),

@@ -126,7 +126,7 @@ def _timestamp_dir(prefix: str) -> Path:
 
 
 def cmd_reproduce(args) -> int:
-    from tools.reproduce import reproduce
+    from tools.analysis.reproduce import reproduce
 
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
     if servo and not args.realistic:
@@ -143,7 +143,7 @@ def cmd_reproduce(args) -> int:
     for sid, runs in res["scenarios"].items():
         for r in runs:
             m = r["metrics"]
-            f = lambda k, w: f"{m[k]:>{w}.4g}" if m.get(k) is not None else f"{'-':>{w}}"  # noqa: E731
+            f = lambda k, w, m=m: f"{m[k]:>{w}.4g}" if m.get(k) is not None else f"{'-':>{w}}"  # noqa: E731
             print(f"{sid:>8} {r['case']:>10} {r['controller']:>13} {r['uncertainty']:>+5.2g} "
                   f"{f('rms_err_deg', 9)} {f('max_abs_err_deg', 9)} {f('settle_s', 7)} "
                   f"{f('elev_tv_deg_per_s', 9)} {f('max_abs_elev_deg', 8)}" + ("  LOST" if m["lost"] else ""))
@@ -156,13 +156,15 @@ def cmd_reproduce(args) -> int:
 def cmd_margins(args) -> int:
     import warnings
 
-    from tools.margins import margins_table, plot
+    from tools.analysis.margins import margins_table, plot
 
     out = out_dir(args.out if args.out else _timestamp_dir("margins-"))
     servo = {k: v for k, v in (("servo_wn_rad_s", args.servo_wn), ("servo_rate_deg_s", args.servo_rate)) if v}
     kinds = ("nominal", "converged") if args.estimate == "both" else (args.estimate,)
-    titles = {"nominal": "effectiveness estimate frozen at the nominal model (theta_hat = FLT_EST_INIT)",
-              "converged": "effectiveness estimate converged in flight (theta_hat after 20 s at the condition)"}
+    titles = {
+        "nominal": "effectiveness estimate frozen at the nominal model (theta_hat = FLT_EST_INIT)",
+        "converged": "effectiveness estimate converged in flight (theta_hat after 20 s at the condition)",
+    }
     result = {}
     for kind in kinds:
         with warnings.catch_warnings():
@@ -175,7 +177,12 @@ def cmd_margins(args) -> int:
             print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.theta_hat:>6.3f} {m.gain_margin_db:>7.1f} "
                   f"{m.phase_margin_deg:>7.1f} {m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} "
                   f"{m.phase_crossover_rad_s:>10.1f} {'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
-        plot(rows, loops, out / ("margins.png" if kind == "nominal" else f"margins-{kind}.png"), title=titles[kind])
+        plot(
+            rows,
+            loops,
+            out / ("margins.png" if kind == "nominal" else f"margins-{kind}.png"),
+            title=titles[kind],
+        )
         result[kind] = [m.__dict__ for m in rows]
     (out / "margins.json").write_text(json.dumps(result, indent=1))
     print(f"-> {out}/margins*.png, margins.json")
@@ -183,7 +190,7 @@ def cmd_margins(args) -> int:
 
 
 def cmd_trim(args) -> int:
-    from tools.trim_report import print_trim_report
+    from tools.analysis.trim_report import print_trim_report
 
     print_trim_report(args.vehicle)
     return 0
@@ -196,7 +203,9 @@ def _flight_duration(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds (0 or 'inf': until stopped), got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected seconds (0 or 'inf': until stopped), got {text!r}"
+        ) from None
     if not (math.isfinite(v) and v >= 0):
         raise argparse.ArgumentTypeError(f"expected seconds (0 or 'inf': until stopped), got {text!r}")
     return v
@@ -233,58 +242,135 @@ def _rate(text: str) -> float:
 def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`; their defaults are the
     settings records' (flightsw.settings, plant_sim.settings), written there once."""
-    from flightsw.settings import LAWS, FswSettings as F
+    from flightsw.settings import LAWS
+    from flightsw.settings import FswSettings as F
     from link.model.scenarios import CONTROLLERS
     from plant_sim.settings import PlantSettings as P
 
-    p.add_argument("--scenario", type=_scenario_id, default=F.scenario, help=f"the paper's scenario 1-5 (default: {F.scenario})")
-    p.add_argument("--case", default=None, help="case of the scenario: 1-based index or name, e.g. 'Ts=3' (default: the first)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default=F.mode,
-                   help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall clock")
-    p.add_argument("--rate", type=_rate, default=F.rate_hz, metavar="HZ", help=f"control rate; must divide 10 kHz (default: {F.rate_hz:g})")
+    p.add_argument(
+        "--scenario",
+        type=_scenario_id,
+        default=F.scenario,
+        help=f"the paper's scenario 1-5 (default: {F.scenario})",
+    )
+    p.add_argument(
+        "--case",
+        default=None,
+        help="case of the scenario: 1-based index or name, e.g. 'Ts=3' (default: the first)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default=F.mode,
+        help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall "
+             "clock",
+    )
+    p.add_argument(
+        "--rate",
+        type=_rate,
+        default=F.rate_hz,
+        metavar="HZ",
+        help=f"control rate; must divide 10 kHz (default: {F.rate_hz:g})",
+    )
     p.add_argument("--duration", type=_flight_duration, default=F.duration_s, metavar="S",
                    help=f"simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: {F.duration_s:g})")
     p.add_argument("--no-rt", action="store_true",
                    help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
-    p.add_argument("--inject", action="append", type=_fault_spec, default=[], metavar="SPEC",
-                   help="inject a fault, repeatable: TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, "
-                        "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/runtime/faults.py)")
+    p.add_argument(
+        "--inject",
+        action="append",
+        type=_fault_spec,
+        default=[],
+        metavar="SPEC",
+        help="inject a fault, repeatable: TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, "
+        "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/runtime/faults.py)",
+    )
     if node in (None, "plant"):
-        p.add_argument("--uncertainty", type=_uncertainty, default=None, metavar="U",
-                       help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in Scenario 2)")
+        p.add_argument(
+            "--uncertainty",
+            type=_uncertainty,
+            default=None,
+            metavar="U",
+            help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in "
+                 "Scenario 2)",
+        )
         p.add_argument("--seed", type=int, default=P.seed, help=f"sensor-noise seed (default: {P.seed})")
         p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                        help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
         p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
                        help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
     if node in (None, "fsw"):
-        p.add_argument("--controller", choices=CONTROLLERS, default=F.controller, help=f"control law variant (default: {F.controller})")
-        p.add_argument("--law", choices=LAWS, default=F.law,
-                       help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
-                            "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)")
-        p.add_argument("--mavlink", default=F.mavlink, metavar="URL",
-                       help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
-                            f"(default: {F.mavlink}, where ground stations listen)")
-        p.add_argument("--sysid", type=_sysid, default=F.sysid, metavar="ID",
-                       help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two ids")
+        p.add_argument(
+            "--controller",
+            choices=CONTROLLERS,
+            default=F.controller,
+            help=f"control law variant (default: {F.controller})",
+        )
+        p.add_argument(
+            "--law",
+            choices=LAWS,
+            default=F.law,
+            help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
+            "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)",
+        )
+        p.add_argument(
+            "--mavlink",
+            default=F.mavlink,
+            metavar="URL",
+            help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
+            f"(default: {F.mavlink}, where ground stations listen)",
+        )
+        p.add_argument(
+            "--sysid",
+            type=_sysid,
+            default=F.sysid,
+            metavar="ID",
+            help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two "
+                 "ids",
+        )
         p.add_argument("--stuck-samples", type=_non_negative_int, default=F.stuck_samples, metavar="N",
                        help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
                             f"latched (default: {F.stuck_samples}; 0 turns the check off)")
-        p.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
-                       help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked "
-                            "(a ground station can still change it in flight)")
-        p.add_argument("--actuator-residual", dest="actuator_residual_deg", type=_non_negative_float,
-                       default=None, metavar="DEG",
-                       help="the elevator further than DEG from the law's onboard servo model in "
-                            f"{F.actuator_samples} actuator frames in a row is jammed or running away: FAILSAFE, "
-                            f"latched (default: {F.actuator_residual_deg:g}; 0 turns the monitor off; off by "
-                            "default with a --servo-wn or --servo-rate more than 12.5 %% from the vehicle file's)")
+        p.add_argument(
+            "--param",
+            action="append",
+            type=_param_override,
+            default=[],
+            metavar="NAME=VALUE",
+            help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked "
+            "(a ground station can still change it in flight)",
+        )
+        p.add_argument(
+            "--actuator-residual",
+            dest="actuator_residual_deg",
+            type=_non_negative_float,
+            default=None,
+            metavar="DEG",
+            help="the elevator further than DEG from the law's onboard servo model in "
+            f"{F.actuator_samples} actuator frames in a row is jammed or running away: FAILSAFE, "
+            f"latched (default: {F.actuator_residual_deg:g}; 0 turns the monitor off; off by "
+            "default with a --servo-wn or --servo-rate more than 12.5 %% from the vehicle file's)",
+        )
     if node is not None:
-        p.add_argument("--settings", type=Path, default=None, metavar="FILE",
-                       help="the node's whole settings record (JSON, as `hmw run` writes it: DIR/<node>.settings.json); "
-                            "the other options are then ignored")
-        p.add_argument("--out", metavar="DIR", default=None, help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)")
-        p.add_argument("--can-interface", default=None, help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)")
+        p.add_argument(
+            "--settings",
+            type=Path,
+            default=None,
+            metavar="FILE",
+            help="the node's whole settings record (JSON, as `hmw run` writes it: DIR/<node>.settings.json); "
+            "the other options are then ignored",
+        )
+        p.add_argument(
+            "--out",
+            metavar="DIR",
+            default=None,
+            help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)",
+        )
+        p.add_argument(
+            "--can-interface",
+            default=None,
+            help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)",
+        )
         p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
         p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
                        help=f"port of the hub when no interface is configured (default: {F.hub_port})")
@@ -302,9 +388,15 @@ def _node_settings_of_command(node: str, args):
     cls = FswSettings if node == "fsw" else PlantSettings
     if args.settings is not None:
         return cls.load(args.settings)
-    extra = dict(out=out_dir(args.out if args.out else _timestamp_dir(f"{node}-")), can_interface=args.can_interface,
-                 can_channel=args.can_channel, hub_port=args.hub_port, ready_file=args.ready_file,
-                 start_file=args.start_file, dispersion=args.dispersion)
+    extra = dict(
+        out=out_dir(args.out if args.out else _timestamp_dir(f"{node}-")),
+        can_interface=args.can_interface,
+        can_channel=args.can_channel,
+        hub_port=args.hub_port,
+        ready_file=args.ready_file,
+        start_file=args.start_file,
+        dispersion=args.dispersion,
+    )
     if node == "fsw":
         extra.update(phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
     from tools.system.flight import node_settings
@@ -339,7 +431,6 @@ def cmd_hub(args) -> int:
 
     if args.rt:
         from link.runtime.rt import apply_and_report
-
         from tools.system.topology import load_topology
 
         hub = load_topology()["hub"]
@@ -375,14 +466,20 @@ def cmd_fsw(args) -> int:
 
 def _rerun_mode(values: list[str]) -> list[str]:
     mode = values[0]
-    if mode not in ("save", "spawn", "connect", "off") or (mode == "connect") != (len(values) == 2) or len(values) > 2:
+    if (
+        mode not in ("save", "spawn", "connect", "off")
+        or (mode == "connect") != (len(values) == 2)
+        or len(values) > 2
+    ):
         raise HmwError(f"--rerun: expected save, spawn, off or 'connect URL', got {' '.join(values)!r}")
     if mode == "spawn":
-        from tools.viewer import HEADLESS_ENV, NO_DISPLAY, has_display
+        from tools.system.viewer import HEADLESS_ENV, NO_DISPLAY, has_display
 
         if not has_display() and not os.environ.get(HEADLESS_ENV):
-            raise HmwError(f"--rerun spawn: {NO_DISPLAY}: fly with --rerun save (the default), then serve the "
-                           "recording with `hmw view DIR --web` and open the URL it prints")
+            raise HmwError(
+                f"--rerun spawn: {NO_DISPLAY}: fly with --rerun save (the default), then serve the "
+                "recording with `hmw view DIR --web` and open the URL it prints"
+            )
     if mode == "connect":
         from urllib.parse import urlparse
 
@@ -392,20 +489,20 @@ def _rerun_mode(values: list[str]) -> list[str]:
 
 
 def cmd_record(args) -> int:
-    from tools.recorder import main as record_main
+    from tools.system.recorder import main as record_main
 
     return record_main(args.out, args.mode, args.url, args.ready_file)
 
 
 def cmd_view(args) -> int:
-    from tools.viewer import view
+    from tools.system.viewer import view
 
     return view(args.dir, args.web, args.port)
 
 
 def cmd_bench(args) -> int:
     if args.soak is not None:
-        from tools.soak import main as soak_main
+        from tools.studies.soak import main as soak_main
 
         return soak_main(args.soak, Path(args.json).parent if args.json else _timestamp_dir("soak-"))
     try:
@@ -414,7 +511,7 @@ def cmd_bench(args) -> int:
     except ImportError as exc:
         raise HmwError(f"hmw bench needs the bench extra ({exc.name} is missing): "
                        "pip install -e '.[bench]' or make bench") from None
-    from tools.bench import main as bench_main
+    from tools.studies.bench import main as bench_main
 
     out = Path(args.json) if args.json else _timestamp_dir("bench-") / "bench.json"
     out_dir(out.parent, "--json")
@@ -426,7 +523,7 @@ def cmd_fuzz(args) -> int:
         import atheris  # noqa: F401
     except ImportError:
         raise HmwError("hmw fuzz needs atheris (the test extra): pip install -e '.[test]'") from None
-    from tools.fuzz import TARGETS, print_table, run_fuzz
+    from tools.studies.fuzz import TARGETS, print_table, run_fuzz
 
     targets = args.target or list(TARGETS)
     out = out_dir(args.out if args.out else Path("runs/fuzz"))
@@ -438,7 +535,7 @@ def cmd_fuzz(args) -> int:
 
 
 def cmd_campaign(args) -> int:
-    from tools.campaign import campaign, load_config, write_outputs, write_report
+    from tools.analysis.campaign import campaign, load_config, write_outputs, write_report
 
     if args.scheduler is not None and args.workers is not None:
         raise HmwError("--workers: not with --scheduler (the cluster has its own workers)")
@@ -460,8 +557,8 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_bound(args) -> int:
-    from tools.campaign import load_config
-    from tools.engagement_bound import TIME_LIMIT_S, bound_campaign, write_report
+    from tools.analysis.campaign import load_config
+    from tools.analysis.engagement_bound import TIME_LIMIT_S, bound_campaign, write_report
 
     table = load_config(args.config)
     if args.campaign is not None and not (Path(args.campaign) / "runs.parquet").exists():
@@ -472,16 +569,24 @@ def cmd_bound(args) -> int:
     command = " ".join(["hmw bound", *sys.argv[2:]])
     s = write_report(rows, out, command, args.tolerance, args.campaign)
     p = s["percentiles_deg"]
-    print(f"\n{s['runs']} runs: {s['above_tolerance']} cannot reach {args.tolerance:g} deg by any law "
-          f"(linearised truth, oracle disturbances); bound p50 {p.get('p50', float('nan')):.3g}, "
-          f"p95 {p.get('p95', float('nan')):.3g} deg; {s['unsolved']} LPs unsolved (time limit {args.time_limit or TIME_LIMIT_S:g} s)")
+    print(
+        f"\n{s['runs']} runs: {s['above_tolerance']} cannot reach {args.tolerance:g} deg by any law "
+        f"(linearised truth, oracle disturbances); bound p50 {p.get('p50', float('nan')):.3g}, "
+        f"p95 {p.get('p95', float('nan')):.3g} deg; {s['unsolved']} LPs unsolved (time limit "
+        f"{args.time_limit or TIME_LIMIT_S:g} s)"
+    )
     g = s["gap"]
     if g:
         share = g["easy_flown_below_share"]
-        print(f"flown - bound: p50 {g['gap_p50_deg']:.3g}, p95 {g['gap_p95_deg']:.3g} deg; flown p95 "
-              f"{g['flown_p95_deg']:.3g} against the bound's {g['bound_p95_deg']:.3g} deg; of the {g['easy_runs']} runs "
-              f"the bound allows below 0.5 deg, {100 * share if share is not None else float('nan'):.0f} % flown "
-              f"below 0.75 deg; {len(g['runs_over_gap'])} runs with a gap over {g['gap_tolerance_deg']:g} deg (report.md)")
+        print(
+            f"flown - bound: p50 {g['gap_p50_deg']:.3g}, p95 {g['gap_p95_deg']:.3g} deg; flown p95 "
+            f"{g['flown_p95_deg']:.3g} against the bound's {g['bound_p95_deg']:.3g} deg; of the "
+            f"{g['easy_runs']} runs "
+            f"the bound allows below 0.5 deg, {100 * share if share is not None else float('nan'):.0f} % "
+            "flown "
+            f"below 0.75 deg; {len(g['runs_over_gap'])} runs with a gap over {g['gap_tolerance_deg']:g} deg "
+            "(report.md)"
+        )
     print(f"-> {out}")
     return 0
 
@@ -505,9 +610,17 @@ def flight_spec(args, out: Path, **kw):
            if getattr(args, k, None) is not None}
     if getattr(args, "param", None):
         fsw["params"] = dict(args.param)
-    node_only = {f: getattr(args, a) for f, a in (("controller", "controller"), ("uncertainty", "uncertainty"),
-                                                  ("seed", "seed"), ("servo_wn_rad_s", "servo_wn"),
-                                                  ("servo_rate_deg_s", "servo_rate")) if hasattr(args, a)}
+    node_only = {
+        f: getattr(args, a)
+        for f, a in (
+            ("controller", "controller"),
+            ("uncertainty", "uncertainty"),
+            ("seed", "seed"),
+            ("servo_wn_rad_s", "servo_wn"),
+            ("servo_rate_deg_s", "servo_rate"),
+        )
+        if hasattr(args, a)
+    }
     return FlightSpec(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw,
                       **node_only, **kw)
@@ -520,21 +633,28 @@ def cmd_run(args) -> int:
     out = out_dir(args.out if args.out else _timestamp_dir(""))
     node_extra: dict = {}
     if args.campaign is not None:                   # re-fly run N of a campaign
-        from tools.campaign import refly_args
+        from tools.analysis.campaign import refly_args
 
         args, node_extra = refly_args(args, out)
     spec = flight_spec(args, out, quiet=args.quiet, rerun=args.rerun[0],
                        rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     spec.fsw.update(node_extra)
     spec.plant.update(node_extra)
-    summary = Flight(spec).fly()                    # the nodes' records are checked here: exit 2 before anything starts
+    summary = Flight(spec).fly()  # the nodes' records are checked here: exit 2 before anything starts
     print_summary(summary, out, verbose=args.verbose)
     if not summary["completed"]:
         return 1
     for what, hit in (("failsafe", summary.get("failsafe")), ("problems", summary.get("problems"))):
         if what in args.fail_on and hit:
-            print(f"hmw run: --fail-on {what}: " + (f"FAILSAFE from {hit['t_s']:g} s ({hit['text']})"
-                                                    if what == "failsafe" else f"{len(hit)} problems"), flush=True)
+            print(
+                f"hmw run: --fail-on {what}: "
+                + (
+                    f"FAILSAFE from {hit['t_s']:g} s ({hit['text']})"
+                    if what == "failsafe"
+                    else f"{len(hit)} problems"
+                ),
+                flush=True,
+            )
             return 1
     return 0
 
@@ -559,119 +679,209 @@ def build_parser() -> argparse.ArgumentParser:
                         "elevator servo with limits, sensor noise and CAN quantization, rate-limited wings")
     r.add_argument("--out", metavar="DIR", help="output folder (default: runs/reproduce-<timestamp>/)")
     r.add_argument("--jobs", type=_positive_int, default=None, help="worker processes (default: one per CPU)")
-    r.add_argument("--duration", type=_positive_float, default=None, help="simulated seconds per run (default: 10, as the paper)")
-    r.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
-                   help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
+    r.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=None,
+        help="simulated seconds per run (default: 10, as the paper)",
+    )
+    r.add_argument(
+        "--servo-wn",
+        type=_positive_float,
+        default=None,
+        metavar="RAD_S",
+        help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)",
+    )
     r.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
                    help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)")
     r.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
                    help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked")
-    r.add_argument("--law", choices=("flight", "paper"), default=None,
-                   help="the law flown (default: paper in the ideal loop, the reproduction; flight with --realistic)")
+    r.add_argument(
+        "--law",
+        choices=("flight", "paper"),
+        default=None,
+        help="the law flown (default: paper in the ideal loop, the reproduction; flight with --realistic)",
+    )
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)
 
-    t = sub.add_parser("trim", help="print the trim table over chi and the pitch-authority budget",
-                       description="Trim of the vehicle at V0 over chi and alpha, and the control-authority budget.")
-    t.add_argument("--vehicle", metavar="FILE", default=None, help="vehicle data file (default: the packaged one)")
+    t = sub.add_parser(
+        "trim",
+        help="print the trim table over chi and the pitch-authority budget",
+        description="Trim of the vehicle at V0 over chi and alpha, and the control-authority budget.",
+    )
+    t.add_argument(
+        "--vehicle", metavar="FILE", default=None, help="vehicle data file (default: the packaged one)"
+    )
     t.set_defaults(func=cmd_trim)
 
-    mg = sub.add_parser("margins", help="stability margins of the flight law, loop broken at the elevator command",
-                        description=(
-                            "Linearise the sampled closed loop (plant with the elevator servo, one-sample "
-                            "delay, zero-order hold, the whole flight law) about trim at chi = 0 and 1 and "
-                            "at +-40 % aerodynamic uncertainty, and print gain, phase and delay margins "
-                            "(python-control); writes DIR/margins.png (Bode and Nichols) and margins.json."))
-    mg.add_argument("--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time", help="variant (default: fixed-time)")
+    mg = sub.add_parser(
+        "margins",
+        help="stability margins of the flight law, loop broken at the elevator command",
+        description=(
+            "Linearise the sampled closed loop (plant with the elevator servo, one-sample "
+            "delay, zero-order hold, the whole flight law) about trim at chi = 0 and 1 and "
+            "at +-40 % aerodynamic uncertainty, and print gain, phase and delay margins "
+            "(python-control); writes DIR/margins.png (Bode and Nichols) and margins.json."
+        ),
+    )
+    mg.add_argument(
+        "--controller",
+        choices=("fixed-time", "finite-time", "backstepping"),
+        default="fixed-time",
+        help="variant (default: fixed-time)",
+    )
     mg.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate (default: 1000)")
     mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                     help="the plant's servo natural frequency (default: the vehicle file's)")
-    mg.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS)
-    mg.add_argument("--estimate", choices=("nominal", "converged", "both"), default="both",
-                    help="where the law's elevator-effectiveness estimate is held: frozen at the nominal model, "
-                         "converged in a 20 s flight at each condition, or both tables (default: both)")
-    mg.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/margins-<timestamp>/)")
+    mg.add_argument(
+        "--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS
+    )
+    mg.add_argument(
+        "--estimate",
+        choices=("nominal", "converged", "both"),
+        default="both",
+        help="where the law's elevator-effectiveness estimate is held: frozen at the nominal model, "
+        "converged in a 20 s flight at each condition, or both tables (default: both)",
+    )
+    mg.add_argument(
+        "--out", metavar="DIR", default=None, help="output folder (default: runs/margins-<timestamp>/)"
+    )
     mg.set_defaults(func=cmd_margins)
 
-    f = sub.add_parser("run", help="fly one scenario as three processes (hub, plant, flight software) over CAN",
-                       description=(
-                           "Start the hub, the plant simulator and the flight software as three "
-                           "processes, start both nodes on one epoch, wait for the flight, collect the "
-                           "artifacts and print a summary. Writes DIR/summary.json, DIR/can.log (every "
-                           "frame, decodable with link/data/hmw.dbc), DIR/plant.arrows and DIR/fsw.arrows (per-tick "
-                           "logs, Arrow IPC streams written as the flight goes; tools.system.flight.flight_log reads "
-                           "them), DIR/flight.rrd and each process's log. Exit 0 only if the flight completed "
-                           "(--duration 0: until stopped, then exit 0, reason 'stopped'). Ctrl-C stops all three."))
+    f = sub.add_parser(
+        "run",
+        help="fly one scenario as three processes (hub, plant, flight software) over CAN",
+        description=(
+            "Start the hub, the plant simulator and the flight software as three "
+            "processes, start both nodes on one epoch, wait for the flight, collect the "
+            "artifacts and print a summary. Writes DIR/summary.json, DIR/can.log (every "
+            "frame, decodable with link/data/hmw.dbc), DIR/plant.arrows and DIR/fsw.arrows (per-tick "
+            "logs, Arrow IPC streams written as the flight goes; tools.system.flight.flight_log reads "
+            "them), DIR/flight.rrd and each process's log. Exit 0 only if the flight completed "
+            "(--duration 0: until stopped, then exit 0, reason 'stopped'). Ctrl-C stops all three."
+        ),
+    )
     _flight_args(f, None)
     f.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/<timestamp>/)")
-    f.add_argument("--campaign", type=Path, default=None, metavar="DIR",
-                   help="re-fly one run of a campaign (DIR of `hmw campaign`) as a two-process flight; with --run")
+    f.add_argument(
+        "--campaign",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="re-fly one run of a campaign (DIR of `hmw campaign`) as a two-process flight; with --run",
+    )
     f.add_argument("--run", type=int, default=None, metavar="N", help="with --campaign: the run's index")
     f.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
                         "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
-    f.add_argument("--verbose", action="store_true", help="the summary also shows each start-up stage's seconds")
+    f.add_argument(
+        "--verbose", action="store_true", help="the summary also shows each start-up stage's seconds"
+    )
     f.add_argument("--fail-on", action="append", choices=("failsafe", "problems"), default=[],
                    help="exit 1 also when the flight completed but the FSW entered FAILSAFE ('failsafe') or "
                         "anything went wrong ('problems': the summary's 'went wrong' row); repeatable")
     f.set_defaults(func=cmd_run)
 
     # internal (the flight recorder `hmw run` starts): no help=, so not in `hmw --help`'s list
-    rc = sub.add_parser("record", description="The flight recorder, started by `hmw run`: read the nodes' "
-                                              "shared-memory logs of the flight in DIR and write them into one Rerun recording.")
+    rc = sub.add_parser(
+        "record",
+        description="The flight recorder, started by `hmw run`: read the nodes' "
+        "shared-memory logs of the flight in DIR and write them into one Rerun recording.",
+    )
     rc.add_argument("--out", type=Path, required=True, metavar="DIR", help="the flight's folder")
     rc.add_argument("--mode", choices=("save", "spawn", "connect"), default="save")
     rc.add_argument("--url", default=None, help="with --mode connect: the viewer's URL")
     rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     rc.set_defaults(func=cmd_record)
 
-    c = sub.add_parser("campaign", help="Monte Carlo dispersion campaign of the offline realistic loop, on Dask",
-                       description=("Fly N dispersed runs (tools/campaign.py lists the dispersions and their "
-                                    "ranges) on an embedded Dask LocalCluster or an existing scheduler, and write "
-                                    "DIR/runs.parquet and DIR/summary.json. Run i depends only on (seed, i)."))
+    c = sub.add_parser(
+        "campaign",
+        help="Monte Carlo dispersion campaign of the offline realistic loop, on Dask",
+        description=(
+            "Fly N dispersed runs (tools/analysis/campaign.py lists the dispersions and their "
+            "ranges) on an embedded Dask LocalCluster or an existing scheduler, and write "
+            "DIR/runs.parquet and DIR/summary.json. Run i depends only on (seed, i)."
+        ),
+    )
     c.add_argument("--runs", type=_positive_int, required=True, metavar="N")
     c.add_argument("--seed", type=int, default=1)
-    c.add_argument("--workers", type=_positive_int, default=None, help="LocalCluster workers (default: one per CPU)")
-    c.add_argument("--scheduler", default=None, metavar="tcp://127.0.0.1:8786", help="an existing Dask scheduler")
-    c.add_argument("--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time")
-    c.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    c.add_argument(
+        "--workers", type=_positive_int, default=None, help="LocalCluster workers (default: one per CPU)"
+    )
+    c.add_argument(
+        "--scheduler", default=None, metavar="tcp://127.0.0.1:8786", help="an existing Dask scheduler"
+    )
+    c.add_argument(
+        "--controller", choices=("fixed-time", "finite-time", "backstepping"), default="fixed-time"
+    )
+    c.add_argument(
+        "--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions"
+    )
     c.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
                    help="override a law parameter in every run (e.g. FLT_QD_MAX=6), repeatable; checked")
-    c.add_argument("--duration", type=_positive_float, default=10.0, metavar="S", help="simulated seconds per run (default: 10)")
-    c.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)")
+    c.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="simulated seconds per run (default: 10)",
+    )
+    c.add_argument(
+        "--out", metavar="DIR", default=None, help="output folder (default: runs/campaign-<timestamp>/)"
+    )
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_campaign)
 
-    bd = sub.add_parser("bound", help="what the physics allows each campaign run: least max error by any law (LP)",
-                        description=("For every run of `hmw campaign --runs N --seed S` (same draws), the least max "
-                                     "abs(alpha - alpha_ref) over t >= 1 s that any elevator command could reach with the "
-                                     "run's travel, rate, servo, aerodynamics and disturbances (known in advance), in the "
-                                     "truth model linearised about trim; a linear programme per run (scipy HiGHS). "
-                                     "Writes DIR/bound.json and DIR/report.md (tools/engagement_bound.py)."))
+    bd = sub.add_parser(
+        "bound",
+        help="what the physics allows each campaign run: least max error by any law (LP)",
+        description=(
+            "For every run of `hmw campaign --runs N --seed S` (same draws), the least max "
+            "abs(alpha - alpha_ref) over t >= 1 s that any elevator command could reach with the "
+            "run's travel, rate, servo, aerodynamics and disturbances (known in advance), in the "
+            "truth model linearised about trim; a linear programme per run (scipy HiGHS). "
+            "Writes DIR/bound.json and DIR/report.md (tools/analysis/engagement_bound.py)."
+        ),
+    )
     bd.add_argument("--runs", type=_positive_int, required=True, metavar="N")
     bd.add_argument("--seed", type=int, default=1)
-    bd.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions")
+    bd.add_argument(
+        "--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions"
+    )
     bd.add_argument("--campaign", type=Path, default=None, metavar="DIR",
                     help="a campaign's folder: report each bound beside the max error the run flew")
     bd.add_argument("--tolerance", type=_positive_float, default=0.5, metavar="DEG",
                     help="the target on max error (default: 0.5, the issue's p95 target)")
     bd.add_argument("--workers", type=_positive_int, default=2, help="processes (default: 2)")
-    bd.add_argument("--time-limit", type=_positive_float, default=None, metavar="S",
-                    help="HiGHS' time limit per run's LP; a run not solved by then is reported unsolved and holds "
-                         "up no other (default: tools.engagement_bound.TIME_LIMIT_S, 60 s)")
-    bd.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)")
+    bd.add_argument(
+        "--time-limit",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="HiGHS' time limit per run's LP; a run not solved by then is reported unsolved and holds "
+        "up no other (default: tools.analysis.engagement_bound.TIME_LIMIT_S, 60 s)",
+    )
+    bd.add_argument(
+        "--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)"
+    )
     bd.add_argument("--quiet", action="store_true", help="no progress bar")
     bd.set_defaults(func=cmd_bound)
 
-    bs = sub.add_parser("bus-schedule", help="worst-case response time of every DBC frame on a CAN bus (Davis et al. 2007)",
-                        description=("Every frame of link/data/hmw.dbc at its rate (GenMsgCycleTime; the 1 ms frames at "
-                                     "the control rate): worst-case transmission time with stuff bits, worst-case "
-                                     "response time by the revised CAN analysis of Davis, Burns, Bril and Lukkien "
-                                     "(Real-Time Systems 35, 2007) against its period, the bus utilisation, and the "
-                                     "smallest FSW phase offset at which every sensor frame of a tick has arrived "
-                                     "(link/wire/can_timing.py)."))
+    bs = sub.add_parser(
+        "bus-schedule",
+        help="worst-case response time of every DBC frame on a CAN bus (Davis et al. 2007)",
+        description=(
+            "Every frame of link/data/hmw.dbc at its rate (GenMsgCycleTime; the 1 ms frames at "
+            "the control rate): worst-case transmission time with stuff bits, worst-case "
+            "response time by the revised CAN analysis of Davis, Burns, Bril and Lukkien "
+            "(Real-Time Systems 35, 2007) against its period, the bus utilisation, and the "
+            "smallest FSW phase offset at which every sensor frame of a tick has arrived "
+            "(link/wire/can_timing.py)."
+        ),
+    )
     bs.add_argument("--bitrate", type=_positive_float, default=1e6, metavar="BIT_S",
                     help="nominal bit rate (default: 1e6)")
     bs.add_argument("--fd", action="store_true", help="CAN FD frames with bit-rate switch")
@@ -683,19 +893,32 @@ def build_parser() -> argparse.ArgumentParser:
                     help="control rate of the 1 ms frames (default: 1000)")
     bs.set_defaults(func=cmd_bus_schedule)
 
-    fz = sub.add_parser("fuzz", help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
-                        description=(
-                            "Fuzz what the software reads from outside, one target per process under atheris "
-                            "(libFuzzer), with coverage from the project's code and the parsers it calls: CAN "
-                            "frames into both nodes' frame tables, MAVLink datagrams into the telemetry receiver and "
-                            "the parameter checks, vehicle and scenario files, --inject specs. A crash is any "
-                            "exception but the project's own refusal; its input is kept as DIR/TARGET/crash-*. "
-                            "Corpora are kept in DIR/TARGET/corpus, so runs build on each other. Exit 1 on a crash."))
-    fz.add_argument("--target", action="append", choices=("frames", "mavlink", "files", "faults"), default=None,
-                    help="a target, repeatable (default: all four)")
+    fz = sub.add_parser(
+        "fuzz",
+        help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
+        description=(
+            "Fuzz what the software reads from outside, one target per process under atheris "
+            "(libFuzzer), with coverage from the project's code and the parsers it calls: CAN "
+            "frames into both nodes' frame tables, MAVLink datagrams into the telemetry receiver and "
+            "the parameter checks, vehicle and scenario files, --inject specs. A crash is any "
+            "exception but the project's own refusal; its input is kept as DIR/TARGET/crash-*. "
+            "Corpora are kept in DIR/TARGET/corpus, so runs build on each other. Exit 1 on a crash."
+        ),
+    )
+    fz.add_argument(
+        "--target",
+        action="append",
+        choices=("frames", "mavlink", "files", "faults"),
+        default=None,
+        help="a target, repeatable (default: all four)",
+    )
     fz.add_argument("--runs", type=_positive_int, default=100_000, help="inputs per target (default: 100000)")
-    fz.add_argument("--seconds", type=_positive_float, default=600.0, help="time limit per target (default: 600)")
-    fz.add_argument("--out", metavar="DIR", default=None, help="corpora, crashes and fuzz.json (default: runs/fuzz)")
+    fz.add_argument(
+        "--seconds", type=_positive_float, default=600.0, help="time limit per target (default: 600)"
+    )
+    fz.add_argument(
+        "--out", metavar="DIR", default=None, help="corpora, crashes and fuzz.json (default: runs/fuzz)"
+    )
     fz.add_argument("--quiet", action="store_true", help="no progress bar")
     fz.set_defaults(func=cmd_fuzz)
 
@@ -707,18 +930,34 @@ def build_parser() -> argparse.ArgumentParser:
                            "real-time factor at 100-2000 Hz, realtime lateness with and without SCHED_FIFO, "
                            "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
                            "(default runs/bench-<timestamp>/bench.json). A full run takes about 7 minutes."))
-    b.add_argument("--quick", action="store_true", help="short flights: a smoke run (about 2 minutes), not figures for the docs")
-    b.add_argument("--json", metavar="FILE", default=None, help="where the JSON goes (with --soak: its folder takes the soak's files)")
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="short flights: a smoke run (about 2 minutes), not figures for the docs",
+    )
+    b.add_argument(
+        "--json",
+        metavar="FILE",
+        default=None,
+        help="where the JSON goes (with --soak: its folder takes the soak's files)",
+    )
     b.add_argument("--soak", type=_positive_float, default=None, metavar="MINUTES",
                    help="instead: a lockstep flight of MINUTES wall minutes, every process's memory sampled "
                         "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)")
     b.set_defaults(func=cmd_bench)
 
-    v = sub.add_parser("view", help="open a finished flight's recording in the Rerun viewer",
-                       description=("Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer, on 127.0.0.1. "
-                                    "Without a display: --web serves the web viewer and prints the URL to open."))
+    v = sub.add_parser(
+        "view",
+        help="open a finished flight's recording in the Rerun viewer",
+        description=(
+            "Open DIR/flight.rrd (written by `hmw run`) in the Rerun viewer, on 127.0.0.1. "
+            "Without a display: --web serves the web viewer and prints the URL to open."
+        ),
+    )
     v.add_argument("dir", type=Path, metavar="DIR")
-    v.add_argument("--web", action="store_true", help="serve the web viewer (127.0.0.1) instead of opening a window")
+    v.add_argument(
+        "--web", action="store_true", help="serve the web viewer (127.0.0.1) instead of opening a window"
+    )
     v.add_argument("--port", type=_positive_int, default=None, metavar="PORT",
                    help="with --web: the web viewer's HTTP port (default: a free one)")
     v.set_defaults(func=cmd_view)
@@ -731,33 +970,70 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--transport", choices=("remote", "ipc"), default="remote",
                    help="remote: python-can-remote WebSocket hub; ipc: the hmw_ipc bus's log tap, clients "
                         "can.Bus(interface='hmw_ipc', channel=CHANNEL) (default: remote)")
-    h.add_argument("--port", type=int, default=54701, help="TCP port on 127.0.0.1; 0 picks a free one (default: 54701)")
+    h.add_argument(
+        "--port", type=int, default=54701, help="TCP port on 127.0.0.1; 0 picks a free one (default: 54701)"
+    )
     h.add_argument("--channel", default="hmw", help="virtual channel name (default: hmw)")
-    h.add_argument("--log", type=Path, default=None, metavar="FILE", help="write every frame to FILE (python-can .log format)")
-    h.add_argument("--sim-rate", type=_rate, default=None, metavar="HZ",
-                   help="lockstep: stamp the log in simulated time at this control rate (byte-identical reruns)")
-    h.add_argument("--append", action="store_true", help="append to the --log file instead of replacing it (a restarted hub)")
+    h.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write every frame to FILE (python-can .log format)",
+    )
+    h.add_argument(
+        "--sim-rate",
+        type=_rate,
+        default=None,
+        metavar="HZ",
+        help="lockstep: stamp the log in simulated time at this control rate (byte-identical reruns)",
+    )
+    h.add_argument(
+        "--append",
+        action="store_true",
+        help="append to the --log file instead of replacing it (a restarted hub)",
+    )
     h.add_argument("--sim-start", type=float, default=0.0, metavar="S",
                    help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)")
-    h.add_argument("--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit")
-    h.add_argument("--rt", action="store_true", help="SCHED_FIFO at the hub's priority and CPU of link/data/topology.toml (the FSW's CPU: same-CPU wake-ups are cheaper)")
+    h.add_argument(
+        "--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit"
+    )
+    h.add_argument(
+        "--rt",
+        action="store_true",
+        help="SCHED_FIFO at the hub's priority and CPU of link/data/topology.toml (the FSW's CPU: same-CPU "
+             "wake-ups are cheaper)",
+    )
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     h.set_defaults(func=cmd_hub)
 
-    pl = sub.add_parser("plant", help="the plant simulator process on its own",
-                        description="Run the plant simulator node against a CAN bus (the hub by default, or any python-can bus).")
+    pl = sub.add_parser(
+        "plant",
+        help="the plant simulator process on its own",
+        description="Run the plant simulator node against a CAN bus (the hub by default, or any python-can "
+                    "bus).",
+    )
     _flight_args(pl, "plant")
     pl.set_defaults(func=cmd_plant)
 
-    fs = sub.add_parser("fsw", help="the flight software process on its own",
-                        description="Run the flight software node against a CAN bus (the hub by default, or any python-can bus).")
+    fs = sub.add_parser(
+        "fsw",
+        help="the flight software process on its own",
+        description="Run the flight software node against a CAN bus (the hub by default, or any python-can "
+                    "bus).",
+    )
     _flight_args(fs, "fsw")
     from flightsw.settings import FswSettings as F
 
     fs.add_argument("--phase-us", type=float, default=F.phase_us,
                     help=f"realtime: tick phase after the plant's sample (default: {F.phase_us:g})")
-    fs.add_argument("--sensor-wait-us", type=float, default=F.sensor_wait_us,
-                    help=f"realtime: how long a tick may wait for its own inertial sample (default: {F.sensor_wait_us:g})")
+    fs.add_argument(
+        "--sensor-wait-us",
+        type=float,
+        default=F.sensor_wait_us,
+        help="realtime: how long a tick may wait for its own inertial sample (default: "
+             f"{F.sensor_wait_us:g})",
+    )
     fs.set_defaults(func=cmd_fsw)
     return p
 
@@ -767,7 +1043,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "jobs", 1) is None:
-        from tools.reproduce import default_jobs
+        from tools.analysis.reproduce import default_jobs
 
         args.jobs = default_jobs()
     try:

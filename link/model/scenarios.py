@@ -74,7 +74,9 @@ def load_scenarios(path: str | Path | None = None) -> dict[int, Scenario]:
             raise DataFileError(src, f"{where}.id", f"expected a unique integer, got {sid!r}")
         ctrls = sc["controllers"]
         if not isinstance(ctrls, list) or not ctrls or any(c not in CONTROLLERS for c in ctrls):
-            raise DataFileError(src, f"{where}.controllers", f"expected a list drawn from {list(CONTROLLERS)}")
+            raise DataFileError(
+                src, f"{where}.controllers", f"expected a list drawn from {list(CONTROLLERS)}"
+            )
         if not isinstance(sc["disturbance"], bool):
             raise DataFileError(src, f"{where}.disturbance", "expected true or false")
         cases = []
@@ -119,4 +121,6 @@ def resolve_case(scenario_id: int, case: str | None) -> tuple[Scenario, Case]:
         return sc, sc.cases[int(case) - 1]
     if case in names:
         return sc, sc.cases[names.index(case)]
-    raise HmwError(f"--case: scenario {scenario_id} has cases 1-{len(names)} ({', '.join(names)}), got {case!r}")
+    raise HmwError(
+        f"--case: scenario {scenario_id} has cases 1-{len(names)} ({', '.join(names)}), got {case!r}"
+    )

@@ -104,7 +104,9 @@ def _entry(doc: dict, section: str, key: str, source: str) -> dict:
         raise DataFileError(source, f"{section}.{key}", "field is missing")
     entry = doc[section][key]
     if not isinstance(entry, dict) or "value" not in entry or "unit" not in entry:
-        raise DataFileError(source, f"{section}.{key}", "expected a table {value = ..., unit = ..., source = ...}")
+        raise DataFileError(
+            source, f"{section}.{key}", "expected a table {value = ..., unit = ..., source = ...}"
+        )
     if not isinstance(entry.get("source", ""), str) or not entry.get("source"):
         raise DataFileError(source, f"{section}.{key}", "every number needs a non-empty 'source'")
     return entry

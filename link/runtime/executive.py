@@ -177,7 +177,9 @@ class Executive:
             late = woke - deadline
             if late >= period and self.catch_up:   # late: run it now, count the miss
                 self.deadline_misses += 1
-                if self.on_slip is not None and (self.ticks == 0 or self.lateness_ns[(self.ticks - 1) % self.capacity] < period):
+                if self.on_slip is not None and (
+                    self.ticks == 0 or self.lateness_ns[(self.ticks - 1) % self.capacity] < period
+                ):
                     self.on_slip(k, 0)       # once per episode of lateness
             elif late >= period:             # slipped: skip the deadlines already past (none beyond the last)
                 skipped = min(late // period, n_ticks - k)

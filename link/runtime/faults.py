@@ -37,12 +37,21 @@ from dataclasses import dataclass
 from link.errors import HmwError
 
 FAULTS = {
-    ("sensor.alpha", "stuck"): "plant", ("sensor.omega_z", "stuck"): "plant",
-    ("sensor.alpha", "noise"): "plant", ("sensor.omega_z", "noise"): "plant",
-    ("bus", "drop"): "plant", ("bus", "corrupt"): "plant",
-    ("elevator", "jam"): "plant", ("elevator", "runaway"): "plant", ("wing.right", "stuck"): "plant", ("wing.left", "stuck"): "plant",
-    ("plant", "kill"): "plant", ("fsw", "kill"): "fsw", ("timing", "slow_tick"): "fsw",
-    ("hub", "restart"): "flight", ("hub", "kill"): "flight",
+    ("sensor.alpha", "stuck"): "plant",
+    ("sensor.omega_z", "stuck"): "plant",
+    ("sensor.alpha", "noise"): "plant",
+    ("sensor.omega_z", "noise"): "plant",
+    ("bus", "drop"): "plant",
+    ("bus", "corrupt"): "plant",
+    ("elevator", "jam"): "plant",
+    ("elevator", "runaway"): "plant",
+    ("wing.right", "stuck"): "plant",
+    ("wing.left", "stuck"): "plant",
+    ("plant", "kill"): "plant",
+    ("fsw", "kill"): "fsw",
+    ("timing", "slow_tick"): "fsw",
+    ("hub", "restart"): "flight",
+    ("hub", "kill"): "flight",
 }
 NEEDS_VALUE = {"noise", "drop", "corrupt", "slow_tick"}
 _SPEC = re.compile(r"^(?P<target>[a-z_.]+):(?P<fault>[a-z_]+)(=(?P<value>[-+0-9.eE]+)(?P<unit>%|ms|s)?)?"

@@ -5,7 +5,8 @@ chunk, as the flight goes.
 Why Arrow IPC stream: every batch is complete on disk as soon as it is written (no footer,
 unlike Parquet or the Arrow file format), so the file is readable while the flight runs and
 after any kill, up to its last complete batch; pyarrow, polars and DuckDB open it
-(``pyarrow.ipc.open_stream``; buffers zstd-compressed, which they decode). One column per channel, float64, one row per tick: row i is
+(``pyarrow.ipc.open_stream``; buffers zstd-compressed, which they decode). One column per
+channel, float64, one row per tick: row i is
 tick i (a tick that did not run is a row of NaN), so two nodes' logs join by position.
 Each field carries its unit in its metadata (``unit_of``: the name's suffix says it).
 
@@ -33,7 +34,9 @@ from pathlib import Path
 import numpy as np
 
 CHUNK_S = 0.5                 # wall seconds between batches
-RING_SECONDS = 60.0           # the ring holds this much flight time: its readers' slack (the recorder reads it every 0.2 s)
+RING_SECONDS = (
+    60.0  # the ring holds this much flight time: its readers' slack (the recorder reads it every 0.2 s)
+)
 BATCH_ROWS = 2000             # rows per batch at most (a writer that fell behind writes several)
 COMPRESSION = "zstd"          # per buffer: a third of the FSW log's raw size, 3/4 of the plant's
 
@@ -77,8 +80,20 @@ class LogWriter:
         self.out, self.node = Path(out), node
         log = open(self.out / f"{node}_log.log", "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "link.runtime.logstream", "--ring", ring_name, "--out", str(log_path(out, node))],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
+            [
+                sys.executable,
+                "-m",
+                "link.runtime.logstream",
+                "--ring",
+                ring_name,
+                "--out",
+                str(log_path(out, node)),
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=die_with_parent,
+        )
         log.close()
 
     def stop(self, ring, timeout_s: float = 10.0) -> dict | None:

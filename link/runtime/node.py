@@ -37,7 +37,9 @@ from link.runtime.settings import NodeSettings
 from link.wire import protocol as pr
 from link.wire.transport import BusDown, NodeBus, poll
 
-STATS_WINDOW_S = 300.0     # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+STATS_WINDOW_S = (
+    300.0  # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+)
 
 
 class Node:
@@ -73,11 +75,13 @@ class Node:
         self.exec = Executive(s.rate_hz, self.wire(), capacity=self.window, phase_ns=self.PHASE_NS,
                               spin_ns=self.SPIN_NS, catch_up=self.CATCH_UP)
         self.exec.on_slip = self._slipped
-        if group_columns is not None:        # (first column, group names): each group's compute per tick in the log
+        if group_columns is not None:  # (first column, group names): each group's compute per tick in the log
             first, names = group_columns
             self._group_columns = [(g, first + names.index(g.name)) for g in self.exec.groups]
             self.exec.on_tick_done = self._tick_accounted
-        self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
+        self.exec.on_error = lambda g, exc: self.event(
+            "group-error", f"{g.name}: {type(exc).__name__}: {exc}"
+        )
         self.kill_tick: int | None = None
         self._slow_tick_spec = ""
         self._lapse_tick: int | None = None      # lockstep: the tick awaited when the other node went
@@ -85,7 +89,10 @@ class Node:
             if f.kind == "kill":
                 self.kill_tick, self._kill_spec = round(f.t_s * s.rate_hz), f.spec
             elif f.kind == "slow_tick":
-                self.exec.slow_tick_at, self.exec.slow_tick_ns = round(f.t_s * s.rate_hz), round(f.value * 1e9)
+                self.exec.slow_tick_at, self.exec.slow_tick_ns = (
+                    round(f.t_s * s.rate_hz),
+                    round(f.value * 1e9),
+                )
                 self._slow_tick_spec = f.spec
 
     # --- what a node provides -------------------------------------------------------------
@@ -215,8 +222,13 @@ class Node:
         t_loop = None
         try:
             if self.bus is None:
-                self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change,
-                                       require_log=s.bus_log_required)
+                self.bus = NodeBus.open(
+                    s.can_interface,
+                    s.can_channel,
+                    s.hub_port,
+                    on_change=self._bus_change,
+                    require_log=s.bus_log_required,
+                )
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
             self.log_writer = LogWriter(s.out, self.name, ring_name(s.out, self.name))
@@ -226,7 +238,9 @@ class Node:
             if epoch is None:
                 self.event("stopped", "stopped before the start")
             else:
-                t_loop = time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9   # the loop starts at the epoch
+                t_loop = (
+                    time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9
+                )  # the loop starts at the epoch
                 self.fly(epoch)
         except BusDown as exc:
             self.event("bus-lost", str(exc))

@@ -35,7 +35,11 @@ class Ring:
         self._shm = shm
         self.owner = owner
         self.header = np.ndarray((_HEADER,), dtype=np.int64, buffer=shm.buf)
-        cols, cap, nbytes = int(self.header[H_COLUMNS]), int(self.header[H_CAPACITY]), int(self.header[H_NAMES])
+        cols, cap, nbytes = (
+            int(self.header[H_COLUMNS]),
+            int(self.header[H_CAPACITY]),
+            int(self.header[H_NAMES]),
+        )
         self.capacity = cap
         raw = bytes(shm.buf[8 * _HEADER:8 * _HEADER + nbytes])
         self.names = tuple(raw.decode().split("\n")) if nbytes else tuple(f"c{i}" for i in range(cols))
@@ -79,7 +83,7 @@ class Ring:
             shm.close()
             raise ValueError(f"{name}: not an hmw ring")
         ring = cls(shm, owner=False)
-        ring.rows[:, 0].sum()        # every page mapped now, not as the first lap is read: memory flat from here
+        ring.rows[:, 0].sum()  # every page mapped now, not as the first lap is read: memory flat from here
         return ring
 
     @property

@@ -97,7 +97,7 @@ def die_with_parent() -> None:
 
 
 ALLOWED_CPUS_ENV = "HMW_ALLOWED_CPUS"    # set by `hmw run`: the CPUs of the flight (a user's taskset)
-BASE_NICE_ENV = "HMW_BASE_NICE"          # set by `hmw run`: its own niceness, which helper processes go back to
+BASE_NICE_ENV = "HMW_BASE_NICE"  # set by `hmw run`: its own niceness, which helper processes go back to
 
 
 def become_background(node_cpus: set[int] | None = None) -> None:

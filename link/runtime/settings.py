@@ -33,7 +33,9 @@ class NodeSettings:
     out: Path = Path(".")
     can_interface: str | None = None     # None: python-can's configuration, else the hub
     can_channel: str | None = None
-    bus_log_required: bool = False       # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
+    bus_log_required: bool = (
+        False  # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
+    )
     hub_port: int = DEFAULT_HUB_PORT
     realtime_priority: int | None = None   # SCHED_FIFO priority (realtime mode), None: default scheduler
     cpus: list[int] | None = None
@@ -56,7 +58,9 @@ class NodeSettings:
         except ValueError as exc:
             raise SettingsError(f"rate_hz: {str(exc).removeprefix('--rate: ')}") from None
         if not (self.duration_s == 0 or (math.isfinite(self.duration_s) and self.duration_s > 0)):
-            raise SettingsError(f"duration_s: expected 0 (until stopped) or a positive number, got {self.duration_s!r}")
+            raise SettingsError(
+                f"duration_s: expected 0 (until stopped) or a positive number, got {self.duration_s!r}"
+            )
         try:
             resolve_case(self.scenario, self.case)
         except HmwError as exc:

@@ -77,7 +77,9 @@ def _print_table() -> None:
     """`python -m link.wire.can_db`: the frame table and the bus-load budget (docs/link.md)."""
     for lockstep in (True, False):
         b = bus_load(lockstep=lockstep)
-        print(f"\n{'lockstep' if lockstep else 'realtime'} at 1 kHz, classic CAN 1 Mbit/s, worst-case stuffing")
+        print(
+            f"\n{'lockstep' if lockstep else 'realtime'} at 1 kHz, classic CAN 1 Mbit/s, worst-case stuffing"
+        )
         print(f"{'id':>6} {'frame':<18} {'dlc':>3} {'cycle':>6} {'rate':>6} {'bits':>5} {'kbit/s':>7}")
         for r in b["rows"]:
             print(f"0x{r['id']:03X} {r['name']:<18} {r['dlc']:>3} {r['cycle_ms']:>4}ms {r['rate_hz']:>6.0f} "

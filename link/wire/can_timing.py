@@ -156,17 +156,25 @@ def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
     kind = (f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s" if s["fd"]
             else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s")
     us = lambda v: "inf" if not math.isfinite(v) else f"{v * 1e6:.0f}"  # noqa: E731
-    lines = [f"{kind}, {'lockstep' if s['lockstep'] else 'realtime'} at {s['control_rate_hz']:g} Hz, worst-case "
-             "stuffing; response times by Davis et al. (2007)",
-             f"{'id':>6} {'frame':<18} {'from':<6} {'period us':>9} {'C us':>6} {'R us':>7} {'deadline':>8}  meets"]
+    lines = [
+        f"{kind}, {'lockstep' if s['lockstep'] else 'realtime'} at {s['control_rate_hz']:g} Hz, worst-case "
+        "stuffing; response times by Davis et al. (2007)",
+        f"{'id':>6} {'frame':<18} {'from':<6} {'period us':>9} {'C us':>6} {'R us':>7} {'deadline':>8}  "
+        "meets",
+    ]
     for x in s["rows"]:
-        lines.append(f"0x{x['id']:03X} {x['name']:<18} {x['sender']:<6} {x['period_s'] * 1e6:>9.0f} {x['c_s'] * 1e6:>6.1f} "
-                     f"{us(x['response_s']):>7} {x['deadline_s'] * 1e6:>8.0f}  {'yes' if x['meets'] else 'NO'}")
+        lines.append(
+            f"0x{x['id']:03X} {x['name']:<18} {x['sender']:<6} {x['period_s'] * 1e6:>9.0f} "
+            f"{x['c_s'] * 1e6:>6.1f} "
+            f"{us(x['response_s']):>7} {x['deadline_s'] * 1e6:>8.0f}  {'yes' if x['meets'] else 'NO'}"
+        )
     lines.append(f"utilisation {100 * s['utilisation']:.1f} %; every sensor frame of a tick has arrived "
                  f"{us(s['sensor_offset_s'])} us after the plant's tick at worst (their own burst alone: "
                  f"{us(s['sensor_burst_s'])} us)")
     if fsw_phase_s is not None:
         ok = s["sensor_offset_s"] <= fsw_phase_s
-        lines.append(f"the FSW's phase offset, {fsw_phase_s * 1e6:.0f} us, is {'long enough' if ok else 'TOO SHORT'}")
+        lines.append(
+            f"the FSW's phase offset, {fsw_phase_s * 1e6:.0f} us, is {'long enough' if ok else 'TOO SHORT'}"
+        )
     lines.append("frames that miss their deadlines: " + (", ".join(s["missing"]) if s["missing"] else "none"))
     return lines

@@ -125,8 +125,12 @@ class FrameCodec:
     def _compile(self, fields, counter):
         id_sum = (self.frame_id & 0xFF) + (self.frame_id >> 8)
         n, cb = self.length, self.checksum_byte
-        enc = [f"def encode(v, counter, data):", "    ok = True", "    raw = (counter & 15) << %d" % counter.start]
-        dec = [f"def decode(data, out):",
+        enc = [
+            "def encode(v, counter, data):",
+            "    ok = True",
+            "    raw = (counter & 15) << %d" % counter.start,
+        ]
+        dec = ["def decode(data, out):",
                f"    if len(data) != {n}:", "        return BAD_LENGTH",
                f"    if (sum(data) + {id_sum + 1}) & 255:", "        return BAD_CHECKSUM",
                "    raw = int.from_bytes(data, 'little')", "    ok = True", "    sat = 0"]
@@ -138,11 +142,11 @@ class FrameCodec:
             mask = (1 << f.length) - 1
             consts[f"S{i}"], consts[f"O{i}"] = f.scale, f.offset
             enc += [f"    x = v[{i}]",
-                    f"    if x == x and -1e300 < x < 1e300:",
+                    "    if x == x and -1e300 < x < 1e300:",
                     f"        r = round((x - O{i}) / S{i})",
                     f"        if r < {lo}:", f"            r = {lo}; ok = False; v[{i}] = r * S{i} + O{i}",
                     f"        elif r > {hi}:", f"            r = {hi}; ok = False; v[{i}] = r * S{i} + O{i}",
-                    f"    else:", f"        r = {lo}; ok = False; v[{i}] = r * S{i} + O{i}",
+                    "    else:", f"        r = {lo}; ok = False; v[{i}] = r * S{i} + O{i}",
                     f"    raw |= (r & {mask}) << {f.start}"]
             dec += [f"    r = (raw >> {f.start}) & {mask}"]
             if f.signed:

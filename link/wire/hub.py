@@ -109,10 +109,20 @@ class BoundedVirtualBus(VirtualBus):
             for bus in _members.get(self.channel_id, ()):
                 if bus is self:
                     continue
-                bus._deliver(can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
-                                         is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                                         is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=data,
-                                         channel=self.channel_id, is_rx=True, check=False))
+                bus._deliver(
+                    can.Message(
+                        timestamp=now,
+                        arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                        dlc=msg.dlc,
+                        data=data,
+                        channel=self.channel_id,
+                        is_rx=True,
+                        check=False,
+                    )
+                )
 
     def shutdown(self) -> None:
         with _fanout_lock:
@@ -134,7 +144,9 @@ def _handler_class():
             self.send_header("Upgrade", "WebSocket")
             self.send_header("Connection", "Upgrade")
             self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
-            offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+            offered = [
+                p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")
+            ]
             protocol = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
             self.send_header("Sec-WebSocket-Protocol", protocol)
             self.end_headers()
@@ -159,7 +171,9 @@ class SimClock:
         self._tick = codec("SIM_TICK")
         self._elev = codec("FSW_ELEVATOR_CMD")
         self._values = [0.0] * max(len(self._tick.signals), len(self._elev.signals))
-        self._ticks = start_tick   # unwrapped tick of the bus's present time (a restarted hub: near the last one logged)
+        self._ticks = (
+            start_tick  # unwrapped tick of the bus's present time (a restarted hub: near the last one logged)
+        )
 
     def _unwrap(self, wire: int) -> int:
         return self._ticks + ((wire - self._ticks + 2048) % 4096) - 2048
@@ -257,7 +271,7 @@ class Hub:
     def __init__(self, port: int = DEFAULT_PORT, channel: str = DEFAULT_CHANNEL,
                  log_path: Path | None = None, sim_rate_hz: float | None = None,
                  queue_size: int = DEFAULT_QUEUE, append: bool = False, sim_start_s: float = 0.0):
-        from can_remote.server import RemoteServer   # import here: it configures logging
+        from can_remote.server import RemoteServer  # import here: it configures logging
         # Short GIL switch interval: a reader thread woken by a frame must not wait 5 ms
         # (the default) for the logger thread to let go of the interpreter.
         sys.setswitchinterval(2e-4)
@@ -348,7 +362,8 @@ class IpcHub:
 
 
 TRANSPORTS = ("remote", "ipc")
-DEFAULT_TRANSPORT = "remote"   # `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
+# `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
+DEFAULT_TRANSPORT = "remote"
 
 
 def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,

@@ -65,7 +65,7 @@ TAP_POLL_S = 0.002                       # a tap reads its sockets this often
 TAP_HOLD_S = 0.010                       # ... and writes a frame out this long after it was sent
 TAP_SNDBUF = 1 << 20                     # asked for a member's socket to the taps (the kernel caps it)
 TAP_WAIT_S = 0.25                        # require_tap: how long opening waits for the taps to connect
-TAP_BLOCK_S = 5.0                        # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
+TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
 
 
@@ -119,7 +119,9 @@ class IpcBus(can.BusABC):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.channel_info = f"hmw_ipc {self.directory}"
-        self._name = "_".join(self.directory.name.split()) or "hmw"   # received frames' channel (no blanks: log files)
+        self._name = (
+            "_".join(self.directory.name.split()) or "hmw"
+        )  # received frames' channel (no blanks: log files)
         self._own = bool(receive_own_messages)
         self._stem = f"{role}-{os.getpid()}-{secrets.token_hex(4)}"
         self._addr = _address(self.directory, self._stem)
@@ -156,8 +158,10 @@ class IpcBus(can.BusABC):
             self._tap_sock.settimeout(TAP_BLOCK_S)
             if not self._taps_ready(TAP_WAIT_S):
                 self.shutdown()
-                raise can.CanInitializationError(f"hmw_ipc: no bus log tap ready on {self.directory} "
-                                                 "(hmw hub --transport ipc); a frame sent now would be missing from the log")
+                raise can.CanInitializationError(
+                    f"hmw_ipc: no bus log tap ready on {self.directory} "
+                    "(hmw hub --transport ipc); a frame sent now would be missing from the log"
+                )
 
     # --- membership -----------------------------------------------------------------------
     def _write_marker(self) -> None:
@@ -178,7 +182,9 @@ class IpcBus(can.BusABC):
             mtime = os.stat(self.directory).st_mtime_ns
         self._dir_mtime = mtime
         nodes = [s for s in stems if s.startswith("node-")]
-        self._taps = tuple(_address(self.directory, f"{s}/rx/{self._stem}") for s in stems if s.startswith("tap-"))
+        self._taps = tuple(
+            _address(self.directory, f"{s}/rx/{self._stem}") for s in stems if s.startswith("tap-")
+        )
         self._targets = tuple(_address(self.directory, s) for s in nodes if s != self._stem or self._own)
         if self._own and self._stem not in stems:
             self._targets += (self._addr,)
@@ -206,7 +212,9 @@ class IpcBus(can.BusABC):
         if now >= self._next_scan:
             self._scan(now)
         if self._require_tap and not self._taps:
-            raise can.CanOperationError("hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else ""))
+            raise can.CanOperationError(
+                "hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else "")
+            )
 
     def _hello(self) -> None:
         HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0)
@@ -235,16 +243,23 @@ class IpcBus(can.BusABC):
         try:
             self._tap_sock.sendto(view, 0 if self._require_tap else socket.MSG_DONTWAIT, addr)
             return
-        except (BlockingIOError, TimeoutError, ConnectionRefusedError, FileNotFoundError, BrokenPipeError) as exc:
-            self.tap_dropped += 1       # BrokenPipe: a tap closing (IpcTap._refuse)
+        except (
+            BlockingIOError,
+            TimeoutError,
+            ConnectionRefusedError,
+            FileNotFoundError,
+            BrokenPipeError,
+        ) as exc:
+            self.tap_dropped += 1  # BrokenPipe: a tap closing (IpcTap._refuse)
             refused = isinstance(exc, (ConnectionRefusedError, FileNotFoundError, BrokenPipeError))
         except OSError as exc:
             raise can.CanOperationError(f"hmw_ipc: sending to the bus log: {exc}", exc.errno) from None
         if refused and not self._alive(addr.split(b"/rx/")[0]):
             self._prune(addr)
         if self._require_tap:
-            raise can.CanOperationError("hmw_ipc: the bus log tap did not take the frame (gone, restarting or "
-                                        "stalled); nothing sent")
+            raise can.CanOperationError(
+                "hmw_ipc: the bus log tap did not take the frame (gone, restarting or stalled); nothing sent"
+            )
 
     def _alive(self, addr: bytes) -> bool:
         try:
@@ -280,8 +295,14 @@ class IpcBus(can.BusABC):
         n = len(data)
         if n > MAX_DATA:
             raise can.CanOperationError(f"hmw_ipc: {n} data bytes, at most {MAX_DATA}")
-        flags = (F_EXTENDED * msg.is_extended_id | F_REMOTE * msg.is_remote_frame | F_ERROR * msg.is_error_frame
-                 | F_FD * msg.is_fd | F_BRS * msg.bitrate_switch | F_ESI * msg.error_state_indicator)
+        flags = (
+            F_EXTENDED * msg.is_extended_id
+            | F_REMOTE * msg.is_remote_frame
+            | F_ERROR * msg.is_error_frame
+            | F_FD * msg.is_fd
+            | F_BRS * msg.bitrate_switch
+            | F_ESI * msg.error_state_indicator
+        )
         HEADER.pack_into(self._tx, 0, FRAME, flags, msg.dlc, n, msg.arbitration_id, self._id, self._seq,
                          time.time(), time.monotonic_ns())
         self._tx[HEADER.size:HEADER.size + n] = data
@@ -432,7 +453,9 @@ class IpcTap:
             self.dropped += _gap(self._last_seq, sender, seq)
             self.frames += 1
             self._order += 1
-            heapq.heappush(self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name)))
+            heapq.heappush(
+                self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name))
+            )
 
     def poll(self, final: bool = False) -> list[can.Message]:
         """The frames due for the log; ``final``: the tap closes to new copies first (a

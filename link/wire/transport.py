@@ -26,10 +26,10 @@ from urllib.parse import urlparse
 
 import can
 
-from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.errors import HmwError
-from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
 from link.runtime.rt import become_background
+from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
+from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
 
@@ -179,8 +179,13 @@ class NodeBus:
     ignores it, and one that had not takes them as new.
     """
 
-    def __init__(self, bus: can.BusABC, cfg: dict | None = None, backoff_s: tuple[float, float] = (0.01, 0.05),
-                 on_change=None):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        cfg: dict | None = None,
+        backoff_s: tuple[float, float] = (0.01, 0.05),
+        on_change=None,
+    ):
         self.bus = bus
         self.cfg = cfg                     # None: a bus given by the caller, never reopened
         self.backoff_s = backoff_s
@@ -215,7 +220,9 @@ class NodeBus:
     def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
              on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False) -> "NodeBus":
         cfg = bus_config(interface, channel, port, require_log)
-        return cls(open_bus(interface, channel, port, connect_timeout_s, require_log), cfg, on_change=on_change)
+        return cls(
+            open_bus(interface, channel, port, connect_timeout_s, require_log), cfg, on_change=on_change
+        )
 
     # --- the loop's side ------------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:

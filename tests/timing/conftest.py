@@ -11,12 +11,28 @@ import os
 import pytest
 
 BOUNDS = {
-    "default": {"flight_s": 3.0, "misses_per_s": 100, "lateness_p999_us": 5000, "s2c_p99_us": 50000, "stale_per_s": 200,
-                "compute_p99_us": 2000, "loop_elapsed_tol_s": 0.5, "recovered_lateness_us": 500,
-                "loop_lateness_p99_us": 2000},
-    "strict": {"flight_s": 60.0, "misses_per_s": 0, "lateness_p999_us": 100, "s2c_p99_us": 1000, "stale_per_s": 0,
-               "compute_p99_us": 150, "loop_elapsed_tol_s": 0.005, "recovered_lateness_us": 20,
-               "loop_lateness_p99_us": 100},
+    "default": {
+        "flight_s": 3.0,
+        "misses_per_s": 100,
+        "lateness_p999_us": 5000,
+        "s2c_p99_us": 50000,
+        "stale_per_s": 200,
+        "compute_p99_us": 2000,
+        "loop_elapsed_tol_s": 0.5,
+        "recovered_lateness_us": 500,
+        "loop_lateness_p99_us": 2000,
+    },
+    "strict": {
+        "flight_s": 60.0,
+        "misses_per_s": 0,
+        "lateness_p999_us": 100,
+        "s2c_p99_us": 1000,
+        "stale_per_s": 0,
+        "compute_p99_us": 150,
+        "loop_elapsed_tol_s": 0.005,
+        "recovered_lateness_us": 20,
+        "loop_lateness_p99_us": 100,
+    },
 }
 
 

@@ -5,7 +5,6 @@ at their divided rates and in their order; a realtime flight meets the timing fi
 import time
 
 import numpy as np
-import pytest
 
 from link.runtime.executive import Executive, RateGroup
 from tests.simclock import SimClock
@@ -130,8 +129,8 @@ def test_realtime_flight_timing(bounds, tmp_path):
     assert s["deadline_misses"] <= bounds["misses_per_s"] * d
     assert s["wake_lateness_us"]["p999"] <= bounds["lateness_p999_us"]
     s2a = s["sensor_to_actuator_us"]           # the sample's instant to the plant taking its command
-    assert 0 < s2a["p50"] <= s2a["max"] <= s["command_max_age_us"] == 3000.0   # never acted on late
-    assert s["commands_stale"] <= bounds["stale_per_s"] * d                    # ... refused and counted instead
+    assert 0 < s2a["p50"] <= s2a["max"] <= s["command_max_age_us"] == 3000.0  # never acted on late
+    assert s["commands_stale"] <= bounds["stale_per_s"] * d  # ... refused and counted instead
     assert 0 < s["sensor_to_command_us"]["p99"] <= bounds["s2c_p99_us"]
     assert s["tick_compute_us"]["p99"] <= bounds["compute_p99_us"]
     if bounds["level"] == "strict":
@@ -165,9 +164,11 @@ def test_each_group_has_its_cpu_budget_on_a_simulated_clock(monkeypatch):
     tracemalloc.start()
     before = tracemalloc.take_snapshot()
     assert ex.run_lockstep(lambda: next(ticks, None), 2000)
-    grown = sum(d.size_diff for d in tracemalloc.take_snapshot().compare_to(before, "filename") if d.size_diff > 0)
+    grown = sum(
+        d.size_diff for d in tracemalloc.take_snapshot().compare_to(before, "filename") if d.size_diff > 0
+    )
     tracemalloc.stop()
-    assert grown < 16 * 1024, grown                          # per tick would be >= 1.8 ticks x 28 bytes x 1800
+    assert grown < 16 * 1024, grown  # per tick would be >= 1.8 ticks x 28 bytes x 1800
     g = ex.stats()["groups"]
     assert g["fast"]["calls"] == 2000 and g["slow"]["calls"] == 200 and g["io"]["calls"] == 2000
     assert g["fast"]["period_us"] == 1000.0 and g["slow"]["period_us"] == 10_000.0
@@ -177,6 +178,6 @@ def test_each_group_has_its_cpu_budget_on_a_simulated_clock(monkeypatch):
     assert g["slow"]["compute_us"] == {"mean": slow_mean, "p99": 300.0, "max": 5000.0}
     assert g["slow"]["share"] == {"mean": slow_mean / 10_000, "p99": 0.03, "max": 0.5}
     assert g["fast"]["share"]["mean"] == 0.2 and g["io"]["share"]["max"] == 0.05
-    assert ex.groups[1].compute_ns.size == 100                 # the window: its calls in 1000 ticks
-    tick = ex.stats()["tick_compute_us"]                       # the tick: the groups, no wait, the clock's reads
+    assert ex.groups[1].compute_ns.size == 100  # the window: its calls in 1000 ticks
+    tick = ex.stats()["tick_compute_us"]  # the tick: the groups, no wait, the clock's reads
     assert 250.0 + slow_mean / 10 <= tick["mean"] <= 250.0 + slow_mean / 10 + 3

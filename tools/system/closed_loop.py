@@ -18,11 +18,27 @@ from numba import njit
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import control_step
 from flightsw.onboard_model import onboard_terms
-from plant_sim.dynamics import (A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2,
-                                IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step,
-                                vehicle_lost)
-from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS,
-                               measure)
+from plant_sim.dynamics import (
+    A_DELTA,
+    A_FSX,
+    A_FSY,
+    A_MSD,
+    A_MSG,
+    IALPHA,
+    ICHI1,
+    ICHI2,
+    IDELTA,
+    IOMEGA,
+    ITHETA,
+    IV,
+    N_AUX,
+    N_STATE,
+    WORK_COLS,
+    WORK_ROWS,
+    rk4_step,
+    vehicle_lost,
+)
+from plant_sim.sensors import M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS, measure
 
 LOG_CHANNELS = (
     "t_s", "alpha_rad", "alpha_ref_rad", "delta_rad", "delta_cmd_rad", "omega_z_rad_s",

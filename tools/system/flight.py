@@ -19,17 +19,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from flightsw.settings import FswSettings
 from link.errors import HmwError, SettingsError
-from link.runtime.settings import NodeSettings
-from plant_sim.settings import PlantSettings
-from tools.system.topology import load_topology
+from link.model.scenarios import resolve_case
 from link.runtime.faults import for_node
-from link.wire.protocol import LOCKSTEP_TIMEOUT_S
 from link.runtime.ring import Ring, ring_name
 from link.runtime.rt import ALLOWED_CPUS_ENV, BASE_NICE_ENV, die_with_parent, process_start_monotonic
-from link.model.scenarios import resolve_case
+from link.runtime.settings import NodeSettings
+from link.wire.protocol import LOCKSTEP_TIMEOUT_S
+from plant_sim.settings import PlantSettings
+from tools.system.topology import load_topology
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
 # artifacts are read, after the flight: the launcher starts its processes without them.
@@ -37,7 +36,9 @@ from link.model.scenarios import resolve_case
 READY_TIMEOUT_S = 180.0     # a cold numba cache compiles for a minute or more
 START_LEAD_S = 0.2
 HUB_READY_TIMEOUT_S = 60.0
-GRACE_S = 15.0         # s a process has to stop after SIGTERM (its last writes; a busy machine is slow) before SIGKILL
+GRACE_S = (
+    15.0  # s a process has to stop after SIGTERM (its last writes; a busy machine is slow) before SIGKILL
+)
 SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s", "max_abs_elev_deg")
 
 
@@ -86,8 +87,13 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     pinned = spec.mode == "lockstep" or spec.rt                      # --no-rt: the nodes go unpinned
     common["cpus"] = proc.cpus(spec.mode, os.sched_getaffinity(0)) if pinned else None
     if node == "plant":
-        rec = PlantSettings(**common, uncertainty=spec.uncertainty, seed=spec.seed, servo_wn_rad_s=spec.servo_wn_rad_s,
-                            servo_rate_deg_s=spec.servo_rate_deg_s)
+        rec = PlantSettings(
+            **common,
+            uncertainty=spec.uncertainty,
+            seed=spec.seed,
+            servo_wn_rad_s=spec.servo_wn_rad_s,
+            servo_rate_deg_s=spec.servo_rate_deg_s,
+        )
         over = spec.plant
     else:
         rec = FswSettings(**common, controller=spec.controller)
@@ -122,7 +128,9 @@ def servo_is_monitored(wn_rad_s: float | None, rate_deg_s: float | None) -> bool
 class Flight:
     def __init__(self, spec: FlightSpec):
         self.spec = spec
-        self.settings = {n: node_settings(n, spec) for n in ("plant", "fsw")}    # checked before anything starts
+        self.settings = {
+            n: node_settings(n, spec) for n in ("plant", "fsw")
+        }  # checked before anything starts
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -143,7 +151,9 @@ class Flight:
         mode = self.spec.mode
         # the nodes pin themselves after their start-up (their settings' cpus); the others here
         pin = name not in ("plant", "fsw") and (mode == "lockstep" or name == "record" or self.spec.rt)
-        cpus = (lambda avail: TOPOLOGY[name].cpus(mode, avail)) if pin and name in TOPOLOGY.processes else None
+        cpus = (
+            (lambda avail: TOPOLOGY[name].cpus(mode, avail)) if pin and name in TOPOLOGY.processes else None
+        )
 
         nice = TOPOLOGY[name].nice if name in TOPOLOGY.processes else 0
 
@@ -172,9 +182,14 @@ class Flight:
 
     def _node_args(self, url: str, name: str) -> list[str]:
         """The node's record, with the bus and the start gate of this flight, as one file."""
-        rec = dataclasses.replace(self.settings[name], can_interface=self._interface, can_channel=url,
-                                  bus_log_required=self.spec.mode == "lockstep",   # the log is complete (hmw_ipc)
-                                  ready_file=self.out / f"{name}.ready", start_file=self.out / "start.json")
+        rec = dataclasses.replace(
+            self.settings[name],
+            can_interface=self._interface,
+            can_channel=url,
+            bus_log_required=self.spec.mode == "lockstep",  # the log is complete (hmw_ipc)
+            ready_file=self.out / f"{name}.ready",
+            start_file=self.out / "start.json",
+        )
         return [name, "--settings", str(rec.save(self.out / f"{name}.settings.json"))]
 
     def _wait_files(self, names: list[str], timeout_s: float) -> None:
@@ -182,7 +197,9 @@ class Flight:
         while not all((self.out / f"{n}.ready").exists() for n in names):
             for n, p in self.procs.items():
                 if p.poll() is not None:
-                    raise HmwError(f"{n} exited with {p.returncode} during start-up; see {self.out / (n + '.log')}")
+                    raise HmwError(
+                        f"{n} exited with {p.returncode} during start-up; see {self.out / (n + '.log')}"
+                    )
             if self.stopping:
                 raise HmwError("stopped during start-up")
             if time.monotonic() > t_end:
@@ -208,7 +225,9 @@ class Flight:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-                self.events.append({"t_s": None, "kind": "killed", "text": f"{n} did not stop in {GRACE_S:g} s"})
+                self.events.append(
+                    {"t_s": None, "kind": "killed", "text": f"{n} did not stop in {GRACE_S:g} s"}
+                )
 
     def fly(self) -> dict:
         s = self.spec
@@ -221,7 +240,7 @@ class Flight:
         try:
             hub_args = ["hub", "--port", "0", "--log", str(self.out / TOPOLOGY.bus_log),
                         "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
-            if TOPOLOGY.interface == "hmw_ipc":      # the bus is the channel directory; the hub is its log tap
+            if TOPOLOGY.interface == "hmw_ipc":  # the bus is the channel directory; the hub is its log tap
                 hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
@@ -236,8 +255,16 @@ class Flight:
             url, self._hub_port = ready.get("channel") or ready["url"], ready.get("port", 0)
             self._spawn("plant", self._node_args(url, "plant"))
             self._spawn("fsw", self._node_args(url, "fsw"))
-            if s.rerun != "off":         # at the same time: it attaches to the nodes' rings when they exist
-                rec = ["record", "--out", str(self.out), "--mode", s.rerun, "--ready-file", str(self.out / "record.ready")]
+            if s.rerun != "off":  # at the same time: it attaches to the nodes' rings when they exist
+                rec = [
+                    "record",
+                    "--out",
+                    str(self.out),
+                    "--mode",
+                    s.rerun,
+                    "--ready-file",
+                    str(self.out / "record.ready"),
+                ]
                 if s.rerun_url:
                     rec += ["--url", s.rerun_url]
                 self._spawn("record", rec)
@@ -392,9 +419,8 @@ class Flight:
         from link.runtime.logstream import log_path
 
         if log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists():
-            from tools.metrics import compute_metrics
-
-            from tools.flight_log import flight_log_array
+            from tools.system.flight_log import flight_log_array
+            from tools.system.metrics import compute_metrics
 
             log = flight_log_array(self.out)          # the metrics' layout, as the offline runs'
             if len(log):
@@ -407,24 +433,45 @@ class Flight:
             completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
         rec = self.procs.get("record")
         if rec is not None and rec.returncode is not None and rec.returncode < 0:
-            self.events.append({"t_s": None, "kind": "recorder-died",
-                                "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
-                                        f"each entity's last chunk (up to tools.recorder.CHUNK_POINTS points) and its footer; the logs are complete"})
+            self.events.append(
+                {
+                    "t_s": None,
+                    "kind": "recorder-died",
+                    "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
+                    "each entity's last chunk (up to tools.system.recorder.CHUNK_POINTS points) "
+                    "and its footer; the logs are complete",
+                }
+            )
         tm = fsw.get("telemetry") or {}
-        if tm.get("sysid_conflicts"):            # another vehicle or flight on our MAVLink system id
-            self.events.append({"t_s": None, "kind": "mavlink-sysid",
-                                "text": f"another vehicle or flight used system id {tm.get('sysid')} "
-                                        f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid"})
-        events = merge_events({"plant": plant.get("events", []), "fsw": fsw.get("events", []), "flight": self.events})
+        if tm.get("sysid_conflicts"):  # another vehicle or flight on our MAVLink system id
+            self.events.append(
+                {
+                    "t_s": None,
+                    "kind": "mavlink-sysid",
+                    "text": f"another vehicle or flight used system id {tm.get('sysid')} "
+                    f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid",
+                }
+            )
+        events = merge_events(
+            {"plant": plant.get("events", []), "fsw": fsw.get("events", []), "flight": self.events}
+        )
         loop_wall = plant.get("loop_wall_s") or 0.0
         frames_fsw = fsw.get("frames", {})
         frames_plant = plant.get("frames", {})
         invalid = sum(frames_fsw.get("invalid", {}).values()) + sum(frames_plant.get("invalid", {}).values())
         summary = {
-            "schema": 1, "mode": s.mode, "rate_hz": s.rate_hz, "duration_s": s.duration_s,
-            "scenario": s.scenario, "case": s.case, "case_name": case.name, "controller": s.controller,
+            "schema": 1,
+            "mode": s.mode,
+            "rate_hz": s.rate_hz,
+            "duration_s": s.duration_s,
+            "scenario": s.scenario,
+            "case": s.case,
+            "case_name": case.name,
+            "controller": s.controller,
             "law": "paper" if int(fsw.get("params", {}).get("CTL_MODE", 1)) == 0 else "flight",
-            "uncertainty": uncertainty, "completed": completed, "reason": reason,
+            "uncertainty": uncertainty,
+            "completed": completed,
+            "reason": reason,
             "campaign_run": _campaign_run(self.settings["plant"].dispersion),
             "pids": {n: p.pid for n, p in self.procs.items()},
             "exit_codes": {n: p.returncode for n, p in self.procs.items()},
@@ -437,41 +484,66 @@ class Flight:
             "tick_compute_us": loop.get("tick_compute_us", {}),
             # realtime: the sample's instant to the plant taking the command (a refused one is
             # counted in commands_stale); lockstep: the sample's arrival to the command's send
-            "sensor_to_actuator_us": (plant.get("sensor_to_actuator_us", {}) if s.mode == "realtime"
-                                      else fsw.get("sensor_to_actuator_us", {})),
+            "sensor_to_actuator_us": (
+                plant.get("sensor_to_actuator_us", {})
+                if s.mode == "realtime"
+                else fsw.get("sensor_to_actuator_us", {})
+            ),
             "sensor_to_command_us": fsw.get("sensor_to_actuator_us", {}),
-            "plant_loop": {k: plant.get(k) for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us",
-                                                     "tick_compute_us")},
+            "plant_loop": {
+                k: plant.get(k)
+                for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us", "tick_compute_us")
+            },
             # each rate group's CPU budget (link.runtime.executive.group_budget), per node
             "rate_groups": {"fsw": fsw.get("groups", {}), "plant": plant.get("groups", {})},
             "event_counts": {"fsw": fsw.get("event_counts"), "plant": plant.get("event_counts")},
-            "real_time_factor": round(plant.get("periods", 0) / s.rate_hz / loop_wall, 3) if loop_wall and completed else 0.0,
+            "real_time_factor": round(plant.get("periods", 0) / s.rate_hz / loop_wall, 3)
+            if loop_wall and completed
+            else 0.0,
             "flown_s": plant.get("periods", 0) / s.rate_hz,
-            "frames": {"tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
-                       "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
-                       "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
-                       "invalid": invalid, "hub_routed": hub.get("frames", 0), "logged": hub.get("logged", 0),
-                       "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)}},
+            "frames": {
+                "tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
+                "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
+                "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
+                "invalid": invalid,
+                "hub_routed": hub.get("frames", 0),
+                "logged": hub.get("logged", 0),
+                "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)},
+            },
             "commands_late": plant.get("commands_late", 0),
-            "commands_stale": plant.get("commands_stale", 0), "command_max_age_us": plant.get("command_max_age_us"),
-            "sensor_waits": fsw.get("sensor_waits", 0), "sensor_misses": fsw.get("sensor_misses", 0),
+            "commands_stale": plant.get("commands_stale", 0),
+            "command_max_age_us": plant.get("command_max_age_us"),
+            "sensor_waits": fsw.get("sensor_waits", 0),
+            "sensor_misses": fsw.get("sensor_misses", 0),
             "metrics": {k: metrics.get(k) for k in SUMMARY_METRICS} | {"lost": lost},
             "failsafe": failsafe_of(events),
             "actuator_monitor": fsw.get("actuator_monitor"),
             "problems": [e for e in events if e["kind"] not in ROUTINE_EVENTS],
             "events": events,
-            "bus": {"fsw": fsw.get("bus"), "plant": plant.get("bus"),
-                    "tx_lost_bus_down": sum((n.get("bus") or {}).get("tx_lost", 0) for n in (fsw, plant)),
-                    "hub_restarts": self._restart_report(fsw, plant),
-                    "hub_counts_lost": self._hub_counts_lost},
+            "bus": {
+                "fsw": fsw.get("bus"),
+                "plant": plant.get("bus"),
+                "tx_lost_bus_down": sum((n.get("bus") or {}).get("tx_lost", 0) for n in (fsw, plant)),
+                "hub_restarts": self._restart_report(fsw, plant),
+                "hub_counts_lost": self._hub_counts_lost,
+            },
             "wall_s": round(wall_s, 3),
-            "startup_s": self._startup()[0], "startup_stages_s": self._startup()[1],
+            "startup_s": self._startup()[0],
+            "startup_stages_s": self._startup()[1],
             "startup_fsw_s": fsw.get("startup_s", {}),
             "telemetry": fsw.get("telemetry"),
             "logs": {"fsw": fsw.get("log"), "plant": plant.get("log")},
-            "artifacts": {k: v for k, v in (("can_log", "can.log"), ("plant_log", "plant.arrows"),
-                                            ("fsw_log", "fsw.arrows"), ("tlog", "telemetry.tlog"),
-                                            ("rrd", "flight.rrd")) if (self.out / v).exists()},
+            "artifacts": {
+                k: v
+                for k, v in (
+                    ("can_log", "can.log"),
+                    ("plant_log", "plant.arrows"),
+                    ("fsw_log", "fsw.arrows"),
+                    ("tlog", "telemetry.tlog"),
+                    ("rrd", "flight.rrd"),
+                )
+                if (self.out / v).exists()
+            },
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
@@ -485,14 +557,21 @@ class Flight:
         if "first_tick" not in st:
             return None, {}
         names = [n for n in ("launch", "imports", "hub", "nodes", "recorder", "first_tick") if n in st]
-        parts = {("lead" if b == "first_tick" else b): round(st[b] - st[a], 3) for a, b in zip(names, names[1:])}
+        parts = {
+            ("lead" if b == "first_tick" else b): round(st[b] - st[a], 3) for a, b in zip(names, names[1:])
+        }
         return round(st["first_tick"] - st["launch"], 3), parts
 
     def _stopped_cleanly(self, lost: bool) -> bool:
         """Stopped by the user (Ctrl-C, SIGTERM) with nothing else wrong: no process killed
         by a signal, the vehicle not lost."""
-        user_stop = self.stopping or any(p.returncode == 0 for n, p in self.procs.items() if n in ("plant", "fsw"))
-        died = any(p.returncode is not None and p.returncode < 0 and n in ("plant", "fsw") for n, p in self.procs.items())
+        user_stop = self.stopping or any(
+            p.returncode == 0 for n, p in self.procs.items() if n in ("plant", "fsw")
+        )
+        died = any(
+            p.returncode is not None and p.returncode < 0 and n in ("plant", "fsw")
+            for n, p in self.procs.items()
+        )
         return user_stop and not died and not lost
 
     def _restart_report(self, fsw: dict, plant: dict) -> list[dict]:
@@ -505,7 +584,11 @@ class Flight:
             row = {"t_s": r["t_s"], "kind": r["kind"], "why": r["why"], "exit_code": r["exit_code"],
                    "hub_ready_s": round(r["ready_monotonic_s"] - t0, 4) if r["ready_monotonic_s"] else None}
             for name, node in (("fsw", fsw), ("plant", plant)):
-                ups = [up for down, up in (node.get("bus") or {}).get("history_monotonic_s", []) if up and up > t0]
+                ups = [
+                    up
+                    for down, up in (node.get("bus") or {}).get("history_monotonic_s", [])
+                    if up and up > t0
+                ]
                 row[f"{name}_back_s"] = round(min(ups) - t0, 4) if ups else None
             # resumed: the log is back (the hub), and so is every node that lost the bus; on
             # hmw_ipc a node may lose nothing (realtime: the nodes never needed the hub)
@@ -518,10 +601,17 @@ class Flight:
 def standalone_summary(node: str, settings, wall_s: float) -> dict:
     """`hmw plant` / `hmw fsw` on its own: the summary `hmw run` prints (DIR/summary.json),
     from the node's record in its folder; the other node's parts are empty."""
-    spec = FlightSpec(scenario=settings.scenario, case=settings.case, mode=settings.mode, rate_hz=settings.rate_hz,
-                      duration_s=settings.duration_s, out=settings.out, rerun="off",
-                      controller=getattr(settings, "controller", FlightSpec.controller),
-                      uncertainty=getattr(settings, "uncertainty", None))
+    spec = FlightSpec(
+        scenario=settings.scenario,
+        case=settings.case,
+        mode=settings.mode,
+        rate_hz=settings.rate_hz,
+        duration_s=settings.duration_s,
+        out=settings.out,
+        rerun="off",
+        controller=getattr(settings, "controller", FlightSpec.controller),
+        uncertainty=getattr(settings, "uncertainty", None),
+    )
     return Flight(spec).collect(wall_s, standalone=node)
 
 
@@ -550,8 +640,8 @@ def flight_log(out: Path):
     """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``) joined per tick: a pyarrow
     Table with one named column per channel of the offline log layout
     (tools.system.closed_loop.LOG_CHANNELS), units in the field metadata. Readable while the
-    flight runs and after a kill: up to the last complete batch of each log (tools.flight_log)."""
-    from tools.flight_log import flight_log as join
+    flight runs and after a kill: up to the last complete batch of each log (tools.system.flight_log)."""
+    from tools.system.flight_log import flight_log as join
 
     return join(out)
 
@@ -559,7 +649,9 @@ def flight_log(out: Path):
 SUMMARY_EVENTS = 6     # events named in the summary table; summary.json has them all
 # events that say nothing went wrong; every other kind (failsafe, faults injected or found,
 # refusals, silences, slips...) leads the summary as a problem
-ROUTINE_EVENTS = frozenset({"mode", "recovered", "law-ok", "param-set", "bus-up", "fsw-back", "stopped", "stop"})
+ROUTINE_EVENTS = frozenset(
+    {"mode", "recovered", "law-ok", "param-set", "bus-up", "fsw-back", "stopped", "stop"}
+)
 
 
 def _injected(e: dict) -> bool:
@@ -615,9 +707,13 @@ def _budget_line(groups: dict) -> str:
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}%"   # noqa: E731
     us = lambda v: "-" if v is None else f"{v:.0f}"          # noqa: E731
     total = sum(g["share"]["mean"] or 0.0 for g in groups.values())
-    return (", ".join(f"{name} {pct(g['share']['mean'])} {us(g['compute_us']['p99'])}/{us(g['compute_us']['max'])}"
-                      for name, g in groups.items())
-            + f"; all {pct(total)} (share of period, p99/max us)")
+    return (
+        ", ".join(
+            f"{name} {pct(g['share']['mean'])} {us(g['compute_us']['p99'])}/{us(g['compute_us']['max'])}"
+            for name, g in groups.items()
+        )
+        + f"; all {pct(total)} (share of period, p99/max us)"
+    )
 
 
 def _campaign_run(dispersion: dict | None) -> dict | None:
@@ -643,44 +739,120 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
     lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
     rows = [
         ("flight", _flight_line(summary)),
-        ("result", ((f"stopped after {summary['flown_s']:.1f} sim s (flight until stopped)"
-                     if summary.get("reason") == "stopped" else "completed") if summary["completed"]
-                    else f"NOT COMPLETED: {summary.get('reason')}")
-                   + (f"; FAILSAFE from {fs['t_s']:g} s: {fs['text']}" if (fs := summary.get("failsafe")) else "")),
-        *([("went wrong", "; ".join(_problem(e) for e in problems[:SUMMARY_EVENTS]) + _more(len(problems)))]
-          if (problems := summary.get("problems")) else []),
-        ("logs", ", ".join(f"{n} {v['rows']} rows, {v['bytes'] / 1e6:.1f} MB"
-                           + (f", {v['rows_lost']} lost" if v.get("rows_lost") else "")
-                           for n, v in summary["logs"].items() if v) or "-"),
-        ("tracking", f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
-                     f"settle {fmt(m.get('settle_s'), '.3f')} s"),
-        ("elevator", f"travel {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s (total variation: degrees moved per "
-                     f"second, t >= 1 s), max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg"),
-        ("ticks", f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns {summary['overruns']}"
-                  f"; plant: deadline misses {summary.get('plant_loop', {}).get('deadline_misses')}"),
-        ("wake-up late", f"p50 {fmt(lat.get('p50'), '.1f')}, p99 {fmt(lat.get('p99'), '.1f')}, "
-                         f"p99.9 {fmt(lat.get('p999'), '.1f')}, max {fmt(lat.get('max'), '.1f')} us"),
-        ("tick compute", f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "
-                         f"max {fmt(comp.get('max'), '.1f')} us"),
-        *((f"cpu {node}", _budget_line(groups)) for node, groups in summary.get("rate_groups", {}).items() if groups),
-        ("sensor->act", f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
-                        f"max {fmt(s2a.get('max'), '.1f')} us"
-                        + (f"; {summary.get('commands_stale', 0)} commands refused as older than "
-                           f"{fmt(summary.get('command_max_age_us'), '.0f')} us, {summary.get('commands_late', 0)} late"
-                           if summary["mode"] == "realtime" else "")),
+        (
+            "result",
+            (
+                (
+                    f"stopped after {summary['flown_s']:.1f} sim s (flight until stopped)"
+                    if summary.get("reason") == "stopped"
+                    else "completed"
+                )
+                if summary["completed"]
+                else f"NOT COMPLETED: {summary.get('reason')}"
+            )
+            + (f"; FAILSAFE from {fs['t_s']:g} s: {fs['text']}" if (fs := summary.get("failsafe")) else ""),
+        ),
+        *(
+            [("went wrong", "; ".join(_problem(e) for e in problems[:SUMMARY_EVENTS]) + _more(len(problems)))]
+            if (problems := summary.get("problems"))
+            else []
+        ),
+        (
+            "logs",
+            ", ".join(
+                f"{n} {v['rows']} rows, {v['bytes'] / 1e6:.1f} MB"
+                + (f", {v['rows_lost']} lost" if v.get("rows_lost") else "")
+                for n, v in summary["logs"].items()
+                if v
+            )
+            or "-",
+        ),
+        (
+            "tracking",
+            f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
+            f"settle {fmt(m.get('settle_s'), '.3f')} s",
+        ),
+        (
+            "elevator",
+            f"travel {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s (total variation: degrees moved per "
+            f"second, t >= 1 s), max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg",
+        ),
+        (
+            "ticks",
+            f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns "
+            f"{summary['overruns']}"
+            f"; plant: deadline misses {summary.get('plant_loop', {}).get('deadline_misses')}",
+        ),
+        (
+            "wake-up late",
+            f"p50 {fmt(lat.get('p50'), '.1f')}, p99 {fmt(lat.get('p99'), '.1f')}, "
+            f"p99.9 {fmt(lat.get('p999'), '.1f')}, max {fmt(lat.get('max'), '.1f')} us",
+        ),
+        (
+            "tick compute",
+            f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "
+            f"max {fmt(comp.get('max'), '.1f')} us",
+        ),
+        *(
+            (f"cpu {node}", _budget_line(groups))
+            for node, groups in summary.get("rate_groups", {}).items()
+            if groups
+        ),
+        (
+            "sensor->act",
+            f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
+            f"max {fmt(s2a.get('max'), '.1f')} us"
+            + (
+                f"; {summary.get('commands_stale', 0)} commands refused as older than "
+                f"{fmt(summary.get('command_max_age_us'), '.0f')} us, {summary.get('commands_late', 0)} late"
+                if summary["mode"] == "realtime"
+                else ""
+            ),
+        ),
         ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items() if k != "reasons")),
-        *([("hub", "; ".join(f"{r['kind']} @{r['t_s']:g}s, flight and log resumed after "
-                              f"{fmt(r['resumed_s'], '.3f')} s" for r in summary["bus"]["hub_restarts"])
-                   + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down")]
-          if summary["bus"]["hub_restarts"] else []),
-        ("start-up", (f"{summary['startup_s']:.2f} s from launch to the first tick"
-                      + (" (" + ", ".join(f"{k} {v:.2f}" for k, v in summary["startup_stages_s"].items()) + " s; fsw: "
-                         + ", ".join(f"{k} {v:.2f}" for k, v in summary.get("startup_fsw_s", {}).items()) + " s)"
-                         if verbose else "")) if summary.get("startup_s") is not None else "-"),
-        ("real time", f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
-                      f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}"),
-        ("events", "; ".join(items[:SUMMARY_EVENTS]) + _more(len(items))
-         if (items := collapse_events([e for e in summary["events"] if e["kind"] in ROUTINE_EVENTS])) else "none"),
+        *(
+            [
+                (
+                    "hub",
+                    "; ".join(
+                        f"{r['kind']} @{r['t_s']:g}s, flight and log resumed after "
+                        f"{fmt(r['resumed_s'], '.3f')} s"
+                        for r in summary["bus"]["hub_restarts"]
+                    )
+                    + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down",
+                )
+            ]
+            if summary["bus"]["hub_restarts"]
+            else []
+        ),
+        (
+            "start-up",
+            (
+                f"{summary['startup_s']:.2f} s from launch to the first tick"
+                + (
+                    " ("
+                    + ", ".join(f"{k} {v:.2f}" for k, v in summary["startup_stages_s"].items())
+                    + " s; fsw: "
+                    + ", ".join(f"{k} {v:.2f}" for k, v in summary.get("startup_fsw_s", {}).items())
+                    + " s)"
+                    if verbose
+                    else ""
+                )
+            )
+            if summary.get("startup_s") is not None
+            else "-",
+        ),
+        (
+            "real time",
+            f"factor {summary['real_time_factor']:.2f} (sim s per wall s); "
+            f"{summary['sched']['policy']} on cpus {summary['sched']['cpus']}",
+        ),
+        (
+            "events",
+            "; ".join(items[:SUMMARY_EVENTS]) + _more(len(items))
+            if (items := collapse_events([e for e in summary["events"] if e["kind"] in ROUTINE_EVENTS]))
+            else "none",
+        ),
         ("output", str(out)),
     ]
     width = max(len(r[0]) for r in rows)

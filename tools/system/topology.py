@@ -23,9 +23,11 @@ class Process:
     role: str
     cpu: dict[str, str]          # mode -> first | last | all | others
     priority: int                # SCHED_FIFO in realtime; 0: the default scheduler
-    nice: int = 0                # niceness added to the launcher's, both modes (a node's helpers go back)
+    nice: int = 0  # niceness added to the launcher's, both modes (a node's helpers go back)
 
-    def cpus(self, mode: str, avail: set[int] | list[int], node_cpus: set[int] | None = None) -> list[int] | None:
+    def cpus(
+        self, mode: str, avail: set[int] | list[int], node_cpus: set[int] | None = None
+    ) -> list[int] | None:
         """The CPUs of this process among ``avail`` (None: no pinning)."""
         cpus = sorted(avail)
         if len(cpus) < 2:
@@ -62,8 +64,14 @@ def load_topology(path: Path | None = None) -> Topology:
     for name, p in doc.get("process", {}).items():
         where = f"process.{name}"
         cpu = p.get("cpu", {})
-        if not isinstance(cpu, dict) or set(cpu) != {"lockstep", "realtime"} or any(v not in _CPU_CHOICES for v in cpu.values()):
-            raise DataFileError(src, f"{where}.cpu", f"expected lockstep and realtime, each one of {list(_CPU_CHOICES)}")
+        if (
+            not isinstance(cpu, dict)
+            or set(cpu) != {"lockstep", "realtime"}
+            or any(v not in _CPU_CHOICES for v in cpu.values())
+        ):
+            raise DataFileError(
+                src, f"{where}.cpu", f"expected lockstep and realtime, each one of {list(_CPU_CHOICES)}"
+            )
         prio = p.get("priority", 0)
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
             raise DataFileError(src, f"{where}.priority", f"expected 0-99, got {prio!r}")

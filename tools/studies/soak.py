@@ -123,8 +123,15 @@ def soak(minutes: float, out: Path, progress: bool = True) -> dict:
             for name, pid in sorted(processes(proc.pid).items()):
                 m = memory_mb(pid)
                 if m is not None:
-                    rows.append({"t_wall_s": round(t, 2), "t_sim_s": round(t_sim, 3), "process": name, "pid": pid,
-                                 **{k: round(v, 2) for k, v in m.items()}})
+                    rows.append(
+                        {
+                            "t_wall_s": round(t, 2),
+                            "t_sim_s": round(t_sim, 3),
+                            "process": name,
+                            "pid": pid,
+                            **{k: round(v, 2) for k, v in m.items()},
+                        }
+                    )
             if progress and now >= next_print:
                 print(f"soak: {t / 60:5.1f}/{minutes:g} min, sim {t_sim:7.1f} s", flush=True)
                 next_print = now + 60.0
@@ -153,24 +160,39 @@ def report(rows: list[dict], summary: dict, flight: Path, minutes: float, code: 
         rss = np.array([r["rss"] for r in mine])
         anon = np.array([r.get("anon", np.nan) for r in mine])
         at1 = rss[np.searchsorted(t, WARM_UP_S)] if t[-1] >= WARM_UP_S else None
-        per[name] = {"samples": len(mine), "rss_first_mb": float(rss[0]), "rss_1min_mb": at1,
-                     "rss_end_mb": float(rss[-1]), "rss_max_mb": float(rss.max()),
-                     "growth_mb_per_h": growth_per_hour(t, rss), "anon_growth_mb_per_h": growth_per_hour(t, anon)}
+        per[name] = {
+            "samples": len(mine),
+            "rss_first_mb": float(rss[0]),
+            "rss_1min_mb": at1,
+            "rss_end_mb": float(rss[-1]),
+            "rss_max_mb": float(rss.max()),
+            "growth_mb_per_h": growth_per_hour(t, rss),
+            "anon_growth_mb_per_h": growth_per_hour(t, anon),
+        }
     flown_min = summary.get("flown_s", 0.0) / 60.0
     size = lambda n: (flight / n).stat().st_size / 1e6 if (flight / n).exists() else None  # noqa: E731
     logs = summary.get("logs") or {}
     telemetry = summary.get("telemetry") or {}
     return {
-        "command": f"hmw bench --soak {minutes:g}", "minutes": minutes, "exit_code": code,
-        "reason": summary.get("reason"), "completed": summary.get("completed"),
-        "flown_s": summary.get("flown_s"), "wall_s": summary.get("wall_s"),
-        "deadline_misses": summary.get("deadline_misses"), "overruns": summary.get("overruns"),
+        "command": f"hmw bench --soak {minutes:g}",
+        "minutes": minutes,
+        "exit_code": code,
+        "reason": summary.get("reason"),
+        "completed": summary.get("completed"),
+        "flown_s": summary.get("flown_s"),
+        "wall_s": summary.get("wall_s"),
+        "deadline_misses": summary.get("deadline_misses"),
+        "overruns": summary.get("overruns"),
         "frames": {k: v for k, v in (summary.get("frames") or {}).items() if k != "reasons"},
         "log_rows_lost": {n: (v or {}).get("rows_lost") for n, v in logs.items()},
         "telemetry_rows_skipped": telemetry.get("rows_skipped"),
-        "sizes_mb": {n: size(n) for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")},
-        "mb_per_sim_min": {n: (size(n) / flown_min if size(n) is not None and flown_min else None)
-                           for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")},
+        "sizes_mb": {
+            n: size(n) for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")
+        },
+        "mb_per_sim_min": {
+            n: (size(n) / flown_min if size(n) is not None and flown_min else None)
+            for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")
+        },
         "processes": per,
     }
 
@@ -206,13 +228,22 @@ def print_report(result: dict, out: Path) -> None:
     fmt = lambda v, spec=".1f": "-" if v is None else format(v, spec)  # noqa: E731
     print(f"\n{result['command']}: {fmt(result['flown_s'])} sim s in {fmt(result['wall_s'])} wall s, "
           f"exit {result['exit_code']}, reason {result['reason']}")
-    print(f"{'process':<28} {'first MB':>9} {'1 min MB':>9} {'end MB':>9} {'max MB':>9} {'MB/h':>8} {'anon MB/h':>10}")
+    print(
+        f"{'process':<28} {'first MB':>9} {'1 min MB':>9} {'end MB':>9} {'max MB':>9} {'MB/h':>8} "
+        f"{'anon MB/h':>10}"
+    )
     for name, p in result["processes"].items():
-        print(f"{name:<28} {fmt(p['rss_first_mb']):>9} {fmt(p['rss_1min_mb']):>9} {fmt(p['rss_end_mb']):>9} "
-              f"{fmt(p['rss_max_mb']):>9} {fmt(p['growth_mb_per_h'], '+.2f'):>8} {fmt(p['anon_growth_mb_per_h'], '+.2f'):>10}")
+        print(
+            f"{name:<28} {fmt(p['rss_first_mb']):>9} {fmt(p['rss_1min_mb']):>9} {fmt(p['rss_end_mb']):>9} "
+            f"{fmt(p['rss_max_mb']):>9} {fmt(p['growth_mb_per_h'], '+.2f'):>8} "
+            f"{fmt(p['anon_growth_mb_per_h'], '+.2f'):>10}"
+        )
     print(f"deadline misses {result['deadline_misses']}, frames {result['frames']}, log rows lost "
           f"{result['log_rows_lost']}, telemetry rows skipped {result['telemetry_rows_skipped']}")
-    print("MB per simulated minute: " + ", ".join(f"{n} {fmt(v, '.2f')}" for n, v in result["mb_per_sim_min"].items()))
+    print(
+        "MB per simulated minute: "
+        + ", ".join(f"{n} {fmt(v, '.2f')}" for n, v in result["mb_per_sim_min"].items())
+    )
     print(f"-> {out}/soak.json, soak.csv, soak.png")
 
 

@@ -1,9 +1,9 @@
 """The recording in a real browser: serve a flight's recording with the Rerun web viewer
-(tools.viewer, 127.0.0.1 only), load it in headless Chromium (Debian's ``chromium``), and
+(tools.system.viewer, 127.0.0.1 only), load it in headless Chromium (Debian's ``chromium``), and
 check that the viewer runs the recording's blueprint, with every view of
-tools.recorder.blueprint(); a screenshot of the page shows what a user sees.
+tools.system.recorder.blueprint(); a screenshot of the page shows what a user sees.
 
-`python -m tools.browser_check DIR [--screenshot FILE]` (tests/test_recording.py runs it on
+`python -m tools.studies.browser_check DIR [--screenshot FILE]` (tests/test_recording.py runs it on
 a short flight when /usr/bin/chromium exists). Chromium is driven over the DevTools protocol
 on a pipe (``--remote-debugging-pipe``: no port, no extra dependency). The active blueprint
 is read back from the page (the viewer's ``save_blueprint()``, an RRD) and decoded with
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from link.errors import HmwError
-from tools.viewer import recording_of, serve_web
+from tools.system.viewer import recording_of, serve_web
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -39,7 +39,8 @@ _BLUEPRINT_JS = """(() => {
   let bytes;
   try { bytes = h.save_blueprint(); } catch (e) { return null; }
   let s = "";
-  for (let i = 0; i < bytes.length; i += 8192) s += String.fromCharCode.apply(null, bytes.subarray(i, i + 8192));
+  for (let i = 0; i < bytes.length; i += 8192)
+    s += String.fromCharCode.apply(null, bytes.subarray(i, i + 8192));
   return btoa(s);
 })()"""
 
@@ -58,17 +59,29 @@ class Chromium:
             os.dup2(a, 3)
             os.dup2(b, 4)
 
-        self.proc = subprocess.Popen([exe, *CHROMIUM_FLAGS, f"--user-data-dir={self.profile}",
-                                      f"--window-size={WINDOW[0]},{WINDOW[1]}", "about:blank"],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     preexec_fn=fds, pass_fds=(3, 4))
+        self.proc = subprocess.Popen(
+            [
+                exe,
+                *CHROMIUM_FLAGS,
+                f"--user-data-dir={self.profile}",
+                f"--window-size={WINDOW[0]},{WINDOW[1]}",
+                "about:blank",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            preexec_fn=fds,
+            pass_fds=(3, 4),
+        )
         os.close(to_browser_r)
         os.close(from_browser_w)
         self._buf = b""
         self._id = 0
         self.session = None
 
-    def call(self, method: str, params: dict | None = None, session: bool = True, timeout_s: float = 120.0) -> dict:
+    def call(
+        self, method: str, params: dict | None = None, session: bool = True, timeout_s: float = 120.0
+    ) -> dict:
         self._id += 1
         msg = {"id": self._id, "method": method, "params": params or {}}
         if session and self.session:
@@ -139,7 +152,7 @@ def blueprint_views(rrd_bytes: bytes) -> list[str]:
 
 def check(path: Path, screenshot: Path | None = None, timeout_s: float = 90.0) -> dict:
     """Serve, load, check; {'views': [...], 'seconds': load time, 'screenshot': path}."""
-    from tools.recorder import blueprint
+    from tools.system.recorder import blueprint
 
     if not Path(CHROMIUM).exists():
         raise HmwError(f"{CHROMIUM} is missing: apt-get install chromium")
@@ -167,7 +180,11 @@ def check(path: Path, screenshot: Path | None = None, timeout_s: float = 90.0) -
         time.sleep(2.0)                       # let the plots draw before the picture
         if screenshot is not None:
             browser.screenshot(screenshot)
-        return {"views": views, "seconds": round(seconds, 2), "screenshot": str(screenshot) if screenshot else None}
+        return {
+            "views": views,
+            "seconds": round(seconds, 2),
+            "screenshot": str(screenshot) if screenshot else None,
+        }
     finally:
         browser.close()
         server.terminate()
@@ -189,7 +206,9 @@ def _views(bp) -> list:
 def main(argv=None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m tools.browser_check", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m tools.studies.browser_check", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("dir", type=Path, metavar="DIR")
     p.add_argument("--screenshot", type=Path, default=None, metavar="FILE")
     a = p.parse_args(argv)

@@ -1,4 +1,4 @@
-"""Probes behind the figures of docs/timing.md (`python -m tools.rt_probe ...`):
+"""Probes behind the figures of docs/timing.md (`python -m tools.studies.rt_probe ...`):
 
   loop [--ticks N]                  a SCHED_FIFO sleep-then-spin loop at 1 kHz, no I/O:
                                     the platform's floor for wake-up lateness
@@ -39,7 +39,10 @@ def probe_loop(ticks: int) -> np.ndarray:
     late = np.empty(ticks)
     for k in range(ticks):
         late[k] = wait_until(t0 + k * period) - (t0 + k * period)
-    print(f"wake-up lateness (us) over {ticks} ticks: {_pct(late / 1e3)}; late by a period: {(late > period).sum()}")
+    print(
+        f"wake-up lateness (us) over {ticks} ticks: {_pct(late / 1e3)}; late by a period: "
+        f"{(late > period).sum()}"
+    )
     return late / 1e3
 
 
@@ -50,8 +53,10 @@ def _pin(cpu: int | None) -> None:
 
 def _start_hub(tmp: Path, *extra: str) -> tuple[subprocess.Popen, str]:
     ready = tmp / "hub.ready"
-    hub = subprocess.Popen([sys.executable, "-m", "tools.cli", "hub", "--port", "0", "--ready-file", str(ready), *extra],
-                           stdout=subprocess.DEVNULL)
+    hub = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "hub", "--port", "0", "--ready-file", str(ready), *extra],
+        stdout=subprocess.DEVNULL,
+    )
     while not ready.exists():
         time.sleep(0.02)
     return hub, json.loads(ready.read_text())["url"]
@@ -63,7 +68,9 @@ def _peer(role: str, url: str, n: int, cpu: int | None) -> None:
     from link.wire.transport import open_bus
     _pin(cpu)
     bus = open_bus("remote", url)
-    msg = can.Message(arbitration_id=0x10 if role == "ping" else 0x20, data=bytearray(8), is_extended_id=False)
+    msg = can.Message(
+        arbitration_id=0x10 if role == "ping" else 0x20, data=bytearray(8), is_extended_id=False
+    )
     try:
         if role == "pong":
             for _ in range(n):
@@ -79,7 +86,10 @@ def _peer(role: str, url: str, n: int, cpu: int | None) -> None:
                 bus.recv(5)
                 rtt[i] = (time.perf_counter_ns() - t) / 1e3
             print(f"round trip (us) over {n}: {_pct(rtt)}")
-            print("RTT_JSON " + json.dumps({"p50": float(np.percentile(rtt, 50)), "p99": float(np.percentile(rtt, 99))}))
+            print(
+                "RTT_JSON "
+                + json.dumps({"p50": float(np.percentile(rtt, 50)), "p99": float(np.percentile(rtt, 99))})
+            )
     finally:
         bus.shutdown()
 
@@ -90,7 +100,7 @@ def probe_rtt(cpus: list[int | None], n: int) -> dict:
         hub, url = _start_hub(Path(tmp))
         if cpus[0] is not None:
             os.sched_setaffinity(hub.pid, {cpus[0]})
-        me = [sys.executable, "-m", "tools.rt_probe", "_peer"]
+        me = [sys.executable, "-m", "tools.studies.rt_probe", "_peer"]
         pong = subprocess.Popen(me + ["pong", url, str(n), str(cpus[2])])
         ping = subprocess.run(me + ["ping", url, str(n), str(cpus[1])], capture_output=True, text=True)
         print(ping.stdout.split("RTT_JSON")[0].strip())
@@ -111,10 +121,29 @@ def probe_profile(duration: float) -> None:
 
     out = Path(tempfile.mkdtemp(prefix="hmw-profile-"))
     hub, url = _start_hub(out, "--rt")
-    plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--mode", "realtime", "--duration",
-                              str(duration), "--out", str(out), "--can-interface", "remote", "--can-channel", url,
-                              "--ready-file", str(out / "plant.ready"),
-                              "--start-file", str(out / "start.json")], stdout=subprocess.DEVNULL)
+    plant = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "plant",
+            "--mode",
+            "realtime",
+            "--duration",
+            str(duration),
+            "--out",
+            str(out),
+            "--can-interface",
+            "remote",
+            "--can-channel",
+            url,
+            "--ready-file",
+            str(out / "plant.ready"),
+            "--start-file",
+            str(out / "start.json"),
+        ],
+        stdout=subprocess.DEVNULL,
+    )
     node = FswNode(FswSettings(mode="realtime", out=out, duration_s=duration, can_interface="remote",
                                can_channel=url, realtime_priority=80, cpus=[max(os.sched_getaffinity(0))],
                                ready_file=out / "fsw.ready", start_file=out / "start.json"))
@@ -132,8 +161,10 @@ def probe_profile(duration: float) -> None:
         g.run = timed(g.name, g.run)
     node.drain = timed("drain", node.drain)
     poll = fa.poll
-    for m in (fa, rn):           # the FSW's sample wait and the runtime's drain
-        m.poll = lambda bus, timeout: timed("receive (no wait)" if timeout == 0 else "receive (waiting)", poll)(bus, timeout)
+    for m in (fa, rn):  # the FSW's sample wait and the runtime's drain
+        m.poll = lambda bus, timeout: timed(
+            "receive (no wait)" if timeout == 0 else "receive (waiting)", poll
+        )(bus, timeout)
 
     def start():
         while not ((out / "plant.ready").exists() and (out / "fsw.ready").exists()):
@@ -154,7 +185,7 @@ def probe_profile(duration: float) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.rt_probe", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tools.studies.rt_probe", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="probe", required=True)
     lp = sub.add_parser("loop")

@@ -10,7 +10,7 @@ percentile off a histogram.
 
 ``vs_cyclictest`` is `hmw bench`'s rows realtime_misses_vs_cyclictest and
 realtime_lateness_vs_cyclictest: realtime flights and cyclictest interleaved;
-`python -m tools.cyclictest [--duration 60] [--rounds 3]` prints those two rows alone.
+`python -m tools.studies.cyclictest [--duration 60] [--rounds 3]` prints those two rows alone.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.bench_rows import row
+from tools.studies.bench_rows import row
 
 HIST_MAX_US = 10_000
 INSTALL = "cyclictest is not installed (Debian: apt-get install rt-tests, as root)"
@@ -106,7 +106,7 @@ def measure(threads: list[tuple[int, int]], period_us: int, duration_s: float) -
 
 
 def vs_cyclictest(duration_s: float, rounds: int, work: Path) -> list[dict]:
-    """The realtime flight against cyclictest (tools.cyclictest) on the same CPUs, at the same
+    """The realtime flight against cyclictest (tools.studies.cyclictest) on the same CPUs, at the same
     SCHED_FIFO priorities and period, interleaved: `rounds` flights of duration_s / rounds,
     each followed by cyclictest as long, one thread per node (the FSW's CPU and priority,
     the plant's). Misses: the FSW's deadline misses against cyclictest's wake-ups later
@@ -124,7 +124,9 @@ def vs_cyclictest(duration_s: float, rounds: int, work: Path) -> list[dict]:
     d = duration_s / rounds
     late, comp, misses, ticks, plant_misses, plant_p99, hists, loads = [], [], 0, 0, 0, [], [], []
     for r in range(rounds):
-        s = Flight(FlightSpec(out=work / f"vs-cyclictest-{r}", mode="realtime", duration_s=d, quiet=True)).fly()
+        s = Flight(
+            FlightSpec(out=work / f"vs-cyclictest-{r}", mode="realtime", duration_s=d, quiet=True)
+        ).fly()
         fsw = read_table(log_path(work / f"vs-cyclictest-{r}", "fsw"))
         late.append(fsw.column("wake_lateness_us").to_numpy())
         comp.append(fsw.column("tick_compute_us").to_numpy())
@@ -138,7 +140,10 @@ def vs_cyclictest(duration_s: float, rounds: int, work: Path) -> list[dict]:
         try:
             hists.append(measure(threads, round(1e6 / s["rate_hz"]), d))
         except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
-            return [row(n, u, None, ref, None, f"cyclictest failed: {exc}") for n, u in zip(names, ("ticks", "us"))]
+            return [
+                row(n, u, None, ref, None, f"cyclictest failed: {exc}")
+                for n, u in zip(names, ("ticks", "us"))
+            ]
         loads.append(os.getloadavg()[0])
     late, comp = (np.concatenate(a) for a in (late, comp))
     late, comp = late[np.isfinite(late)], comp[np.isfinite(comp)]
@@ -148,24 +153,43 @@ def vs_cyclictest(duration_s: float, rounds: int, work: Path) -> list[dict]:
     p_c99 = float(np.median(plant_p99))
     fsw_late = fsw_h.later_than(period_us - c99)
     lat999 = float(np.percentile(late, 99.9))
-    common = (f"{rounds} x ({d:g} s flight, {d:g} s cyclictest) interleaved; FSW on CPU {fsw_h.cpu} "
-              f"SCHED_FIFO {fsw_h.priority} ({sched['policy']}), plant on CPU {plant_h.cpu} at {plant_h.priority}; "
-              f"load {min(loads):.1f}-{max(loads):.1f}")
-    return [row(names[0], "ticks", float(misses), f"{ref}: wake-ups later than period - tick p99", float(fsw_late),
-                 f"FSW {misses} misses in {ticks} ticks, tick compute p99 {c99:.0f} us: cyclictest {fsw_late} of "
-                 f"{fsw_h.total} wake-ups later than {period_us - c99:.0f} us; plant {plant_misses} misses, "
-                 f"cyclictest on its CPU {plant_h.later_than(period_us - p_c99)} of {plant_h.total} later than "
-                 f"{period_us - p_c99:.0f} us; {common}"),
-            row(names[1], "us", lat999, f"{ref}: wake-up latency p99.9", fsw_h.percentile(99.9),
-                 f"FSW lateness p50 {np.percentile(late, 50):.1f}, p99 {np.percentile(late, 99):.1f}, max "
-                 f"{late.max():.0f} us; cyclictest p50 {fsw_h.percentile(50):g}, p99 {fsw_h.percentile(99):g}, max "
-                 f"{fsw_h.max_us} us (1 us bins); {common}")]
+    common = (
+        f"{rounds} x ({d:g} s flight, {d:g} s cyclictest) interleaved; FSW on CPU {fsw_h.cpu} "
+        f"SCHED_FIFO {fsw_h.priority} ({sched['policy']}), plant on CPU {plant_h.cpu} at {plant_h.priority}; "
+        f"load {min(loads):.1f}-{max(loads):.1f}"
+    )
+    return [
+        row(
+            names[0],
+            "ticks",
+            float(misses),
+            f"{ref}: wake-ups later than period - tick p99",
+            float(fsw_late),
+            f"FSW {misses} misses in {ticks} ticks, tick compute p99 {c99:.0f} us: cyclictest {fsw_late} of "
+            f"{fsw_h.total} wake-ups later than {period_us - c99:.0f} us; plant {plant_misses} misses, "
+            f"cyclictest on its CPU {plant_h.later_than(period_us - p_c99)} of {plant_h.total} later than "
+            f"{period_us - p_c99:.0f} us; {common}",
+        ),
+        row(
+            names[1],
+            "us",
+            lat999,
+            f"{ref}: wake-up latency p99.9",
+            fsw_h.percentile(99.9),
+            f"FSW lateness p50 {np.percentile(late, 50):.1f}, p99 {np.percentile(late, 99):.1f}, max "
+            f"{late.max():.0f} us; cyclictest p50 {fsw_h.percentile(50):g}, p99 {fsw_h.percentile(99):g}, "
+            "max "
+            f"{fsw_h.max_us} us (1 us bins); {common}",
+        ),
+    ]
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.cyclictest",
+    p = argparse.ArgumentParser(prog="python -m tools.studies.cyclictest",
                                 description="hmw bench's two rows of the realtime flight against cyclictest")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds of flight (and of cyclictest) in all")
+    p.add_argument(
+        "--duration", type=float, default=60.0, help="seconds of flight (and of cyclictest) in all"
+    )
     p.add_argument("--rounds", type=int, default=3, help="flights, each followed by cyclictest as long")
     a = p.parse_args(argv)
     for r in vs_cyclictest(a.duration, a.rounds, Path(tempfile.mkdtemp(prefix="hmw-vs-cyclictest-"))):

@@ -41,14 +41,28 @@ import numpy as np
 
 from flightsw import schema as fsw_app
 from flightsw.onboard_model import onboard_terms
-from link.runtime.ring import Ring, ring_name
 from link.model.vehicle import load_vehicle, vehicle_record
+from link.runtime.ring import Ring, ring_name
 from plant_sim import schema as plant_app
-from plant_sim.dynamics import (A_DELTA, A_DALPHA, A_DOMEGA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1,
-                                ICHI2, IDELTA, IOMEGA, ITHETA, IV)
+from plant_sim.dynamics import (
+    A_DALPHA,
+    A_DELTA,
+    A_DOMEGA,
+    A_FSX,
+    A_FSY,
+    A_MSD,
+    A_MSG,
+    IALPHA,
+    ICHI1,
+    ICHI2,
+    IDELTA,
+    IOMEGA,
+    ITHETA,
+    IV,
+)
 
 APPLICATION_ID = "hmw_flight"
-FLUSH_S = 0.2                 # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
+FLUSH_S = 0.2  # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
 RELEASE_S = 5.0               # at most this often, after chunks were sent: glibc's free heap pages returned
 CHUNK_POINTS = 30_000         # saving: points per chunk of each entity (30 s at 1 kHz, 300 s decimated)
 DECIMATE = 10                 # ticks per point of the entities not in FULL_RATE
@@ -103,15 +117,31 @@ JOINED_SERIES = ("error/alpha_deg", "d_alpha/true_rad_s", "d_omega/true_rad_s2")
 BLUE, GREEN, ORANGE, RED, GREY, PURPLE = ((31, 119, 180), (44, 160, 44), (255, 127, 14), (214, 39, 40),
                                           (127, 127, 127), (148, 103, 189))
 SERIES_COLORS = {
-    "alpha/measured_deg": BLUE, "alpha/reference_deg": GREY, "alpha/truth_deg": GREEN,
-    "alpha/sensor_raw_deg": ORANGE, "alpha/sensor_sent_deg": RED,
-    "elevator/command_deg": BLUE, "elevator/position_deg": GREEN,
-    "d_alpha/estimate_rad_s": BLUE, "d_alpha/true_rad_s": GREEN, "disturbance/d_alpha_injected_rad_s": GREY,
-    "d_omega/estimate_rad_s2": BLUE, "d_omega/true_rad_s2": GREEN, "disturbance/d_omega_injected_rad_s2": GREY,
-    "wings/chi_command": GREY, "wings/chi_left": BLUE, "wings/chi_right": ORANGE,
-    "forces/F_Sx_N": BLUE, "forces/F_Sy_N": ORANGE, "moments/M_SG_Nm": BLUE, "moments/M_SD_Nm": ORANGE,
-    "timing/wake_lateness_us": BLUE, "timing/tick_compute_us": ORANGE, "timing/sensor_to_actuator_us": PURPLE,
-    "law/elevator_effectiveness": BLUE, "law/planner_on": ORANGE,
+    "alpha/measured_deg": BLUE,
+    "alpha/reference_deg": GREY,
+    "alpha/truth_deg": GREEN,
+    "alpha/sensor_raw_deg": ORANGE,
+    "alpha/sensor_sent_deg": RED,
+    "elevator/command_deg": BLUE,
+    "elevator/position_deg": GREEN,
+    "d_alpha/estimate_rad_s": BLUE,
+    "d_alpha/true_rad_s": GREEN,
+    "disturbance/d_alpha_injected_rad_s": GREY,
+    "d_omega/estimate_rad_s2": BLUE,
+    "d_omega/true_rad_s2": GREEN,
+    "disturbance/d_omega_injected_rad_s2": GREY,
+    "wings/chi_command": GREY,
+    "wings/chi_left": BLUE,
+    "wings/chi_right": ORANGE,
+    "forces/F_Sx_N": BLUE,
+    "forces/F_Sy_N": ORANGE,
+    "moments/M_SG_Nm": BLUE,
+    "moments/M_SD_Nm": ORANGE,
+    "timing/wake_lateness_us": BLUE,
+    "timing/tick_compute_us": ORANGE,
+    "timing/sensor_to_actuator_us": PURPLE,
+    "law/elevator_effectiveness": BLUE,
+    "law/planner_on": ORANGE,
 }
 
 
@@ -126,13 +156,19 @@ def blueprint():
             ts("elevator (Fig. 5)", "elevator"),
             ts("d_alpha against its estimate (Fig. 6)", "d_alpha"),
             ts("d_omega against its estimate (Fig. 7)", "d_omega"),
-            rrb.TimeSeriesView(name="chi of each wing (0 stowed, 1 spread)", contents=["+ /wings/**"],
-                               axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))),    # a constant chi is no 0.9999..1 zoom
+            rrb.TimeSeriesView(
+                name="chi of each wing (0 stowed, 1 spread)",
+                contents=["+ /wings/**"],
+                axis_y=rrb.ScalarAxis(range=(-0.05, 1.05)),
+            ),  # a constant chi is no 0.9999..1 zoom
             ts("moving-wing forces F_Sx, F_Sy (N)", "forces"),
             ts("moving-wing moments M_SG, M_SD (N m)", "moments"),
             ts("timing", "timing"),
-            rrb.TimeSeriesView(name="flight law: elevator effectiveness estimate (F9), planner on (F10)",
-                               contents=["+ /law/**"], axis_y=rrb.ScalarAxis(range=(-0.05, 1.7))),
+            rrb.TimeSeriesView(
+                name="flight law: elevator effectiveness estimate (F9), planner on (F10)",
+                contents=["+ /law/**"],
+                axis_y=rrb.ScalarAxis(range=(-0.05, 1.7)),
+            ),
         ),
         rrb.TimePanel(state="collapsed"),
         collapse_panels=False,
@@ -188,17 +224,24 @@ class Recorder:
         if mode == "save":
             self.rec.save(out / "flight.rrd", default_blueprint=bp)
         elif mode == "spawn":        # the venv's viewer on 127.0.0.1, and the file as with save
-            from tools.viewer import spawn_viewer
+            from tools.system.viewer import spawn_viewer
 
             pid, viewer_url = spawn_viewer(out / "viewer.log")
             (out / "viewer.json").write_text(json.dumps({"pid": pid, "url": viewer_url}))
-            print(f"hmw record: streaming to the viewer at {viewer_url} (pid {pid}) and to {out / 'flight.rrd'}",
-                  flush=True)
-            self.rec.set_sinks(rr.GrpcSink(viewer_url), rr.FileSink(str(out / "flight.rrd")), default_blueprint=bp)
+            print(
+                f"hmw record: streaming to the viewer at {viewer_url} (pid {pid}) and to "
+                f"{out / 'flight.rrd'}",
+                flush=True,
+            )
+            self.rec.set_sinks(
+                rr.GrpcSink(viewer_url), rr.FileSink(str(out / "flight.rrd")), default_blueprint=bp
+            )
         elif mode == "connect":
             self.rec.connect_grpc(url, default_blueprint=bp)
-        for entity, color in SERIES_COLORS.items():      # static: each line's colour and legend name
-            self.rec.log(entity, rr.SeriesLines(colors=[color], names=[entity.rsplit("/", 1)[1]]), static=True)
+        for entity, color in SERIES_COLORS.items():  # static: each line's colour and legend name
+            self.rec.log(
+                entity, rr.SeriesLines(colors=[color], names=[entity.rsplit("/", 1)[1]]), static=True
+            )
         self.rings: dict[str, Ring | None] = {"fsw": None, "plant": None}
         self.sent = {"fsw": 0, "plant": 0, "joined": 0}
         self.lost = {"fsw": 0, "plant": 0}      # rows the rings overwrote before they were sent
@@ -294,7 +337,9 @@ class Recorder:
             x = row[_X:_X + 8]
             dx = row[plant_app.TR_DX:plant_app.TR_DX + 8]
             delta = row[_AUX + A_DELTA]
-            f_a, f_w, g1 = onboard_terms(self.veh, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta, x[ICHI1], x[ICHI2])
+            f_a, f_w, g1 = onboard_terms(
+                self.veh, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta, x[ICHI1], x[ICHI2]
+            )
             da[i] = dx[IALPHA] - x[IOMEGA] - f_a
             dw[i] = dx[IOMEGA] - g1 * delta - f_w
         return da, dw
@@ -342,7 +387,7 @@ def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
         signal.signal(sig, lambda *_: setattr(rec, "stop_requested", True))
     if ready_file is not None:
         ready_file.write_text("{}")
-    back_to_base_nice()                  # started before others (the first tick waits for it); now in the background
+    back_to_base_nice()  # started before others (the first tick waits for it); now in the background
     rec.run()
     print(f"hmw record: {rec.sent['fsw']} FSW rows, {rec.sent['plant']} plant rows"
           + (f", {rec.lost} rows the rings overwrote first" if any(rec.lost.values()) else "")

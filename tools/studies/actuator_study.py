@@ -1,4 +1,4 @@
-"""The actuator monitor's figures in docs/reliability.md (`python -m tools.actuator_study`):
+"""The actuator monitor's figures in docs/reliability.md (`python -m tools.studies.actuator_study`):
 detection latency of a jammed and of a runaway elevator at several instants, and the
 largest residual (measured elevator - the law's onboard servo model) of clean flights
 over the scenarios and the corners of the campaign's servo spread, each a lockstep
@@ -39,7 +39,7 @@ def fly(args: list[str], duration_s: float, out: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.actuator_study", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tools.studies.actuator_study", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--jobs", type=int, default=3, help="flights at once (default: 3)")
     p.add_argument("--duration", type=float, default=10.0, help="clean flights' seconds (default: 10)")

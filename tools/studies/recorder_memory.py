@@ -1,7 +1,7 @@
 """Where the recorder's memory goes, measured in one process (no flight):
 
-    python -m tools.recorder_memory footer [--rounds 1500] [--points 10]
-    python -m tools.recorder_memory feed [--from DIR] [--minutes 5] [--speed 10] [--no-release]
+    python -m tools.studies.recorder_memory footer [--rounds 1500] [--points 10]
+    python -m tools.studies.recorder_memory feed [--from DIR] [--minutes 5] [--speed 10] [--no-release]
 
 ``footer``: sends ``rounds`` chunks of ``points`` points for each of the recorder's 33
 entities (its timelines) to a file sink, with rerun's default footer and without
@@ -9,7 +9,7 @@ entities (its timelines) to a file sink, with rerun's default footer and without
 chunk after the first 100 rounds: the index entry the file sink keeps per chunk until the
 file is closed.
 
-``feed``: the recorder (tools.recorder.Recorder, saving) reading two rings of this process
+``feed``: the recorder (tools.system.recorder.Recorder, saving) reading two rings of this process
 that are filled at ``speed`` times real time (1 kHz rows, one step per FLUSH_S), as its
 loop does in a flight, with the rows of a flown flight (--from DIR, repeated) or synthetic
 ones (slow sines), with or without giving glibc's free heap pages back after sending
@@ -65,7 +65,7 @@ def footer_cost(path: Path, footer: bool, rounds: int, points: int) -> dict:
     """In this process: the resident memory per chunk sent to a file sink at ``path``."""
     import rerun as rr
 
-    from tools.recorder import APPLICATION_ID, FSW_SERIES, JOINED_SERIES, PLANT_SERIES
+    from tools.system.recorder import APPLICATION_ID, FSW_SERIES, JOINED_SERIES, PLANT_SERIES
 
     rec = rr.RecordingStream(APPLICATION_ID, recording_id="footer-cost")
     rec.save(path, write_footer=footer)
@@ -99,12 +99,22 @@ def synthetic_rows(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wave = np.sin(0.7 * t)
     f = np.zeros((len(k), fsw_app.N_FSW))
     f[:, fsw_app.F_TICK], f[:, fsw_app.F_T], f[:, fsw_app.F_WALL] = k, t, 1.8e9 + t / 3.0
-    f[:, fsw_app.F_ALPHA], f[:, fsw_app.F_ALPHA_REF] = 0.09 + 0.01 * wave, 0.09 + 0.01 * np.sin(0.7 * t - 0.01)
-    f[:, fsw_app.F_DELTA_CMD], f[:, fsw_app.F_COMPUTE] = 0.1 + 0.02 * wave, 150.0 + 40.0 * np.sin(3.1 * t) ** 2
+    f[:, fsw_app.F_ALPHA], f[:, fsw_app.F_ALPHA_REF] = (
+        0.09 + 0.01 * wave,
+        0.09 + 0.01 * np.sin(0.7 * t - 0.01),
+    )
+    f[:, fsw_app.F_DELTA_CMD], f[:, fsw_app.F_COMPUTE] = (
+        0.1 + 0.02 * wave,
+        150.0 + 40.0 * np.sin(3.1 * t) ** 2,
+    )
     p = np.zeros((len(k), plant_app.N_TRUTH))
     p[:, plant_app.TR_T] = t
     x = plant_app.TR_X
-    p[:, x + IV], p[:, x + IALPHA], p[:, x + ITHETA] = 2400.0 - 0.01 * t, 0.09 + 0.01 * wave, 0.09 + 0.01 * wave
+    p[:, x + IV], p[:, x + IALPHA], p[:, x + ITHETA] = (
+        2400.0 - 0.01 * t,
+        0.09 + 0.01 * wave,
+        0.09 + 0.01 * wave,
+    )
     p[:, x + IOMEGA], p[:, x + ICHI1], p[:, x + ICHI2] = 0.007 * np.cos(0.7 * t), 0.5, 0.5
     p[:, plant_app.TR_DX:plant_app.TR_DX + 8] = 1e-3 * wave[:, None]
     return f, p
@@ -120,12 +130,17 @@ def node_rings(out: Path, capacity: int):
     from link.runtime.ring import Ring, ring_name
     from plant_sim import schema as plant_app
 
-    fsw = Ring.create(ring_name(out, "fsw"), capacity, fsw_app.N_FSW, fsw_app.FSW_CHANNELS, tick_column=fsw_app.F_TICK)
+    fsw = Ring.create(
+        ring_name(out, "fsw"), capacity, fsw_app.N_FSW, fsw_app.FSW_CHANNELS, tick_column=fsw_app.F_TICK
+    )
     plant = Ring.create(ring_name(out, "plant"), capacity, plant_app.N_TRUTH, plant_app.TRUTH_CHANNELS)
     try:
         yield fsw, plant
     finally:
-        for ring in (fsw, plant):     # the recorder's attach in this process took the blocks off the tracker's list
+        for ring in (
+            fsw,
+            plant,
+        ):  # the recorder's attach in this process took the blocks off the tracker's list
             resource_tracker.register(ring._shm._name, "shared_memory")
             ring.close()
 
@@ -173,11 +188,11 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
     a flown flight's rows (``flight``) or synthetic ones."""
     from link.runtime.logstream import ring_capacity
     from link.runtime.rt import release_free_heap, return_large_allocations
-    from tools import recorder
+    from tools.system import recorder
 
     rows = _flight_rows(flight) if flight is not None else synthetic_rows
     with node_rings(out, ring_capacity(1000.0, 10**9)) as rings:
-        return_large_allocations()              # as tools.recorder.main
+        return_large_allocations()              # as tools.system.recorder.main
         rec = recorder.Recorder(out, "save")
         step = int(round(speed * 1000.0 * recorder.FLUSH_S))
         n, samples = 0, []
@@ -188,14 +203,19 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
             n += step
             rec.flush()
             now = time.monotonic()
-            if release and rec.chunks != released and now - t_release >= recorder.RELEASE_S:  # as Recorder.run
+            if (
+                release and rec.chunks != released and now - t_release >= recorder.RELEASE_S
+            ):  # as Recorder.run
                 release_free_heap()
                 released, t_release = rec.chunks, now
             if now >= next_sample:
                 samples.append((n / 1000.0, _rss_mb(), *_heap_mb()))
                 next_sample += 5.0
             if now >= next_print:
-                print(f"feed: {(now - t0) / 60:4.1f} min wall, {n / 1000:7.0f} sim s, {samples[-1][1]:.1f} MB", flush=True)
+                print(
+                    f"feed: {(now - t0) / 60:4.1f} min wall, {n / 1000:7.0f} sim s, {samples[-1][1]:.1f} MB",
+                    flush=True,
+                )
                 next_print += 30.0
             time.sleep(max(0.0, recorder.FLUSH_S - (time.monotonic() - now)))
         finish(rec, rings)
@@ -203,14 +223,21 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
     late = s[:, 0] >= WARM_UP_SIM_S
     slope = float(np.polyfit(s[late, 0] / 3600.0, s[late, 1], 1)[0]) if np.count_nonzero(late) >= 3 else None
     first = s[late][0] if late.any() else s[0]
-    return {"release": release, "speed": speed, "sim_s": n / 1000.0, "chunks": rec.chunks,
-            "rss_after_warm_up_mb": float(first[1]), "rss_end_mb": float(s[-1, 1]),
-            "heap_used_mb": (float(first[2]), float(s[-1, 2])), "heap_free_mb": (float(first[3]), float(s[-1, 3])),
-            "growth_mb_per_sim_h": slope}
+    return {
+        "release": release,
+        "speed": speed,
+        "sim_s": n / 1000.0,
+        "chunks": rec.chunks,
+        "rss_after_warm_up_mb": float(first[1]),
+        "rss_end_mb": float(s[-1, 1]),
+        "heap_used_mb": (float(first[2]), float(s[-1, 2])),
+        "heap_free_mb": (float(first[3]), float(s[-1, 3])),
+        "growth_mb_per_sim_h": slope,
+    }
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.recorder_memory", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tools.studies.recorder_memory", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="what", required=True)
     f = sub.add_parser("footer", help="resident memory per chunk, with and without the .rrd footer")
@@ -229,19 +256,26 @@ def main(argv=None) -> int:
 
     if a.what == "footer":
         if a.rounds <= WARM_UP_ROUNDS or a.points < 1:
-            print(f"recorder_memory: --rounds must be above {WARM_UP_ROUNDS} and --points at least 1", file=sys.stderr)
+            print(
+                f"recorder_memory: --rounds must be above {WARM_UP_ROUNDS} and --points at least 1",
+                file=sys.stderr,
+            )
             return 2
         if a.one:
             with tempfile.TemporaryDirectory() as tmp:
                 print(json.dumps(footer_cost(Path(tmp) / "cost.rrd", a.one == "footer", a.rounds, a.points)))
             return 0
         for one in ("footer", "no-footer"):      # each in a fresh process: nothing carried over
-            r = subprocess.run([sys.executable, "-m", "tools.recorder_memory", "footer", "--one", one,
+            r = subprocess.run([sys.executable, "-m", "tools.studies.recorder_memory", "footer", "--one", one,
                                 "--rounds", str(a.rounds), "--points", str(a.points)],
                                capture_output=True, text=True, check=True)
             row = json.loads(r.stdout.strip().splitlines()[-1])
-            print(f"{'with footer' if row['footer'] else 'no footer':<12} {row['chunks']:>7} chunks of {a.points} points: "
-                  f"{row['rss_before_mb']:.1f} -> {row['rss_after_mb']:.1f} MB, {row['bytes_per_chunk']:.0f} bytes per chunk")
+            print(
+                f"{'with footer' if row['footer'] else 'no footer':<12} {row['chunks']:>7} chunks of "
+                f"{a.points} points: "
+                f"{row['rss_before_mb']:.1f} -> {row['rss_after_mb']:.1f} MB, {row['bytes_per_chunk']:.0f} "
+                "bytes per chunk"
+            )
         return 0
     if not (a.minutes > 0 and 0 < a.speed <= 50):
         print("recorder_memory: --minutes must be positive and --speed in (0, 50]", file=sys.stderr)
@@ -256,11 +290,16 @@ def main(argv=None) -> int:
             print(f"recorder_memory: --from: {e}", file=sys.stderr)
             return 2
     growth = r["growth_mb_per_sim_h"]
-    print(f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x): {r['sim_s']:.0f} sim s, "
-          f"{r['chunks']} chunks; {f'after {WARM_UP_SIM_S:g} sim s' if growth is not None else 'from the start'}: RSS {r['rss_after_warm_up_mb']:.1f} -> "
-          f"{r['rss_end_mb']:.1f} MB, glibc heap in use {r['heap_used_mb'][0]:.1f} -> {r['heap_used_mb'][1]:.1f} MB, "
-          f"free {r['heap_free_mb'][0]:.1f} -> {r['heap_free_mb'][1]:.1f} MB; growth "
-          + ("-" if growth is None else f"{growth:+.2f} MB per simulated hour"))
+    print(
+        f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x): {r['sim_s']:.0f} sim s, "
+        f"{r['chunks']} chunks; "
+        f"{f'after {WARM_UP_SIM_S:g} sim s' if growth is not None else 'from the start'}: "
+        f"RSS {r['rss_after_warm_up_mb']:.1f} -> "
+        f"{r['rss_end_mb']:.1f} MB, glibc heap in use {r['heap_used_mb'][0]:.1f} -> "
+        f"{r['heap_used_mb'][1]:.1f} MB, "
+        f"free {r['heap_free_mb'][0]:.1f} -> {r['heap_free_mb'][1]:.1f} MB; growth "
+        + ("-" if growth is None else f"{growth:+.2f} MB per simulated hour")
+    )
     return 0
 
 

@@ -1,4 +1,4 @@
-"""What every `hmw bench` row is made of (tools.bench and the benchmarks it calls build
+"""What every `hmw bench` row is made of (tools.studies.bench and the benchmarks it calls build
 theirs with these; a module of its own, so a benchmark never imports the bench)."""
 
 from __future__ import annotations
@@ -38,4 +38,5 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{platform.system()} {platform.release()}, {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}"
+    system = f"{platform.system()} {platform.release()}"
+    return f"{system}, {os.cpu_count()} CPUs ({cpu}), Python {platform.python_version()}"

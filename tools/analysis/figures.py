@@ -93,7 +93,12 @@ _YLABEL = {"alpha": "alpha (deg)", "error": "alpha - alpha_ref (deg)", "elevator
 
 def _forces_figure(fig, runs, logs, scenario):
     axes = fig.subplots(2, 2, sharex=True)
-    channels = ((cl.L_FSX, "F_Sx (N)"), (cl.L_FSY, "F_Sy (N)"), (cl.L_MSG, "M_SG (N m)"), (cl.L_MSD, "M_SD (N m)"))
+    channels = (
+        (cl.L_FSX, "F_Sx (N)"),
+        (cl.L_FSY, "F_Sy (N)"),
+        (cl.L_MSG, "M_SG (N m)"),
+        (cl.L_MSD, "M_SD (N m)"),
+    )
     for ax, (ch, name) in zip(axes.flat, channels):
         colours = {}
         for run in runs:

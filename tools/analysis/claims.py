@@ -50,8 +50,10 @@ def claim_c1(s1: list[dict], s2: list[dict]) -> dict:
                 ratio = rms["backstepping"] / rms["fixed-time"] if rms["fixed-time"] > 0 else float("inf")
                 c_ratio = ratio >= C1_RATIO_MIN
                 c_tv = tv["fixed-time"] < tv["finite-time"]
-                part += (f", bs/ft={ratio:.3g} (>= {C1_RATIO_MIN}: {c_ratio}), tv ft={_fmt(tv['fixed-time'])} "
-                         f"< fin={_fmt(tv['finite-time'])} deg/s: {c_tv}")
+                part += (
+                    f", bs/ft={ratio:.3g} (>= {C1_RATIO_MIN}: {c_ratio}), tv ft={_fmt(tv['fixed-time'])} "
+                    f"< fin={_fmt(tv['finite-time'])} deg/s: {c_tv}"
+                )
                 good = good and c_ratio and c_tv
             ok = ok and good
             ev.append(part + f" -> {good}")

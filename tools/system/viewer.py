@@ -55,7 +55,8 @@ def has_display() -> bool:
 
 
 def web_url(web_port: int, grpc_port: int, renderer: str = "webgl") -> str:
-    return f"http://{HOST}:{web_port}/?url={quote(f'rerun+http://{HOST}:{grpc_port}/proxy', safe='')}&renderer={renderer}"
+    proxy = quote(f"rerun+http://{HOST}:{grpc_port}/proxy", safe="")
+    return f"http://{HOST}:{web_port}/?url={proxy}&renderer={renderer}"
 
 
 def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float) -> None:
@@ -77,10 +78,24 @@ def serve_web(rrd: Path, web_port: int = 0, grpc_port: int = 0, log=subprocess.D
     once its web server answers."""
     web_port = web_port or free_port()
     grpc_port = grpc_port or free_port()
-    proc = subprocess.Popen([rerun_exe(), "--serve-web", str(rrd), "--bind", HOST, "--web-viewer-port", str(web_port),
-                             "--port", str(grpc_port)], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env={**os.environ, "CI": os.environ.get("CI", "1")},
-                            preexec_fn=die_with_parent)
+    proc = subprocess.Popen(
+        [
+            rerun_exe(),
+            "--serve-web",
+            str(rrd),
+            "--bind",
+            HOST,
+            "--web-viewer-port",
+            str(web_port),
+            "--port",
+            str(grpc_port),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        env={**os.environ, "CI": os.environ.get("CI", "1")},
+        preexec_fn=die_with_parent,
+    )
     try:
         _wait_listening(web_port, proc, timeout_s)
         _wait_listening(grpc_port, proc, timeout_s)
@@ -98,7 +113,14 @@ HEADLESS_ENV = "HMW_VIEWER_HEADLESS"   # tests: `--rerun spawn` starts the gRPC 
 def viewer_command(port: int, headless: bool = False) -> list[str]:
     """The live viewer `hmw run --rerun spawn` starts: the venv's rerun (``rerun_exe``, not
     whatever is on PATH), its gRPC server on 127.0.0.1 only (rerun's own spawn binds 0.0.0.0)."""
-    return [rerun_exe(), "--serve-grpc" if headless else "--hide-welcome-screen", "--bind", HOST, "--port", str(port)]
+    return [
+        rerun_exe(),
+        "--serve-grpc" if headless else "--hide-welcome-screen",
+        "--bind",
+        HOST,
+        "--port",
+        str(port),
+    ]
 
 
 def spawn_viewer(log_path: Path, timeout_s: float = 30.0) -> tuple[int, str]:
@@ -123,7 +145,9 @@ def view(path: Path, web: bool, web_port: int = 0) -> int:
     rrd = recording_of(path)
     if not web:
         if not has_display():
-            raise HmwError(f"{NO_DISPLAY}: serve the web viewer with `hmw view {path} --web` and open the URL it prints")
+            raise HmwError(
+                f"{NO_DISPLAY}: serve the web viewer with `hmw view {path} --web` and open the URL it prints"
+            )
         rc = subprocess.call([rerun_exe(), str(rrd), "--bind", HOST])
         if rc != 0:
             print(f"hmw view: the Rerun viewer exited with {rc}; without a working display use "

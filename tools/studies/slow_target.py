@@ -1,6 +1,6 @@
 """The slow-target check: a realtime flight with the FSW confined to a fraction of one CPU.
 
-`python -m tools.slow_target [--fractions 1,0.5,0.25] [--duration 10] [--period-us 1000]
+`python -m tools.studies.slow_target [--fractions 1,0.5,0.25] [--duration 10] [--period-us 1000]
 [--spin-us US] [--rounds N] [--json FILE]` flies `hmw run --mode realtime` once per
 fraction and round, the FSW process (all its threads; not the hub, the plant or the
 FSW's helper processes) moved, before its first tick, into a cgroup whose real-time
@@ -112,7 +112,9 @@ def fly(fraction: float, duration_s: float, period_us: int, out: Path, root: Pat
     load0, steal0 = os.getloadavg()[0], _steal_ms()
     if fraction < 1.0:
         group = RtGroup(root, fraction, period_us)
-        watcher = threading.Thread(target=_confine_fsw_when_ready, args=(out, group, done, result), daemon=True)
+        watcher = threading.Thread(
+            target=_confine_fsw_when_ready, args=(out, group, done, result), daemon=True
+        )
         watcher.start()
     try:
         fsw = {"spin_us": spin_us} if spin_us is not None else {}
@@ -122,16 +124,29 @@ def fly(fraction: float, duration_s: float, period_us: int, out: Path, root: Pat
         if group is not None:
             group.remove()
     lat, comp = s["wake_lateness_us"], s["tick_compute_us"]
-    return {"fraction": fraction, "spin_us": spin_us, "rt_runtime_us": group.runtime_us if group else None,
-            "rt_period_us": period_us if group else None, "confined": "confined_pid" in result,
-            "error": result.get("error"), "completed": s["completed"], "ticks": s["ticks"],
-            "deadline_misses": s["deadline_misses"], "overruns": s["overruns"],
-            "plant_misses": s["plant_loop"]["deadline_misses"], "lateness_p999_us": lat.get("p999"),
-            "lateness_max_us": lat.get("max"), "compute_p50_us": comp.get("p50"), "compute_p99_us": comp.get("p99"),
-            "s2a_max_us": s["sensor_to_actuator_us"].get("max"), "sched": s["sched"]["policy"],
-            "rms_err_deg": s["metrics"].get("rms_err_deg"), "load": [round(load0, 2), round(os.getloadavg()[0], 2)],
-            "steal_ms": round(_steal_ms() - steal0, 1),
-            "out": str(out)}
+    return {
+        "fraction": fraction,
+        "spin_us": spin_us,
+        "rt_runtime_us": group.runtime_us if group else None,
+        "rt_period_us": period_us if group else None,
+        "confined": "confined_pid" in result,
+        "error": result.get("error"),
+        "completed": s["completed"],
+        "ticks": s["ticks"],
+        "deadline_misses": s["deadline_misses"],
+        "overruns": s["overruns"],
+        "plant_misses": s["plant_loop"]["deadline_misses"],
+        "lateness_p999_us": lat.get("p999"),
+        "lateness_max_us": lat.get("max"),
+        "compute_p50_us": comp.get("p50"),
+        "compute_p99_us": comp.get("p99"),
+        "s2a_max_us": s["sensor_to_actuator_us"].get("max"),
+        "sched": s["sched"]["policy"],
+        "rms_err_deg": s["metrics"].get("rms_err_deg"),
+        "load": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "steal_ms": round(_steal_ms() - steal0, 1),
+        "out": str(out),
+    }
 
 
 def study(fractions: list[float], duration_s: float, period_us: int, work: Path,
@@ -143,7 +158,12 @@ def study(fractions: list[float], duration_s: float, period_us: int, work: Path,
     if root is not None:
         for r in range(rounds):
             for f in fractions:
-                rows.append({"round": r, **fly(f, duration_s, period_us, work / f"r{r}-fraction-{f:g}", root, spin_us)})
+                rows.append(
+                    {
+                        "round": r,
+                        **fly(f, duration_s, period_us, work / f"r{r}-fraction-{f:g}", root, spin_us),
+                    }
+                )
     return {"method": method if root is not None else None, "why_not": None if root is not None else method,
             "duration_s": duration_s, "spin_us": spin_us, "rounds": rounds, "rows": rows,
             "misses_by_fraction": {f"{f:g}": sum(r["deadline_misses"] for r in rows if r["fraction"] == f)
@@ -156,32 +176,53 @@ def print_table(res: dict) -> None:
         return
     spin = "the FSW's default spin" if res["spin_us"] is None else f"FSW spin_us {res['spin_us']:g}"
     print(f"slow target, {res['duration_s']:g} s realtime flights, {spin}; {res['method']}")
-    print(f"{'CPU share':>9} {'runtime/period us':>17} {'misses':>7} {'overruns':>8} {'plant':>6} {'late p99.9':>10} "
-          f"{'late max':>9} {'compute p50/p99':>16} {'s2a max':>8} {'rms deg':>8} {'load':>10} {'steal ms':>8}")
+    print(
+        f"{'CPU share':>9} {'runtime/period us':>17} {'misses':>7} {'overruns':>8} {'plant':>6} "
+        f"{'late p99.9':>10} "
+        f"{'late max':>9} {'compute p50/p99':>16} {'s2a max':>8} {'rms deg':>8} {'load':>10} {'steal ms':>8}"
+    )
     for r in res["rows"]:
         rp = f"{r['rt_runtime_us']}/{r['rt_period_us']}" if r["rt_runtime_us"] else "unconfined"
-        print(f"{100 * r['fraction']:>8.0f}% {rp:>17} {r['deadline_misses']:>7} {r['overruns']:>8} {r['plant_misses']:>6} "
-              f"{r['lateness_p999_us']:>10} {r['lateness_max_us']:>9} "
-              f"{r['compute_p50_us']:>7}/{r['compute_p99_us']:<8} {r['s2a_max_us']:>8} {r['rms_err_deg']:>8.4f} "
-              f"{r['load'][0]:>4}-{r['load'][1]:<4} {r['steal_ms']:>8}" + ("" if r["confined"] or r["fraction"] >= 1 else "  NOT CONFINED"))
+        print(
+            f"{100 * r['fraction']:>8.0f}% {rp:>17} {r['deadline_misses']:>7} {r['overruns']:>8} "
+            f"{r['plant_misses']:>6} "
+            f"{r['lateness_p999_us']:>10} {r['lateness_max_us']:>9} "
+            f"{r['compute_p50_us']:>7}/{r['compute_p99_us']:<8} {r['s2a_max_us']:>8} "
+            f"{r['rms_err_deg']:>8.4f} "
+            f"{r['load'][0]:>4}-{r['load'][1]:<4} {r['steal_ms']:>8}"
+            + ("" if r["confined"] or r["fraction"] >= 1 else "  NOT CONFINED")
+        )
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.slow_target", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m tools.studies.slow_target",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--fractions", default="1,0.5,0.25", help="CPU shares to fly, comma list (1 = unconfined)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds of each flight")
     p.add_argument("--period-us", type=int, default=1000, help="the group's cpu.rt_period_us")
-    p.add_argument("--spin-us", type=float, default=None,
-                   help="the FSW's spin before each deadline (FswSettings.spin_us; default: its default, 300)")
+    p.add_argument(
+        "--spin-us",
+        type=float,
+        default=None,
+        help="the FSW's spin before each deadline (FswSettings.spin_us; default: its default, 300)",
+    )
     p.add_argument("--rounds", type=int, default=1, help="each fraction this many times, round after round")
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
     fractions = [float(x) for x in a.fractions.split(",") if x]
     if not fractions or any(not 0 < f <= 1 for f in fractions):
         p.error("--fractions: each in (0, 1]")
-    res = study(fractions, a.duration, a.period_us, Path(tempfile.mkdtemp(prefix="hmw-slow-target-")), a.spin_us,
-                a.rounds)
+    res = study(
+        fractions,
+        a.duration,
+        a.period_us,
+        Path(tempfile.mkdtemp(prefix="hmw-slow-target-")),
+        a.spin_us,
+        a.rounds,
+    )
     print_table(res)
     if a.json is not None:
         a.json.write_text(json.dumps(res, indent=1))

@@ -83,7 +83,7 @@ def _discrete_model(vehicle: VehicleData, spec, h: float):
 def bound_of(spec, vehicle: VehicleData | None = None, h: float = STEP_S, horizon_s: float = HORIZON_S,
              from_s: float = FROM_S, time_limit_s: float = TIME_LIMIT_S) -> dict:
     """The least max |alpha - alpha_ref| (deg) over from_s <= t <= horizon_s of one run
-    (a ``tools.offline.RunSpec``), the LP's status (0: solved; 1: HiGHS' time or iteration
+    (a ``tools.system.offline.RunSpec``), the LP's status (0: solved; 1: HiGHS' time or iteration
     limit, the bound then None) and the solver's wall time."""
     from scipy.linalg import toeplitz
     from scipy.optimize import linprog
@@ -108,7 +108,9 @@ def bound_of(spec, vehicle: VehicleData | None = None, h: float = STEP_S, horizo
         y = Ad @ y
     G = [toeplitz(pulse[:, c], np.zeros(n)) for c in range(3)]     # rows: samples 1..n
     ref = np.radians(5.0 + 5.0 * np.sin(t)) - math.radians(5.0)
-    travel = math.radians(spec.delta_limit_deg if spec.delta_limit_deg else math.degrees(vehicle.elevator_limit_rad))
+    travel = math.radians(
+        spec.delta_limit_deg if spec.delta_limit_deg else math.degrees(vehicle.elevator_limit_rad)
+    )
     rate = math.radians(spec.servo_rate_deg_s) if spec.servo_rate_deg_s else vehicle.elevator_rate_limit_rad_s
     late = np.where(t[1:] >= from_s - 1e-12)[0]
     ga, ca = G[0][late], free[1:, 0][late] - ref[1:][late]
@@ -142,7 +144,7 @@ def bound_campaign(n_runs: int, seed: int, table: dict, workers: int = 2, progre
 
     from tqdm import tqdm
 
-    from tools.campaign import draw
+    from tools.analysis.campaign import draw
 
     specs = [(i, draw(table, seed, i, "fixed-time", 10.0), time_limit_s) for i in range(n_runs)]
     rows = []
@@ -166,18 +168,24 @@ def gap_summary(rows: list[dict], flown: dict, easy_deg: float = 0.5, easy_flown
     fl = np.array([f for _, f, _ in pairs])
     bd = np.array([b for _, _, b in pairs])
     easy = [(i, f) for i, f, b in pairs if b < easy_deg]
-    return {"runs": len(pairs), "gap_p50_deg": float(np.percentile(gap, 50)),
-            "gap_p95_deg": float(np.percentile(gap, 95)), "flown_p95_deg": float(np.percentile(fl, 95)),
-            "bound_p95_deg": float(np.percentile(bd, 95)),
-            "easy_runs": len(easy), "easy_flown_below_share": (sum(f < easy_flown_deg for _, f in easy) / len(easy))
-            if easy else None,
-            "gap_tolerance_deg": gap_tolerance_deg,
-            "runs_over_gap": [i for i, f, b in sorted(pairs, key=lambda p: p[2] - p[1]) if f - b > gap_tolerance_deg]}
+    return {
+        "runs": len(pairs),
+        "gap_p50_deg": float(np.percentile(gap, 50)),
+        "gap_p95_deg": float(np.percentile(gap, 95)),
+        "flown_p95_deg": float(np.percentile(fl, 95)),
+        "bound_p95_deg": float(np.percentile(bd, 95)),
+        "easy_runs": len(easy),
+        "easy_flown_below_share": (sum(f < easy_flown_deg for _, f in easy) / len(easy)) if easy else None,
+        "gap_tolerance_deg": gap_tolerance_deg,
+        "runs_over_gap": [
+            i for i, f, b in sorted(pairs, key=lambda p: p[2] - p[1]) if f - b > gap_tolerance_deg
+        ],
+    }
 
 
 def _why(run: dict) -> str:
     """What a campaign run meets at engagement: the drivers of the tail (docs/results.md)."""
-    from tools.campaign import d_alpha_at_start
+    from tools.analysis.campaign import d_alpha_at_start
 
     return (f"d_alpha(0) {d_alpha_at_start(run):.2f} rad/s, moment {run['aero_moment']:+.0%}, "
             f"travel {run['delta_limit_deg']:.1f} deg, rate {run['servo_rate_deg_s']:.0f} deg/s")
@@ -197,37 +205,67 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
     solved = np.array([r["bound_deg"] for r in rows if r["bound_deg"] is not None], dtype=float)
     above = [r for r in rows if r["bound_deg"] is not None and r["bound_deg"] > tolerance_deg]
     gaps = gap_summary(rows, flown)
-    gap_of = lambda r: (flown[r["run"]] - r["bound_deg"]) if r["bound_deg"] is not None and flown.get(r["run"]) is not None else None  # noqa: E731
-    summary = {"schema": 2, "command": command, "runs": len(rows), "unsolved": sum(r["status"] != 0 for r in rows),
-               "unsolved_runs": [r["run"] for r in rows if r["status"] != 0],
-               "tolerance_deg": tolerance_deg, "above_tolerance": len(above),
-               "percentiles_deg": {q: float(np.percentile(solved, float(q[1:]))) for q in ("p50", "p90", "p95", "p99")}
-               if solved.size else {},
-               "gap": gaps,
-               "rows": [{**r, "flown_max_abs_err_deg": flown.get(r["run"]), "gap_deg": gap_of(r)} for r in rows]}
+    easy_share = gaps["easy_flown_below_share"]
+    def gap_of(r):
+        if r["bound_deg"] is None or flown.get(r["run"]) is None:
+            return None
+        return flown[r["run"]] - r["bound_deg"]
+
+    summary = {
+        "schema": 2,
+        "command": command,
+        "runs": len(rows),
+        "unsolved": sum(r["status"] != 0 for r in rows),
+        "unsolved_runs": [r["run"] for r in rows if r["status"] != 0],
+        "tolerance_deg": tolerance_deg,
+        "above_tolerance": len(above),
+        "percentiles_deg": {
+            q: float(np.percentile(solved, float(q[1:]))) for q in ("p50", "p90", "p95", "p99")
+        }
+        if solved.size
+        else {},
+        "gap": gaps,
+        "rows": [{**r, "flown_max_abs_err_deg": flown.get(r["run"]), "gap_deg": gap_of(r)} for r in rows],
+    }
     (out / "bound.json").write_text(json.dumps(summary, indent=1))
     fmt = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
-    lines = [f"# What the physics allows: {len(rows)} campaign runs", "", f"Command: `{command}`", "",
-             f"- runs whose bound is above {tolerance_deg:g} deg: **{len(above)}** of {len(rows)} "
-             f"(a p95 <= {tolerance_deg:g} deg needs at most {int(0.05 * len(rows))})",
-             f"- LPs not solved (HiGHS' time limit or status): {summary['unsolved']}"
-             + (f" (runs {', '.join(map(str, summary['unsolved_runs']))})" if summary["unsolved_runs"] else ""), "",
-             "| bound (deg) | p50 | p90 | p95 | p99 |", "|---|---|---|---|---|",
-             "| least max abs(error), t >= 1 s | " + " | ".join(fmt(summary["percentiles_deg"].get(q))
-                                                       for q in ("p50", "p90", "p95", "p99")) + " |", ""]
+    lines = [
+        f"# What the physics allows: {len(rows)} campaign runs",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"- runs whose bound is above {tolerance_deg:g} deg: **{len(above)}** of {len(rows)} "
+        f"(a p95 <= {tolerance_deg:g} deg needs at most {int(0.05 * len(rows))})",
+        f"- LPs not solved (HiGHS' time limit or status): {summary['unsolved']}"
+        + (f" (runs {', '.join(map(str, summary['unsolved_runs']))})" if summary["unsolved_runs"] else ""),
+        "",
+        "| bound (deg) | p50 | p90 | p95 | p99 |",
+        "|---|---|---|---|---|",
+        "| least max abs(error), t >= 1 s | "
+        + " | ".join(fmt(summary["percentiles_deg"].get(q)) for q in ("p50", "p90", "p95", "p99"))
+        + " |",
+        "",
+    ]
     if gaps:
-        lines += ["## The law against the bound (gap = flown - bound, per run)", "",
-                  "| figure | value | target (issue 22) |", "|---|---|---|",
-                  f"| gap p50 (deg) | {gaps['gap_p50_deg']:.3g} | |",
-                  f"| gap p95 (deg) | {gaps['gap_p95_deg']:.3g} | <= {GAP_TOLERANCE_DEG:g} |",
-                  f"| flown p95 / bound p95 (deg) | {gaps['flown_p95_deg']:.3g} / {gaps['bound_p95_deg']:.3g} | "
-                  f"flown <= bound + {GAP_TOLERANCE_DEG:g} |",
-                  f"| runs the bound allows below 0.5 deg flown below 0.75 deg | "
-                  f"{fmt(100 * gaps['easy_flown_below_share'] if gaps['easy_flown_below_share'] is not None else None)} % "
-                  f"of {gaps['easy_runs']} | >= 95 % |", "",
-                  f"Runs whose gap is above {GAP_TOLERANCE_DEG:g} deg ({len(gaps['runs_over_gap'])}), worst first, "
-                  "with what they meet at engagement:", "",
-                  "| run | bound (deg) | flown (deg) | gap (deg) | at engagement |", "|---|---|---|---|---|"]
+        lines += [
+            "## The law against the bound (gap = flown - bound, per run)",
+            "",
+            "| figure | value | target (issue 22) |",
+            "|---|---|---|",
+            f"| gap p50 (deg) | {gaps['gap_p50_deg']:.3g} | |",
+            f"| gap p95 (deg) | {gaps['gap_p95_deg']:.3g} | <= {GAP_TOLERANCE_DEG:g} |",
+            f"| flown p95 / bound p95 (deg) | {gaps['flown_p95_deg']:.3g} / {gaps['bound_p95_deg']:.3g} | "
+            f"flown <= bound + {GAP_TOLERANCE_DEG:g} |",
+            f"| runs the bound allows below 0.5 deg flown below 0.75 deg | "
+            f"{fmt(None if easy_share is None else 100 * easy_share)} % "
+            f"of {gaps['easy_runs']} | >= 95 % |",
+            "",
+            f"Runs whose gap is above {GAP_TOLERANCE_DEG:g} deg ({len(gaps['runs_over_gap'])}), worst first, "
+            "with what they meet at engagement:",
+            "",
+            "| run | bound (deg) | flown (deg) | gap (deg) | at engagement |",
+            "|---|---|---|---|---|",
+        ]
         by_run = {r["run"]: r for r in rows}
         lines += [f"| {i} | {fmt(by_run[i]['bound_deg'])} | {fmt(flown[i])} | {fmt(gap_of(by_run[i]))} | "
                   f"{_why(runs[i])} |" for i in gaps["runs_over_gap"]]
@@ -240,6 +278,8 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
         below = [r for r in rows if r["bound_deg"] is not None and flown.get(r["run"]) is not None
                  and flown[r["run"]] < r["bound_deg"] - 1e-9]
         lines += ["", f"Runs flown below their bound (the linearisation's error): {len(below)}", ""]
-        lines += [f"- run {r['run']}: bound {fmt(r['bound_deg'])}, flown {fmt(flown[r['run']])} deg" for r in below]
+        lines += [
+            f"- run {r['run']}: bound {fmt(r['bound_deg'])}, flown {fmt(flown[r['run']])} deg" for r in below
+        ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return summary

@@ -1,7 +1,7 @@
 """What the paper's scenarios put on the bus: per DBC signal, the extremes of the plant's
 truth over every case of Scenarios 1-5 (all controllers, both signs of the uncertainty,
 lost runs up to the loss), with 6 sigma of the sensor's noise added, next to the
-signal's DBC range. `python -m tools.signal_ranges` prints the table (docs/link.md);
+signal's DBC range. `python -m tools.analysis.signal_ranges` prints the table (docs/link.md);
 tests/test_link.py checks every extreme is inside its range.
 
 The elevator (delta, delta_cmd) is in the realistic loop only: the ideal loop has no
@@ -40,8 +40,8 @@ def carried(realistic: bool) -> dict:
 
 def extremes(realistic: bool, jobs: int = 2) -> tuple[dict, int]:
     """((frame, signal) -> (low, high, where low, where high), number of runs)."""
+    from tools.analysis.reproduce import build_specs, run_all
     from tools.system import closed_loop as cl
-    from tools.reproduce import build_specs, run_all
 
     _, logs, _ = run_all(build_specs([1, 2, 3, 4, 5], realistic=realistic), jobs=jobs, progress=False)
     worst: dict = {}
@@ -63,12 +63,17 @@ def main() -> int:
 
     for realistic in (False, True):
         worst, n = extremes(realistic)
-        print(f"\n{'realistic' if realistic else 'ideal'} loop, {n} runs (truth +- {NOISE_SIGMAS:g} sigma of noise)")
+        print(
+            f"\n{'realistic' if realistic else 'ideal'} loop, {n} runs (truth +- {NOISE_SIGMAS:g} sigma of "
+            "noise)"
+        )
         print(f"{'signal':<26} {'low':>10} {'high':>10}   {'DBC range':<22} where (low / high)")
         for (frame, name), (lo, hi, wlo, whi) in worst.items():
             s = database().get_message_by_name(frame).get_signal_by_name(name)
-            print(f"{frame + '.' + name:<26} {lo:>10.3f} {hi:>10.3f}   [{s.minimum:g}, {s.maximum:g}]".ljust(74)
-                  + f" {wlo} / {whi}")
+            print(
+                f"{frame + '.' + name:<26} {lo:>10.3f} {hi:>10.3f}   [{s.minimum:g}, {s.maximum:g}]".ljust(74)
+                + f" {wlo} / {whi}"
+            )
     return 0
 
 

@@ -7,8 +7,9 @@ elevator servo and the wing drives; disturbances off) and ``flightsw.laws.contro
 discrete system). The plant is sampled with a zero-order hold at the control period and
 the command reaches it one period later (the one-sample delay of the realistic loop and of
 the two-process flight). python-control then gives the margins of
-L(z) = -C(z) P(z) (from its frequency response on a dense grid up to Nyquist): gain margin, phase margin and the delay margin (phase margin over the
-crossover frequency), and the closed loop's poles.
+L(z) = -C(z) P(z) (from its frequency response on a dense grid up to Nyquist): gain margin,
+phase margin and the delay margin (phase margin over the crossover frequency), and the
+closed loop's poles.
 
 The law's operating point is its own steady state at the flight condition: the law is
 stepped on the (constant) trimmed measurements until its state stops moving, so the
@@ -26,8 +27,7 @@ from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, 
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
 from plant_sim import setup
-from plant_sim.dynamics import (IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE,
-                                derivatives)
+from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, derivatives
 from plant_sim.trim import trim_point
 
 # The law's inputs that come from the plant, in the order of the plant's output matrix.
@@ -191,7 +191,7 @@ def converged_estimate(vehicle: VehicleData, params: ParameterSet, chi: float, u
     flight of ``duration_s`` at this condition: Scenario 2's reference and disturbances,
     uncertainty u, the wings held at chi = 0 (morph off) or driven to chi = 1 at once
     (Ts = 0.5 s; the wing drive's rate limit gets there in 2 s)."""
-    from tools.offline import RunSpec, run
+    from tools.system.offline import RunSpec, run
 
     over = dict(params.as_dict())
     if chi == 0.0:
@@ -217,7 +217,9 @@ def margins_at(vehicle: VehicleData, params: ParameterSet, chi: float, uncertain
     # On the frequency response (a dense grid up to Nyquist): the state-space route suffers
     # from the loop's near-integrators (speed, pitch attitude) at z = 1.
     nyquist = math.pi / L.dt
-    gm, pm, _sm, wg, wp, _ws = control.stability_margins(control.frd(L, np.logspace(-1, math.log10(nyquist * 0.999), 4000)))
+    gm, pm, _sm, wg, wp, _ws = control.stability_margins(
+        control.frd(L, np.logspace(-1, math.log10(nyquist * 0.999), 4000))
+    )
     poles = np.linalg.eigvals(closed.A)
     radius = float(np.max(np.abs(poles)))
     gm_db = 20 * math.log10(gm) if gm and math.isfinite(gm) and gm > 0 else math.inf

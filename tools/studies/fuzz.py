@@ -8,12 +8,17 @@ the one of docs/reliability.md: bad input is refused with the project's own erro
 anything else raised is a crash, and libFuzzer stops and writes the input that caused
 it to ``DIR/TARGET/crash-*``.
 
-| target | what it reads | the contract |
-|---|---|---|
-| frames | CAN frames: random ids, lengths, payloads, flags, fed to both nodes' frame tables and the hub's log clock | never raises; every frame counted once (valid, repeat, unknown or invalid by reason); a valid frame's values finite and in the DBC range |
-| mavlink | MAVLink datagrams: PARAM_SET / PARAM_REQUEST_READ / PARAM_REQUEST_LIST packets with fuzzed fields, then byte flips, truncation or pure garbage, into the telemetry process's receiver; PARAM_SET reaches the FSW's parameter checks | never raises; a refused PARAM_SET is a ParameterError |
-| files | vehicle and scenario TOML files: the shipped ones mutated, or any bytes | DataFileError naming the field, or a valid model |
-| faults | `--inject` specs | a Fault, or HmwError saying what was expected |
+Targets, what each reads, and the contract it checks:
+- frames: CAN frames (random ids, lengths, payloads, flags) fed to both nodes' frame tables
+  and the hub's log clock. Never raises; every frame counted once (valid, repeat, unknown or
+  invalid by reason); a valid frame's values finite and in the DBC range.
+- mavlink: MAVLink datagrams (PARAM_SET / PARAM_REQUEST_READ / PARAM_REQUEST_LIST packets
+  with fuzzed fields, then byte flips, truncation or pure garbage) into the telemetry
+  process's receiver; PARAM_SET reaches the FSW's parameter checks. Never raises; a refused
+  PARAM_SET is a ParameterError.
+- files: vehicle and scenario TOML files, the shipped ones mutated, or any bytes.
+  DataFileError naming the field, or a valid model.
+- faults: `--inject` specs. A Fault, or HmwError saying what was expected.
 
 The corpus of each target is kept in ``DIR/TARGET/corpus`` (runs/fuzz by default), so a
 second run starts where the first stopped.
@@ -36,13 +41,12 @@ DEFAULT_DIR = Path("runs/fuzz")
 # --- the targets (run in the fuzzing process) ---------------------------------------------
 
 def _frames_target():
+    import atheris
     import can
 
     from link.wire.codec import DECODE_ERRORS, all_codecs
     from link.wire.hub import SimClock
     from link.wire.transport import RxTable
-
-    import atheris
 
     ids = sorted(all_codecs())
     fsw_names = ["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"]
@@ -54,10 +58,19 @@ def _frames_target():
         clock = SimClock(1000.0, fdp.ConsumeIntInRange(0, 1 << 20))
         n = 0
         while fdp.remaining_bytes() > 0 and n < 64:
-            fid = ids[fdp.ConsumeIntInRange(0, len(ids) - 1)] if fdp.ConsumeBool() else fdp.ConsumeIntInRange(0, 0x7FF)
+            fid = (
+                ids[fdp.ConsumeIntInRange(0, len(ids) - 1)]
+                if fdp.ConsumeBool()
+                else fdp.ConsumeIntInRange(0, 0x7FF)
+            )
             payload = fdp.ConsumeBytes(fdp.ConsumeIntInRange(0, 8))
-            msg = can.Message(arbitration_id=fid, data=payload, is_extended_id=fdp.ConsumeBool() and fdp.ConsumeBool(),
-                              is_remote_frame=fdp.ConsumeProbability() < 0.05, check=False)
+            msg = can.Message(
+                arbitration_id=fid,
+                data=payload,
+                is_extended_id=fdp.ConsumeBool() and fdp.ConsumeBool(),
+                is_remote_frame=fdp.ConsumeProbability() < 0.05,
+                check=False,
+            )
             for table in tables:
                 f = table.feed(msg)
                 if f is not None:
@@ -83,11 +96,11 @@ def _mavlink_target():
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
-    from flightsw.params import PARAMS, ParameterSet
-    from flightsw.telemetry import Telemetry, mavlink
-    from link.errors import ParameterError
-
     import atheris
+
+    from flightsw.params import PARAMS, ParameterSet
+    from flightsw.telemetry import Telemetry
+    from link.errors import ParameterError
 
     names = [p.name.encode() for p in PARAMS]
 
@@ -141,11 +154,11 @@ def _mavlink_target():
 
 
 def _files_target():
+    import atheris
+
     from link.errors import DataFileError
     from link.model.scenarios import DEFAULT_SCENARIO_FILE, load_scenarios
     from link.model.vehicle import DEFAULT_VEHICLE_FILE, load_vehicle
-
-    import atheris
 
     seeds = (DEFAULT_VEHICLE_FILE.read_bytes(), DEFAULT_SCENARIO_FILE.read_bytes())
     tmp = Path(tempfile.mkdtemp(prefix="hmw-fuzz-"))
@@ -223,17 +236,20 @@ def _seed_corpus(target: str, corpus: Path) -> None:
     if target == "faults":
         from link.runtime.faults import FAULTS
 
-        seeds = [f"{t}:{k}{'=5%' if k in ('drop', 'corrupt') else '=0.01' if k == 'noise' else '=3ms' if k == 'slow_tick' else ''}@2s".encode()
-                 for t, k in FAULTS]
+        value = {"drop": "=5%", "corrupt": "=5%", "noise": "=0.01", "slow_tick": "=3ms"}
+        seeds = [f"{t}:{k}{value.get(k, '')}@2s".encode() for t, k in FAULTS]
     elif target == "files":
         from link.model.scenarios import DEFAULT_SCENARIO_FILE
         from link.model.vehicle import DEFAULT_VEHICLE_FILE
 
-        seeds = [b"\x01" + DEFAULT_VEHICLE_FILE.read_bytes()[:400], b"\x00\x01" + DEFAULT_SCENARIO_FILE.read_bytes()[:400]]
+        seeds = [
+            b"\x01" + DEFAULT_VEHICLE_FILE.read_bytes()[:400],
+            b"\x00\x01" + DEFAULT_SCENARIO_FILE.read_bytes()[:400],
+        ]
     elif target == "frames":
-        from link.wire.codec import all_codecs
-
         import random
+
+        from link.wire.codec import all_codecs
         rng = random.Random(1)
         for c in all_codecs().values():
             data = bytearray(c.length)
@@ -243,11 +259,16 @@ def _seed_corpus(target: str, corpus: Path) -> None:
         (corpus / f"seed-{i:02d}").write_bytes(blob)
 
 
-_MAKERS = {"frames": _frames_target, "mavlink": _mavlink_target, "files": _files_target, "faults": _faults_target}
+_MAKERS = {
+    "frames": _frames_target,
+    "mavlink": _mavlink_target,
+    "files": _files_target,
+    "faults": _faults_target,
+}
 
 
 def _fuzz_main(argv: list[str]) -> None:
-    """python -m tools.fuzz TARGET [libFuzzer flags] CORPUS"""
+    """python -m tools.studies.fuzz TARGET [libFuzzer flags] CORPUS"""
     import atheris
 
     target = argv[1]
@@ -270,7 +291,7 @@ def fuzz_target(target: str, out: Path, runs: int, seconds: float, seed: int = 1
     corpus.mkdir(parents=True, exist_ok=True)
     crash_dir = out / target
     before = {p.name for p in crash_dir.glob("crash-*")}
-    cmd = [sys.executable, "-m", "tools.fuzz", target, f"-runs={runs}", f"-seed={seed}",
+    cmd = [sys.executable, "-m", "tools.studies.fuzz", target, f"-runs={runs}", f"-seed={seed}",
            f"-max_total_time={max(1, math.ceil(seconds))}", "-print_final_stats=1", "-max_len=512",
            f"-artifact_prefix={crash_dir}/", str(corpus)]
     t0 = time.monotonic()
@@ -309,7 +330,7 @@ def print_table(rows: list[dict]) -> None:
         print("  ".join(c.rjust(w) for c, w in zip(t, widths)))
     for r in rows:
         for c in r["crash_files"]:
-            print(f"crash: {r['target']}: {c} (reproduce: python -m tools.fuzz {r['target']} {c})")
+            print(f"crash: {r['target']}: {c} (reproduce: python -m tools.studies.fuzz {r['target']} {c})")
 
 
 if __name__ == "__main__":

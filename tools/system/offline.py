@@ -16,7 +16,7 @@ from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
 from tools.system import closed_loop as cl
-from tools.metrics import compute_metrics
+from tools.system.metrics import compute_metrics
 
 CONTROL_RATE_REALISTIC_HZ = 1000.0
 LOG_RATE_HZ = 1000.0
@@ -43,7 +43,7 @@ class RunSpec:
     servo_wn_rad_s: float | None = None       # realistic: override the vehicle's servo
     servo_rate_deg_s: float | None = None
     params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
-    # Dispersions (tools.campaign); the defaults fly the paper's scenario as written.
+    # Dispersions (tools.analysis.campaign); the defaults fly the paper's scenario as written.
     aero_scales: tuple | None = None          # (lift, drag, moment) factors, instead of 1 + uncertainty
     d_alpha_scale: float = 1.0                # on the amplitude of Eq. 64
     d_omega_scale: float = 1.0                # on the amplitude of Eq. 65

@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from link.errors import DataFileError, HmwError
-from link.model.toml_file import load_toml
 from link.model.scenarios import D_ALPHA_AMP_RAD_S
-from tools.offline import RunSpec, run
+from link.model.toml_file import load_toml
+from tools.system.offline import RunSpec, run
 
 DISPERSIONS: dict[str, dict] = {
     "aero_lift": {"low": -0.4, "high": 0.4},
@@ -81,11 +81,19 @@ def load_config(path: Path | None) -> dict[str, dict]:
     for name, d in doc.get("dispersion", {}).items():
         where = f"dispersion.{name}"
         if name not in table:
-            raise DataFileError(Path(path).name, where, f"unknown dispersion; expected one of {sorted(table)}")
+            raise DataFileError(
+                Path(path).name, where, f"unknown dispersion; expected one of {sorted(table)}"
+            )
         if not isinstance(d, dict) or not ({"low", "high"} == set(d) or set(d) in ({"choices"}, {"value"})):
             raise DataFileError(Path(path).name, where, "expected low and high, or choices, or value")
-        nums = [d[k] for k in ("low", "high") if k in d] + list(d.get("choices", [])) + ([d["value"]] if "value" in d else [])
-        if not nums or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in nums):
+        nums = (
+            [d[k] for k in ("low", "high") if k in d]
+            + list(d.get("choices", []))
+            + ([d["value"]] if "value" in d else [])
+        )
+        if not nums or any(
+            isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in nums
+        ):
             raise DataFileError(Path(path).name, where, "expected finite numbers")
         if "low" in d and d["low"] > d["high"]:
             raise DataFileError(Path(path).name, f"{where}.low", f"{d['low']} is above high {d['high']}")
@@ -147,7 +155,7 @@ def run_batch(batch: list[tuple[int, RunSpec]]) -> list[dict]:
 
 
 def _warm(_=None) -> bool:
-    from tools.offline import warm_up
+    from tools.system.offline import warm_up
 
     warm_up()
     return True
@@ -227,14 +235,29 @@ def write_outputs(result: dict, out: Path, seed: int, command: str) -> dict:
     for k in ("rms_err_deg", "max_abs_err_deg", "max_abs_err_late_deg", "elev_tv_deg_per_s"):
         v = np.array([r[k] for r in ok if r[k] is not None and not r["lost"]], dtype=float)
         v = v[np.isfinite(v)]
-        pct[k] = {q: (float(np.percentile(v, float(q[1:]))) if v.size else None) for q in ("p50", "p90", "p95", "p99")}
+        pct[k] = {
+            q: (float(np.percentile(v, float(q[1:]))) if v.size else None)
+            for q in ("p50", "p90", "p95", "p99")
+        }
     worst = sorted((r for r in ok), key=lambda r: (not r["lost"], -(r["max_abs_err_deg"] or 0.0)))[:5]
     summary = {
-        "schema": 1, "command": command, "runs": len(rows), "seed": seed,
-        "errors": sum(1 for r in rows if r["error"]), "lost": sum(1 for r in ok if r["lost"]),
+        "schema": 1,
+        "command": command,
+        "runs": len(rows),
+        "seed": seed,
+        "errors": sum(1 for r in rows if r["error"]),
+        "lost": sum(1 for r in ok if r["lost"]),
         "percentiles": pct,
-        "worst": [{"run": r["run"], "seed": r["seed"], "max_abs_err_deg": r["max_abs_err_deg"], "lost": r["lost"],
-                   "refly": f"hmw run --campaign {out} --run {r['run']}"} for r in worst],
+        "worst": [
+            {
+                "run": r["run"],
+                "seed": r["seed"],
+                "max_abs_err_deg": r["max_abs_err_deg"],
+                "lost": r["lost"],
+                "refly": f"hmw run --campaign {out} --run {r['run']}",
+            }
+            for r in worst
+        ],
         "timing": result["timing"],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -257,10 +280,27 @@ def refly_args(args, out: Path):
         raise HmwError(f"--run: no run {args.run} in {path}")
     r = rows[0]
     args.rate, args.duration, args.seed = r["control_rate_hz"], r["duration_s"], r["seed"]
-    args.servo_wn, args.servo_rate, args.controller = r["servo_wn_rad_s"], r["servo_rate_deg_s"], r["controller"]
+    args.servo_wn, args.servo_rate, args.controller = (
+        r["servo_wn_rad_s"],
+        r["servo_rate_deg_s"],
+        r["controller"],
+    )
     out.mkdir(parents=True, exist_ok=True)
-    keys = ("aero_lift", "aero_drag", "aero_moment", "d_alpha_scale", "d_omega_scale", "d_phase_rad", "noise_scale",
-            "alpha_bias_deg", "omega_bias_deg_s", "delta_limit_deg", "alpha0_deg", "chi1", "ts_s")
+    keys = (
+        "aero_lift",
+        "aero_drag",
+        "aero_moment",
+        "d_alpha_scale",
+        "d_omega_scale",
+        "d_phase_rad",
+        "noise_scale",
+        "alpha_bias_deg",
+        "omega_bias_deg_s",
+        "delta_limit_deg",
+        "alpha0_deg",
+        "chi1",
+        "ts_s",
+    )
     disp = out / "dispersion.json"
     params = json.loads(r.get("params") or "{}")
     disp.write_text(json.dumps({k: r[k] for k in keys} | {"params": params, "campaign": str(args.campaign),
@@ -282,7 +322,10 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
     err = np.array([r["max_abs_err_deg"] if r["max_abs_err_deg"] is not None else np.nan for r in rows])
     lost = np.array([bool(r["lost"]) for r in rows])
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for a, key, label in ((ax[0], "rms_err_deg", "rms tracking error (deg)"), (ax[1], "max_abs_err_deg", "max |error| (deg)")):
+    for a, key, label in (
+        (ax[0], "rms_err_deg", "rms tracking error (deg)"),
+        (ax[1], "max_abs_err_deg", "max |error| (deg)"),
+    ):
         v = np.array([r[key] for r in rows if r[key] is not None and not r["lost"]], dtype=float)
         a.hist(v[np.isfinite(v)], bins=30)
         a.set_xlabel(label)
@@ -322,22 +365,40 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
     fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731
     for k, p in summary["percentiles"].items():
         lines.append(f"| {k} | {fmt(p['p50'])} | {fmt(p['p90'])} | {fmt(p.get('p95'))} | {fmt(p['p99'])} |")
-    lines += ["", "(max_abs_err_deg over t >= 1 s, as the paper's metrics; max_abs_err_late_deg over t >= 3 s,"
-              " once an engagement transient is over.)", ""]
+    lines += [
+        "",
+        "(max_abs_err_deg over t >= 1 s, as the paper's metrics; max_abs_err_late_deg over t >= 3 s,"
+        " once an engagement transient is over.)",
+        "",
+    ]
     start = derived["d_alpha_at_start_rad_s (derived)"]
     lines += ["Max |error| (t >= 1 s) by the disturbance met at engagement, |d_alpha(0)|:", "",
               "| abs d_alpha(0) (rad/s) | runs | p50 (deg) | p95 (deg) |", "|---|---|---|---|"]
     for lo, hi in ((0.0, 0.3), (0.3, 0.7), (0.7, 2.0)):
         k = ok & (start >= lo) & (start < hi)
         if k.any():
-            lines.append(f"| [{lo}, {hi}) | {int(k.sum())} | {np.median(err[k]):.3f} | {np.quantile(err[k], 0.95):.3f} |")
-    lines += ["", "Spearman rank correlation of max |error| with each dispersion (the ones that drive it):", "",
-              "| dispersion | rank correlation |", "|---|---|"]
+            lines.append(
+                f"| [{lo}, {hi}) | {int(k.sum())} | {np.median(err[k]):.3f} | "
+                f"{np.quantile(err[k], 0.95):.3f} |"
+            )
+    lines += [
+        "",
+        "Spearman rank correlation of max |error| with each dispersion (the ones that drive it):",
+        "",
+        "| dispersion | rank correlation |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {v:+.2f} |" for k, v in sorted(ranks.items(), key=lambda kv: -abs(kv[1]))]
     lines += ["", "Worst runs (re-fly one as a two-process flight: `hmw run --campaign DIR --run N`):", "",
               "| run | max \\|error\\| (deg) | lost |", "|---|---|---|"]   # a | inside a cell is escaped
     lines += [f"| {w['run']} | {fmt(w['max_abs_err_deg'])} | {w['lost']} |" for w in summary["worst"]]
-    lines += ["", "![histograms](figures/histograms.png)", "", "![max error against each dispersion](figures/scatter.png)", ""]
+    lines += [
+        "",
+        "![histograms](figures/histograms.png)",
+        "",
+        "![max error against each dispersion](figures/scatter.png)",
+        "",
+    ]
     (out / "report.md").write_text("\n".join(lines))
     summary["rank_correlation"] = ranks
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

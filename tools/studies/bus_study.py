@@ -1,4 +1,4 @@
-"""The transport study behind docs/link.md "Choosing the transport" (`python -m tools.bus_study`).
+"""The transport study behind docs/link.md "Choosing the transport" (`python -m tools.studies.bus_study`).
 
 One-frame round trips between two processes (ping sends one classic CAN frame, pong echoes
 it), after a warm-up, for each candidate side by side in one run, in rounds (each
@@ -67,7 +67,9 @@ def _zmq_bus(directory: Path):
 
         def send(self, msg, timeout=None):
             try:
-                self._pub.send(self._hdr.pack(self._me, msg.arbitration_id, msg.dlc) + bytes(msg.data), zmq.NOBLOCK)
+                self._pub.send(
+                    self._hdr.pack(self._me, msg.arbitration_id, msg.dlc) + bytes(msg.data), zmq.NOBLOCK
+                )
             except zmq.Again:
                 pass
 
@@ -84,7 +86,9 @@ def _zmq_bus(directory: Path):
                     continue
                 sender, arb, dlc = self._hdr.unpack_from(b)
                 if sender != self._me:
-                    return can.Message(arbitration_id=arb, dlc=dlc, data=b[9:], is_extended_id=False, check=False)
+                    return can.Message(
+                        arbitration_id=arb, dlc=dlc, data=b[9:], is_extended_id=False, check=False
+                    )
 
         def _recv_internal(self, timeout):
             return self.recv(timeout), True
@@ -105,7 +109,7 @@ def _zmq_proxy(directory: Path) -> None:
     xsub, xpub, cap = ctx.socket(zmq.XSUB), ctx.socket(zmq.XPUB), ctx.socket(zmq.PUB)
     xsub.bind(f"ipc://{directory}/in")
     xpub.bind(f"ipc://{directory}/out")
-    cap.bind(f"inproc://capture")
+    cap.bind("inproc://capture")
     tap = ctx.socket(zmq.SUB)
     tap.setsockopt(zmq.SUBSCRIBE, b"")
     tap.connect("inproc://capture")
@@ -183,7 +187,9 @@ def _shm_bus(directory: Path, role: str):
                     arb, dlc = struct.unpack_from("<IB", self._rx_mm, off)
                     data = self._rx_mm[off + 8:off + 8 + dlc]
                     self._read += 1
-                    return can.Message(arbitration_id=arb, dlc=dlc, data=data, is_extended_id=False, check=False)
+                    return can.Message(
+                        arbitration_id=arb, dlc=dlc, data=data, is_extended_id=False, check=False
+                    )
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return None
@@ -329,8 +335,21 @@ class _Candidate:
         self.kind, self.infra = kind, None
         where = str(work)
         if kind == "remote":
-            self.infra = _spawn(["-m", "tools.cli", "hub", "--port", "0", "--log", str(work / "can.log"),
-                                 "--ready-file", str(work / "hub.ready")], cpus["hub"], stdout=subprocess.DEVNULL)
+            self.infra = _spawn(
+                [
+                    "-m",
+                    "tools.cli",
+                    "hub",
+                    "--port",
+                    "0",
+                    "--log",
+                    str(work / "can.log"),
+                    "--ready-file",
+                    str(work / "hub.ready"),
+                ],
+                cpus["hub"],
+                stdout=subprocess.DEVNULL,
+            )
             _wait_for(work / "hub.ready", self.infra)
             where = json.loads((work / "hub.ready").read_text())["url"]
         elif kind == "ipc":
@@ -340,9 +359,11 @@ class _Candidate:
                                 cpus["hub"], stdout=subprocess.DEVNULL)
             _wait_for(work / "hub.ready", self.infra)
         elif kind == "zmq":
-            self.infra = _spawn(["-m", "tools.bus_study", "_proxy", str(work)], cpus["hub"], stdout=subprocess.DEVNULL)
+            self.infra = _spawn(
+                ["-m", "tools.studies.bus_study", "_proxy", str(work)], cpus["hub"], stdout=subprocess.DEVNULL
+            )
             _wait_for(work / "proxy.ready", self.infra)
-        me = ["-m", "tools.bus_study", "_peer", kind]
+        me = ["-m", "tools.studies.bus_study", "_peer", kind]
         self.pong = _spawn(me + ["pong", where], cpus["pong"])
         self.ping = _spawn(me + ["ping", where], cpus["ping"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                            text=True)
@@ -399,7 +420,9 @@ def study(n: int = 2000, candidates=CANDIDATES, placements=("pinned", "unpinned"
                     running.append(_Candidate(kind, placement, Path(tmp)))
                 for c in running:       # all started, warmed up and idle before the first chunk
                     c.ready()
-                for r in tqdm(range(rounds), desc=f"bus study, {placement}", unit="round", disable=not progress):
+                for _round in tqdm(
+                    range(rounds), desc=f"bus study, {placement}", unit="round", disable=not progress
+                ):
                     for c in running:
                         samples.setdefault((c.kind, placement), []).append(c.chunk(per_round))
             finally:
@@ -412,9 +435,19 @@ def study(n: int = 2000, candidates=CANDIDATES, placements=("pinned", "unpinned"
             s = _stats(np.concatenate(samples[(kind, placement)]))
             rows.append({"candidate": kind, "placement": placement, **s,
                          "p50_vs_raw": s["p50"] / raw["p50"], "p99_vs_raw": s["p99"] / raw["p99"]})
-    from tools.bench_rows import machine
-    return {"machine": machine(), "command": f"python -m tools.bus_study --n {n} --rounds {rounds}",
-            "warmup": WARMUP, "chunk_warmup": CHUNK_WARMUP, "rounds": rounds, "idle": _cpuidle(), "skipped": skipped, "cpus": {p: _cpus(p) for p in placements}, "rows": rows}
+    from tools.studies.bench_rows import machine
+
+    return {
+        "machine": machine(),
+        "command": f"python -m tools.studies.bus_study --n {n} --rounds {rounds}",
+        "warmup": WARMUP,
+        "chunk_warmup": CHUNK_WARMUP,
+        "rounds": rounds,
+        "idle": _cpuidle(),
+        "skipped": skipped,
+        "cpus": {p: _cpus(p) for p in placements},
+        "rows": rows,
+    }
 
 
 def _has_zmq() -> bool:
@@ -437,16 +470,22 @@ def _cpuidle() -> str:
 def print_table(result: dict) -> None:
     print(f"\n{result['command']}  ({result['machine']}, cpuidle {result['idle']}); "
           "round trip, us; ratio to raw in the same placement")
-    print(f"{'placement':<9} {'candidate':<7} {'n':>5} {'p50':>7} {'p99':>7} {'max':>8} {'p50/raw':>8} {'p99/raw':>8}")
+    print(
+        f"{'placement':<9} {'candidate':<7} {'n':>5} {'p50':>7} {'p99':>7} {'max':>8} {'p50/raw':>8} "
+        f"{'p99/raw':>8}"
+    )
     for r in result["rows"]:
-        print(f"{r['placement']:<9} {r['candidate']:<7} {r['n']:>5} {r['p50']:>7.1f} {r['p99']:>7.1f} {r['max']:>8.1f} "
-              f"{r['p50_vs_raw']:>8.2f} {r['p99_vs_raw']:>8.2f}")
+        print(
+            f"{r['placement']:<9} {r['candidate']:<7} {r['n']:>5} {r['p50']:>7.1f} {r['p99']:>7.1f} "
+            f"{r['max']:>8.1f} "
+            f"{r['p50_vs_raw']:>8.2f} {r['p99_vs_raw']:>8.2f}"
+        )
     for kind, why in result.get("skipped", {}).items():
         print(f"{kind}: not measured, {why}")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.bus_study", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tools.studies.bus_study", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd")
     peer = sub.add_parser("_peer")
@@ -455,7 +494,9 @@ def main(argv=None) -> int:
     peer.add_argument("where")
     proxy = sub.add_parser("_proxy")
     proxy.add_argument("directory", type=Path)
-    p.add_argument("--n", type=int, default=2000, help="round trips per candidate and placement (default 2000)")
+    p.add_argument(
+        "--n", type=int, default=2000, help="round trips per candidate and placement (default 2000)"
+    )
     p.add_argument("--rounds", type=int, default=20, help="chunks per candidate, interleaved (default 20)")
     p.add_argument("--candidates", default=",".join(CANDIDATES))
     p.add_argument("--placements", default="pinned,unpinned")

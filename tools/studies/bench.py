@@ -25,10 +25,11 @@ from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
-from tools.offline import RunSpec, plant_config, run, warm_up
-from tools.bench_rows import machine, per_call as _per_call, row as _row
-from tools.cyclictest import vs_cyclictest
-
+from tools.studies.bench_rows import machine
+from tools.studies.bench_rows import per_call as _per_call
+from tools.studies.bench_rows import row as _row
+from tools.studies.cyclictest import vs_cyclictest
+from tools.system.offline import RunSpec, plant_config, run, warm_up
 
 
 @njit(cache=True)
@@ -56,11 +57,21 @@ def bench_steps(n: int) -> list[dict]:
     args = (ctrl._p, ctrl._veh, ctrl.state, ctrl.inputs, ctrl.outputs)
     _law_loop(*args, 10)
     limit = min(_timed(lambda: _law_loop(*args, n)) for _ in range(5)) / n * 1e6
-    rows = [_row("control_step", "us", float(np.median(calls)), "compute limit (same law in a compiled loop)", limit,
-                 f"p99 {np.percentile(calls, 99):.2f} us"),
-            _row("control_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit)]
+    rows = [
+        _row(
+            "control_step",
+            "us",
+            float(np.median(calls)),
+            "compute limit (same law in a compiled loop)",
+            limit,
+            f"p99 {np.percentile(calls, 99):.2f} us",
+        ),
+        _row("control_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit),
+    ]
     spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2)
-    plant = Plant(veh, 0.2, plant_config(veh, spec), sensor_record(False), initial_state(veh, vehicle_record(veh), 5.0))
+    plant = Plant(
+        veh, 0.2, plant_config(veh, spec), sensor_record(False), initial_state(veh, vehicle_record(veh), 5.0)
+    )
     for _ in range(1000):
         plant.step(1e-4)
     calls = _per_call(lambda: plant.step(1e-4), n)
@@ -68,10 +79,22 @@ def bench_steps(n: int) -> list[dict]:
     work, aux, dx = np.zeros((WORK_ROWS, WORK_COLS)), np.zeros(N_AUX), np.zeros(N_STATE)
     vr, cfg = vehicle_record(veh, 1.2), plant_config(veh, spec)
     _plant_loop(x, 0.0, 1e-4, vr[0], cfg[0], work, aux, dx, 10)
-    limit = min(_timed(lambda: _plant_loop(x, 0.0, 1e-4, vr[0], cfg[0], work, aux, dx, n)) for _ in range(5)) / n * 1e6
-    rows += [_row("plant_step", "us", float(np.median(calls)), "compute limit (RK4 step in a compiled loop)", limit,
-                  f"p99 {np.percentile(calls, 99):.2f} us"),
-             _row("plant_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit)]
+    limit = (
+        min(_timed(lambda: _plant_loop(x, 0.0, 1e-4, vr[0], cfg[0], work, aux, dx, n)) for _ in range(5))
+        / n
+        * 1e6
+    )
+    rows += [
+        _row(
+            "plant_step",
+            "us",
+            float(np.median(calls)),
+            "compute limit (RK4 step in a compiled loop)",
+            limit,
+            f"p99 {np.percentile(calls, 99):.2f} us",
+        ),
+        _row("plant_step_p99", "us", float(np.percentile(calls, 99)), "compute limit", limit),
+    ]
     return rows
 
 
@@ -80,7 +103,9 @@ def bench_planner(n: int) -> list[dict]:
     step while engaged, FLT_MPC_ITER iterations), against the control period and against
     the planner's own period (its rate group). The planner held engaged on a 15 deg error."""
     veh = load_vehicle()
-    ctrl = AttitudeController(veh, ParameterSet.for_variant("fixed-time", {"FLT_MPC": 1, "FLT_MPC_EOFF": 1e-4}))
+    ctrl = AttitudeController(
+        veh, ParameterSet.for_variant("fixed-time", {"FLT_MPC": 1, "FLT_MPC_EOFF": 1e-4})
+    )
     i = ctrl.inputs[0]
     i["alpha"], i["omega"], i["theta"], i["v"], i["delta"], i["dt"] = -0.17, 0.0, -0.17, 2400.0, 0.1, 1e-3
     i["alpha_c"] = 0.087
@@ -92,10 +117,18 @@ def bench_planner(n: int) -> list[dict]:
     solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]      # the slowest steps: the solves
     period_us = 1e6 * float(ctrl.params["FLT_MPC_DT"])
     iters = int(ctrl.params["FLT_MPC_ITER"])
-    return [_row("planner_solve_p50", "us", float(np.median(solving)), "control period", 1000.0,
-                 f"{solved} solves of {iters} ADMM iterations; share of the planner's {period_us:.0f} us period: "
-                 f"{np.median(solving) / period_us:.1%}"),
-            _row("planner_solve_max", "us", float(solving.max()), "control period", 1000.0)]
+    return [
+        _row(
+            "planner_solve_p50",
+            "us",
+            float(np.median(solving)),
+            "control period",
+            1000.0,
+            f"{solved} solves of {iters} ADMM iterations; share of the planner's {period_us:.0f} us period: "
+            f"{np.median(solving) / period_us:.1%}",
+        ),
+        _row("planner_solve_max", "us", float(solving.max()), "control period", 1000.0),
+    ]
 
 
 def _timed(fn) -> float:
@@ -121,10 +154,22 @@ def bench_codecs(n: int) -> list[dict]:
         c.encode(values, 3, msg.data)
         d = {k: v for k, v in zip(c.signals, values)} | {"counter": 3, "checksum": msg.data[-1]}
         data = bytes(msg.data)
-        enc_p += min(_timed(lambda: [c.encode(values, 3, msg.data) for _ in range(n)]) for _ in range(3)) / n
-        enc_c += min(_timed(lambda: [m.encode(d) for _ in range(n)]) for _ in range(3)) / n
-        dec_p += min(_timed(lambda: [c.decode(msg.data, out) for _ in range(n)]) for _ in range(3)) / n
-        dec_c += min(_timed(lambda: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
+        enc_p += (
+            min(
+                _timed(lambda c=c, values=values, msg=msg: [c.encode(values, 3, msg.data) for _ in range(n)])
+                for _ in range(3)
+            )
+            / n
+        )
+        enc_c += min(_timed(lambda m=m, d=d: [m.encode(d) for _ in range(n)]) for _ in range(3)) / n
+        dec_p += (
+            min(
+                _timed(lambda c=c, msg=msg, out=out: [c.decode(msg.data, out) for _ in range(n)])
+                for _ in range(3)
+            )
+            / n
+        )
+        dec_c += min(_timed(lambda m=m, data=data: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
     k = 1e6 / 3
     rows.append(_row("encode_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
                      "mean of air data, inertial, elevator command; ours includes counter and checksum"))
@@ -142,18 +187,28 @@ def _fly(out: Path, **kw) -> dict:
 
 
 def bench_flights(quick: bool, work: Path) -> list[dict]:
-    from tools.rt_probe import probe_rtt
+    from tools.studies.rt_probe import probe_rtt
 
     rows = []
     rtt = probe_rtt([None, None, None], 500 if quick else 2000)
-    rows.append(_row("hub_rtt_p50", "us", rtt["p50"], "control period", 1000.0, "one frame each way, two processes"))
+    rows.append(
+        _row("hub_rtt_p50", "us", rtt["p50"], "control period", 1000.0, "one frame each way, two processes")
+    )
     rows.append(_row("hub_rtt_p99", "us", rtt["p99"], "control period", 1000.0))
     rows += bench_bus(500 if quick else 2000)
     d_ls = 2.0 if quick else 10.0
     for rate in (100, 250, 500, 1000, 2000):
         s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
-        rows.append(_row(f"lockstep_rtf_{rate}hz" if rate != 1000 else "lockstep_rtf_1khz", "sim s / wall s",
-                         s["real_time_factor"], "real time", 1.0, f"{d_ls:g} s flight, completed={s['completed']}"))
+        rows.append(
+            _row(
+                f"lockstep_rtf_{rate}hz" if rate != 1000 else "lockstep_rtf_1khz",
+                "sim s / wall s",
+                s["real_time_factor"],
+                "real time",
+                1.0,
+                f"{d_ls:g} s flight, completed={s['completed']}",
+            )
+        )
     rows.append(bench_lockstep_limit(json.loads((work / "lockstep-1000" / "summary.json").read_text()),
                                      500 if quick else 2000, d_ls))
     rows += _sizes(work / "lockstep-1000")
@@ -172,34 +227,70 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
     off = _fly(work / "telemetry-off", mode="realtime", duration_s=d_tm, fsw={"mavlink": "off"}, rerun="off")
-    rows.append(_row("telemetry_cost_p99", "us", on["tick_compute_us"]["p99"], "tick compute p99 without telemetry and recording",
-                     off["tick_compute_us"]["p99"], f"realtime {d_tm:g} s each"))
+    rows.append(
+        _row(
+            "telemetry_cost_p99",
+            "us",
+            on["tick_compute_us"]["p99"],
+            "tick compute p99 without telemetry and recording",
+            off["tick_compute_us"]["p99"],
+            f"realtime {d_tm:g} s each",
+        )
+    )
     durations = (1.0, 2.0, 4.0) if quick else (2.5, 5.0, 10.0)
     walls = []
     for d in durations:
         s = _fly(work / f"scale-{d:g}", duration_s=d)
         walls.append(d / s["real_time_factor"] if s["real_time_factor"] else math.nan)
     slope, icpt = np.polyfit(durations, walls, 1)
-    rows.append(_row("lockstep_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
-                     f"durations {durations}: loop wall {[round(w, 2) for w in walls]} s, intercept {icpt:.3f} s"))
+    rows.append(
+        _row(
+            "lockstep_wall_per_sim_s",
+            "wall s / sim s",
+            float(slope),
+            "real time",
+            1.0,
+            f"durations {durations}: loop wall {[round(w, 2) for w in walls]} s, intercept {icpt:.3f} s",
+        )
+    )
     return rows
 
 
 def bench_bus(n: int) -> list[dict]:
     """The bus's one-frame round trip (hmw_ipc, ping and pong on the nodes' CPUs) over a
-    plain Unix-socket round trip, in the same run (tools.bus_study); the python-can-remote
+    plain Unix-socket round trip, in the same run (tools.studies.bus_study); the python-can-remote
     hub and the unpinned figures in the notes."""
-    from tools.bus_study import study
+    from tools.studies.bus_study import study
 
     res = study(n, candidates=("raw", "remote", "ipc"), placements=("pinned", "unpinned"), progress=False)
     by = {(r["candidate"], r["placement"]): r for r in res["rows"]}
     ipc, raw, hub = by[("ipc", "pinned")], by[("raw", "pinned")], by[("remote", "pinned")]
     un_ipc, un_raw = by[("ipc", "unpinned")], by[("raw", "unpinned")]
-    note = lambda q: (f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "   # noqa: E731
-                      f"remote hub {hub[q]:.1f} us; unpinned: hmw_ipc {un_ipc[q]:.1f} us, raw {un_raw[q]:.1f} us; "
-                      f"cpuidle {res['idle']}")
-    return [_row("bus_rtt_p50_vs_raw_socket", "us", ipc["p50"], "raw Unix-socket round trip p50", raw["p50"], note("p50")),
-            _row("bus_rtt_p99_vs_raw_socket", "us", ipc["p99"], "raw Unix-socket round trip p99", raw["p99"], note("p99"))]
+    def note(q):
+        return (
+            f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "
+            f"remote hub {hub[q]:.1f} us; unpinned: hmw_ipc {un_ipc[q]:.1f} us, raw {un_raw[q]:.1f} us; "
+            f"cpuidle {res['idle']}"
+        )
+
+    return [
+        _row(
+            "bus_rtt_p50_vs_raw_socket",
+            "us",
+            ipc["p50"],
+            "raw Unix-socket round trip p50",
+            raw["p50"],
+            note("p50"),
+        ),
+        _row(
+            "bus_rtt_p99_vs_raw_socket",
+            "us",
+            ipc["p99"],
+            "raw Unix-socket round trip p99",
+            raw["p99"],
+            note("p99"),
+        ),
+    ]
 
 
 def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
@@ -207,7 +298,7 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     cannot take less than one raw Unix-socket round trip between two processes on the CPU
     lockstep flies on (the plant's sensors out, the command back) plus the compute of a
     tick as the offline closed loop does it (the same compiled plant and law, in one loop)."""
-    from tools.bus_study import study
+    from tools.studies.bus_study import study
 
     res = study(n, candidates=("raw", "ipc"), placements=("one-cpu",), progress=False)
     raw = next(r for r in res["rows"] if r["candidate"] == "raw")
@@ -219,10 +310,16 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
     period_us = 1e6 / spec.control_rate_hz
     limit = period_us / (raw["p50"] + compute_us)
-    return _row("lockstep_rtf_vs_limit", "sim s / wall s", flight["real_time_factor"], "limit RTF (raw round trip "
-                "+ offline tick compute)", limit,
-                f"1 kHz, {duration_s:g} s flight; raw round trip p50 {raw['p50']:.1f} us on CPU {res['cpus']['one-cpu']['ping']} "
-                f"(hmw_ipc {ipc['p50']:.1f} us), offline compute {compute_us:.1f} us per tick; target ratio >= 1/3")
+    return _row(
+        "lockstep_rtf_vs_limit",
+        "sim s / wall s",
+        flight["real_time_factor"],
+        "limit RTF (raw round trip + offline tick compute)",
+        limit,
+        f"1 kHz, {duration_s:g} s flight; raw round trip p50 {raw['p50']:.1f} us on CPU "
+        f"{res['cpus']['one-cpu']['ping']} "
+        f"(hmw_ipc {ipc['p50']:.1f} us), offline compute {compute_us:.1f} us per tick; target ratio >= 1/3",
+    )
 
 
 def _sizes(flight: Path) -> list[dict]:
@@ -239,10 +336,26 @@ def _sizes(flight: Path) -> list[dict]:
         t = read_table(log_path(flight, node))
         raw = t.num_rows * t.num_columns * 8 / 1e6 / minutes
         logs += mb(log_path(flight, node))
-        rows.append(_row(f"log_{node}_mb_per_sim_min", "MB / sim min", mb(log_path(flight, node)), "raw float64 rows",
-                         raw, f"{t.num_columns} channels at 1 kHz, Arrow IPC stream"))
-    rows.append(_row("recording_mb_per_sim_min", "MB / sim min", mb(flight / "flight.rrd"), "both logs", logs,
-                     "flight.rrd: alpha, error, elevator at 1 kHz, the rest at 100 Hz (tools.recorder)"))
+        rows.append(
+            _row(
+                f"log_{node}_mb_per_sim_min",
+                "MB / sim min",
+                mb(log_path(flight, node)),
+                "raw float64 rows",
+                raw,
+                f"{t.num_columns} channels at 1 kHz, Arrow IPC stream",
+            )
+        )
+    rows.append(
+        _row(
+            "recording_mb_per_sim_min",
+            "MB / sim min",
+            mb(flight / "flight.rrd"),
+            "both logs",
+            logs,
+            "flight.rrd: alpha, error, elevator at 1 kHz, the rest at 100 Hz (tools.system.recorder)",
+        )
+    )
     return rows
 
 
@@ -261,13 +374,18 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
 
     warm_up()
     n = 5000 if quick else 20000
-    stages = [("steps", lambda: bench_steps(n)), ("planner", lambda: bench_planner(n)), ("codecs", lambda: bench_codecs(n)),
-              ("offline", bench_offline_scaling), ("comparison", lambda: bench_reference_solvers(quick))]
+    stages = [
+        ("steps", lambda: bench_steps(n)),
+        ("planner", lambda: bench_planner(n)),
+        ("codecs", lambda: bench_codecs(n)),
+        ("offline", bench_offline_scaling),
+        ("comparison", lambda: bench_reference_solvers(quick)),
+    ]
     work = Path(tempfile.mkdtemp(prefix="hmw-bench-"))
     stages.append(("flights", lambda: bench_flights(quick, work)))
     rows: list[dict] = []
     t0 = time.time()
-    for name, fn in tqdm(stages, desc="hmw bench", unit="stage", disable=not progress):
+    for _name, fn in tqdm(stages, desc="hmw bench", unit="stage", disable=not progress):
         rows += fn()
     result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
               "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}
@@ -279,7 +397,7 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
 
 def bench_reference_solvers(quick: bool) -> list[dict]:
     """Row 3: Scenario 1 offline against python-control and scipy's solve_ivp."""
-    from tools.reference_loop import compare
+    from tools.studies.reference_loop import compare
 
     return compare(quick)
 

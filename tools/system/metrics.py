@@ -68,7 +68,9 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
         out["rms_err_deg"] = _finite(np.sqrt(np.mean(e * e)))
         out["max_abs_err_deg"] = _finite(np.max(np.abs(e)))
         out["settle_s"] = None if lost else settle_time(t, err)
-        out["elev_tv_deg_per_s"] = _finite(np.degrees(tv[late][-1] - tv[late][0]) / span) if span > 0 else None
+        out["elev_tv_deg_per_s"] = (
+            _finite(np.degrees(tv[late][-1] - tv[late][0]) / span) if span > 0 else None
+        )
         out["dhat_alpha_rel_rms"] = relative_rms(log[late, cl.L_DA], log[late, cl.L_DA_HAT])
         out["dhat_omega_rel_rms"] = relative_rms(log[late, cl.L_DW], log[late, cl.L_DW_HAT])
     out["max_abs_elev_deg"] = _finite(np.degrees(np.max(np.abs(log[:, cl.L_DELTA]))))

@@ -14,9 +14,9 @@ import numpy as np
 from tqdm import tqdm
 
 from link.model.scenarios import load_scenarios
-from tools.claims import evaluate_claims
-from tools.figures import make_figures
-from tools.offline import RunSpec, law_of, run, warm_up
+from tools.analysis.claims import evaluate_claims
+from tools.analysis.figures import make_figures
+from tools.system.offline import RunSpec, law_of, run, warm_up
 
 METRIC_COLUMNS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s",
                   "max_abs_elev_deg", "dhat_alpha_rel_rms", "dhat_omega_rel_rms")
@@ -84,9 +84,16 @@ def _cell(v) -> str:
 
 def write_report(path: Path, results: dict, figures: list[Path] = ()) -> None:
     """report.md: the claims, every run's metrics, and the figures written (none: said so)."""
-    lines = [f"# Reproduction of Fang et al. 2024 ({'realistic' if results['realistic'] else 'ideal'}, {results['law']} law)", "",
-             f"Simulation wall time {results['wall_s']:.2f} s for {results['runs']} runs "
-             f"({results['jobs']} worker processes).", "", "## Claims", ""]
+    lines = [
+        f"# Reproduction of Fang et al. 2024 ({'realistic' if results['realistic'] else 'ideal'}, "
+        f"{results['law']} law)",
+        "",
+        f"Simulation wall time {results['wall_s']:.2f} s for {results['runs']} runs "
+        f"({results['jobs']} worker processes).",
+        "",
+        "## Claims",
+        "",
+    ]
     for name, c in results["claims"].items():
         lines.append(f"- **{name}: {'holds' if c['holds'] else 'does not hold'}.** {c['evidence']}")
     lines += ["", "## Runs", "",
@@ -98,7 +105,11 @@ def write_report(path: Path, results: dict, figures: list[Path] = ()) -> None:
             lines.append(f"| {sid} | {r['case']} | {r['controller']} | {r['uncertainty']:+g} | {m['lost']} | "
                          + " | ".join(_cell(m.get(k)) for k in METRIC_COLUMNS) + " |")
     names = [f"`figures/{p.name}`" for p in figures]
-    lines += ["", f"Figures ({len(names)}): " + ", ".join(names) + "." if names else "No figures written.", ""]
+    lines += [
+        "",
+        f"Figures ({len(names)}): " + ", ".join(names) + "." if names else "No figures written.",
+        "",
+    ]
     path.write_text("\n".join(lines))
 
 

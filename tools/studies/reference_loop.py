@@ -24,9 +24,9 @@ from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_terms
 from flightsw.params import ParameterSet
 from link.model.vehicle import load_vehicle, vehicle_record
-from plant_sim.dynamics import IALPHA, IDELTA, IOMEGA, ITHETA, IV, ICHI1, ICHI2, N_AUX, N_STATE, derivatives
+from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, derivatives
 from plant_sim.setup import initial_state, plant_config
-from tools.offline import RunSpec, run
+from tools.system.offline import RunSpec, run
 
 LAG_S = 1e-4
 
@@ -121,7 +121,7 @@ def solve_with_python_control(span_s: float):
 
 
 def compare(quick: bool) -> list[dict]:
-    from tools.bench_rows import row as _row
+    from tools.studies.bench_rows import row as _row
 
     span = 0.05 if quick else 0.25
     spec = RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0, disturbance=False)
@@ -135,7 +135,15 @@ def compare(quick: bool) -> list[dict]:
         wall, t, alpha = solver(span)
         diff = float(np.degrees(np.max(np.abs(np.interp(t, t_ours, a_ours) - alpha))))
         ref_per_s = wall / span
-        rows.append(_row(name, "wall s / sim s", ours_per_s, name.split("_vs_")[1].replace("_", "-") +
-                         f" (RK45, max_step 1e-4, on {span:g} s)", ref_per_s,
-                         f"speed-up {ref_per_s / ours_per_s:.0f}x; max |alpha difference| {diff:.2e} deg over {span:g} s"))
+        rows.append(
+            _row(
+                name,
+                "wall s / sim s",
+                ours_per_s,
+                name.split("_vs_")[1].replace("_", "-") + f" (RK45, max_step 1e-4, on {span:g} s)",
+                ref_per_s,
+                f"speed-up {ref_per_s / ours_per_s:.0f}x; max |alpha difference| {diff:.2e} deg over "
+                f"{span:g} s",
+            )
+        )
     return rows

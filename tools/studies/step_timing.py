@@ -1,6 +1,6 @@
 """Median and p99 of one control step and one plant RK4 step called from Python.
 
-    python -m tools.step_timing
+    python -m tools.studies.step_timing
 
 (`hmw bench`, issue 5, will take this over.)
 """
@@ -14,8 +14,8 @@ from link.model.vehicle import load_vehicle, vehicle_record
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record
 from plant_sim.setup import initial_state
-from tools.bench_rows import per_call as _per_call
-from tools.offline import RunSpec, plant_config, run, warm_up
+from tools.studies.bench_rows import per_call as _per_call
+from tools.system.offline import RunSpec, plant_config, run, warm_up
 
 
 def _percentiles(fn, n: int = 20000) -> tuple[float, float]:

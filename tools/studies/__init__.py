@@ -1,0 +1,1 @@
+"""Studies and benchmarks: `hmw bench`, the bus and timing studies, soaks, fuzzing."""
