@@ -373,3 +373,28 @@ def test_a_standalone_node_prints_the_summary_and_the_cause(tmp_path):
     assert "bus-lost" in rows["result"] and "Connection refused" in rows["result"], r.stdout
     assert {"flight", "went wrong", "ticks", "events", "output"} <= set(rows), r.stdout
     assert json.loads((tmp_path / "summary.json").read_text())["reason"].startswith("bus-lost")
+
+
+def test_progress_bars_only_where_a_terminal_watches(monkeypatch):
+    from tools import progress
+
+    monkeypatch.setattr(progress, "watched", lambda: True)
+    assert not progress.progress_bar(range(3)).disable
+    assert progress.progress_bar(range(3), quiet=True).disable
+    monkeypatch.setattr(progress, "watched", lambda: False)
+    assert progress.progress_bar(range(3)).disable
+
+
+def test_a_flight_logged_to_a_file_writes_no_progress_bar(tmp_path):
+    """Not quiet, but the output goes to a file: no bar redraws, the summary at the end."""
+    out, log = tmp_path / "run", tmp_path / "console.log"
+    with open(log, "w") as f:
+        p = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "run", "--duration", "1", "--out", str(out),
+             "--mavlink", "off", "--rerun", "off"],
+            stdout=f, stderr=subprocess.STDOUT, timeout=300,
+        )
+    text = log.read_text()
+    assert p.returncode == 0, text
+    assert "\r" not in text and "sim s [" not in text, text[:2000]
+    assert "completed" in text.lower()

@@ -240,3 +240,22 @@ def test_each_line_has_its_own_colour_within_a_view_and_chi_a_fixed_range(flight
     assert "F_S" not in views and "M_S" not in views and any("(N m)" in n for n in views)
     chi = next(v for n, v in views.items() if n.startswith("chi"))
     assert "[[-0.05, 1.05]]" in repr(chi.properties["ScalarAxis"]), chi.properties
+
+
+def test_plots_read_against_time_in_seconds(flight):
+    """Every chunk carries a sim_time timeline beside tick (tick / rate, in seconds), and the
+    blueprint opens the recording on sim_time."""
+    from tools.system.recorder import blueprint
+
+    out, _ = flight
+    seen = 0
+    for chunk in rr.chunk.RrdReader(str(out / "flight.rrd")).stream():
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        ticks = np.array(batch.column("tick").to_pylist(), dtype=float)
+        t = batch.column("sim_time").cast("int64").to_numpy() * 1e-9     # a duration, in ns
+        np.testing.assert_allclose(t, ticks / 1000.0, atol=1e-9)
+        seen += 1
+    assert seen > 10
+    assert blueprint().time_panel.timeline == "sim_time"

@@ -181,7 +181,8 @@ def campaign(n_runs: int, seed: int, workers: int | None, scheduler: str | None,
              params: dict | None = None) -> dict:
     """Fly the campaign on Dask; returns {"rows": [...], "timing": {...}}."""
     from dask.distributed import Client, LocalCluster, as_completed
-    from tqdm import tqdm
+
+    from tools.progress import progress_bar
 
     if scheduler is not None:
         from urllib.parse import urlparse
@@ -206,7 +207,7 @@ def campaign(n_runs: int, seed: int, workers: int | None, scheduler: str | None,
         futures = client.map(run_batch, batches, pure=False)
         rows: list[dict] = []
         failed = 0
-        with tqdm(total=n_runs, unit="run", disable=not progress, desc="campaign") as bar:
+        with progress_bar(total=n_runs, unit="run", quiet=not progress, desc="campaign") as bar:
             for fut in as_completed(futures):
                 for row in fut.result():
                     rows.append(row)

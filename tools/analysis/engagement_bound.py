@@ -142,15 +142,16 @@ def bound_campaign(n_runs: int, seed: int, table: dict, workers: int = 2, progre
     run holds up no other."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from tqdm import tqdm
-
     from tools.analysis.campaign import draw
+    from tools.progress import progress_bar
 
     specs = [(i, draw(table, seed, i, "fixed-time", 10.0), time_limit_s) for i in range(n_runs)]
     rows = []
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = [pool.submit(_bound_row, s) for s in specs]
-        for f in tqdm(as_completed(futures), total=n_runs, unit="run", desc="bound", disable=not progress):
+        for f in progress_bar(
+            as_completed(futures), total=n_runs, unit="run", desc="bound", quiet=not progress
+        ):
             rows.append(f.result())
     return sorted(rows, key=lambda r: r["run"])
 

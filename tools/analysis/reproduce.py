@@ -11,11 +11,11 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from link.model.scenarios import load_scenarios
 from tools.analysis.claims import evaluate_claims
 from tools.analysis.figures import make_figures
+from tools.progress import progress_bar
 from tools.system.offline import RunSpec, law_of, run, warm_up
 
 METRIC_COLUMNS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s",
@@ -51,7 +51,7 @@ def run_all(specs: list[RunSpec], jobs: int, progress: bool = True):
     scenarios: dict[str, list[dict]] = {}
     logs: dict[str, np.ndarray] = {}
     t0 = time.perf_counter()
-    bar = tqdm(total=len(specs), desc="runs", unit="run", disable=not progress)
+    bar = progress_bar(total=len(specs), desc="runs", unit="run", quiet=not progress)
     done: list = [None] * len(specs)
     if jobs <= 1:
         for i, spec in enumerate(specs):

@@ -370,7 +370,7 @@ def bench_offline_scaling() -> list[dict]:
 
 
 def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:
-    from tqdm import tqdm
+    from tools.progress import progress_bar
 
     warm_up()
     n = 5000 if quick else 20000
@@ -385,7 +385,7 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
     stages.append(("flights", lambda: bench_flights(quick, work)))
     rows: list[dict] = []
     t0 = time.time()
-    for _name, fn in tqdm(stages, desc="hmw bench", unit="stage", disable=not progress):
+    for _name, fn in progress_bar(stages, desc="hmw bench", unit="stage", quiet=not progress):
         rows += fn()
     result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
               "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}

@@ -402,7 +402,7 @@ def _stats(a: np.ndarray) -> dict:
 def study(n: int = 2000, candidates=CANDIDATES, placements=("pinned", "unpinned"), rounds: int = 20,
           progress: bool = True) -> dict:
     """{"rows": [{"candidate", "placement", "n", "p50", "p99", "max", "p50_vs_raw", "p99_vs_raw"}], ...}"""
-    from tqdm import tqdm
+    from tools.progress import progress_bar
 
     if "raw" not in candidates:
         candidates = ("raw", *candidates)
@@ -420,8 +420,8 @@ def study(n: int = 2000, candidates=CANDIDATES, placements=("pinned", "unpinned"
                     running.append(_Candidate(kind, placement, Path(tmp)))
                 for c in running:       # all started, warmed up and idle before the first chunk
                     c.ready()
-                for _round in tqdm(
-                    range(rounds), desc=f"bus study, {placement}", unit="round", disable=not progress
+                for _round in progress_bar(
+                    range(rounds), desc=f"bus study, {placement}", unit="round", quiet=not progress
                 ):
                     for c in running:
                         samples.setdefault((c.kind, placement), []).append(c.chunk(per_round))

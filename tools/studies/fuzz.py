@@ -312,10 +312,10 @@ def fuzz_target(target: str, out: Path, runs: int, seconds: float, seed: int = 1
 
 
 def run_fuzz(targets: list[str], out: Path, runs: int, seconds: float, quiet: bool = False) -> list[dict]:
-    from tqdm import tqdm
+    from tools.progress import progress_bar
 
     rows = []
-    for target in tqdm(targets, desc="fuzz", unit="target", disable=quiet, leave=False):
+    for target in progress_bar(targets, desc="fuzz", unit="target", quiet=quiet, leave=False):
         rows.append(fuzz_target(target, out, runs, seconds))
     return rows
 

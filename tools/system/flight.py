@@ -295,13 +295,21 @@ class Flight:
     def _progress(self, t0: float) -> None:
         """Wait for both nodes to finish, with a progress bar on the plant's simulated time;
         supervise the hub meanwhile (restart it when it dies or a hub fault is due)."""
-        from tqdm import tqdm
+        from tools.progress import progress_bar
 
         s = self.spec
         unlimited = s.duration_s == 0
-        bar = tqdm(total=None if unlimited else s.duration_s, unit="sim s", disable=s.quiet, leave=False,
-                   bar_format=("{n:.1f} sim s [{elapsed}] (until stopped: Ctrl-C)" if unlimited
-                               else "{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]"))
+        bar = progress_bar(
+            total=None if unlimited else s.duration_s,
+            unit="sim s",
+            quiet=s.quiet,
+            leave=False,
+            bar_format=(
+                "{n:.1f} sim s [{elapsed}] (until stopped: Ctrl-C)"
+                if unlimited
+                else "{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}]"
+            ),
+        )
         pending = sorted(self.hub_faults, key=lambda f: f.t_s)
         next_draw = 0.0
         try:

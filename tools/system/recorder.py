@@ -170,7 +170,7 @@ def blueprint():
                 axis_y=rrb.ScalarAxis(range=(-0.05, 1.7)),
             ),
         ),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="sim_time"),  # plots read against time in seconds
         collapse_panels=False,
     )
 
