@@ -1,1 +1,1 @@
-import link  # noqa: F401  (numba cache keyed by the sources: link.runtime.compile_cache)
+"""The flight software node: the control law, its observers and filters, the rate groups."""

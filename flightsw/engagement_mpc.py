@@ -39,9 +39,9 @@ law's state record (``MPC_STATE_FIELDS``); nothing is allocated per call.
 import math
 
 import numpy as np
-from numba import njit
 
 from flightsw.onboard_model import onboard_terms
+from link.runtime.jit import njit
 
 MPC_N = 25            # horizon, samples of FLT_MPC_H
 MPC_NX = 6            # prediction state: alpha, omega, delta, delta', time, one

@@ -8,7 +8,7 @@ which the flight software sees only through the measured chi).
 
 import math
 
-from numba import njit
+from link.runtime.jit import njit
 
 ALPHA_REF_MEAN_RAD = math.radians(5.0)
 ALPHA_REF_AMP_RAD = math.radians(5.0)

@@ -24,7 +24,6 @@ Records (field: unit):
 import math
 
 import numpy as np
-from numba import njit
 
 from flightsw.engagement_mpc import (
     MPC_PLAN_MAX_AGE_S,
@@ -36,6 +35,7 @@ from flightsw.engagement_mpc import (
     plan_pitch_rate,
 )
 from flightsw.onboard_model import onboard_terms
+from link.runtime.jit import njit
 
 LAW_INPUTS_DTYPE = np.dtype([
     ("alpha", "f8"), ("omega", "f8"), ("theta", "f8"), ("v", "f8"), ("delta", "f8"),

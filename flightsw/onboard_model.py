@@ -15,9 +15,8 @@ observers see those as part of the lumped disturbances.
 
 import math
 
-from numba import njit
-
 from link.model.aero import aero_forces, elevator_moment_slope, wing_centroid_x
+from link.runtime.jit import njit
 
 
 @njit(cache=True, error_model="numpy")

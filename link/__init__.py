@@ -1,6 +1,2 @@
-"""The interface both nodes share. Importing it first points numba's cache at a folder keyed
-by the project's sources (``link.runtime.compile_cache``)."""
-
-from link.runtime.compile_cache import configure as _configure_compile_cache
-
-_configure_compile_cache()
+"""The interface both nodes share: the CAN database, codecs, transports, the node runtime and
+the shared constants. Importing it does nothing but import it."""

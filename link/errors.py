@@ -9,6 +9,10 @@ class HmwError(Exception):
     """Base of every error this project raises on purpose."""
 
 
+class BusDown(HmwError):
+    """The bus went away (hub closed, adapter unplugged)."""
+
+
 class DataFileError(HmwError, ValueError):
     """A data file (vehicle, scenario) is missing a field or holds a bad value.
 

@@ -21,9 +21,9 @@ Inputs held over a step: elevator command (rad), each wing's chi command.
 import math
 
 import numpy as np
-from numba import njit
 
 from link.model.aero import aero_forces, wing_centroid_x
+from link.runtime.jit import njit
 
 # State indices.
 IV, IALPHA, ITHETA, IOMEGA, IDELTA, IDELTA_DOT, ICHI1, ICHI2 = range(8)

@@ -8,9 +8,9 @@ are preallocated arrays that the runner owns.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from link.model.vehicle import VehicleData, vehicle_record
+from link.runtime.jit import njit
 from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step, vehicle_lost
 from plant_sim.sensors import N_MEAS, measure
 

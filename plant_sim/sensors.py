@@ -8,8 +8,8 @@ seeded per run (``seed_noise``), so runs are reproducible.
 import math
 
 import numpy as np
-from numba import njit
 
+from link.runtime.jit import njit
 from link.wire.can_db import cycle_time_s, signal_resolution
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV
 

@@ -144,3 +144,43 @@ def test_the_code_is_clean_under_the_linter():
     res = subprocess.run([str(ruff), "check", "--no-cache", "--output-format", "concise", str(ROOT)],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_wire_never_reaches_up_into_the_runtime():
+    """link.wire (frames, codecs, buses) knows nothing of the runtime that uses it."""
+    graph = _imports(_modules())
+    for name, deps in graph.items():
+        if name == "link.wire" or name.startswith("link.wire."):
+            assert not {d for d in deps if d == "link.runtime" or d.startswith("link.runtime.")}, (name, deps)
+
+
+def test_every_exception_of_the_project_is_in_link_errors():
+    """One exception hierarchy (link/errors.py): no module of link defines its own."""
+    for name, f in _modules().items():
+        if not name.startswith("link") or name == "link.errors":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ClassDef):
+                bases = {ast.unparse(b) for b in node.bases}
+                assert not bases & {"Exception", "HmwError", "ValueError", "RuntimeError", "OSError"}, (
+                    name, node.name)
+
+
+def test_only_the_jit_module_imports_numba():
+    for name, f in _modules().items():
+        if name == "link.runtime.jit":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                    else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(m == "numba" or m.startswith("numba.") for m in mods), name
+
+
+def test_importing_the_packages_has_no_side_effect():
+    """Importing link, flightsw, plant_sim or tools neither imports numba nor points its cache
+    anywhere; the first compiled function does (link.runtime.jit)."""
+    code = ("import os, sys; import link, flightsw, plant_sim, tools; "
+            "print('numba' in sys.modules, 'NUMBA_CACHE_DIR' in os.environ)")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert out.stdout.split() == ["False", "False"], out.stdout + out.stderr

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from link.errors import HmwError
+from link.runtime.peers import LockstepWatch
 from link.wire.can_db import bus_load, database, worst_case_bits
 from link.wire.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
 from link.wire.hub import BoundedVirtualBus, SimClock, stats
@@ -331,7 +332,7 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
     monkeypatch.setattr(pr, "LOCKSTEP_BUS_TIMEOUT_S", 0.2)
     quiet = can.Bus(interface="virtual", channel="watch-quiet")
     up = NodeBus(quiet)
-    watch = pr.LockstepWatch(up)
+    watch = LockstepWatch(up)
     assert watch.expired("plant") is None
     time.sleep(0.12)
     kind, text = watch.expired("plant")
@@ -350,7 +351,7 @@ def test_lockstep_watch_names_a_silent_peer_and_a_lost_bus(monkeypatch):
     gone.shutdown()
     down = NodeBus(gone, bus_config("remote", f"ws://127.0.0.1:{port}/"), backoff_s=(0.01, 0.02))
     try:
-        watch = pr.LockstepWatch(down)
+        watch = LockstepWatch(down)
         down.recv(0.0)                              # finds the bus gone
         time.sleep(0.15)
         assert watch.expired("fsw") is None         # down, but not for long yet (and not "silent")

@@ -1,1 +1,1 @@
-import link  # noqa: F401  (numba cache keyed by the sources: link.runtime.compile_cache)
+"""The `hmw` command and what it composes: flights, analyses, studies."""

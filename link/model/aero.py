@@ -7,7 +7,7 @@ interface. Compiled with numba; every function is pure arithmetic on scalars and
 vehicle record (``link.model.vehicle.VEHICLE_DTYPE``).
 """
 
-from numba import njit
+from link.runtime.jit import njit
 
 
 @njit(cache=True)

@@ -5,7 +5,7 @@ function it calls from another module does: ``tools.system.closed_loop.simulate`
 ``flightsw.laws.control_step`` into itself, and after an edit of laws.py alone it would load
 the old law from its cache, silently. So the cache folder is named by a hash of every module
 of the project's four packages: any change to a source starts a fresh cache. Called by
-``link/__init__.py``, i.e. before any of the project's modules imports numba; a
+link.runtime.jit before the first compiled function of a process; a
 ``NUMBA_CACHE_DIR`` set by the user wins. The three newest folders are kept.
 """
 

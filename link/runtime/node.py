@@ -27,15 +27,23 @@ import time
 
 import numpy as np
 
+from link.errors import BusDown
 from link.runtime.events import EventLog
 from link.runtime.executive import Executive, RateGroup
 from link.runtime.faults import for_node
 from link.runtime.logstream import LogWriter, ring_capacity
+from link.runtime.peers import LockstepWatch, start_gate, write_node_outputs
 from link.runtime.ring import Ring, ring_name
-from link.runtime.rt import DEFAULT_SPIN_NS, apply_and_report, freeze_gc, process_start_monotonic
+from link.runtime.rt import (
+    DEFAULT_SPIN_NS,
+    apply_and_report,
+    become_background,
+    freeze_gc,
+    process_start_monotonic,
+)
 from link.runtime.settings import NodeSettings
 from link.wire import protocol as pr
-from link.wire.transport import BusDown, NodeBus, poll
+from link.wire.transport import NodeBus, poll
 
 STATS_WINDOW_S = (
     300.0  # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
@@ -65,7 +73,11 @@ class Node:
         self.log_counts = None
         self.events = EventLog()
         self._mode = pr.NODE_INIT
-        self.bus: NodeBus | None = NodeBus(bus, on_change=self._bus_change) if bus is not None else None
+        self.bus: NodeBus | None = (
+            NodeBus(bus, on_change=self._bus_change, helper_setup=become_background)
+            if bus is not None
+            else None
+        )
         self.stop_requested = False
         self.completed = False
         self.sched: dict = {}
@@ -174,7 +186,7 @@ class Node:
         """Lockstep: take frames until ``ready()``; True then. False when stopped, or when
         the other node (or the bus) is gone (``on_lapse``). ``on_idle()`` runs when no frame
         came for 50 ms; returning True skips the watchdog (a node still waiting to start)."""
-        watch = pr.LockstepWatch(self.bus)
+        watch = LockstepWatch(self.bus)
         while not self.stop_requested:
             msg = watch.recv(0.05)
             if msg is None:
@@ -228,12 +240,13 @@ class Node:
                     s.hub_port,
                     on_change=self._bus_change,
                     require_log=s.bus_log_required,
+                    helper_setup=become_background,
                 )
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
             self.log_writer = LogWriter(s.out, self.name, ring_name(s.out, self.name))
             self.mode = pr.NODE_STANDBY
-            epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
+            epoch = start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
             if epoch is None:
                 self.event("stopped", "stopped before the start")
@@ -293,7 +306,7 @@ class Node:
                    **self.exec.stats(), "events": self.events.kept(), "event_counts": self.events.report(),
                    "log": self.log_counts, "bus": self.bus.counts() if self.bus is not None else None,
                    **self.report()}
-        pr.write_node_outputs(self.s.out, self.name, summary, self.s)
+        write_node_outputs(self.s.out, self.name, summary, self.s)
 
 
 def main(node: Node) -> int:

@@ -26,16 +26,11 @@ from urllib.parse import urlparse
 
 import can
 
-from link.errors import HmwError
-from link.runtime.rt import become_background
+from link.errors import BusDown, HmwError
 from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
-
-
-class BusDown(HmwError):
-    """The bus went away (hub closed, adapter unplugged)."""
 
 
 def hub_url(port: int = DEFAULT_PORT) -> str:
@@ -185,8 +180,10 @@ class NodeBus:
         cfg: dict | None = None,
         backoff_s: tuple[float, float] = (0.01, 0.05),
         on_change=None,
+        helper_setup=None,
     ):
         self.bus = bus
+        self.helper_setup = helper_setup   # called first in the reconnection helper's thread
         self.cfg = cfg                     # None: a bus given by the caller, never reopened
         self.backoff_s = backoff_s
         self.on_change = on_change or (lambda kind, text: None)
@@ -218,11 +215,11 @@ class NodeBus:
 
     @classmethod
     def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False) -> "NodeBus":
+             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False,
+             helper_setup=None) -> "NodeBus":
         cfg = bus_config(interface, channel, port, require_log)
-        return cls(
-            open_bus(interface, channel, port, connect_timeout_s, require_log), cfg, on_change=on_change
-        )
+        bus = open_bus(interface, channel, port, connect_timeout_s, require_log)
+        return cls(bus, cfg, on_change=on_change, helper_setup=helper_setup)
 
     # --- the loop's side ------------------------------------------------------------------
     def send(self, msg: can.Message) -> bool:
@@ -325,7 +322,8 @@ class NodeBus:
     def _reconnector(self) -> None:
         """The helper thread, started with the bus (a thread started later, in a process
         that has locked its memory, faults in and locks a whole stack in the loop's time)."""
-        become_background()
+        if self.helper_setup is not None:
+            self.helper_setup()
         while True:
             self._wake.wait()
             if self._closing:

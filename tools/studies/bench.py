@@ -15,12 +15,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from flightsw.control import AttitudeController
 from flightsw.laws import control_step
 from flightsw.params import ParameterSet
 from link.model.vehicle import load_vehicle, vehicle_record
+from link.runtime.jit import njit
 from plant_sim.dynamics import IDELTA, N_AUX, N_STATE, WORK_COLS, WORK_ROWS, rk4_step
 from plant_sim.plant import Plant
 from plant_sim.sensors import sensor_record

@@ -13,11 +13,11 @@ the sampling of the chosen mode:
 
 
 import numpy as np
-from numba import njit
 
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import control_step
 from flightsw.onboard_model import onboard_terms
+from link.runtime.jit import njit
 from plant_sim.dynamics import (
     A_DELTA,
     A_FSX,

@@ -9,12 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_terms
 from flightsw.schema import F_DA_HAT, F_DW_HAT, F_FAULT, F_WZC, F_WZD, FSW_CHANNELS
 from link.model.vehicle import load_vehicle, vehicle_record
+from link.runtime.jit import njit
 from link.runtime.logstream import arrow_schema, log_path, read_array
 from plant_sim.dynamics import A_DELTA, A_FSX, A_FSY, A_MSD, A_MSG, IALPHA, ICHI1, ICHI2, IOMEGA, ITHETA, IV
 from plant_sim.schema import TR_AUX, TR_DELTA_APPLIED, TR_DX, TR_T, TR_TV, TR_X, TRUTH_CHANNELS
