@@ -184,3 +184,16 @@ def test_importing_the_packages_has_no_side_effect():
     env = {k: v for k, v in __import__("os").environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env)
     assert out.stdout.split() == ["False", "False"], out.stdout + out.stderr
+
+
+def test_log_columns_come_only_from_schema_modules():
+    """A log's channels and column numbers (the flight log's L_*, the FSW log's F_*, the truth
+    log's TR_*) are imported from a schema module, never from the code that writes them."""
+    import re
+
+    column = re.compile(r"^(L|F|TR)_[A-Z0-9_]+$|^(LOG|FSW|TRUTH)_CHANNELS$|^N_(LOG|FSW|TRUTH)$")
+    for name, f in _modules().items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[-1] != "schema":
+                bad = [a.name for a in node.names if column.match(a.name)]
+                assert not bad, (name, node.module, bad)

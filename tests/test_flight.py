@@ -113,7 +113,7 @@ def test_lockstep_agrees_with_the_offline_realistic_run(lockstep):
 def test_flight_log_joins_the_two_nodes(lockstep):
     base, _, _ = lockstep
     log = flight_log(base / "a")                 # a named pyarrow Table, units in the field metadata
-    from tools.system.closed_loop import LOG_CHANNELS
+    from tools.system.schema import LOG_CHANNELS
 
     assert log.column_names == list(LOG_CHANNELS) and log.num_rows == int(DURATION * 1000)
     assert all(np.all(np.isfinite(c.to_numpy())) for c in log.columns)

@@ -72,11 +72,11 @@ def test_realistic_mode_samples_at_1khz_with_limits():
         )
     )
     log = r.log
-    from tools.system import closed_loop as cl
-    cmd = log[:, cl.L_DELTA_CMD]
+    from tools.system import schema as ls
+    cmd = log[:, ls.L_DELTA_CMD]
     assert np.all(np.abs(cmd) <= np.radians(20.0) + 1e-12)
-    assert np.all(np.abs(log[:, cl.L_DELTA]) <= np.radians(20.0) + 1e-12)
-    rate = np.abs(np.diff(log[:, cl.L_DELTA])) / 1e-3
+    assert np.all(np.abs(log[:, ls.L_DELTA]) <= np.radians(20.0) + 1e-12)
+    rate = np.abs(np.diff(log[:, ls.L_DELTA])) / 1e-3
     assert np.max(rate) <= np.radians(80.0) * 1.001        # servo rate limit
 
 

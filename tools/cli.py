@@ -242,10 +242,17 @@ def _rate(text: str) -> float:
 def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
     """Arguments shared by `hmw run`, `hmw plant` and `hmw fsw`; their defaults are the
     settings records' (flightsw.settings, plant_sim.settings), written there once."""
-    from flightsw.settings import LAWS
+    _flight_common_args(p)
+    if node in (None, "plant"):
+        _plant_args(p)
+    if node in (None, "fsw"):
+        _fsw_args(p)
+    if node is not None:
+        _node_process_args(p, node)
+
+
+def _flight_common_args(p: argparse.ArgumentParser) -> None:
     from flightsw.settings import FswSettings as F
-    from link.model.scenarios import CONTROLLERS
-    from plant_sim.settings import PlantSettings as P
 
     p.add_argument(
         "--scenario",
@@ -285,99 +292,113 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
         help="inject a fault, repeatable: TARGET:FAULT[=VALUE][@TIME], e.g. sensor.alpha:stuck@3s, "
         "bus:drop=5%%, plant:kill@5s, timing:slow_tick=3ms@6s (the list: link/runtime/faults.py)",
     )
-    if node in (None, "plant"):
-        p.add_argument(
-            "--uncertainty",
-            type=_uncertainty,
-            default=None,
-            metavar="U",
-            help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in "
-                 "Scenario 2)",
-        )
-        p.add_argument("--seed", type=int, default=P.seed, help=f"sensor-noise seed (default: {P.seed})")
-        p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
-                       help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
-        p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
-                       help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
-    if node in (None, "fsw"):
-        p.add_argument(
-            "--controller",
-            choices=CONTROLLERS,
-            default=F.controller,
-            help=f"control law variant (default: {F.controller})",
-        )
-        p.add_argument(
-            "--law",
-            choices=LAWS,
-            default=F.law,
-            help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
-            "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)",
-        )
-        p.add_argument(
-            "--mavlink",
-            default=F.mavlink,
-            metavar="URL",
-            help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
-            f"(default: {F.mavlink}, where ground stations listen)",
-        )
-        p.add_argument(
-            "--sysid",
-            type=_sysid,
-            default=F.sysid,
-            metavar="ID",
-            help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two "
-                 "ids",
-        )
-        p.add_argument("--stuck-samples", type=_non_negative_int, default=F.stuck_samples, metavar="N",
-                       help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
-                            f"latched (default: {F.stuck_samples}; 0 turns the check off)")
-        p.add_argument(
-            "--param",
-            action="append",
-            type=_param_override,
-            default=[],
-            metavar="NAME=VALUE",
-            help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked "
-            "(a ground station can still change it in flight)",
-        )
-        p.add_argument(
-            "--actuator-residual",
-            dest="actuator_residual_deg",
-            type=_non_negative_float,
-            default=None,
-            metavar="DEG",
-            help="the elevator further than DEG from the law's onboard servo model in "
-            f"{F.actuator_samples} actuator frames in a row is jammed or running away: FAILSAFE, "
-            f"latched (default: {F.actuator_residual_deg:g}; 0 turns the monitor off; off by "
-            "default with a --servo-wn or --servo-rate more than 12.5 %% from the vehicle file's)",
-        )
-    if node is not None:
-        p.add_argument(
-            "--settings",
-            type=Path,
-            default=None,
-            metavar="FILE",
-            help="the node's whole settings record (JSON, as `hmw run` writes it: DIR/<node>.settings.json); "
-            "the other options are then ignored",
-        )
-        p.add_argument(
-            "--out",
-            metavar="DIR",
-            default=None,
-            help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)",
-        )
-        p.add_argument(
-            "--can-interface",
-            default=None,
-            help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)",
-        )
-        p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
-        p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
-                       help=f"port of the hub when no interface is configured (default: {F.hub_port})")
-        p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
-        p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
-        p.add_argument("--dispersion", type=_dispersion_file, default=None, metavar="FILE",
-                       help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)")
+
+
+def _plant_args(p: argparse.ArgumentParser) -> None:
+    from plant_sim.settings import PlantSettings as P
+
+    p.add_argument(
+        "--uncertainty",
+        type=_uncertainty,
+        default=None,
+        metavar="U",
+        help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in "
+             "Scenario 2)",
+    )
+    p.add_argument("--seed", type=int, default=P.seed, help=f"sensor-noise seed (default: {P.seed})")
+    p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                   help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
+    p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
+                   help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
+
+
+def _fsw_args(p: argparse.ArgumentParser) -> None:
+    from flightsw.settings import LAWS
+    from flightsw.settings import FswSettings as F
+    from link.model.scenarios import CONTROLLERS
+
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default=F.controller,
+        help=f"control law variant (default: {F.controller})",
+    )
+    p.add_argument(
+        "--law",
+        choices=LAWS,
+        default=F.law,
+        help="flight: the law made to fly the vehicle's servo (default); paper: Eqs. 32, 38-45 as "
+        "printed (it needs a servo no vehicle has, e.g. --servo-wn 600 --servo-rate 2000)",
+    )
+    p.add_argument(
+        "--mavlink",
+        default=F.mavlink,
+        metavar="URL",
+        help="ground station for MAVLink 2 telemetry and parameters: udpout:127.0.0.1:PORT, or 'off' "
+        f"(default: {F.mavlink}, where ground stations listen)",
+    )
+    p.add_argument(
+        "--sysid",
+        type=_sysid,
+        default=F.sysid,
+        metavar="ID",
+        help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two "
+             "ids",
+    )
+    p.add_argument("--stuck-samples", type=_non_negative_int, default=F.stuck_samples, metavar="N",
+                   help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
+                        f"latched (default: {F.stuck_samples}; 0 turns the check off)")
+    p.add_argument(
+        "--param",
+        action="append",
+        type=_param_override,
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked "
+        "(a ground station can still change it in flight)",
+    )
+    p.add_argument(
+        "--actuator-residual",
+        dest="actuator_residual_deg",
+        type=_non_negative_float,
+        default=None,
+        metavar="DEG",
+        help="the elevator further than DEG from the law's onboard servo model in "
+        f"{F.actuator_samples} actuator frames in a row is jammed or running away: FAILSAFE, "
+        f"latched (default: {F.actuator_residual_deg:g}; 0 turns the monitor off; off by "
+        "default with a --servo-wn or --servo-rate more than 12.5 %% from the vehicle file's)",
+    )
+
+
+def _node_process_args(p: argparse.ArgumentParser, node: str) -> None:
+    from flightsw.settings import FswSettings as F
+
+    p.add_argument(
+        "--settings",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the node's whole settings record (JSON, as `hmw run` writes it: DIR/<node>.settings.json); "
+        "the other options are then ignored",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help=f"where {node}.arrows and {node}.json go (default: runs/{node}-<timestamp>/)",
+    )
+    p.add_argument(
+        "--can-interface",
+        default=None,
+        help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)",
+    )
+    p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
+    p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
+                   help=f"port of the hub when no interface is configured (default: {F.hub_port})")
+    p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--dispersion", type=_dispersion_file, default=None, metavar="FILE",
+                   help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)")
 
 
 def _node_settings_of_command(node: str, args):
@@ -659,13 +680,7 @@ def cmd_run(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hmw", description=(
-        "Flight software of a hypersonic morphing waverider (Fang et al. 2024) and its plant "
-        "simulator. Outputs go under runs/."))
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
-
+def _parser_reproduce(sub) -> None:
     r = sub.add_parser("reproduce", help="fly the paper's five scenarios offline; results, figures, report",
                        description=(
                            "Fly every case of the chosen scenarios (Tables 3-5; in Scenarios 1-2 all "
@@ -706,6 +721,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)
 
+
+def _parser_trim(sub) -> None:
     t = sub.add_parser(
         "trim",
         help="print the trim table over chi and the pitch-authority budget",
@@ -716,6 +733,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.set_defaults(func=cmd_trim)
 
+
+def _parser_margins(sub) -> None:
     mg = sub.add_parser(
         "margins",
         help="stability margins of the flight law, loop broken at the elevator command",
@@ -750,6 +769,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mg.set_defaults(func=cmd_margins)
 
+
+def _parser_run(sub) -> None:
     f = sub.add_parser(
         "run",
         help="fly one scenario as three processes (hub, plant, flight software) over CAN",
@@ -785,7 +806,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "anything went wrong ('problems': the summary's 'went wrong' row); repeatable")
     f.set_defaults(func=cmd_run)
 
-    # internal (the flight recorder `hmw run` starts): no help=, so not in `hmw --help`'s list
+
+def _parser_record(sub) -> None:
     rc = sub.add_parser(
         "record",
         description="The flight recorder, started by `hmw run`: read the nodes' "
@@ -797,6 +819,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     rc.set_defaults(func=cmd_record)
 
+
+def _parser_campaign(sub) -> None:
     c = sub.add_parser(
         "campaign",
         help="Monte Carlo dispersion campaign of the offline realistic loop, on Dask",
@@ -835,6 +859,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_campaign)
 
+
+def _parser_bound(sub) -> None:
     bd = sub.add_parser(
         "bound",
         help="what the physics allows each campaign run: least max error by any law (LP)",
@@ -870,6 +896,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--quiet", action="store_true", help="no progress bar")
     bd.set_defaults(func=cmd_bound)
 
+
+def _parser_bus_schedule(sub) -> None:
     bs = sub.add_parser(
         "bus-schedule",
         help="worst-case response time of every DBC frame on a CAN bus (Davis et al. 2007)",
@@ -893,6 +921,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="control rate of the 1 ms frames (default: 1000)")
     bs.set_defaults(func=cmd_bus_schedule)
 
+
+def _parser_fuzz(sub) -> None:
     fz = sub.add_parser(
         "fuzz",
         help="coverage-guided fuzzing (atheris) of frames, MAVLink, data files, fault specs",
@@ -922,6 +952,8 @@ def build_parser() -> argparse.ArgumentParser:
     fz.add_argument("--quiet", action="store_true", help="no progress bar")
     fz.set_defaults(func=cmd_fuzz)
 
+
+def _parser_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks against references measured in the same run",
                        description=(
                            "Measure the project's figures and their references in one run: control and "
@@ -946,6 +978,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)")
     b.set_defaults(func=cmd_bench)
 
+
+def _parser_view(sub) -> None:
     v = sub.add_parser(
         "view",
         help="open a finished flight's recording in the Rerun viewer",
@@ -962,6 +996,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --web: the web viewer's HTTP port (default: a free one)")
     v.set_defaults(func=cmd_view)
 
+
+def _parser_hub(sub) -> None:
     h = sub.add_parser("hub", help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
                        description=(
                            "Serve a python-can virtual bus over python-can-remote's WebSocket protocol "
@@ -1007,6 +1043,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     h.set_defaults(func=cmd_hub)
 
+
+def _parser_plant(sub) -> None:
     pl = sub.add_parser(
         "plant",
         help="the plant simulator process on its own",
@@ -1016,6 +1054,8 @@ def build_parser() -> argparse.ArgumentParser:
     _flight_args(pl, "plant")
     pl.set_defaults(func=cmd_plant)
 
+
+def _parser_fsw(sub) -> None:
     fs = sub.add_parser(
         "fsw",
         help="the flight software process on its own",
@@ -1035,6 +1075,28 @@ def build_parser() -> argparse.ArgumentParser:
              f"{F.sensor_wait_us:g})",
     )
     fs.set_defaults(func=cmd_fsw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hmw", description=(
+        "Flight software of a hypersonic morphing waverider (Fang et al. 2024) and its plant "
+        "simulator. Outputs go under runs/."))
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    _parser_reproduce(sub)
+    _parser_trim(sub)
+    _parser_margins(sub)
+    _parser_run(sub)
+    _parser_record(sub)
+    _parser_campaign(sub)
+    _parser_bound(sub)
+    _parser_bus_schedule(sub)
+    _parser_fuzz(sub)
+    _parser_bench(sub)
+    _parser_view(sub)
+    _parser_hub(sub)
+    _parser_plant(sub)
+    _parser_fsw(sub)
     return p
 
 

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tools.system import closed_loop as cl  # noqa: E402
+from tools.system import schema as ls  # noqa: E402
 
 # Figure number -> (scenario, kind, caption). Captions are the paper's.
 FIGURES = {
@@ -56,33 +56,33 @@ def _plot_runs(ax, runs, logs, scenario, kind):
     colours = {}
     for run in runs:
         log = logs[run["key"]]
-        t = log[:, cl.L_T]
+        t = log[:, ls.L_T]
         key = run["controller"] if scenario in (1, 2) else run["case"]
         colour = colours.setdefault(key, f"C{len(colours)}")
         kw = dict(color=colour, linestyle=_style(run), linewidth=0.9, label=_label(run, scenario))
         if kind == "alpha":
-            ax.plot(t, log[:, cl.L_ALPHA] * _DEG, **kw)
+            ax.plot(t, log[:, ls.L_ALPHA] * _DEG, **kw)
         elif kind == "error":
-            ax.plot(t, (log[:, cl.L_ALPHA] - log[:, cl.L_ALPHA_REF]) * _DEG, **kw)
+            ax.plot(t, (log[:, ls.L_ALPHA] - log[:, ls.L_ALPHA_REF]) * _DEG, **kw)
         elif kind == "elevator":
-            ax.plot(t, log[:, cl.L_DELTA] * _DEG, **kw)
+            ax.plot(t, log[:, ls.L_DELTA] * _DEG, **kw)
         elif kind == "d_alpha":
-            ax.plot(t, log[:, cl.L_DA_HAT], **kw)
+            ax.plot(t, log[:, ls.L_DA_HAT], **kw)
         elif kind == "d_omega":
-            ax.plot(t, log[:, cl.L_DW_HAT], **kw)
+            ax.plot(t, log[:, ls.L_DW_HAT], **kw)
         elif kind == "d_alpha_err":
-            ax.plot(t, log[:, cl.L_DA] - log[:, cl.L_DA_HAT], **kw)
+            ax.plot(t, log[:, ls.L_DA] - log[:, ls.L_DA_HAT], **kw)
         elif kind == "d_omega_err":
-            ax.plot(t, log[:, cl.L_DW] - log[:, cl.L_DW_HAT], **kw)
+            ax.plot(t, log[:, ls.L_DW] - log[:, ls.L_DW_HAT], **kw)
     if kind == "alpha" and runs:
         log = logs[runs[0]["key"]]
-        ax.plot(log[:, cl.L_T], log[:, cl.L_ALPHA_REF] * _DEG, "k:", linewidth=1.2, label="alpha_ref")
+        ax.plot(log[:, ls.L_T], log[:, ls.L_ALPHA_REF] * _DEG, "k:", linewidth=1.2, label="alpha_ref")
     if kind in ("d_alpha", "d_omega") and runs:
         for run in runs:
             if run["controller"] == "fixed-time":
                 log = logs[run["key"]]
-                ch = cl.L_DA if kind == "d_alpha" else cl.L_DW
-                ax.plot(log[:, cl.L_T], log[:, ch], "k", linestyle=_style(run), linewidth=1.4,
+                ch = ls.L_DA if kind == "d_alpha" else ls.L_DW
+                ax.plot(log[:, ls.L_T], log[:, ch], "k", linestyle=_style(run), linewidth=1.4,
                         alpha=0.5, label=f"true d, u={run['uncertainty']:+g}")
 
 
@@ -94,17 +94,17 @@ _YLABEL = {"alpha": "alpha (deg)", "error": "alpha - alpha_ref (deg)", "elevator
 def _forces_figure(fig, runs, logs, scenario):
     axes = fig.subplots(2, 2, sharex=True)
     channels = (
-        (cl.L_FSX, "F_Sx (N)"),
-        (cl.L_FSY, "F_Sy (N)"),
-        (cl.L_MSG, "M_SG (N m)"),
-        (cl.L_MSD, "M_SD (N m)"),
+        (ls.L_FSX, "F_Sx (N)"),
+        (ls.L_FSY, "F_Sy (N)"),
+        (ls.L_MSG, "M_SG (N m)"),
+        (ls.L_MSD, "M_SD (N m)"),
     )
     for ax, (ch, name) in zip(axes.flat, channels):
         colours = {}
         for run in runs:
             log = logs[run["key"]]
             colour = colours.setdefault(run["case"], f"C{len(colours)}")
-            ax.plot(log[:, cl.L_T], log[:, ch], color=colour, linestyle=_style(run), linewidth=0.9,
+            ax.plot(log[:, ls.L_T], log[:, ch], color=colour, linestyle=_style(run), linewidth=0.9,
                     label=_label(run, scenario))
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)

@@ -21,32 +21,32 @@ def carried(realistic: bool) -> dict:
     """(frame, signal) -> (function of an offline log -> values in the DBC's unit, noise sigma)."""
     from link.model.vehicle import load_vehicle
     from plant_sim.sensors import DEFAULT_NOISE as N
-    from tools.system import closed_loop as cl
+    from tools.system import schema as ls
 
     rho = load_vehicle().density_kg_m3
     deg = 180.0 / math.pi
-    c = {("PLANT_AIR_DATA", "alpha"): (lambda g: g[:, cl.L_ALPHA] * deg, N["alpha_rad"] * deg),
-         ("PLANT_AIR_DATA", "airspeed"): (lambda g: g[:, cl.L_V], N["v_m_s"]),
-         ("PLANT_AIR_DATA", "qbar"): (lambda g: 0.5 * rho * g[:, cl.L_V] ** 2, 0.0),
-         ("PLANT_INERTIAL", "omega_z"): (lambda g: g[:, cl.L_OMEGA] * deg, N["omega_z_rad_s"] * deg),
-         ("PLANT_INERTIAL", "theta"): (lambda g: g[:, cl.L_THETA] * deg, N["theta_rad"] * deg),
-         ("PLANT_ACTUATORS", "chi_left"): (lambda g: g[:, cl.L_CHI1], N["chi_left"]),
-         ("PLANT_ACTUATORS", "chi_right"): (lambda g: g[:, cl.L_CHI2], N["chi_right"])}
+    c = {("PLANT_AIR_DATA", "alpha"): (lambda g: g[:, ls.L_ALPHA] * deg, N["alpha_rad"] * deg),
+         ("PLANT_AIR_DATA", "airspeed"): (lambda g: g[:, ls.L_V], N["v_m_s"]),
+         ("PLANT_AIR_DATA", "qbar"): (lambda g: 0.5 * rho * g[:, ls.L_V] ** 2, 0.0),
+         ("PLANT_INERTIAL", "omega_z"): (lambda g: g[:, ls.L_OMEGA] * deg, N["omega_z_rad_s"] * deg),
+         ("PLANT_INERTIAL", "theta"): (lambda g: g[:, ls.L_THETA] * deg, N["theta_rad"] * deg),
+         ("PLANT_ACTUATORS", "chi_left"): (lambda g: g[:, ls.L_CHI1], N["chi_left"]),
+         ("PLANT_ACTUATORS", "chi_right"): (lambda g: g[:, ls.L_CHI2], N["chi_right"])}
     if realistic:
-        c[("PLANT_ACTUATORS", "delta")] = (lambda g: g[:, cl.L_DELTA] * deg, N["delta_rad"] * deg)
-        c[("FSW_ELEVATOR_CMD", "delta_cmd")] = (lambda g: g[:, cl.L_DELTA_CMD] * deg, 0.0)
+        c[("PLANT_ACTUATORS", "delta")] = (lambda g: g[:, ls.L_DELTA] * deg, N["delta_rad"] * deg)
+        c[("FSW_ELEVATOR_CMD", "delta_cmd")] = (lambda g: g[:, ls.L_DELTA_CMD] * deg, 0.0)
     return c
 
 
 def extremes(realistic: bool, jobs: int = 2) -> tuple[dict, int]:
     """((frame, signal) -> (low, high, where low, where high), number of runs)."""
     from tools.analysis.reproduce import build_specs, run_all
-    from tools.system import closed_loop as cl
+    from tools.system import schema as ls
 
     _, logs, _ = run_all(build_specs([1, 2, 3, 4, 5], realistic=realistic), jobs=jobs, progress=False)
     worst: dict = {}
     for key, log in logs.items():
-        log = log[np.isfinite(log[:, cl.L_T])].astype(np.float64)
+        log = log[np.isfinite(log[:, ls.L_T])].astype(np.float64)
         for sig, (of, sigma) in carried(realistic).items():
             v = of(log)
             lo, hi = v.min() - NOISE_SIGMAS * sigma, v.max() + NOISE_SIGMAS * sigma

@@ -39,18 +39,66 @@ from plant_sim.dynamics import (
     vehicle_lost,
 )
 from plant_sim.sensors import M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS, measure
-
-LOG_CHANNELS = (
-    "t_s", "alpha_rad", "alpha_ref_rad", "delta_rad", "delta_cmd_rad", "omega_z_rad_s",
-    "theta_rad", "v_m_s", "chi_left", "chi_right", "d_alpha_rad_s", "d_alpha_hat_rad_s",
-    "d_omega_rad_s2", "d_omega_hat_rad_s2", "f_sx_n", "f_sy_n", "m_sg_n_m", "m_sd_n_m",
-    "elev_tv_cum_rad", "omega_zc_rad_s", "omega_zd_rad_s", "fault",
+from tools.system.schema import (
+    L_ALPHA,
+    L_ALPHA_REF,
+    L_CHI1,
+    L_CHI2,
+    L_DA,
+    L_DA_HAT,
+    L_DELTA,
+    L_DELTA_CMD,
+    L_DW,
+    L_DW_HAT,
+    L_FAULT,
+    L_FSX,
+    L_FSY,
+    L_MSD,
+    L_MSG,
+    L_OMEGA,
+    L_T,
+    L_THETA,
+    L_TV,
+    L_V,
+    L_WZC,
+    L_WZD,
 )
-(L_T, L_ALPHA, L_ALPHA_REF, L_DELTA, L_DELTA_CMD, L_OMEGA, L_THETA, L_V, L_CHI1, L_CHI2,
- L_DA, L_DA_HAT, L_DW, L_DW_HAT, L_FSX, L_FSY, L_MSG, L_MSD, L_TV, L_WZC, L_WZD,
- L_FAULT) = range(len(LOG_CHANNELS))
-N_LOG = len(LOG_CHANNELS)
 
+
+@njit(cache=True)
+def log_row(log, row, veh_nom, t, x0, dx, aux, delta_cmd, tv, d_alpha_hat, d_omega_hat, omega_zc, omega_zd,
+            fault):
+    """Row ``row`` of the flight log (tools.system.schema) from the truth at t (state ``x0``,
+    its derivative ``dx``, the plant's auxiliary outputs ``aux``), the command the plant
+    applied, the elevator travel so far and the law's outputs: the one writer of the
+    layout, for the offline loop and for a two-process flight's join."""
+    delta = aux[A_DELTA]
+    f_alpha, f_omega, g1 = onboard_terms(veh_nom, x0[IV], x0[IALPHA], x0[ITHETA],
+                                         x0[IOMEGA], delta, x0[ICHI1], x0[ICHI2])
+    log[row, L_T] = t
+    log[row, L_ALPHA] = x0[IALPHA]
+    log[row, L_ALPHA_REF] = alpha_reference(t)[0]
+    log[row, L_DELTA] = delta
+    log[row, L_DELTA_CMD] = delta_cmd
+    log[row, L_OMEGA] = x0[IOMEGA]
+    log[row, L_THETA] = x0[ITHETA]
+    log[row, L_V] = x0[IV]
+    log[row, L_CHI1] = x0[ICHI1]
+    log[row, L_CHI2] = x0[ICHI2]
+    # Lumped disturbances as the observer sees them: the true derivative minus the
+    # onboard nominal model's prediction at the true state.
+    log[row, L_DA] = dx[IALPHA] - x0[IOMEGA] - f_alpha
+    log[row, L_DA_HAT] = d_alpha_hat
+    log[row, L_DW] = dx[IOMEGA] - g1 * delta - f_omega
+    log[row, L_DW_HAT] = d_omega_hat
+    log[row, L_FSX] = aux[A_FSX]
+    log[row, L_FSY] = aux[A_FSY]
+    log[row, L_MSG] = aux[A_MSG]
+    log[row, L_MSD] = aux[A_MSD]
+    log[row, L_TV] = tv
+    log[row, L_WZC] = omega_zc
+    log[row, L_WZD] = omega_zd
+    log[row, L_FAULT] = fault
 
 
 @njit(cache=True)
@@ -102,33 +150,8 @@ def simulate(x, dt, n_steps, ctrl_div, delay, law_p, law_s, law_in, law_out, veh
                 x0[i] = x[i]
         rk4_step(x, t, dt, delta_applied, chi_cmd, chi_cmd, veh_true, plant_cfg, work, aux, dx)
         if log_now:
-            delta = aux[A_DELTA]
-            f_alpha, f_omega, g1 = onboard_terms(veh_nom, x0[IV], x0[IALPHA], x0[ITHETA],
-                                                 x0[IOMEGA], delta, x0[ICHI1], x0[ICHI2])
-            log[row, L_T] = t
-            log[row, L_ALPHA] = x0[IALPHA]
-            log[row, L_ALPHA_REF] = alpha_reference(t)[0]
-            log[row, L_DELTA] = delta
-            log[row, L_DELTA_CMD] = delta_applied
-            log[row, L_OMEGA] = x0[IOMEGA]
-            log[row, L_THETA] = x0[ITHETA]
-            log[row, L_V] = x0[IV]
-            log[row, L_CHI1] = x0[ICHI1]
-            log[row, L_CHI2] = x0[ICHI2]
-            # Lumped disturbances as the observer sees them: the true derivative minus the
-            # onboard nominal model's prediction at the true state.
-            log[row, L_DA] = dx[IALPHA] - x0[IOMEGA] - f_alpha
-            log[row, L_DA_HAT] = law_out.d_alpha_hat
-            log[row, L_DW] = dx[IOMEGA] - g1 * delta - f_omega
-            log[row, L_DW_HAT] = law_out.d_omega_hat
-            log[row, L_FSX] = aux[A_FSX]
-            log[row, L_FSY] = aux[A_FSY]
-            log[row, L_MSG] = aux[A_MSG]
-            log[row, L_MSD] = aux[A_MSD]
-            log[row, L_TV] = tv
-            log[row, L_WZC] = law_out.omega_zc
-            log[row, L_WZD] = law_out.omega_zd
-            log[row, L_FAULT] = law_out.fault
+            log_row(log, row, veh_nom, t, x0, dx, aux, delta_applied, tv, law_out.d_alpha_hat,
+                    law_out.d_omega_hat, law_out.omega_zc, law_out.omega_zd, law_out.fault)
             row += 1
         tv += abs(x[IDELTA] - delta_prev)
         delta_prev = x[IDELTA]

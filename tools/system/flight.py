@@ -422,51 +422,18 @@ class Flight:
         hub = {k: v + hub.get(k, 0) for k, v in self._hub_prior.items()}    # every hub of the flight
         sc, case = resolve_case(s.scenario, s.case)
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
-        metrics = {}
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
-        from link.runtime.logstream import log_path
-
-        if log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists():
-            from tools.system.flight_log import flight_log_array
-            from tools.system.metrics import compute_metrics
-
-            log = flight_log_array(self.out)          # the metrics' layout, as the offline runs'
-            if len(log):
-                metrics = compute_metrics(log, lost=lost, duration_s=s.duration_s)
+        metrics = self._metrics(lost)
         own = [n for n, name in ((plant, "plant"), (fsw, "fsw")) if standalone in (None, name)]
         completed = bool(all(n.get("completed") for n in own) and not lost)
         loop = plant if standalone == "plant" else fsw          # the loop the table's timing rows describe
         reason = None if completed else self._reason(plant, fsw, lost)
         if s.duration_s == 0 and self._stopped_cleanly(lost):
             completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
-        rec = self.procs.get("record")
-        if rec is not None and rec.returncode is not None and rec.returncode < 0:
-            self.events.append(
-                {
-                    "t_s": None,
-                    "kind": "recorder-died",
-                    "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
-                    "each entity's last chunk (up to tools.system.recorder.CHUNK_POINTS points) "
-                    "and its footer; the logs are complete",
-                }
-            )
-        tm = fsw.get("telemetry") or {}
-        if tm.get("sysid_conflicts"):  # another vehicle or flight on our MAVLink system id
-            self.events.append(
-                {
-                    "t_s": None,
-                    "kind": "mavlink-sysid",
-                    "text": f"another vehicle or flight used system id {tm.get('sysid')} "
-                    f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid",
-                }
-            )
+        self._note_helpers(fsw)
         events = merge_events(
             {"plant": plant.get("events", []), "fsw": fsw.get("events", []), "flight": self.events}
         )
-        loop_wall = plant.get("loop_wall_s") or 0.0
-        frames_fsw = fsw.get("frames", {})
-        frames_plant = plant.get("frames", {})
-        invalid = sum(frames_fsw.get("invalid", {}).values()) + sum(frames_plant.get("invalid", {}).values())
         summary = {
             "schema": 1,
             "mode": s.mode,
@@ -483,41 +450,8 @@ class Flight:
             "campaign_run": _campaign_run(self.settings["plant"].dispersion),
             "pids": {n: p.pid for n, p in self.procs.items()},
             "exit_codes": {n: p.returncode for n, p in self.procs.items()},
-            "sched": _sched(loop.get("sched", {})),
-            "sched_plant": _sched(plant.get("sched", {})),
-            "ticks": loop.get("ticks", 0),
-            "deadline_misses": loop.get("deadline_misses", 0),
-            "overruns": loop.get("overruns", 0),
-            "wake_lateness_us": loop.get("wake_lateness_us", {}),
-            "tick_compute_us": loop.get("tick_compute_us", {}),
-            # realtime: the sample's instant to the plant taking the command (a refused one is
-            # counted in commands_stale); lockstep: the sample's arrival to the command's send
-            "sensor_to_actuator_us": (
-                plant.get("sensor_to_actuator_us", {})
-                if s.mode == "realtime"
-                else fsw.get("sensor_to_actuator_us", {})
-            ),
-            "sensor_to_command_us": fsw.get("sensor_to_actuator_us", {}),
-            "plant_loop": {
-                k: plant.get(k)
-                for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us", "tick_compute_us")
-            },
-            # each rate group's CPU budget (link.runtime.executive.group_budget), per node
-            "rate_groups": {"fsw": fsw.get("groups", {}), "plant": plant.get("groups", {})},
-            "event_counts": {"fsw": fsw.get("event_counts"), "plant": plant.get("event_counts")},
-            "real_time_factor": round(plant.get("periods", 0) / s.rate_hz / loop_wall, 3)
-            if loop_wall and completed
-            else 0.0,
-            "flown_s": plant.get("periods", 0) / s.rate_hz,
-            "frames": {
-                "tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
-                "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
-                "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
-                "invalid": invalid,
-                "hub_routed": hub.get("frames", 0),
-                "logged": hub.get("logged", 0),
-                "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)},
-            },
+            **_loop_summary(s, loop, plant, fsw, completed),
+            "frames": _frames_summary(fsw, plant, hub),
             "commands_late": plant.get("commands_late", 0),
             "commands_stale": plant.get("commands_stale", 0),
             "command_max_age_us": plant.get("command_max_age_us"),
@@ -541,20 +475,51 @@ class Flight:
             "startup_fsw_s": fsw.get("startup_s", {}),
             "telemetry": fsw.get("telemetry"),
             "logs": {"fsw": fsw.get("log"), "plant": plant.get("log")},
-            "artifacts": {
-                k: v
-                for k, v in (
-                    ("can_log", "can.log"),
-                    ("plant_log", "plant.arrows"),
-                    ("fsw_log", "fsw.arrows"),
-                    ("tlog", "telemetry.tlog"),
-                    ("rrd", "flight.rrd"),
-                )
-                if (self.out / v).exists()
-            },
+            "artifacts": self._artifacts(),
         }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
         return summary
+
+    def _metrics(self, lost: bool) -> dict:
+        """The tracking metrics of the flight's joined logs, as the offline runs'."""
+        from link.runtime.logstream import log_path
+
+        if not (log_path(self.out, "plant").exists() and log_path(self.out, "fsw").exists()):
+            return {}
+        from tools.system.flight_log import flight_log_array
+        from tools.system.metrics import compute_metrics
+
+        log = flight_log_array(self.out)          # the metrics' layout, as the offline runs'
+        return compute_metrics(log, lost=lost, duration_s=self.spec.duration_s) if len(log) else {}
+
+    def _artifacts(self) -> dict:
+        files = (("can_log", "can.log"), ("plant_log", "plant.arrows"), ("fsw_log", "fsw.arrows"),
+                 ("tlog", "telemetry.tlog"), ("rrd", "flight.rrd"))
+        return {k: v for k, v in files if (self.out / v).exists()}
+
+    def _note_helpers(self, fsw: dict) -> None:
+        """The flight's own events about its helpers: a recorder killed, a system id shared."""
+        rec = self.procs.get("record")
+        if rec is not None and rec.returncode is not None and rec.returncode < 0:
+            self.events.append(
+                {
+                    "t_s": None,
+                    "kind": "recorder-died",
+                    "text": f"the recorder died ({signal.Signals(-rec.returncode).name}): flight.rrd lacks "
+                    "each entity's last chunk (up to tools.system.recorder.CHUNK_POINTS points) "
+                    "and its footer; the logs are complete",
+                }
+            )
+        tm = fsw.get("telemetry") or {}
+        if tm.get("sysid_conflicts"):  # another vehicle or flight on our MAVLink system id
+            self.events.append(
+                {
+                    "t_s": None,
+                    "kind": "mavlink-sysid",
+                    "text": f"another vehicle or flight used system id {tm.get('sysid')} "
+                    f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid",
+                }
+            )
 
 
     def _startup(self) -> tuple[float | None, dict]:
@@ -623,6 +588,54 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
     return Flight(spec).collect(wall_s, standalone=node)
 
 
+def _loop_summary(s, loop: dict, plant: dict, fsw: dict, completed: bool) -> dict:
+    """The loop's timing part of summary.json: the loop of the table's rows (``loop``), the
+    plant's, each rate group's CPU budget, the real-time factor."""
+    loop_wall = plant.get("loop_wall_s") or 0.0
+    return {
+        "sched": _sched(loop.get("sched", {})),
+        "sched_plant": _sched(plant.get("sched", {})),
+        "ticks": loop.get("ticks", 0),
+        "deadline_misses": loop.get("deadline_misses", 0),
+        "overruns": loop.get("overruns", 0),
+        "wake_lateness_us": loop.get("wake_lateness_us", {}),
+        "tick_compute_us": loop.get("tick_compute_us", {}),
+        # realtime: the sample's instant to the plant taking the command (a refused one is
+        # counted in commands_stale); lockstep: the sample's arrival to the command's send
+        "sensor_to_actuator_us": (
+            plant.get("sensor_to_actuator_us", {})
+            if s.mode == "realtime"
+            else fsw.get("sensor_to_actuator_us", {})
+        ),
+        "sensor_to_command_us": fsw.get("sensor_to_actuator_us", {}),
+        "plant_loop": {
+            k: plant.get(k)
+            for k in ("ticks", "deadline_misses", "overruns", "wake_lateness_us", "tick_compute_us")
+        },
+        # each rate group's CPU budget (link.runtime.executive.group_budget), per node
+        "rate_groups": {"fsw": fsw.get("groups", {}), "plant": plant.get("groups", {})},
+        "event_counts": {"fsw": fsw.get("event_counts"), "plant": plant.get("event_counts")},
+        "real_time_factor": round(plant.get("periods", 0) / s.rate_hz / loop_wall, 3)
+        if loop_wall and completed
+        else 0.0,
+        "flown_s": plant.get("periods", 0) / s.rate_hz,
+    }
+
+
+def _frames_summary(fsw: dict, plant: dict, hub: dict) -> dict:
+    frames_fsw, frames_plant = fsw.get("frames", {}), plant.get("frames", {})
+    invalid = sum(frames_fsw.get("invalid", {}).values()) + sum(frames_plant.get("invalid", {}).values())
+    return {
+        "tx": frames_fsw.get("tx", 0) + frames_plant.get("tx", 0),
+        "rx": frames_fsw.get("rx", 0) + frames_plant.get("rx", 0),
+        "dropped": frames_fsw.get("lost", 0) + frames_plant.get("lost", 0) + hub.get("dropped", 0),
+        "invalid": invalid,
+        "hub_routed": hub.get("frames", 0),
+        "logged": hub.get("logged", 0),
+        "reasons": {"fsw": _reasons(frames_fsw), "plant": _reasons(frames_plant)},
+    }
+
+
 def _reasons(frames: dict) -> dict:
     """A node's refused frames, by reason (link.wire.transport.RxTable.counts)."""
     return {**{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
@@ -647,7 +660,7 @@ def _lockstep_progress(can_log: Path, rate_hz: float) -> float:
 def flight_log(out: Path):
     """A flight's two logs (``DIR/plant.arrows``, ``DIR/fsw.arrows``) joined per tick: a pyarrow
     Table with one named column per channel of the offline log layout
-    (tools.system.closed_loop.LOG_CHANNELS), units in the field metadata. Readable while the
+    (tools.system.schema.LOG_CHANNELS), units in the field metadata. Readable while the
     flight runs and after a kill: up to the last complete batch of each log (tools.system.flight_log)."""
     from tools.system.flight_log import flight_log as join
 
@@ -741,11 +754,12 @@ def _flight_line(summary: dict) -> str:
             f"u = {summary['uncertainty']:+g}, {timing}")
 
 
-def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
-    m = summary["metrics"]
-    fmt = lambda v, spec: format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"  # noqa: E731
-    lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
-    rows = [
+def _fmt(v, spec: str) -> str:
+    return format(v, spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+
+def _outcome_rows(summary: dict) -> list[tuple[str, str]]:
+    return [
         ("flight", _flight_line(summary)),
         (
             "result",
@@ -775,16 +789,28 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
             )
             or "-",
         ),
+    ]
+
+
+def _tracking_rows(summary: dict) -> list[tuple[str, str]]:
+    m = summary["metrics"]
+    return [
         (
             "tracking",
-            f"rms {fmt(m.get('rms_err_deg'), '.4f')} deg, max {fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
-            f"settle {fmt(m.get('settle_s'), '.3f')} s",
+            f"rms {_fmt(m.get('rms_err_deg'), '.4f')} deg, max {_fmt(m.get('max_abs_err_deg'), '.4f')} deg, "
+            f"settle {_fmt(m.get('settle_s'), '.3f')} s",
         ),
         (
             "elevator",
-            f"travel {fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s (total variation: degrees moved per "
-            f"second, t >= 1 s), max {fmt(m.get('max_abs_elev_deg'), '.2f')} deg",
+            f"travel {_fmt(m.get('elev_tv_deg_per_s'), '.1f')} deg/s (total variation: degrees moved per "
+            f"second, t >= 1 s), max {_fmt(m.get('max_abs_elev_deg'), '.2f')} deg",
         ),
+    ]
+
+
+def _timing_rows(summary: dict) -> list[tuple[str, str]]:
+    lat, comp, s2a = summary["wake_lateness_us"], summary["tick_compute_us"], summary["sensor_to_actuator_us"]
+    return [
         (
             "ticks",
             f"{summary['ticks']}, deadline misses {summary['deadline_misses']}, overruns "
@@ -793,13 +819,13 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
         ),
         (
             "wake-up late",
-            f"p50 {fmt(lat.get('p50'), '.1f')}, p99 {fmt(lat.get('p99'), '.1f')}, "
-            f"p99.9 {fmt(lat.get('p999'), '.1f')}, max {fmt(lat.get('max'), '.1f')} us",
+            f"p50 {_fmt(lat.get('p50'), '.1f')}, p99 {_fmt(lat.get('p99'), '.1f')}, "
+            f"p99.9 {_fmt(lat.get('p999'), '.1f')}, max {_fmt(lat.get('max'), '.1f')} us",
         ),
         (
             "tick compute",
-            f"p50 {fmt(comp.get('p50'), '.1f')}, p99 {fmt(comp.get('p99'), '.1f')}, "
-            f"max {fmt(comp.get('max'), '.1f')} us",
+            f"p50 {_fmt(comp.get('p50'), '.1f')}, p99 {_fmt(comp.get('p99'), '.1f')}, "
+            f"max {_fmt(comp.get('max'), '.1f')} us",
         ),
         *(
             (f"cpu {node}", _budget_line(groups))
@@ -808,15 +834,20 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
         ),
         (
             "sensor->act",
-            f"p50 {fmt(s2a.get('p50'), '.1f')}, p99 {fmt(s2a.get('p99'), '.1f')}, "
-            f"max {fmt(s2a.get('max'), '.1f')} us"
+            f"p50 {_fmt(s2a.get('p50'), '.1f')}, p99 {_fmt(s2a.get('p99'), '.1f')}, "
+            f"max {_fmt(s2a.get('max'), '.1f')} us"
             + (
                 f"; {summary.get('commands_stale', 0)} commands refused as older than "
-                f"{fmt(summary.get('command_max_age_us'), '.0f')} us, {summary.get('commands_late', 0)} late"
+                f"{_fmt(summary.get('command_max_age_us'), '.0f')} us, {summary.get('commands_late', 0)} late"
                 if summary["mode"] == "realtime"
                 else ""
             ),
         ),
+    ]
+
+
+def _link_rows(summary: dict) -> list[tuple[str, str]]:
+    return [
         ("frames", ", ".join(f"{k} {v}" for k, v in summary["frames"].items() if k != "reasons")),
         *(
             [
@@ -824,7 +855,7 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
                     "hub",
                     "; ".join(
                         f"{r['kind']} @{r['t_s']:g}s, flight and log resumed after "
-                        f"{fmt(r['resumed_s'], '.3f')} s"
+                        f"{_fmt(r['resumed_s'], '.3f')} s"
                         for r in summary["bus"]["hub_restarts"]
                     )
                     + f"; {summary['bus']['tx_lost_bus_down']} frames not sent while down",
@@ -833,6 +864,11 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
             if summary["bus"]["hub_restarts"]
             else []
         ),
+    ]
+
+
+def _process_rows(summary: dict, verbose: bool) -> list[tuple[str, str]]:
+    return [
         (
             "start-up",
             (
@@ -861,6 +897,16 @@ def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
             if (items := collapse_events([e for e in summary["events"] if e["kind"] in ROUTINE_EVENTS]))
             else "none",
         ),
+    ]
+
+
+def print_summary(summary: dict, out: Path, verbose: bool = False) -> None:
+    rows = [
+        *_outcome_rows(summary),
+        *_tracking_rows(summary),
+        *_timing_rows(summary),
+        *_link_rows(summary),
+        *_process_rows(summary, verbose),
         ("output", str(out)),
     ]
     width = max(len(r[0]) for r in rows)

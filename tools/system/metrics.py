@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from tools.system import closed_loop as cl
+from tools.system import schema as ls
 
 T_METRIC_START_S = 1.0
 SETTLE_BAND_DEG = 0.1
@@ -53,8 +53,8 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
                     rate_limit_rad_s: float | None = None) -> dict:
     """The metrics of a run over t >= 1 s; with the servo's rate limit (realistic runs),
     also the share of the time the elevator spends on it (rate_limit_frac)."""
-    t = log[:, cl.L_T]
-    err = np.degrees(log[:, cl.L_ALPHA] - log[:, cl.L_ALPHA_REF])
+    t = log[:, ls.L_T]
+    err = np.degrees(log[:, ls.L_ALPHA] - log[:, ls.L_ALPHA_REF])
     late = t >= T_METRIC_START_S
     out: dict = {"lost": bool(lost)}
     if not np.any(late):
@@ -63,7 +63,7 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
                     "dhat_omega_rel_rms": None})
     else:
         e = err[late]
-        tv = log[:, cl.L_TV]
+        tv = log[:, ls.L_TV]
         span = t[late][-1] - t[late][0]
         out["rms_err_deg"] = _finite(np.sqrt(np.mean(e * e)))
         out["max_abs_err_deg"] = _finite(np.max(np.abs(e)))
@@ -71,14 +71,14 @@ def compute_metrics(log: np.ndarray, lost: bool, duration_s: float,
         out["elev_tv_deg_per_s"] = (
             _finite(np.degrees(tv[late][-1] - tv[late][0]) / span) if span > 0 else None
         )
-        out["dhat_alpha_rel_rms"] = relative_rms(log[late, cl.L_DA], log[late, cl.L_DA_HAT])
-        out["dhat_omega_rel_rms"] = relative_rms(log[late, cl.L_DW], log[late, cl.L_DW_HAT])
-    out["max_abs_elev_deg"] = _finite(np.degrees(np.max(np.abs(log[:, cl.L_DELTA]))))
-    out["max_abs_elev_cmd_deg"] = _finite(np.degrees(np.max(np.abs(log[:, cl.L_DELTA_CMD]))))
+        out["dhat_alpha_rel_rms"] = relative_rms(log[late, ls.L_DA], log[late, ls.L_DA_HAT])
+        out["dhat_omega_rel_rms"] = relative_rms(log[late, ls.L_DW], log[late, ls.L_DW_HAT])
+    out["max_abs_elev_deg"] = _finite(np.degrees(np.max(np.abs(log[:, ls.L_DELTA]))))
+    out["max_abs_elev_cmd_deg"] = _finite(np.degrees(np.max(np.abs(log[:, ls.L_DELTA_CMD]))))
     out["flown_s"] = float(t[-1]) if t.size else 0.0
-    out["faults"] = int(np.count_nonzero(log[:, cl.L_FAULT]))
+    out["faults"] = int(np.count_nonzero(log[:, ls.L_FAULT]))
     if rate_limit_rad_s is not None:
-        out["rate_limit_frac"] = rate_limit_fraction(t, log[:, cl.L_DELTA], rate_limit_rad_s)
+        out["rate_limit_frac"] = rate_limit_fraction(t, log[:, ls.L_DELTA], rate_limit_rad_s)
         after = t >= T_LATE_S
         out["max_abs_err_late_deg"] = _finite(np.max(np.abs(err[after]))) if np.any(after) else None
     return out

@@ -16,6 +16,7 @@ from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
 from tools.system import closed_loop as cl
+from tools.system import schema as ls
 from tools.system.metrics import compute_metrics
 
 CONTROL_RATE_REALISTIC_HZ = 1000.0
@@ -121,7 +122,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     n_steps = int(round(spec.duration_s / spec.step_s))
     ctrl_div = max(1, int(round(1.0 / (spec.control_rate_hz * spec.step_s)))) if spec.realistic else 1
     log_div = max(1, int(round(1.0 / (LOG_RATE_HZ * spec.step_s))))
-    log = np.full((n_steps // log_div + 1, cl.N_LOG), np.nan)
+    log = np.full((n_steps // log_div + 1, ls.N_LOG), np.nan)
     seed_noise(spec.seed)
     t0 = time.perf_counter()
     flown = cl.simulate(x, spec.step_s, n_steps, ctrl_div, 1 if spec.realistic else 0,
@@ -129,7 +130,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
                         cfg[0], sens[0], params["MRPH_TS"], int(params["MRPH_ENABLE"]),
                         log, log_div)
     wall = time.perf_counter() - t0
-    rows = int(np.count_nonzero(np.isfinite(log[:, cl.L_T])))
+    rows = int(np.count_nonzero(np.isfinite(log[:, ls.L_T])))
     log = log[:rows]
     metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s,
                               rate_limit_rad_s=float(cfg[0]["delta_rate_limit"]) if spec.realistic else None)
