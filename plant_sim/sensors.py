@@ -11,6 +11,7 @@ import numpy as np
 
 from link.runtime.jit import njit
 from link.wire.can_db import cycle_time_s, signal_resolution
+from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV
 
 # Measured channels, in this order.
@@ -63,7 +64,7 @@ def sample_dividers(control_rate_hz: float) -> np.ndarray:
 
 
 def sensor_record(realistic: bool, noise_scale: float = 1.0,
-                  control_rate_hz: float = 1000.0) -> np.ndarray:
+                  control_rate_hz: float = DEFAULT_RATE_HZ) -> np.ndarray:
     """Ideal sensors (exact, every tick) or the realistic set (CAN resolutions, default
     noise, each channel at its frame's rate)."""
     rec = np.zeros(1, dtype=SENSOR_DTYPE)

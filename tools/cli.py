@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 from link.errors import HmwError
+from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ
 
 EXIT_USAGE = 2
 
@@ -392,7 +393,7 @@ def _node_process_args(p: argparse.ArgumentParser, node: str) -> None:
         default=None,
         help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)",
     )
-    p.add_argument("--can-channel", default=None, help="python-can channel, e.g. can0, ws://127.0.0.1:54701/")
+    p.add_argument("--can-channel", default=None, help=f"python-can channel, e.g. can0, ws://127.0.0.1:{DEFAULT_HUB_PORT}/")
     p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
                    help=f"port of the hub when no interface is configured (default: {F.hub_port})")
     p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
@@ -418,11 +419,26 @@ def _node_settings_of_command(node: str, args):
         start_file=args.start_file,
         dispersion=args.dispersion,
     )
-    if node == "fsw":
-        extra.update(phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
-    from tools.system.flight import node_settings
+    from tools.system.flight import placement
 
-    return node_settings(node, flight_spec(args, extra["out"]), **extra)
+    common = dict(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
+                  duration_s=args.duration, inject=list(args.inject), **extra,
+                  **placement(node, args.mode, not args.no_rt))
+    if node == "plant":
+        rec = cls(**common, uncertainty=args.uncertainty, seed=args.seed, servo_wn_rad_s=args.servo_wn,
+                  servo_rate_deg_s=args.servo_rate)
+    else:
+        rec = cls(**common, **_fsw_fields(args), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
+    return rec.check()
+
+
+def _fsw_fields(args) -> dict:
+    """The FSW settings fields `hmw run` and `hmw fsw` take from their options."""
+    fsw = {k: getattr(args, k) for k in ("controller", "law", "mavlink", "sysid", "stuck_samples",
+                                         "actuator_residual_deg") if getattr(args, k, None) is not None}
+    if getattr(args, "param", None):
+        fsw["params"] = dict(args.param)
+    return fsw
 
 
 def _fault_spec(text: str) -> str:
@@ -624,13 +640,10 @@ def cmd_bus_schedule(args) -> int:
 
 
 def flight_spec(args, out: Path, **kw):
-    """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments."""
+    """The FlightSpec of parsed `hmw run` arguments."""
     from tools.system.flight import FlightSpec
 
-    fsw = {k: getattr(args, k) for k in ("law", "mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
-           if getattr(args, k, None) is not None}
-    if getattr(args, "param", None):
-        fsw["params"] = dict(args.param)
+    fsw = {k: v for k, v in _fsw_fields(args).items() if k != "controller"}    # a field of the spec
     node_only = {
         f: getattr(args, a)
         for f, a in (
@@ -751,7 +764,8 @@ def _parser_margins(sub) -> None:
         default="fixed-time",
         help="variant (default: fixed-time)",
     )
-    mg.add_argument("--rate", type=_rate, default=1000.0, metavar="HZ", help="control rate (default: 1000)")
+    mg.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, metavar="HZ",
+                    help=f"control rate (default: {DEFAULT_RATE_HZ:g})")
     mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
                     help="the plant's servo natural frequency (default: the vehicle file's)")
     mg.add_argument(
@@ -917,8 +931,8 @@ def _parser_bus_schedule(sub) -> None:
                     help="with --fd: the data-phase bit rate (default: 5e6)")
     bs.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                     help="lockstep adds SIM_TICK to the bus (default: realtime)")
-    bs.add_argument("--rate", type=_positive_float, default=1000.0, metavar="HZ",
-                    help="control rate of the 1 ms frames (default: 1000)")
+    bs.add_argument("--rate", type=_positive_float, default=DEFAULT_RATE_HZ, metavar="HZ",
+                    help=f"control rate of the 1 ms frames (default: {DEFAULT_RATE_HZ:g})")
     bs.set_defaults(func=cmd_bus_schedule)
 
 
@@ -1007,7 +1021,8 @@ def _parser_hub(sub) -> None:
                    help="remote: python-can-remote WebSocket hub; ipc: the hmw_ipc bus's log tap, clients "
                         "can.Bus(interface='hmw_ipc', channel=CHANNEL) (default: remote)")
     h.add_argument(
-        "--port", type=int, default=54701, help="TCP port on 127.0.0.1; 0 picks a free one (default: 54701)"
+        "--port", type=int, default=DEFAULT_HUB_PORT,
+        help=f"TCP port on 127.0.0.1; 0 picks a free one (default: {DEFAULT_HUB_PORT})"
     )
     h.add_argument("--channel", default="hmw", help="virtual channel name (default: hmw)")
     h.add_argument(

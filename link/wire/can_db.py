@@ -7,6 +7,7 @@ from pathlib import Path
 import cantools
 
 from link.wire.can_timing import Frame, fd_worst_case_bits, response_times, worst_case_bits
+from link.wire.protocol import DEFAULT_RATE_HZ
 
 DBC_FILE = Path(str(resources.files("link") / "data" / "hmw.dbc"))
 
@@ -26,7 +27,7 @@ def cycle_time_s(frame: str) -> float:
     return database().get_message_by_name(frame).cycle_time * 1e-3
 
 
-def bus_load(control_rate_hz: float = 1000.0, lockstep: bool = True, bitrate: float = 1e6) -> dict:
+def bus_load(control_rate_hz: float = DEFAULT_RATE_HZ, lockstep: bool = True, bitrate: float = 1e6) -> dict:
     """Worst-case bus load at the configured rates: each frame at its GenMsgCycleTime, the
     control-rate frames (cycle 1 ms) at the control rate; SIM_TICK only in lockstep."""
     rows = []
@@ -45,7 +46,7 @@ SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")   # the 
 
 
 def schedule(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, lockstep: bool = False,
-             control_rate_hz: float = 1000.0) -> dict:
+             control_rate_hz: float = DEFAULT_RATE_HZ) -> dict:
     """The DBC's frames at their rates (GenMsgCycleTime; the 1 ms frames at the control
     rate; SIM_TICK only in lockstep): worst-case transmission time, response time against
     the period as deadline, utilisation, and the smallest FSW phase offset after the plant's

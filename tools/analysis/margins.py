@@ -26,6 +26,7 @@ import numpy as np
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_step
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim import setup
 from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, derivatives
 from plant_sim.trim import trim_point
@@ -134,7 +135,7 @@ def _jacobian(fn, x0: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 
 def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertainty: float,
-                rate_hz: float = 1000.0, alpha_deg: float = 5.0, servo_wn_rad_s: float | None = None,
+                rate_hz: float = DEFAULT_RATE_HZ, alpha_deg: float = 5.0, servo_wn_rad_s: float | None = None,
                 servo_rate_deg_s: float | None = None, delay_ticks: int = 1):
     """(L, closed-loop A) of the sampled loop at one flight condition: L is a python-control
     discrete state-space system from the applied elevator to the law's command, with the
@@ -203,7 +204,7 @@ def converged_estimate(vehicle: VehicleData, params: ParameterSet, chi: float, u
     r = run(RunSpec(scenario=2, case=f"margins chi={chi:g}", controller="fixed-time", uncertainty=uncertainty,
                     realistic=True, duration_s=duration_s, params=over,
                     servo_wn_rad_s=kw.get("servo_wn_rad_s"), servo_rate_deg_s=kw.get("servo_rate_deg_s"),
-                    control_rate_hz=kw.get("rate_hz", 1000.0)))
+                    control_rate_hz=kw.get("rate_hz", DEFAULT_RATE_HZ)))
     if r.metrics["lost"]:
         raise RuntimeError(f"the flight for the converged estimate was lost at chi={chi}, u={uncertainty}")
     return float(r.law_state["theta_hat"])

@@ -79,13 +79,8 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``
     on top: the one place a flight's options become a node's settings."""
     common = dict(scenario=spec.scenario, case=spec.case, mode=spec.mode, rate_hz=spec.rate_hz,
-                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject))
-    proc = TOPOLOGY[node]
-    common["realtime_priority"] = proc.realtime_priority(spec.mode, spec.rt)
-    # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
-    # in lockstep the two would otherwise import and compile on the one CPU they fly on
-    pinned = spec.mode == "lockstep" or spec.rt                      # --no-rt: the nodes go unpinned
-    common["cpus"] = proc.cpus(spec.mode, os.sched_getaffinity(0)) if pinned else None
+                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject),
+                  **placement(node, spec.mode, spec.rt))
     if node == "plant":
         rec = PlantSettings(
             **common,
@@ -112,6 +107,17 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
 # another servo (e.g. --servo-wn 600 --servo-rate 2000) is not the one the law's servo model
 # describes, and the FSW flies it with the monitor off unless --actuator-residual is given.
 MONITORED_SERVO_SPREAD = 0.125
+
+
+def placement(node: str, mode: str, rt: bool) -> dict:
+    """A node's real-time priority and CPUs for ``mode`` (link/data/topology.toml), as its
+    settings record's fields; ``rt`` False (--no-rt): realtime without SCHED_FIFO, unpinned."""
+    proc = TOPOLOGY[node]
+    # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
+    # in lockstep the two would otherwise import and compile on the one CPU they fly on
+    pinned = mode == "lockstep" or rt
+    return {"realtime_priority": proc.realtime_priority(mode, rt),
+            "cpus": proc.cpus(mode, os.sched_getaffinity(0)) if pinned else None}
 
 
 def servo_is_monitored(wn_rad_s: float | None, rate_deg_s: float | None) -> bool:

@@ -12,6 +12,7 @@ from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
 from flightsw.params import LAW_MODES, LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.scenarios import DURATION_S, STEP_S
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
@@ -19,8 +20,8 @@ from tools.system import closed_loop as cl
 from tools.system import schema as ls
 from tools.system.metrics import compute_metrics
 
-CONTROL_RATE_REALISTIC_HZ = 1000.0
-LOG_RATE_HZ = 1000.0
+CONTROL_RATE_REALISTIC_HZ = DEFAULT_RATE_HZ
+LOG_RATE_HZ = DEFAULT_RATE_HZ
 IDEAL_DELTA_LIMIT_DEG = 1e4   # the ideal law is not limited, as in the paper
 
 
