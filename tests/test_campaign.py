@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from link.errors import DataFileError
+from link.errors import DataFileError, HmwError
 from tools.analysis.campaign import DISPERSIONS, campaign, draw, load_config, write_outputs, write_report
 
 
@@ -177,3 +177,34 @@ def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolv
     )
     stopped = bound_of(draw(table, 7, 0, "fixed-time", 10.0), time_limit_s=1e-6)
     assert stopped["status"] == 1 and stopped["bound_deg"] is None
+
+
+def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
+    """One description of a flight (tools.system.flight_case.FlightCase): run N read back from
+    a campaign's runs.parquet is the very case the campaign drew, so the offline loop, `hmw
+    bound` and a re-flown process flight all start from the same record."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tools.analysis.campaign import draw, flight_case, inputs_of
+    from tools.system.flight import node_settings
+    from tools.system.flight_case import FlightCase
+
+    table = load_config(None)
+    rows = [
+        {"run": i, **inputs_of(draw(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0}))} for i in range(6)
+    ]
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "runs.parquet")
+    for i in range(6):
+        back = FlightCase.campaign_run(tmp_path, i)
+        drawn = flight_case(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0})
+        assert back.run_spec() == drawn.run_spec() == draw(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0})
+        # runs.parquet keeps the coefficient factors as (1 + u) - 1: u to the last bit or so
+        assert back.dispersion == pytest.approx(drawn.dispersion, rel=1e-12, abs=1e-15)
+        assert back.params == {"FLT_LAM1": 5.0}
+        spec = back.flight_spec(out=tmp_path / "f", mode="lockstep")
+        assert spec.rate_hz == rows[i]["control_rate_hz"] and spec.seed == rows[i]["seed"]
+        settings = {n: node_settings(n, spec) for n in ("fsw", "plant")}
+        assert settings["plant"].dispersion["run"] == i and settings["fsw"].params == {"FLT_LAM1": 5.0}
+    with pytest.raises(HmwError, match="--run: no run 9"):
+        FlightCase.campaign_run(tmp_path, 9)

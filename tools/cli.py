@@ -639,25 +639,28 @@ def cmd_bus_schedule(args) -> int:
     return 0
 
 
-def flight_spec(args, out: Path, **kw):
-    """The FlightSpec of parsed `hmw run` arguments."""
-    from tools.system.flight import FlightSpec
+def flight_case(args):
+    """What `hmw run` flies (tools.system.flight_case.FlightCase): from its options, or run N
+    of a campaign (--campaign DIR --run N) with the options' --param overrides on top."""
+    from tools.system.flight_case import FlightCase
 
-    fsw = {k: v for k, v in _fsw_fields(args).items() if k != "controller"}    # a field of the spec
-    node_only = {
-        f: getattr(args, a)
-        for f, a in (
-            ("controller", "controller"),
-            ("uncertainty", "uncertainty"),
-            ("seed", "seed"),
-            ("servo_wn_rad_s", "servo_wn"),
-            ("servo_rate_deg_s", "servo_rate"),
-        )
-        if hasattr(args, a)
-    }
-    return FlightSpec(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
-                      duration_s=args.duration, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw,
-                      **node_only, **kw)
+    if args.campaign is not None:
+        case = FlightCase.campaign_run(args.campaign, args.run)
+        case.params.update(dict(args.param))
+        case.law = args.law
+        return case
+    return FlightCase(scenario=args.scenario, case=args.case, controller=args.controller,
+                      uncertainty=args.uncertainty, law=args.law, params=dict(args.param),
+                      servo_wn_rad_s=args.servo_wn, servo_rate_deg_s=args.servo_rate, seed=args.seed,
+                      rate_hz=args.rate, duration_s=args.duration)
+
+
+def flight_spec(args, out: Path, **kw):
+    """The FlightSpec of parsed `hmw run` arguments: the case, flown as the options say."""
+    fsw = {k: getattr(args, k) for k in ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
+           if getattr(args, k, None) is not None}
+    return flight_case(args).flight_spec(mode=args.mode, out=out, rt=not args.no_rt, inject=list(args.inject),
+                                         fsw=fsw, **kw)
 
 
 def cmd_run(args) -> int:
@@ -665,15 +668,8 @@ def cmd_run(args) -> int:
 
     _rerun_mode(args.rerun)
     out = out_dir(args.out if args.out else _timestamp_dir(""))
-    node_extra: dict = {}
-    if args.campaign is not None:                   # re-fly run N of a campaign
-        from tools.analysis.campaign import refly_args
-
-        args, node_extra = refly_args(args, out)
     spec = flight_spec(args, out, quiet=args.quiet, rerun=args.rerun[0],
                        rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
-    spec.fsw.update(node_extra)
-    spec.plant.update(node_extra)
     summary = Flight(spec).fly()  # the nodes' records are checked here: exit 2 before anything starts
     print_summary(summary, out, verbose=args.verbose)
     if not summary["completed"]:

@@ -42,6 +42,7 @@ import numpy as np
 from link.errors import DataFileError, HmwError
 from link.model.scenarios import D_ALPHA_AMP_RAD_S
 from link.model.toml_file import load_toml
+from tools.system.flight_case import FlightCase
 from tools.system.offline import RunSpec, run
 
 DISPERSIONS: dict[str, dict] = {
@@ -109,22 +110,25 @@ def _draw(rng: np.random.Generator, d: dict) -> float:
     return float(rng.uniform(d["low"], d["high"]))
 
 
-def draw(table: dict, seed: int, i: int, controller: str, duration_s: float,
-         params: dict | None = None) -> RunSpec:
+def flight_case(table: dict, seed: int, i: int, controller: str, duration_s: float,
+                params: dict | None = None) -> FlightCase:
     """Run i of the campaign: depends only on (seed, i), the table and the law's parameter
-    overrides."""
+    overrides. Scenario 2 (disturbances on) with its case replaced by the draws, the
+    aerodynamic uncertainty by the drawn coefficient factors."""
     rng = np.random.default_rng([seed, i])
     x = {name: _draw(rng, table[name]) for name in DISPERSIONS}      # fixed order
-    return RunSpec(scenario=0, case=f"run {i}", controller=controller, uncertainty=0.0,
-                   alpha0_deg=x["alpha0_deg"], ts_s=x["ts_s"], chi1=x["chi1"], realistic=True,
-                   duration_s=duration_s, control_rate_hz=x["control_rate_hz"],
-                   seed=(seed * 1_000_003 + i) % (2**31 - 1),
-                   servo_wn_rad_s=x["servo_wn_rad_s"], servo_rate_deg_s=x["servo_rate_deg_s"],
-                   aero_scales=(1 + x["aero_lift"], 1 + x["aero_drag"], 1 + x["aero_moment"]),
-                   d_alpha_scale=x["d_alpha_scale"], d_omega_scale=x["d_omega_scale"],
-                   d_phase_rad=x["d_phase_rad"], noise_scale=x["noise_scale"],
-                   alpha_bias_deg=x["alpha_bias_deg"], omega_bias_deg_s=x["omega_bias_deg_s"],
-                   delta_limit_deg=x["delta_limit_deg"], params=dict(params or {}))
+    own = ("control_rate_hz", "servo_wn_rad_s", "servo_rate_deg_s")
+    return FlightCase(scenario=2, controller=controller, uncertainty=0.0, params=dict(params or {}),
+                      servo_wn_rad_s=x["servo_wn_rad_s"], servo_rate_deg_s=x["servo_rate_deg_s"],
+                      dispersion={k: v for k, v in x.items() if k not in own},
+                      seed=(seed * 1_000_003 + i) % (2**31 - 1), rate_hz=x["control_rate_hz"],
+                      duration_s=duration_s, provenance={"run": i})
+
+
+def draw(table: dict, seed: int, i: int, controller: str, duration_s: float,
+         params: dict | None = None) -> RunSpec:
+    """The offline loop's record of run i (``flight_case``)."""
+    return flight_case(table, seed, i, controller, duration_s, params).run_spec(realistic=True)
 
 
 def inputs_of(spec: RunSpec) -> dict:
@@ -263,50 +267,6 @@ def write_outputs(result: dict, out: Path, seed: int, command: str) -> dict:
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
-
-
-def refly_args(args, out: Path):
-    """`hmw run --campaign DIR --run N`: the run's settings for the two nodes. Returns the
-    argument namespace updated (rate, duration, seed, servo, controller) and the settings
-    both nodes add (the dispersions, also written to the flight's folder)."""
-    import pyarrow.parquet as pq
-
-    if args.run is None:
-        raise HmwError("--run: give the run's index with --campaign")
-    path = Path(args.campaign) / "runs.parquet"
-    if not path.exists():
-        raise HmwError(f"--campaign: no runs.parquet in {args.campaign}")
-    rows = [r for r in pq.read_table(path).to_pylist() if r["run"] == args.run]
-    if not rows:
-        raise HmwError(f"--run: no run {args.run} in {path}")
-    r = rows[0]
-    args.rate, args.duration, args.seed = r["control_rate_hz"], r["duration_s"], r["seed"]
-    args.servo_wn, args.servo_rate, args.controller = (
-        r["servo_wn_rad_s"],
-        r["servo_rate_deg_s"],
-        r["controller"],
-    )
-    out.mkdir(parents=True, exist_ok=True)
-    keys = (
-        "aero_lift",
-        "aero_drag",
-        "aero_moment",
-        "d_alpha_scale",
-        "d_omega_scale",
-        "d_phase_rad",
-        "noise_scale",
-        "alpha_bias_deg",
-        "omega_bias_deg_s",
-        "delta_limit_deg",
-        "alpha0_deg",
-        "chi1",
-        "ts_s",
-    )
-    disp = out / "dispersion.json"
-    params = json.loads(r.get("params") or "{}")
-    disp.write_text(json.dumps({k: r[k] for k in keys} | {"params": params, "campaign": str(args.campaign),
-                                                          "run": args.run}))
-    return args, {"dispersion": json.loads(disp.read_text())}
 
 
 def write_report(result: dict, summary: dict, out: Path) -> None:

@@ -16,6 +16,7 @@ from link.model.scenarios import load_scenarios
 from tools.analysis.claims import evaluate_claims
 from tools.analysis.figures import make_figures
 from tools.progress import progress_bar
+from tools.system.flight_case import FlightCase
 from tools.system.offline import RunSpec, law_of, run, warm_up
 
 METRIC_COLUMNS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_per_s",
@@ -31,12 +32,11 @@ def build_specs(scenario_ids: list[int], realistic: bool, duration_s: float | No
         for case in sc.cases:
             for controller in sc.controllers:
                 for u in sc.uncertainty_signs:
-                    extra = {"duration_s": duration_s} if duration_s else {}
-                    extra.update(servo or {})
-                    specs.append(RunSpec(scenario=sid, case=case.name, controller=controller,
-                                         uncertainty=u, alpha0_deg=case.alpha0_deg, ts_s=case.ts_s,
-                                         chi1=case.chi1, disturbance=sc.disturbance,
-                                         realistic=realistic, **extra))
+                    fc = FlightCase(scenario=sid, case=case.name, controller=controller, uncertainty=u,
+                                    **(servo or {}))
+                    if duration_s:
+                        fc.duration_s = duration_s
+                    specs.append(fc.run_spec(realistic, scenarios=table))
     return specs
 
 

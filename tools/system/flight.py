@@ -28,6 +28,7 @@ from link.runtime.rt import ALLOWED_CPUS_ENV, BASE_NICE_ENV, die_with_parent, pr
 from link.runtime.settings import NodeSettings
 from link.wire.protocol import LOCKSTEP_TIMEOUT_S
 from plant_sim.settings import PlantSettings
+from tools.system.flight_case import FlightCase
 from tools.system.topology import load_topology
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
@@ -50,22 +51,15 @@ TOPOLOGY = load_topology()
 
 
 @dataclass
-class FlightSpec:
-    """What `hmw run` flies: the fields both nodes share, and each node's own settings on
-    top of its record's defaults (``fsw``, ``plant``: field -> value of FswSettings,
-    PlantSettings). The records are built and checked once, here in the parent
-    (``node_settings``), and each node process reads its own from one file."""
-    scenario: int = NodeSettings.scenario
-    case: str | None = None
-    controller: str = FswSettings.controller
-    uncertainty: float | None = None
+class FlightSpec(FlightCase):
+    """What `hmw run` flies and how: the case (tools.system.flight_case.FlightCase: scenario,
+    controller, law, servo, dispersions, seed, rate, duration) and how it is flown (mode,
+    output, real-time set-up, recording), with each node's own settings on top of its
+    record's defaults (``fsw``, ``plant``: field -> value of FswSettings, PlantSettings).
+    The records are built and checked once, here in the parent (``node_settings``), and
+    each node process reads its own from one file."""
     mode: str = NodeSettings.mode
-    rate_hz: float = NodeSettings.rate_hz
-    duration_s: float = NodeSettings.duration_s
     out: Path = Path("runs/flight")
-    seed: int = PlantSettings.seed
-    servo_wn_rad_s: float | None = None
-    servo_rate_deg_s: float | None = None
     rt: bool = True
     quiet: bool = False
     rerun: str = "save"              # save | spawn | connect | off
@@ -81,6 +75,8 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     common = dict(scenario=spec.scenario, case=spec.case, mode=spec.mode, rate_hz=spec.rate_hz,
                   duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject),
                   **placement(node, spec.mode, spec.rt))
+    if spec.dispersion or spec.provenance:
+        common["dispersion"] = {**spec.dispersion, **(spec.provenance or {})}
     if node == "plant":
         rec = PlantSettings(
             **common,
@@ -92,6 +88,10 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
         over = spec.plant
     else:
         rec = FswSettings(**common, controller=spec.controller)
+        if spec.law is not None:
+            rec.law = spec.law
+        if spec.params:
+            rec.params = dict(spec.params)
         if not servo_is_monitored(spec.servo_wn_rad_s, spec.servo_rate_deg_s):
             rec.actuator_residual_deg = 0.0      # unless asked for: off, the model is not this servo
         over = spec.fsw
