@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from link.errors import HmwError, SettingsError
+from link.model.scenarios import DURATION_S
 from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
 
 _PATH_FIELDS = ("out", "ready_file", "start_file")
@@ -29,7 +30,7 @@ class NodeSettings:
     case: str | None = None              # the scenario's case: 1-based index or name; None: the first
     mode: str = "lockstep"               # lockstep | realtime
     rate_hz: float = DEFAULT_RATE_HZ
-    duration_s: float = 10.0             # 0: until stopped
+    duration_s: float = DURATION_S       # 0: until stopped
     out: Path = Path(".")
     can_interface: str | None = None     # None: python-can's configuration, else the hub
     can_channel: str | None = None

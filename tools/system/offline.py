@@ -16,6 +16,7 @@ from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
+from plant_sim.settings import PlantSettings
 from tools.system import closed_loop as cl
 from tools.system import schema as ls
 from tools.system.metrics import compute_metrics
@@ -41,7 +42,7 @@ class RunSpec:
     duration_s: float = DURATION_S
     step_s: float = STEP_S
     control_rate_hz: float = CONTROL_RATE_REALISTIC_HZ
-    seed: int = 1
+    seed: int = PlantSettings.seed
     servo_wn_rad_s: float | None = None       # realistic: override the vehicle's servo
     servo_rate_deg_s: float | None = None
     params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
