@@ -33,8 +33,19 @@ from plant_sim.commands import CommandGate
 from plant_sim.dynamics import ICHI1, ICHI2, IDELTA, IDELTA_DOT
 from plant_sim.faults import PlantFaults
 from plant_sim.plant import Plant
-from plant_sim.sensors import (M_ALPHA, M_CHI1, M_CHI2, M_DELTA, M_OMEGA, M_THETA, M_V, N_MEAS, sampled,
-                               seed_noise, sensor_record)
+from plant_sim.sensors import (
+    M_ALPHA,
+    M_CHI1,
+    M_CHI2,
+    M_DELTA,
+    M_OMEGA,
+    M_THETA,
+    M_V,
+    N_MEAS,
+    sampled,
+    seed_noise,
+    sensor_record,
+)
 from plant_sim.settings import PlantSettings
 from plant_sim.setup import aero_scales, disperse_plant, disperse_sensors, initial_state, plant_config
 
@@ -43,7 +54,7 @@ DEG = 180.0 / math.pi
 
 class PlantNode(rn.Node):
     name = "plant"
-    SPIN_NS = 100_000          # realtime: spin the last 100 us before a tick (the FSW spins 300)
+    SPIN_NS = 100_000  # realtime: spin the last 100 us before a tick (the FSW spins 300)
     CATCH_UP = True
 
     def __init__(self, s: PlantSettings, bus=None):
@@ -62,25 +73,35 @@ class PlantNode(rn.Node):
         disperse_sensors(sens, d)
         self.plant = Plant(veh, aero_scales(d, self.uncertainty), cfg, sens, x0)
         self._sens = self.plant._sens[0]
-        self.pending_delta = self._trim_delta = x0[IDELTA]   # lockstep: the command that acts from the next tick
+        self.pending_delta = self._trim_delta = x0[
+            IDELTA
+        ]  # lockstep: the command that acts from the next tick
         self._last_command_tick = 0
         self._fsw_silent = 0
-        self.tx = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")}
+        self.tx = {
+            n: TxFrame(n)
+            for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
+        }
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
-        self._elev, self._morph, self._fsw_status = (self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"))
+        self._elev, self._morph, self._fsw_status = (
+            self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
+        )
         self._status_div = max(1, round(self.tx["PLANT_STATUS"].codec.cycle_time_s * s.rate_hz))
-        self.tick = 0              # the tick being flown; periods flown when the flight ends
+        self.tick = 0  # the tick being flown; periods flown when the flight ends
         super().__init__(s, sc.TRUTH_CHANNELS, bus=bus)
         self.truth = self.ring.rows
         self.faults = PlantFaults(self, s.inject, s.seed)
-        self.gate = CommandGate(s.rate_hz, s.command_max_age_periods, self.window)   # realtime
+        self.gate = CommandGate(s.rate_hz, s.command_max_age_periods, self.window)  # realtime
         self._burst = None
         self._want = 0
-        self._command_ready = lambda: self._elev_for(self._want)   # the lockstep wait's condition, built once
+        self._command_ready = lambda: self._elev_for(self._want)  # the lockstep wait's condition, built once
 
     def wire(self) -> list[RateGroup]:
-        groups = [RateGroup("faults", 1, self.inject), RateGroup("sensors", 1, self.sense),
-                  RateGroup("dynamics", 1, self.dynamics)]
+        groups = [
+            RateGroup("faults", 1, self.inject),
+            RateGroup("sensors", 1, self.sense),
+            RateGroup("dynamics", 1, self.dynamics),
+        ]
         if self.s.mode == "realtime":
             groups.insert(0, RateGroup("commands", 1, self.commands))
         return groups
@@ -99,7 +120,7 @@ class PlantNode(rn.Node):
         return False
 
     def next_lockstep_tick(self) -> int | None:
-        return self.exec.ticks                 # the plant is the clock: the next tick, always
+        return self.exec.ticks  # the plant is the clock: the next tick, always
 
     def send_sensors(self) -> None:
         p, k, cfg, faults = self.plant, self.tick, self._sens, self.faults
@@ -107,14 +128,14 @@ class PlantNode(rn.Node):
         m = p.meas
         faults.sensors(m)
         row = self.ring.slot(k)
-        row[sc.TR_RAW:sc.TR_RAW + N_MEAS] = p.meas_raw
-        row[sc.TR_SENT:sc.TR_SENT + N_MEAS] = m
-        sent = row[sc.TR_SENT:sc.TR_SENT + N_MEAS]
+        row[sc.TR_RAW : sc.TR_RAW + N_MEAS] = p.meas_raw
+        row[sc.TR_SENT : sc.TR_SENT + N_MEAS] = m
+        sent = row[sc.TR_SENT : sc.TR_SENT + N_MEAS]
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
             f.values[0], f.values[1], f.values[2] = m[M_ALPHA] * DEG, m[M_V], 0.5 * self._rho * m[M_V] ** 2
             faults.send(f, self.bus)
-            if f.last_saturated:                      # log what went out: the range end (link.wire.codec)
+            if f.last_saturated:  # log what went out: the range end (link.wire.codec)
                 sent[M_ALPHA], sent[M_V] = f.values[0] / DEG, f.values[1]
                 self._saturated(f)
         if sampled(cfg, M_OMEGA, k):
@@ -126,7 +147,12 @@ class PlantNode(rn.Node):
                 self._saturated(f)
         if sampled(cfg, M_DELTA, k):
             f = self.tx["PLANT_ACTUATORS"]
-            f.values[0], f.values[1], f.values[2], f.values[3] = m[M_DELTA] * DEG, m[M_CHI1], m[M_CHI2], self._actuator_status()
+            f.values[0], f.values[1], f.values[2], f.values[3] = (
+                m[M_DELTA] * DEG,
+                m[M_CHI1],
+                m[M_CHI2],
+                self._actuator_status(),
+            )
             faults.send(f, self.bus)
             if f.last_saturated:
                 sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = f.values[0] / DEG, f.values[1], f.values[2]
@@ -140,16 +166,21 @@ class PlantNode(rn.Node):
         """A measurement beyond its DBC range went out as the range end: counted per frame
         (plant.json saturated), an event the first time per frame."""
         if f.saturated == 1:
-            self.event("output-saturated", f"{f.codec.name}: a value beyond its DBC range was sent as the range end "
-                                           f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})")
+            self.event(
+                "output-saturated",
+                f"{f.codec.name}: a value beyond its DBC range was sent as the range end "
+                f"({', '.join(f'{n} {v:g}' for n, v in zip(f.codec.signals, f.values))})",
+            )
 
     def _actuator_status(self) -> int:
         x = self.plant.x
         d_lim, rate_lim, chi1_max, chi2_max = self._limits
-        return ((pr.ACT_ELEVATOR_AT_LIMIT if abs(x[IDELTA]) >= d_lim - 1e-9 else 0)
-                | (pr.ACT_ELEVATOR_RATE_LIMITED if abs(x[IDELTA_DOT]) >= rate_lim - 1e-9 else 0)
-                | (pr.ACT_LEFT_AT_LIMIT if x[ICHI1] >= chi1_max - 1e-9 else 0)
-                | (pr.ACT_RIGHT_AT_LIMIT if x[ICHI2] >= chi2_max - 1e-9 else 0))
+        return (
+            (pr.ACT_ELEVATOR_AT_LIMIT if abs(x[IDELTA]) >= d_lim - 1e-9 else 0)
+            | (pr.ACT_ELEVATOR_RATE_LIMITED if abs(x[IDELTA_DOT]) >= rate_lim - 1e-9 else 0)
+            | (pr.ACT_LEFT_AT_LIMIT if x[ICHI1] >= chi1_max - 1e-9 else 0)
+            | (pr.ACT_RIGHT_AT_LIMIT if x[ICHI2] >= chi2_max - 1e-9 else 0)
+        )
 
     # --- rate groups ------------------------------------------------------------------------------
     def commands(self, k: int) -> None:
@@ -181,35 +212,41 @@ class PlantNode(rn.Node):
         self.record()
         lockstep = self.s.mode == "lockstep"
         if lockstep:
-            self.bus.mark()                  # the frames a reconnection resends
-            if self.bus.timed:               # CAN's timing: the burst queued at t_k in bus time
+            self.bus.mark()  # the frames a reconnection resends
+            if self.bus.timed:  # CAN's timing: the burst queued at t_k in bus time
                 self.bus.set_time_ns(k * self.period_ns)
         with self._burst:
             self.send_sensors()
             if lockstep:
                 f = self.tx["SIM_TICK"]
                 f.values[0] = pr.wire_tick(k)
-                if self.bus.timed:           # the burst's last: nothing more before t_k+1
+                if self.bus.timed:  # the burst's last: nothing more before t_k+1
                     self.bus.promise_next((k + 1) * self.period_ns)
                 f.send(self.bus)
 
     def dynamics(self, k: int) -> None:
-        if k >= self.n_ticks:                # the last sample is out: the flight is flown
+        if k >= self.n_ticks:  # the last sample is out: the flight is flown
             self.ring.publish(k + 1)
             self.completed = True
             return
         if self.s.mode == "lockstep":
             self._want = pr.wire_tick(k)
             t_wait = time.monotonic_ns()
-            ok = (self.wait_bus_time((k + 1) * self.period_ns, "fsw") if self.bus.timed   # CAN's timing: what crossed by t_k+1
-                  else self.wait_lockstep("fsw", self._command_ready))
+            ok = (
+                self.wait_bus_time((k + 1) * self.period_ns, "fsw")
+                if self.bus.timed  # CAN's timing: what crossed by t_k+1
+                else self.wait_lockstep("fsw", self._command_ready)
+            )
             self.exec.io_wait_ns += time.monotonic_ns() - t_wait
             if not ok:
                 self.exec.stop()
                 return
             self.plant.commands[0] = self.pending_delta
-            self.pending_delta = (self.gate.lockstep(self._elev, k, self.pending_delta) if self.bus.timed
-                                  else math.radians(self._elev.values[0]))
+            self.pending_delta = (
+                self.gate.lockstep(self._elev, k, self.pending_delta)
+                if self.bus.timed
+                else math.radians(self._elev.values[0])
+            )
         self.faults.before_period()
         if not self.fly_period():
             self.exec.stop()
@@ -218,19 +255,19 @@ class PlantNode(rn.Node):
 
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)
-        row.fill(np.nan)                    # the slot's row of the last lap goes (the last tick flies no period)
-        if self._last_command_tick == self.tick and self.s.mode == "realtime":     # taken at this tick
+        row.fill(np.nan)  # the slot's row of the last lap goes (the last tick flies no period)
+        if self._last_command_tick == self.tick and self.s.mode == "realtime":  # taken at this tick
             row[sc.TR_CMD_S2A], row[sc.TR_CMD_AGE] = self.gate.last_s2a_us, self.gate.last_age
         row[sc.TR_T] = self.tick / self.s.rate_hz
-        row[sc.TR_X:sc.TR_X + len(p.x)] = p.x
+        row[sc.TR_X : sc.TR_X + len(p.x)] = p.x
         row[sc.TR_TV] = p.tv[0]
         row[sc.TR_CHI_CMD], row[sc.TR_CHI_CMD + 1] = p.commands[1], p.commands[2]
 
     def fly_period(self) -> bool:
         ok = self.plant.advance(pr.PLANT_STEP_S, self.period_steps)
         row = self.ring.slot(self.tick)
-        row[sc.TR_DX:sc.TR_DX + len(self.plant.dx0)] = self.plant.dx0
-        row[sc.TR_AUX:sc.TR_AUX + len(self.plant.aux0)] = self.plant.aux0
+        row[sc.TR_DX : sc.TR_DX + len(self.plant.dx0)] = self.plant.dx0
+        row[sc.TR_AUX : sc.TR_AUX + len(self.plant.aux0)] = self.plant.aux0
         row[sc.TR_DELTA_APPLIED] = self.plant.commands[0]
         self.ring.publish(self.tick + 1)
         if not ok:
@@ -248,8 +285,11 @@ class PlantNode(rn.Node):
         elif self._fsw_silent == 1 and silent_s >= self.s.fsw_safe_s:
             self._fsw_silent = 2
             self.plant.commands[0] = self._trim_delta
-            self.event("actuator-safe", f"no command for {silent_s * 1e3:.0f} ms: elevator to trim "
-                                        f"{math.degrees(self._trim_delta):.2f} deg, wings held")
+            self.event(
+                "actuator-safe",
+                f"no command for {silent_s * 1e3:.0f} ms: elevator to trim "
+                f"{math.degrees(self._trim_delta):.2f} deg, wings held",
+            )
         if self._fsw_silent == 2:
             self.plant.commands[1] = self.plant.x[ICHI1]
             self.plant.commands[2] = self.plant.x[ICHI2]
@@ -285,10 +325,14 @@ class PlantNode(rn.Node):
         return False
 
     def report(self) -> dict:
-        return {"periods": self.tick, "uncertainty": self.uncertainty,
-                "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
-                "saturated": sum(f.saturated for f in self.tx.values()), **self.gate.report(),
-                "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted}}
+        return {
+            "periods": self.tick,
+            "uncertainty": self.uncertainty,
+            "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
+            "saturated": sum(f.saturated for f in self.tx.values()),
+            **self.gate.report(),
+            "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted},
+        }
 
 
 def main(settings: PlantSettings) -> int:

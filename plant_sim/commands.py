@@ -21,22 +21,32 @@ from link.wire import protocol as pr
 
 
 class CommandGate:
-    __slots__ = ("period_ns", "max_age_ns", "epoch_ns", "s2a_ns", "n", "stale", "late", "last_s2a_us", "last_age")
+    __slots__ = (
+        "period_ns",
+        "max_age_ns",
+        "epoch_ns",
+        "s2a_ns",
+        "n",
+        "stale",
+        "late",
+        "last_s2a_us",
+        "last_age",
+    )
 
     def __init__(self, rate_hz: float, max_age_periods: float, window: int):
         self.period_ns = round(1e9 / rate_hz)
         self.max_age_ns = round(max_age_periods * self.period_ns)
-        self.epoch_ns = 0                     # tick 0's sample instant, set when the flight starts
+        self.epoch_ns = 0  # tick 0's sample instant, set when the flight starts
         self.s2a_ns = np.zeros(window, dtype=np.int64)
         self.n = 0
-        self.stale = 0                        # commands refused: older than max_age
-        self.late = 0                         # ticks that did not start with the previous tick's command
+        self.stale = 0  # commands refused: older than max_age
+        self.late = 0  # ticks that did not start with the previous tick's command
         self.last_s2a_us = self.last_age = 0.0
 
     def take(self, k: int, sample_wire_tick: int) -> bool:
         """At the start of tick k, a new command answering ``sample_wire_tick``: True if it
         may act (then ``last_s2a_us``, ``last_age`` describe it), False if refused."""
-        age = (pr.wire_tick(k) - sample_wire_tick) % pr.TICK_MOD          # ticks since its sample
+        age = (pr.wire_tick(k) - sample_wire_tick) % pr.TICK_MOD  # ticks since its sample
         s2a = time.monotonic_ns() - (self.epoch_ns + (k - age) * self.period_ns)
         if k and age != 1:
             self.late += 1
@@ -60,5 +70,9 @@ class CommandGate:
         return math.radians(elev.values[0])
 
     def report(self) -> dict:
-        return {"commands_late": self.late, "commands_stale": self.stale, "command_max_age_us": self.max_age_ns * 1e-3,
-                "sensor_to_actuator_us": percentiles_us(self.s2a_ns[:min(self.n, self.s2a_ns.size)])}
+        return {
+            "commands_late": self.late,
+            "commands_stale": self.stale,
+            "command_max_age_us": self.max_age_ns * 1e-3,
+            "sensor_to_actuator_us": percentiles_us(self.s2a_ns[: min(self.n, self.s2a_ns.size)]),
+        }

@@ -27,65 +27,101 @@ import time
 
 import numpy as np
 
+from link.errors import BusDown
 from link.runtime.events import EventLog
 from link.runtime.executive import Executive, RateGroup
 from link.runtime.faults import for_node
 from link.runtime.logstream import LogWriter, ring_capacity
+from link.runtime.peers import LockstepWatch, start_gate, write_node_outputs
 from link.runtime.ring import Ring, ring_name
-from link.runtime.rt import DEFAULT_SPIN_NS, apply_and_report, freeze_gc, process_start_monotonic
+from link.runtime.rt import (
+    DEFAULT_SPIN_NS,
+    apply_and_report,
+    become_background,
+    freeze_gc,
+    process_start_monotonic,
+)
 from link.runtime.settings import NodeSettings
 from link.wire import protocol as pr
-from link.wire.transport import BusDown, NodeBus, poll
+from link.wire.transport import NodeBus, poll
 
-STATS_WINDOW_S = 300.0     # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+STATS_WINDOW_S = (
+    300.0  # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+)
 
 
 class Node:
     name = "node"
     PHASE_NS = 0
     SPIN_NS = DEFAULT_SPIN_NS
-    CATCH_UP = False             # True: every tick runs, late ones back to back (the plant)
+    CATCH_UP = False  # True: every tick runs, late ones back to back (the plant)
 
-    def __init__(self, s: NodeSettings, channels: tuple[str, ...], tick_column: int = -1, bus=None,
-                 group_columns: tuple[int, tuple[str, ...]] | None = None):
+    def __init__(
+        self,
+        s: NodeSettings,
+        channels: tuple[str, ...],
+        tick_column: int = -1,
+        bus=None,
+        group_columns: tuple[int, tuple[str, ...]] | None = None,
+    ):
         self.s = s
         self.period_s = 1.0 / s.rate_hz
         self.period_ns = round(1e9 / s.rate_hz)
         self.n_ticks = pr.flight_ticks(s.duration_s, s.rate_hz)
-        self.window = min(self.n_ticks + 1, round(STATS_WINDOW_S * s.rate_hz))   # percentile window, ticks
+        self.window = min(self.n_ticks + 1, round(STATS_WINDOW_S * s.rate_hz))  # percentile window, ticks
         s.out.mkdir(parents=True, exist_ok=True)
         # The per-tick log lives in a shared-memory ring that wraps: the log writer, the
         # recorder and telemetry read it (link.runtime.ring, link.runtime.logstream).
-        self.ring = Ring.create(ring_name(s.out, self.name), ring_capacity(s.rate_hz, self.n_ticks),
-                                len(channels), channels, tick_column=tick_column)
+        self.ring = Ring.create(
+            ring_name(s.out, self.name),
+            ring_capacity(s.rate_hz, self.n_ticks),
+            len(channels),
+            channels,
+            tick_column=tick_column,
+        )
         self.log = self.ring.rows
         self.log_writer: LogWriter | None = None
         self.log_counts = None
         self.events = EventLog()
         self._mode = pr.NODE_INIT
-        self.bus: NodeBus | None = NodeBus(bus, on_change=self._bus_change) if bus is not None else None
+        self.bus: NodeBus | None = (
+            NodeBus(bus, on_change=self._bus_change, helper_setup=become_background)
+            if bus is not None
+            else None
+        )
         self.stop_requested = False
         self.completed = False
         self.sched: dict = {}
         self.wall_s = 0.0
         self.loop_wall_s = 0.0
         self.startup: dict = {}
-        self.exec = Executive(s.rate_hz, self.wire(), capacity=self.window, phase_ns=self.PHASE_NS,
-                              spin_ns=self.SPIN_NS, catch_up=self.CATCH_UP)
+        self.exec = Executive(
+            s.rate_hz,
+            self.wire(),
+            capacity=self.window,
+            phase_ns=self.PHASE_NS,
+            spin_ns=self.SPIN_NS,
+            catch_up=self.CATCH_UP,
+        )
         self.exec.on_slip = self._slipped
-        if group_columns is not None:        # (first column, group names): each group's compute per tick in the log
+        if group_columns is not None:  # (first column, group names): each group's compute per tick in the log
             first, names = group_columns
             self._group_columns = [(g, first + names.index(g.name)) for g in self.exec.groups]
             self.exec.on_tick_done = self._tick_accounted
-        self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
+        self.exec.on_error = lambda g, exc: self.event(
+            "group-error", f"{g.name}: {type(exc).__name__}: {exc}"
+        )
         self.kill_tick: int | None = None
         self._slow_tick_spec = ""
-        self._lapse_tick: int | None = None      # lockstep: the tick awaited when the other node went
+        self._lapse_tick: int | None = None  # lockstep: the tick awaited when the other node went
         for f in for_node(s.inject, self.name):
             if f.kind == "kill":
                 self.kill_tick, self._kill_spec = round(f.t_s * s.rate_hz), f.spec
             elif f.kind == "slow_tick":
-                self.exec.slow_tick_at, self.exec.slow_tick_ns = round(f.t_s * s.rate_hz), round(f.value * 1e9)
+                self.exec.slow_tick_at, self.exec.slow_tick_ns = (
+                    round(f.t_s * s.rate_hz),
+                    round(f.value * 1e9),
+                )
                 self._slow_tick_spec = f.spec
 
     # --- what a node provides -------------------------------------------------------------
@@ -136,9 +172,14 @@ class Node:
 
     def _slipped(self, k: int, skipped: int) -> None:
         t = k * self.period_s
-        if self.events.admit("slip", t):         # a storm of slips builds no strings
-            self.events.record(round(t, 6), "slip", f"tick {k}: {skipped} deadline(s) missed" if skipped
-                               else f"tick {k}: started after the next deadline (caught up)")
+        if self.events.admit("slip", t):  # a storm of slips builds no strings
+            self.events.record(
+                round(t, 6),
+                "slip",
+                f"tick {k}: {skipped} deadline(s) missed"
+                if skipped
+                else f"tick {k}: started after the next deadline (caught up)",
+            )
 
     def _bus_change(self, kind: str, text: str) -> None:
         """The bus went away or came back (NodeBus): an event either way."""
@@ -151,7 +192,7 @@ class Node:
             self.event("fault", f"injected {self._slow_tick_spec}")
         if self.kill_tick is not None and k >= self.kill_tick:
             self.event("fault", f"injected {self._kill_spec}")
-            self.write_outputs()                 # the records so far, then the death
+            self.write_outputs()  # the records so far, then the death
             os.kill(os.getpid(), signal.SIGKILL)
 
     # --- frames -----------------------------------------------------------------------------
@@ -167,7 +208,7 @@ class Node:
         """Lockstep: take frames until ``ready()``; True then. False when stopped, or when
         the other node (or the bus) is gone (``on_lapse``). ``on_idle()`` runs when no frame
         came for 50 ms; returning True skips the watchdog (a node still waiting to start)."""
-        watch = pr.LockstepWatch(self.bus)
+        watch = LockstepWatch(self.bus)
         while not self.stop_requested:
             msg = watch.recv(0.05)
             if msg is None:
@@ -181,7 +222,7 @@ class Node:
                 return True
         return False
 
-    def _lapsed(self, watch: pr.LockstepWatch, peer: str) -> bool:
+    def _lapsed(self, watch: LockstepWatch, peer: str) -> bool:
         """The other node (or the bus) gone for the watchdog: on_lapse, True."""
         lapse = watch.expired(peer)
         if lapse is None:
@@ -198,12 +239,12 @@ class Node:
         crossed by ``t_ns`` is taken. False as ``wait_lockstep``: stopped, or the other node
         (or the bus) gone."""
         bus = self.bus
-        if bus.reached(t_ns):                # within the other's promise already: nothing to say
+        if bus.reached(t_ns):  # within the other's promise already: nothing to say
             bus.set_time_ns(t_ns)
             self.drain()
             return True
         bus.advance(t_ns)
-        watch = pr.LockstepWatch(bus)
+        watch = LockstepWatch(bus)
         known = bus.bus.known_ns() if bus.up else 0
         while not self.stop_requested:
             if bus.reached(t_ns):
@@ -213,12 +254,12 @@ class Node:
             if msg is not None:
                 self.take(msg)
                 continue
-            if bus.up and bus.bus.known_ns() != known:       # a promise came: the other node is there
+            if bus.up and bus.bus.known_ns() != known:  # a promise came: the other node is there
                 known, watch.last = bus.bus.known_ns(), time.monotonic()
                 continue
             if self._lapsed(watch, peer):
                 return False
-            bus.advance(t_ns)                # again: a reopened bus has not heard it
+            bus.advance(t_ns)  # again: a reopened bus has not heard it
         return False
 
     def wait_input(self, done, wait_ns: int, peer: str) -> bool:
@@ -268,10 +309,10 @@ class Node:
     def run(self) -> int:
         s = self.s
         t_run = time.monotonic()
-        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}   # start-up, seconds
+        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}  # start-up, seconds
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        cpus = s.cpus                        # placement: the launcher's (link/data/topology.toml)
+        cpus = s.cpus  # placement: the launcher's (link/data/topology.toml)
         self.start_helpers(cpus)
         self.warm_up()
         self.startup["warm_up"] = round(time.monotonic() - t_run, 3)
@@ -280,20 +321,32 @@ class Node:
         t_loop = None
         try:
             if self.bus is None:
-                timing = ({"bitrate": s.bus_bitrate, "bus_clock": "sim" if s.mode == "lockstep" else "monotonic"}
-                          if s.bus_bitrate else None)
-                self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change,
-                                       require_log=s.bus_log_required, timing=timing)
+                timing = (
+                    {"bitrate": s.bus_bitrate, "bus_clock": "sim" if s.mode == "lockstep" else "monotonic"}
+                    if s.bus_bitrate
+                    else None
+                )
+                self.bus = NodeBus.open(
+                    s.can_interface,
+                    s.can_channel,
+                    s.hub_port,
+                    on_change=self._bus_change,
+                    require_log=s.bus_log_required,
+                    helper_setup=become_background,
+                    timing=timing,
+                )
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
             self.log_writer = LogWriter(s.out, self.name, ring_name(s.out, self.name))
             self.mode = pr.NODE_STANDBY
-            epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
+            epoch = start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
             if epoch is None:
                 self.event("stopped", "stopped before the start")
             else:
-                t_loop = time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9   # the loop starts at the epoch
+                t_loop = (
+                    time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9
+                )  # the loop starts at the epoch
                 self.fly(epoch)
         except BusDown as exc:
             self.event("bus-lost", str(exc))
@@ -325,7 +378,7 @@ class Node:
         return self.s.duration_s == 0 and self.stop_requested and self.mode != pr.NODE_FAILSAFE
 
     def fly(self, epoch_ns: int) -> None:
-        n = self.n_ticks + 1                 # ticks 0..N: the plant's last sample included
+        n = self.n_ticks + 1  # ticks 0..N: the plant's last sample included
         self.mode = pr.NODE_RUN
         if self.s.mode == "lockstep":
             self.exec.run_lockstep(self.next_lockstep_tick, n)
@@ -341,18 +394,30 @@ class Node:
 
     # --- outputs ----------------------------------------------------------------------------
     def write_outputs(self) -> None:
-        summary = {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
-                   "loop_wall_s": self.loop_wall_s, "sched": self.sched, "startup_s": self.startup,
-                   **self.exec.stats(), "events": self.events.kept(), "event_counts": self.events.report(),
-                   "log": self.log_counts, "bus": self.bus.counts() if self.bus is not None else None,
-                   **self.report()}
-        pr.write_node_outputs(self.s.out, self.name, summary, self.s)
+        summary = {
+            "completed": self.completed,
+            "mode": self.s.mode,
+            "wall_s": self.wall_s,
+            "loop_wall_s": self.loop_wall_s,
+            "sched": self.sched,
+            "startup_s": self.startup,
+            **self.exec.stats(),
+            "events": self.events.kept(),
+            "event_counts": self.events.report(),
+            "log": self.log_counts,
+            "bus": self.bus.counts() if self.bus is not None else None,
+            **self.report(),
+        }
+        write_node_outputs(self.s.out, self.name, summary, self.s)
 
 
 def main(node: Node) -> int:
     """`hmw fsw` / `hmw plant`: fly the node, print one line, exit 0 if it completed."""
     code = node.run()
     x = node.exec
-    print(f"hmw {node.name}: {'completed' if node.completed else 'stopped'} after {x.ticks} ticks; "
-          f"{x.deadline_misses} deadline misses; {len(node.events)} events", flush=True)
+    print(
+        f"hmw {node.name}: {'completed' if node.completed else 'stopped'} after {x.ticks} ticks; "
+        f"{x.deadline_misses} deadline misses; {len(node.events)} events",
+        flush=True,
+    )
     return code

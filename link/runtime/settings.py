@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from link.errors import HmwError, SettingsError
+from link.model.scenarios import DURATION_S
 from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
 
 _PATH_FIELDS = ("out", "ready_file", "start_file")
@@ -26,22 +27,24 @@ _PATH_FIELDS = ("out", "ready_file", "start_file")
 @dataclass
 class NodeSettings:
     scenario: int = 2
-    case: str | None = None              # the scenario's case: 1-based index or name; None: the first
-    mode: str = "lockstep"               # lockstep | realtime
+    case: str | None = None  # the scenario's case: 1-based index or name; None: the first
+    mode: str = "lockstep"  # lockstep | realtime
     rate_hz: float = DEFAULT_RATE_HZ
-    duration_s: float = 10.0             # 0: until stopped
+    duration_s: float = DURATION_S  # 0: until stopped
     out: Path = Path(".")
-    can_interface: str | None = None     # None: python-can's configuration, else the hub
+    can_interface: str | None = None  # None: python-can's configuration, else the hub
     can_channel: str | None = None
-    bus_log_required: bool = False       # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
+    bus_log_required: bool = (
+        False  # every frame logged or not sent (lockstep under hmw run; link.wire.transport)
+    )
     hub_port: int = DEFAULT_HUB_PORT
-    bus_bitrate: float = 0.0             # CAN's timing on the bus, bit/s (0: none; hmw_ipc; link.wire.bus_model)
-    realtime_priority: int | None = None   # SCHED_FIFO priority (realtime mode), None: default scheduler
+    bus_bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; hmw_ipc; link.wire.bus_model)
+    realtime_priority: int | None = None  # SCHED_FIFO priority (realtime mode), None: default scheduler
     cpus: list[int] | None = None
-    ready_file: Path | None = None       # the launcher's start gate
+    ready_file: Path | None = None  # the launcher's start gate
     start_file: Path | None = None
-    dispersion: dict | None = None       # a campaign run's dispersions
-    inject: list[str] = field(default_factory=list)   # link.runtime.faults specs
+    dispersion: dict | None = None  # a campaign run's dispersions
+    inject: list[str] = field(default_factory=list)  # link.runtime.faults specs
 
     # --- checks ---------------------------------------------------------------------------
     def check(self) -> "NodeSettings":
@@ -57,7 +60,9 @@ class NodeSettings:
         except ValueError as exc:
             raise SettingsError(f"rate_hz: {str(exc).removeprefix('--rate: ')}") from None
         if not (self.duration_s == 0 or (math.isfinite(self.duration_s) and self.duration_s > 0)):
-            raise SettingsError(f"duration_s: expected 0 (until stopped) or a positive number, got {self.duration_s!r}")
+            raise SettingsError(
+                f"duration_s: expected 0 (until stopped) or a positive number, got {self.duration_s!r}"
+            )
         try:
             resolve_case(self.scenario, self.case)
         except HmwError as exc:
@@ -66,9 +71,14 @@ class NodeSettings:
             raise SettingsError(f"hub_port: expected 0-65535, got {self.hub_port!r}")
         if not isinstance(self.bus_log_required, bool):
             raise SettingsError(f"bus_log_required: expected true or false, got {self.bus_log_required!r}")
-        if isinstance(self.bus_bitrate, bool) or not isinstance(self.bus_bitrate, (int, float)) \
-                or not (self.bus_bitrate == 0 or 1e4 <= self.bus_bitrate <= 1e7):
-            raise SettingsError(f"bus_bitrate: expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {self.bus_bitrate!r}")
+        if (
+            isinstance(self.bus_bitrate, bool)
+            or not isinstance(self.bus_bitrate, (int, float))
+            or not (self.bus_bitrate == 0 or 1e4 <= self.bus_bitrate <= 1e7)
+        ):
+            raise SettingsError(
+                f"bus_bitrate: expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {self.bus_bitrate!r}"
+            )
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise SettingsError(f"realtime_priority: expected 1-99 or None, got {self.realtime_priority!r}")
         for spec in self.inject:

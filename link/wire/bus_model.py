@@ -34,12 +34,20 @@ from bisect import insort
 
 from link.wire.can_timing import fd_worst_case_bits, frame_bits_fast, worst_case_bits
 
-EXT_EXTRA_BITS = 20          # a 29-bit identifier: SRR, IDE and 18 more identifier bits
-ERROR_FRAME_BITS = 17        # an error frame: 6 flag bits, 8 delimiter bits, 3 interframe space
+EXT_EXTRA_BITS = 20  # a 29-bit identifier: SRR, IDE and 18 more identifier bits
+ERROR_FRAME_BITS = 17  # an error frame: 6 flag bits, 8 delimiter bits, 3 interframe space
 
 
-def transmission_ns(can_id: int, data, bitrate: float, data_bitrate: float | None = None,
-                    fd: bool = False, brs: bool = False, extended: bool = False, error: bool = False) -> int:
+def transmission_ns(
+    can_id: int,
+    data,
+    bitrate: float,
+    data_bitrate: float | None = None,
+    fd: bool = False,
+    brs: bool = False,
+    extended: bool = False,
+    error: bool = False,
+) -> int:
     """Time a frame occupies the bus, ns (interframe space included)."""
     bit_ns = 1e9 / bitrate
     if error:
@@ -69,8 +77,15 @@ def count_latency(table: dict[int, list], can_id: int, lat_ns: int) -> None:
 
 def latency_report(table: dict[int, list], names: dict[int, str]) -> dict:
     """Per frame (by name when ``names`` has it): n, min, mean, max latency, us."""
-    return {names.get(i, f"0x{i:03X}"): {"n": s[0], "min": round(s[2] * 1e-3, 3), "mean": round(s[1] / s[0] * 1e-3, 3),
-                                         "max": round(s[3] * 1e-3, 3)} for i, s in sorted(table.items())}
+    return {
+        names.get(i, f"0x{i:03X}"): {
+            "n": s[0],
+            "min": round(s[2] * 1e-3, 3),
+            "mean": round(s[1] / s[0] * 1e-3, 3),
+            "max": round(s[3] * 1e-3, 3),
+        }
+        for i, s in sorted(table.items())
+    }
 
 
 class BusModel:
@@ -83,27 +98,40 @@ class BusModel:
             raise ValueError(f"bitrate: expected a positive number of bit/s, got {bitrate!r}")
         self.bitrate = float(bitrate)
         self.data_bitrate = float(data_bitrate) if data_bitrate else None
-        self.free_ns = -(1 << 62)          # the bus is idle from this instant
-        self._last_start = -(1 << 62)      # the start of the last frame decided
-        self.pending: list[tuple] = []     # (key, queue_ns, duration_ns, payload), by key: priority order
-        self._n = 0                        # key: (can_id, queue_ns, sender, seq, n)
-        self.frames = 0                    # frames that crossed
-        self.busy_ns = 0                   # their total time on the bus
-        self.first_ns: int | None = None   # the first frame's start (utilisation's span)
+        self.free_ns = -(1 << 62)  # the bus is idle from this instant
+        self._last_start = -(1 << 62)  # the start of the last frame decided
+        self.pending: list[tuple] = []  # (key, queue_ns, duration_ns, payload), by key: priority order
+        self._n = 0  # key: (can_id, queue_ns, sender, seq, n)
+        self.frames = 0  # frames that crossed
+        self.busy_ns = 0  # their total time on the bus
+        self.first_ns: int | None = None  # the first frame's start (utilisation's span)
         self.last_end_ns = 0
-        self.late_knowledge = 0            # frames learnt after a later frame had been decided
+        self.late_knowledge = 0  # frames learnt after a later frame had been decided
         self.max_pending = 0
         self.latency: dict[int, list] = {}  # can_id -> [n, sum ns, min ns, max ns]
         self.overwritten: dict[int, int] = {}  # can_id -> frames replaced before they could start
 
-    def add(self, queue_ns: int, can_id: int, data, sender: int, seq: int, payload=None,
-            fd: bool = False, brs: bool = False, extended: bool = False, error: bool = False,
-            duration_ns: int = 0) -> int:
+    def add(
+        self,
+        queue_ns: int,
+        can_id: int,
+        data,
+        sender: int,
+        seq: int,
+        payload=None,
+        fd: bool = False,
+        brs: bool = False,
+        extended: bool = False,
+        error: bool = False,
+        duration_ns: int = 0,
+    ) -> int:
         """A frame queued at ``queue_ns``; its time on the bus (ns) returned. ``duration_ns``:
         as its sender computed it (0: computed here)."""
-        dur = duration_ns or transmission_ns(can_id, data, self.bitrate, self.data_bitrate, fd, brs, extended, error)
+        dur = duration_ns or transmission_ns(
+            can_id, data, self.bitrate, self.data_bitrate, fd, brs, extended, error
+        )
         if queue_ns <= self._last_start:
-            self.late_knowledge += 1       # it would have competed for a frame already decided
+            self.late_knowledge += 1  # it would have competed for a frame already decided
         self._n += 1
         insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload))
         if len(self.pending) > self.max_pending:
@@ -120,10 +148,10 @@ class BusModel:
             if e[1] < q:
                 q = e[1]
         start = q if q > self.free_ns else self.free_ns
-        for e in p:                        # by priority: the first queued by then wins
+        for e in p:  # by priority: the first queued by then wins
             if e[1] <= start:
                 return start, start + e[2], e
-        return None                        # not reached: the earliest queued is always eligible
+        return None  # not reached: the earliest queued is always eligible
 
     def next_end_ns(self) -> int | None:
         nxt = self.peek()
@@ -178,7 +206,7 @@ class BusModel:
         p = self.pending
         i = p.index(e)
         can_id, sender = e[0][0], e[0][2]
-        for f in p[i + 1:]:
+        for f in p[i + 1 :]:
             if f[0][0] != can_id:
                 break
             if f[0][2] == sender and f[1] <= start:
@@ -192,8 +220,13 @@ class BusModel:
         ``names`` has it) the latency from queued to its last bit, us."""
         span = self.last_end_ns - self.first_ns if self.first_ns is not None else 0
         names = names or {}
-        return {"bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "frames": self.frames,
-                "utilisation": round(self.busy_ns / span, 4) if span > 0 else None,
-                "late_knowledge": self.late_knowledge, "max_pending": self.max_pending,
-                "overwritten": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.overwritten.items())},
-                "latency_us": latency_report(self.latency, names)}
+        return {
+            "bitrate": self.bitrate,
+            "data_bitrate": self.data_bitrate,
+            "frames": self.frames,
+            "utilisation": round(self.busy_ns / span, 4) if span > 0 else None,
+            "late_knowledge": self.late_knowledge,
+            "max_pending": self.max_pending,
+            "overwritten": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.overwritten.items())},
+            "latency_us": latency_report(self.latency, names),
+        }

@@ -7,6 +7,7 @@ from pathlib import Path
 import cantools
 
 from link.wire.can_timing import Frame, fd_worst_case_bits, response_times, worst_case_bits
+from link.wire.protocol import DEFAULT_RATE_HZ
 
 DBC_FILE = Path(str(resources.files("link") / "data" / "hmw.dbc"))
 
@@ -32,7 +33,7 @@ def cycle_time_s(frame: str) -> float:
     return database().get_message_by_name(frame).cycle_time * 1e-3
 
 
-def bus_load(control_rate_hz: float = 1000.0, lockstep: bool = True, bitrate: float = 1e6) -> dict:
+def bus_load(control_rate_hz: float = DEFAULT_RATE_HZ, lockstep: bool = True, bitrate: float = 1e6) -> dict:
     """Worst-case bus load at the configured rates: each frame at its GenMsgCycleTime, the
     control-rate frames (cycle 1 ms) at the control rate; SIM_TICK only in lockstep."""
     rows = []
@@ -41,17 +42,31 @@ def bus_load(control_rate_hz: float = 1000.0, lockstep: bool = True, bitrate: fl
             continue
         rate = control_rate_hz if m.cycle_time == 1 else 1000.0 / m.cycle_time
         bits = worst_case_bits(m.length)
-        rows.append({"id": m.frame_id, "name": m.name, "dlc": m.length, "cycle_ms": m.cycle_time,
-                     "rate_hz": rate, "bits": bits, "bit_s": bits * rate})
+        rows.append(
+            {
+                "id": m.frame_id,
+                "name": m.name,
+                "dlc": m.length,
+                "cycle_ms": m.cycle_time,
+                "rate_hz": rate,
+                "bits": bits,
+                "bit_s": bits * rate,
+            }
+        )
     total = sum(r["bit_s"] for r in rows)
     return {"rows": rows, "bit_s": total, "load": total / bitrate}
 
 
-SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")   # the FSW's inputs of a tick
+SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")  # the FSW's inputs of a tick
 
 
-def schedule(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, lockstep: bool = False,
-             control_rate_hz: float = 1000.0) -> dict:
+def schedule(
+    bitrate: float = 1e6,
+    fd: bool = False,
+    data_bitrate: float = 5e6,
+    lockstep: bool = False,
+    control_rate_hz: float = DEFAULT_RATE_HZ,
+) -> dict:
     """The DBC's frames at their rates (GenMsgCycleTime; the 1 ms frames at the control
     rate; SIM_TICK only in lockstep): worst-case transmission time, response time against
     the period as deadline, utilisation, and the smallest FSW phase offset after the plant's
@@ -69,25 +84,47 @@ def schedule(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, 
         frames.append(Frame(m.name, m.frame_id, period, c, period, 0.0, (m.senders or [""])[0]))
     r = response_times(frames, 1.0 / bitrate)
     sensors = [r[f.name] for f in frames if f.name in SENSOR_FRAMES]
-    burst = sum(f.c_s for f in frames if f.name in SENSOR_FRAMES)     # the tick's own sensor frames alone
-    rows = [{"name": f.name, "id": f.can_id, "sender": f.sender, "period_s": f.period_s, "c_s": f.c_s,
-             "response_s": r[f.name], "deadline_s": f.deadline_s, "meets": r[f.name] <= f.deadline_s + 1e-12}
-            for f in frames]
-    return {"bitrate": bitrate, "fd": fd, "data_bitrate": data_bitrate if fd else None, "lockstep": lockstep,
-            "control_rate_hz": control_rate_hz, "utilisation": sum(f.c_s / f.period_s for f in frames),
-            "rows": rows, "sensor_offset_s": max(sensors) if sensors else 0.0, "sensor_burst_s": burst,
-            "missing": [x["name"] for x in rows if not x["meets"]]}
+    burst = sum(f.c_s for f in frames if f.name in SENSOR_FRAMES)  # the tick's own sensor frames alone
+    rows = [
+        {
+            "name": f.name,
+            "id": f.can_id,
+            "sender": f.sender,
+            "period_s": f.period_s,
+            "c_s": f.c_s,
+            "response_s": r[f.name],
+            "deadline_s": f.deadline_s,
+            "meets": r[f.name] <= f.deadline_s + 1e-12,
+        }
+        for f in frames
+    ]
+    return {
+        "bitrate": bitrate,
+        "fd": fd,
+        "data_bitrate": data_bitrate if fd else None,
+        "lockstep": lockstep,
+        "control_rate_hz": control_rate_hz,
+        "utilisation": sum(f.c_s / f.period_s for f in frames),
+        "rows": rows,
+        "sensor_offset_s": max(sensors) if sensors else 0.0,
+        "sensor_burst_s": burst,
+        "missing": [x["name"] for x in rows if not x["meets"]],
+    }
 
 
 def _print_table() -> None:
     """`python -m link.wire.can_db`: the frame table and the bus-load budget (docs/link.md)."""
     for lockstep in (True, False):
         b = bus_load(lockstep=lockstep)
-        print(f"\n{'lockstep' if lockstep else 'realtime'} at 1 kHz, classic CAN 1 Mbit/s, worst-case stuffing")
+        print(
+            f"\n{'lockstep' if lockstep else 'realtime'} at 1 kHz, classic CAN 1 Mbit/s, worst-case stuffing"
+        )
         print(f"{'id':>6} {'frame':<18} {'dlc':>3} {'cycle':>6} {'rate':>6} {'bits':>5} {'kbit/s':>7}")
         for r in b["rows"]:
-            print(f"0x{r['id']:03X} {r['name']:<18} {r['dlc']:>3} {r['cycle_ms']:>4}ms {r['rate_hz']:>6.0f} "
-                  f"{r['bits']:>5} {r['bit_s'] / 1e3:>7.2f}")
+            print(
+                f"0x{r['id']:03X} {r['name']:<18} {r['dlc']:>3} {r['cycle_ms']:>4}ms {r['rate_hz']:>6.0f} "
+                f"{r['bits']:>5} {r['bit_s'] / 1e3:>7.2f}"
+            )
         print(f"total {b['bit_s'] / 1e3:.2f} kbit/s = {100 * b['load']:.1f} % of 1 Mbit/s")
 
 

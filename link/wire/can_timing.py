@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 CRC15_POLY = 0x4599
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-TAIL_BITS = 1 + 1 + 1 + 7 + 3         # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
+TAIL_BITS = 1 + 1 + 1 + 7 + 3  # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
 
 
 def crc15(bits: list[int]) -> int:
@@ -62,7 +62,7 @@ def stuff_count(bits: list[int]) -> int:
             run, last = 1, b
         if run == 5:
             count += 1
-            run, last = 1, 1 - b          # the stuff bit, of the opposite value
+            run, last = 1, 1 - b  # the stuff bit, of the opposite value
     return count
 
 
@@ -97,7 +97,7 @@ def fd_worst_case_bits(data_bytes: int) -> tuple[int, int]:
     """(nominal-rate bits, data-rate bits) of a CAN FD frame with an 11-bit identifier and
     BRS, worst-case dynamic stuffing, IFS included."""
     n = fd_payload(data_bytes)
-    arb, dat = 17, 5 + 8 * n                         # SOF..BRS; ESI, DLC, data
+    arb, dat = 17, 5 + 8 * n  # SOF..BRS; ESI, DLC, data
     dynamic = (arb + dat - 1) // 4
     arb_stuff = round(dynamic * arb / (arb + dat))
     crc = 17 if n <= 16 else 21
@@ -110,7 +110,7 @@ class Frame:
     name: str
     can_id: int
     period_s: float
-    c_s: float                # worst-case transmission time
+    c_s: float  # worst-case transmission time
     deadline_s: float
     jitter_s: float = 0.0
     sender: str = ""
@@ -141,8 +141,11 @@ def response_times(frames: list[Frame], bit_s: float, max_iter: int = 10_000) ->
         for q in range(math.ceil((t + m.jitter_s) / m.period_s - 1e-12)):
             w = block + q * m.c_s
             for _ in range(max_iter):
-                nxt = block + q * m.c_s + sum(math.ceil((w + k.jitter_s + bit_s) / k.period_s - 1e-12) * k.c_s
-                                              for k in hp)
+                nxt = (
+                    block
+                    + q * m.c_s
+                    + sum(math.ceil((w + k.jitter_s + bit_s) / k.period_s - 1e-12) * k.c_s for k in hp)
+                )
                 if abs(nxt - w) <= 1e-15:
                     break
                 w = nxt
@@ -153,21 +156,34 @@ def response_times(frames: list[Frame], bit_s: float, max_iter: int = 10_000) ->
 
 def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
     """The analysis as the lines `hmw bus-schedule` prints."""
-    kind = (f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s" if s["fd"]
-            else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s")
+    kind = (
+        f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s"
+        if s["fd"]
+        else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s"
+    )
     us = lambda v: "inf" if not math.isfinite(v) else f"{v * 1e6:.0f}"  # noqa: E731
-    lines = [f"{kind}, {'lockstep' if s['lockstep'] else 'realtime'} at {s['control_rate_hz']:g} Hz, worst-case "
-             "stuffing; response times by Davis et al. (2007)",
-             f"{'id':>6} {'frame':<18} {'from':<6} {'period us':>9} {'C us':>6} {'R us':>7} {'deadline':>8}  meets"]
+    lines = [
+        f"{kind}, {'lockstep' if s['lockstep'] else 'realtime'} at {s['control_rate_hz']:g} Hz, worst-case "
+        "stuffing; response times by Davis et al. (2007)",
+        f"{'id':>6} {'frame':<18} {'from':<6} {'period us':>9} {'C us':>6} {'R us':>7} {'deadline':>8}  "
+        "meets",
+    ]
     for x in s["rows"]:
-        lines.append(f"0x{x['id']:03X} {x['name']:<18} {x['sender']:<6} {x['period_s'] * 1e6:>9.0f} {x['c_s'] * 1e6:>6.1f} "
-                     f"{us(x['response_s']):>7} {x['deadline_s'] * 1e6:>8.0f}  {'yes' if x['meets'] else 'NO'}")
-    lines.append(f"utilisation {100 * s['utilisation']:.1f} %; every sensor frame of a tick has arrived "
-                 f"{us(s['sensor_offset_s'])} us after the plant's tick at worst (their own burst alone: "
-                 f"{us(s['sensor_burst_s'])} us)")
+        lines.append(
+            f"0x{x['id']:03X} {x['name']:<18} {x['sender']:<6} {x['period_s'] * 1e6:>9.0f} "
+            f"{x['c_s'] * 1e6:>6.1f} "
+            f"{us(x['response_s']):>7} {x['deadline_s'] * 1e6:>8.0f}  {'yes' if x['meets'] else 'NO'}"
+        )
+    lines.append(
+        f"utilisation {100 * s['utilisation']:.1f} %; every sensor frame of a tick has arrived "
+        f"{us(s['sensor_offset_s'])} us after the plant's tick at worst (their own burst alone: "
+        f"{us(s['sensor_burst_s'])} us)"
+    )
     if fsw_phase_s is not None:
         ok = s["sensor_offset_s"] <= fsw_phase_s
-        lines.append(f"the FSW's phase offset, {fsw_phase_s * 1e6:.0f} us, is {'long enough' if ok else 'TOO SHORT'}")
+        lines.append(
+            f"the FSW's phase offset, {fsw_phase_s * 1e6:.0f} us, is {'long enough' if ok else 'TOO SHORT'}"
+        )
     lines.append("frames that miss their deadlines: " + (", ".join(s["missing"]) if s["missing"] else "none"))
     return lines
 
@@ -192,7 +208,7 @@ def _stuff_next(state: int, bit: int) -> tuple[int, int]:
     last, run = divmod(state - 1, 4)
     if bit != last:
         return 1 + 4 * bit, 0
-    if run + 2 == 5:                      # the fifth equal bit: a stuff bit of the other value follows
+    if run + 2 == 5:  # the fifth equal bit: a stuff bit of the other value follows
         return 1 + 4 * (1 - bit), 1
     return 1 + 4 * bit + run + 1, 0
 
@@ -211,9 +227,9 @@ def _stuff_table(nbits: int, states: range = range(9)) -> list[tuple[int, int]]:
 
 
 _CRC_T = [_crc_byte(i) for i in range(256)]
-_STUFF_T = _stuff_table(8)              # index state * 256 + byte
+_STUFF_T = _stuff_table(8)  # index state * 256 + byte
 _STUFF_HEAD = _stuff_table(3, range(1))  # the first 3 bits, from nothing sent
-_STUFF_TAIL = _stuff_table(7)           # the CRC's last 7 bits: state * 128 + chunk
+_STUFF_TAIL = _stuff_table(7)  # the CRC's last 7 bits: state * 128 + chunk
 
 
 def frame_bits_fast(can_id: int, data) -> int:
@@ -223,7 +239,7 @@ def frame_bits_fast(can_id: int, data) -> int:
     n = len(data)
     if not 0 <= can_id < 2048 or n > 8:
         raise ValueError(f"classic CAN frame: id {can_id} (11 bits) and {n} data bytes (at most 8)")
-    head = (can_id << 7) | n              # SOF (0), 11 id bits, RTR, IDE, r0 (0), 4 DLC: 19 bits
+    head = (can_id << 7) | n  # SOF (0), 11 id bits, RTR, IDE, r0 (0), 4 DLC: 19 bits
     crc_t, stuff_t = _CRC_T, _STUFF_T
     b1, b2 = (head >> 8) & 0xFF, head & 0xFF
     crc = crc_t[head >> 16]

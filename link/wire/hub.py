@@ -48,28 +48,30 @@ from link.wire.protocol import DEFAULT_HUB_PORT
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORT = DEFAULT_HUB_PORT
 DEFAULT_CHANNEL = "hmw"
-DEFAULT_QUEUE = 4096           # frames buffered per receiver before the oldest is dropped
+DEFAULT_QUEUE = 4096  # frames buffered per receiver before the oldest is dropped
 
 _fanout_lock = threading.Lock()
 _taps: dict[object, "queue.Queue[can.Message]"] = {}
 stats = {"frames": 0, "dropped": 0}
 
 
-_members: dict[object, list["BoundedVirtualBus"]] = {}   # channel -> buses, tap first
+_members: dict[object, list["BoundedVirtualBus"]] = {}  # channel -> buses, tap first
 
 
 class BoundedVirtualBus(VirtualBus):
     """A virtual bus whose receive queue is bounded and never blocks a sender; frames for
     a bus with a ``peer`` (the server protocol of its remote client) go straight to it."""
 
-    def __init__(self, channel=DEFAULT_CHANNEL, rx_queue_size: int = DEFAULT_QUEUE,
-                 tap: bool = False, **kwargs):
+    def __init__(
+        self, channel=DEFAULT_CHANNEL, rx_queue_size: int = DEFAULT_QUEUE, tap: bool = False, **kwargs
+    ):
         kwargs.pop("receive_own_messages", None)
-        super().__init__(channel=channel, receive_own_messages=False,
-                         rx_queue_size=int(rx_queue_size), **kwargs)
-        self.peer = None          # set by the hub's request handler
+        super().__init__(
+            channel=channel, receive_own_messages=False, rx_queue_size=int(rx_queue_size), **kwargs
+        )
+        self.peer = None  # set by the hub's request handler
         self._peer_socket = None
-        self.tap = collections.deque() if tap else None   # the logger's: no wake-up per frame
+        self.tap = collections.deque() if tap else None  # the logger's: no wake-up per frame
         with _fanout_lock:
             members = _members.setdefault(self.channel_id, [])
             members.insert(0, self) if tap else members.append(self)
@@ -109,10 +111,20 @@ class BoundedVirtualBus(VirtualBus):
             for bus in _members.get(self.channel_id, ()):
                 if bus is self:
                     continue
-                bus._deliver(can.Message(timestamp=now, arbitration_id=msg.arbitration_id,
-                                         is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                                         is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=data,
-                                         channel=self.channel_id, is_rx=True, check=False))
+                bus._deliver(
+                    can.Message(
+                        timestamp=now,
+                        arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame,
+                        dlc=msg.dlc,
+                        data=data,
+                        channel=self.channel_id,
+                        is_rx=True,
+                        check=False,
+                    )
+                )
 
     def shutdown(self) -> None:
         with _fanout_lock:
@@ -129,12 +141,14 @@ def _handler_class():
     from can_remote.websocket import WebSocket, get_accept_key
 
     class Handler(ClientRequestHandler):
-        def start_websocket(self):   # upstream's, plus attach()
+        def start_websocket(self):  # upstream's, plus attach()
             self.send_response(101)
             self.send_header("Upgrade", "WebSocket")
             self.send_header("Connection", "Upgrade")
             self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
-            offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+            offered = [
+                p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")
+            ]
             protocol = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
             self.send_header("Sec-WebSocket-Protocol", protocol)
             self.end_headers()
@@ -159,7 +173,9 @@ class SimClock:
         self._tick = codec("SIM_TICK")
         self._elev = codec("FSW_ELEVATOR_CMD")
         self._values = [0.0] * max(len(self._tick.signals), len(self._elev.signals))
-        self._ticks = start_tick   # unwrapped tick of the bus's present time (a restarted hub: near the last one logged)
+        self._ticks = (
+            start_tick  # unwrapped tick of the bus's present time (a restarted hub: near the last one logged)
+        )
 
     def _unwrap(self, wire: int) -> int:
         return self._ticks + ((wire - self._ticks + 2048) % 4096) - 2048
@@ -207,8 +223,15 @@ class BusLog:
     in bus order) to ``can.log`` (python-can ``CanutilsLogWriter``) in batches every 20 ms,
     each batch flushed; in lockstep (``sim_rate_hz``) stamped with ``SimClock``."""
 
-    def __init__(self, tap: collections.deque, log_path: Path | None, channel: str,
-                 sim_rate_hz: float | None = None, sim_start_s: float = 0.0, append: bool = False):
+    def __init__(
+        self,
+        tap: collections.deque,
+        log_path: Path | None,
+        channel: str,
+        sim_rate_hz: float | None = None,
+        sim_start_s: float = 0.0,
+        append: bool = False,
+    ):
         self.tap = tap
         self.path = log_path
         self.channel = channel
@@ -227,8 +250,9 @@ class BusLog:
             self._thread.join(5.0)
 
     def _loop(self) -> None:
-        writer = (can.CanutilsLogWriter(self.path, channel=self.channel, append=self.append)
-                  if self.path else None)
+        writer = (
+            can.CanutilsLogWriter(self.path, channel=self.channel, append=self.append) if self.path else None
+        )
         tap = self.tap
         _logger_placement(threading.get_native_id(), move=self.clock is not None)
         try:
@@ -254,10 +278,18 @@ class BusLog:
 class Hub:
     """The hub server and its logger tap, run until ``stop()``."""
 
-    def __init__(self, port: int = DEFAULT_PORT, channel: str = DEFAULT_CHANNEL,
-                 log_path: Path | None = None, sim_rate_hz: float | None = None,
-                 queue_size: int = DEFAULT_QUEUE, append: bool = False, sim_start_s: float = 0.0):
-        from can_remote.server import RemoteServer   # import here: it configures logging
+    def __init__(
+        self,
+        port: int = DEFAULT_PORT,
+        channel: str = DEFAULT_CHANNEL,
+        log_path: Path | None = None,
+        sim_rate_hz: float | None = None,
+        queue_size: int = DEFAULT_QUEUE,
+        append: bool = False,
+        sim_start_s: float = 0.0,
+    ):
+        from can_remote.server import RemoteServer  # import here: it configures logging
+
         # Short GIL switch interval: a reader thread woken by a frame must not wait 5 ms
         # (the default) for the logger thread to let go of the interpreter.
         sys.setswitchinterval(2e-4)
@@ -265,8 +297,9 @@ class Hub:
             logging.getLogger(name).setLevel(logging.WARNING)
         self.channel = channel
         self._tap = BoundedVirtualBus(channel=channel, tap=True)
-        self._server = RemoteServer(host=LOOPBACK, port=port, interface="hmw_virtual",
-                                    channel=channel, rx_queue_size=queue_size)
+        self._server = RemoteServer(
+            host=LOOPBACK, port=port, interface="hmw_virtual", channel=channel, rx_queue_size=queue_size
+        )
         self._server.RequestHandlerClass = _handler_class()
         self.port = self._server.server_port
         self.log = BusLog(self._tap.tap, log_path, channel, sim_rate_hz, sim_start_s, append)
@@ -278,8 +311,16 @@ class Hub:
     def serve(self, ready_file: Path | None = None) -> None:
         """Serve until stop() (or SIGTERM/SIGINT when run as the main thread)."""
         self.log.start()
-        write_ready(ready_file, {"transport": "remote", "url": self.url, "port": self.port,
-                                 "interface": "remote", "channel": self.url})
+        write_ready(
+            ready_file,
+            {
+                "transport": "remote",
+                "url": self.url,
+                "port": self.port,
+                "interface": "remote",
+                "channel": self.url,
+            },
+        )
         try:
             self._server.serve_forever(poll_interval=0.05)
         finally:
@@ -307,16 +348,28 @@ class IpcHub:
     and a new one joins the channel. Counts: ``frames`` (seen by the tap), ``dropped``
     (frames the tap missed), ``late`` (frames written out of order), ``logged``."""
 
-    def __init__(self, channel: str = DEFAULT_CHANNEL, log_path: Path | None = None,
-                 sim_rate_hz: float | None = None, append: bool = False, sim_start_s: float = 0.0,
-                 bitrate: float | None = None):
+    def __init__(
+        self,
+        channel: str = DEFAULT_CHANNEL,
+        log_path: Path | None = None,
+        sim_rate_hz: float | None = None,
+        append: bool = False,
+        sim_start_s: float = 0.0,
+        bitrate: float | None = None,
+    ):
         from link.wire.ipc_bus import IpcTap
 
         # with a bitrate the tap stamps each frame itself (its last bit's instant, bus_model)
         self.tap = IpcTap(channel, bitrate, sim=sim_rate_hz is not None)
         self.channel = str(self.tap.directory)
-        self.log = BusLog(collections.deque(), log_path, self.tap.name, None if bitrate else sim_rate_hz,
-                          sim_start_s, append)
+        self.log = BusLog(
+            collections.deque(),
+            log_path,
+            self.tap.name,
+            None if bitrate else sim_rate_hz,
+            sim_start_s,
+            append,
+        )
         self._stopping = threading.Event()
         self._reader = threading.Thread(target=self._read, name="hub-tap", daemon=True)
 
@@ -330,14 +383,21 @@ class IpcHub:
 
     def counts(self) -> dict:
         c = self.tap.counts()
-        return {"frames": c["frames"], "dropped": c["dropped"], "late": c["late"], "logged": self.log.logged,
-                **({"timing": c["timing"]} if "timing" in c else {})}
+        return {
+            "frames": c["frames"],
+            "dropped": c["dropped"],
+            "late": c["late"],
+            "logged": self.log.logged,
+            **({"timing": c["timing"]} if "timing" in c else {}),
+        }
 
     def serve(self, ready_file: Path | None = None) -> None:
         self._reader.start()
         self.log.start()
-        write_ready(ready_file, {"transport": "ipc", "interface": "hmw_ipc", "channel": self.channel,
-                                 "url": None, "port": 0})
+        write_ready(
+            ready_file,
+            {"transport": "ipc", "interface": "hmw_ipc", "channel": self.channel, "url": None, "port": 0},
+        )
         try:
             while not self._stopping.wait(0.1):
                 pass
@@ -352,26 +412,51 @@ class IpcHub:
 
 
 TRANSPORTS = ("remote", "ipc")
-DEFAULT_TRANSPORT = "remote"   # `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
+# `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
+DEFAULT_TRANSPORT = "remote"
 
 
-def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float | None,
-            stats_path: Path | None, ready_file: Path | None, append: bool = False,
-            sim_start_s: float = 0.0, transport: str = DEFAULT_TRANSPORT, bitrate: float | None = None) -> int:
+def run_hub(
+    port: int,
+    channel: str,
+    log_path: Path | None,
+    sim_rate_hz: float | None,
+    stats_path: Path | None,
+    ready_file: Path | None,
+    append: bool = False,
+    sim_start_s: float = 0.0,
+    transport: str = DEFAULT_TRANSPORT,
+    bitrate: float | None = None,
+) -> int:
     """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats.
     ``bitrate``: CAN's timing (hmw_ipc only): the log in the order the frames' last bits
     left the bus, each stamped with that instant."""
     if transport == "ipc":
-        hub = IpcHub(channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz, append=append,
-                     sim_start_s=sim_start_s, bitrate=bitrate)
+        hub = IpcHub(
+            channel=channel,
+            log_path=log_path,
+            sim_rate_hz=sim_rate_hz,
+            append=append,
+            sim_start_s=sim_start_s,
+            bitrate=bitrate,
+        )
         where = f"hmw_ipc channel {hub.channel} (Unix datagrams, no relay)"
         counts = hub.counts
     elif bitrate:
-        print("hmw hub: --bitrate: CAN's timing is modelled on the hmw_ipc bus only (--transport ipc)", file=sys.stderr)
+        print(
+            "hmw hub: --bitrate: CAN's timing is modelled on the hmw_ipc bus only (--transport ipc)",
+            file=sys.stderr,
+        )
         return 2
     else:
-        hub = Hub(port=port, channel=channel, log_path=log_path, sim_rate_hz=sim_rate_hz,
-                  append=append, sim_start_s=sim_start_s)
+        hub = Hub(
+            port=port,
+            channel=channel,
+            log_path=log_path,
+            sim_rate_hz=sim_rate_hz,
+            append=append,
+            sim_start_s=sim_start_s,
+        )
         where = f"{hub.url} (python-can-remote, virtual channel {channel!r})"
         counts = lambda: {"frames": stats["frames"], "dropped": stats["dropped"], "logged": hub.log.logged}  # noqa: E731
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -381,6 +466,9 @@ def run_hub(port: int, channel: str, log_path: Path | None, sim_rate_hz: float |
     result = counts()
     if stats_path is not None:
         stats_path.write_text(json.dumps(result))
-    print(f"hmw hub: stopped; {result['frames']} frames, {result['dropped']} dropped, "
-          f"{result['logged']} logged", flush=True)
+    print(
+        f"hmw hub: stopped; {result['frames']} frames, {result['dropped']} dropped, "
+        f"{result['logged']} logged",
+        flush=True,
+    )
     return 0

@@ -70,16 +70,16 @@ from link.wire.bus_model import BusModel, count_latency, latency_report
 NEVER = -(1 << 62)
 FRAME, HELLO, TIME = 1, 2, 3
 HEADER = struct.Struct("<BBBBIIIdqqIq")  # kind, flags, dlc, length, arbitration id, sender, sequence,
-                                         # time.time(), time.monotonic_ns(), bus time (queued at; TIME: promised), ns,
-                                         # time on the bus, ns (its sender's model; 0: none), promise carried, ns
+# time.time(), time.monotonic_ns(), bus time (queued at; TIME: promised), ns,
+# time on the bus, ns (its sender's model; 0: none), promise carried, ns
 MAX_DATA = 64
 F_EXTENDED, F_REMOTE, F_ERROR, F_FD, F_BRS, F_ESI = 1, 2, 4, 8, 16, 32
-SCAN_S = 0.05                            # a sender looks at the channel's directory at most this often
-TAP_POLL_S = 0.002                       # a tap reads its sockets this often
-TAP_HOLD_S = 0.010                       # ... and writes a frame out this long after it was sent
-TAP_SNDBUF = 1 << 20                     # asked for a member's socket to the taps (the kernel caps it)
-TAP_WAIT_S = 0.25                        # require_tap: how long opening waits for the taps to connect
-TAP_BLOCK_S = 5.0                        # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
+SCAN_S = 0.05  # a sender looks at the channel's directory at most this often
+TAP_POLL_S = 0.002  # a tap reads its sockets this often
+TAP_HOLD_S = 0.010  # ... and writes a frame out this long after it was sent
+TAP_SNDBUF = 1 << 20  # asked for a member's socket to the taps (the kernel caps it)
+TAP_WAIT_S = 0.25  # require_tap: how long opening waits for the taps to connect
+TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
 
 
@@ -110,11 +110,21 @@ def _gap(last_seq: dict[int, int], sender: int, seq: int) -> int:
 
 
 def _message(buf, flags: int, dlc: int, length: int, arb: int, t: float, channel: str) -> can.Message:
-    return can.Message(timestamp=t, arbitration_id=arb, is_extended_id=bool(flags & F_EXTENDED),
-                       is_remote_frame=bool(flags & F_REMOTE), is_error_frame=bool(flags & F_ERROR),
-                       is_fd=bool(flags & F_FD), bitrate_switch=bool(flags & F_BRS),
-                       error_state_indicator=bool(flags & F_ESI), dlc=dlc,
-                       data=buf[HEADER.size:HEADER.size + length], channel=channel, is_rx=True, check=False)
+    return can.Message(
+        timestamp=t,
+        arbitration_id=arb,
+        is_extended_id=bool(flags & F_EXTENDED),
+        is_remote_frame=bool(flags & F_REMOTE),
+        is_error_frame=bool(flags & F_ERROR),
+        is_fd=bool(flags & F_FD),
+        bitrate_switch=bool(flags & F_BRS),
+        error_state_indicator=bool(flags & F_ESI),
+        dlc=dlc,
+        data=buf[HEADER.size : HEADER.size + length],
+        channel=channel,
+        is_rx=True,
+        check=False,
+    )
 
 
 def _duration(ns: int) -> int:
@@ -135,13 +145,24 @@ class IpcBus(can.BusABC):
     ``require_tap``: no frame goes out unless the bus log gets it too (module docstring);
     opening raises ``can.CanInitializationError`` while no tap is ready."""
 
-    def __init__(self, channel: str = "hmw", receive_own_messages: bool = False, can_filters=None,
-                 role: str = "node", require_tap: bool = False, bitrate: float | None = None,
-                 data_bitrate: float | None = None, bus_clock: str = "monotonic", **kwargs):
+    def __init__(
+        self,
+        channel: str = "hmw",
+        receive_own_messages: bool = False,
+        can_filters=None,
+        role: str = "node",
+        require_tap: bool = False,
+        bitrate: float | None = None,
+        data_bitrate: float | None = None,
+        bus_clock: str = "monotonic",
+        **kwargs,
+    ):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.channel_info = f"hmw_ipc {self.directory}"
-        self._name = "_".join(self.directory.name.split()) or "hmw"   # received frames' channel (no blanks: log files)
+        self._name = (
+            "_".join(self.directory.name.split()) or "hmw"
+        )  # received frames' channel (no blanks: log files)
         self._own = bool(receive_own_messages)
         self._stem = f"{role}-{os.getpid()}-{secrets.token_hex(4)}"
         self._addr = _address(self.directory, self._stem)
@@ -159,27 +180,27 @@ class IpcBus(can.BusABC):
         self._poller = select.poll()
         self._poller.register(self._sock.fileno(), select.POLLIN)
         self._tx = bytearray(HEADER.size + MAX_DATA)
-        self._views = [memoryview(self._tx)[:HEADER.size + n] for n in range(MAX_DATA + 1)]
+        self._views = [memoryview(self._tx)[: HEADER.size + n] for n in range(MAX_DATA + 1)]
         self._rx = bytearray(HEADER.size + MAX_DATA + 1)
         self._seq = 0
         self._last_seq: dict[int, int] = {}
         self._targets: tuple[bytes, ...] = ()
-        self._taps: tuple[bytes, ...] = ()      # our sockets at the taps: <tap>/rx/<us>
+        self._taps: tuple[bytes, ...] = ()  # our sockets at the taps: <tap>/rx/<us>
         self._dir_mtime = -1
         self._next_scan = 0.0
         self.tx = self.tx_dropped = self.rx = self.rx_dropped = self.rx_invalid = self.pruned = 0
-        self.tap_dropped = 0                 # copies a tap did not get (not there yet, or behind)
+        self.tap_dropped = 0  # copies a tap did not get (not there yet, or behind)
         self._require_tap = bool(require_tap)
         if bus_clock not in ("monotonic", "sim"):
             raise ValueError(f"hmw_ipc: bus_clock {bus_clock!r}: expected 'monotonic' or 'sim'")
         self._model = BusModel(float(bitrate), data_bitrate) if bitrate else None
         self._sim = bus_clock == "sim"
-        self.time_ns = 0                     # the simulated clock (bus_clock "sim"), set by the node
-        self.promised_ns = NEVER             # sim: how far we promised
-        self._carry = NEVER                  # sim: the promise the next frame carries (promise_next)
-        self._horizon: dict[int, int] = {}   # sim: each other member's promise (sender id -> ns)
+        self.time_ns = 0  # the simulated clock (bus_clock "sim"), set by the node
+        self.promised_ns = NEVER  # sim: how far we promised
+        self._carry = NEVER  # sim: the promise the next frame carries (promise_next)
+        self._horizon: dict[int, int] = {}  # sim: each other member's promise (sender id -> ns)
         self._horizon_moved = False
-        self._lat: dict[int, list] = {}      # can_id -> [n, sum, min, max] ns, queued to handed over
+        self._lat: dict[int, list] = {}  # can_id -> [n, sum, min, max] ns, queued to handed over
         self._write_marker()
         self._scan(time.monotonic(), force=True)
         self._hello()
@@ -188,8 +209,10 @@ class IpcBus(can.BusABC):
             self._tap_sock.settimeout(TAP_BLOCK_S)
             if not self._taps_ready(TAP_WAIT_S):
                 self.shutdown()
-                raise can.CanInitializationError(f"hmw_ipc: no bus log tap ready on {self.directory} "
-                                                 "(hmw hub --transport ipc); a frame sent now would be missing from the log")
+                raise can.CanInitializationError(
+                    f"hmw_ipc: no bus log tap ready on {self.directory} "
+                    "(hmw hub --transport ipc); a frame sent now would be missing from the log"
+                )
 
     # --- membership -----------------------------------------------------------------------
     def _write_marker(self) -> None:
@@ -199,18 +222,20 @@ class IpcBus(can.BusABC):
         self._next_scan = now + SCAN_S
         try:
             mtime = os.stat(self.directory).st_mtime_ns
-        except FileNotFoundError:          # the directory was removed under us: put it back
+        except FileNotFoundError:  # the directory was removed under us: put it back
             self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
             mtime = -1
         if mtime == self._dir_mtime and not force:
             return
-        stems = sorted(n[:-len(SUFFIX)] for n in os.listdir(self.directory) if n.endswith(SUFFIX))
-        if self._stem not in stems:        # our marker was removed: the others could not find us
+        stems = sorted(n[: -len(SUFFIX)] for n in os.listdir(self.directory) if n.endswith(SUFFIX))
+        if self._stem not in stems:  # our marker was removed: the others could not find us
             self._write_marker()
             mtime = os.stat(self.directory).st_mtime_ns
         self._dir_mtime = mtime
         nodes = [s for s in stems if s.startswith("node-")]
-        self._taps = tuple(_address(self.directory, f"{s}/rx/{self._stem}") for s in stems if s.startswith("tap-"))
+        self._taps = tuple(
+            _address(self.directory, f"{s}/rx/{self._stem}") for s in stems if s.startswith("tap-")
+        )
         self._targets = tuple(_address(self.directory, s) for s in nodes if s != self._stem or self._own)
         if self._own and self._stem not in stems:
             self._targets += (self._addr,)
@@ -238,7 +263,9 @@ class IpcBus(can.BusABC):
         if now >= self._next_scan:
             self._scan(now)
         if self._require_tap and not self._taps:
-            raise can.CanOperationError("hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else ""))
+            raise can.CanOperationError(
+                "hmw_ipc: no bus log tap on the channel" + ("; nothing sent" if sending else "")
+            )
 
     def _hello(self) -> None:
         HEADER.pack_into(self._tx, 0, HELLO, 0, 0, 0, 0, self._id, 0, 0.0, 0, 0, 0, NEVER)
@@ -267,20 +294,27 @@ class IpcBus(can.BusABC):
         try:
             self._tap_sock.sendto(view, 0 if self._require_tap else socket.MSG_DONTWAIT, addr)
             return
-        except (BlockingIOError, TimeoutError, ConnectionRefusedError, FileNotFoundError, BrokenPipeError) as exc:
-            self.tap_dropped += 1       # BrokenPipe: a tap closing (IpcTap._refuse)
+        except (
+            BlockingIOError,
+            TimeoutError,
+            ConnectionRefusedError,
+            FileNotFoundError,
+            BrokenPipeError,
+        ) as exc:
+            self.tap_dropped += 1  # BrokenPipe: a tap closing (IpcTap._refuse)
             refused = isinstance(exc, (ConnectionRefusedError, FileNotFoundError, BrokenPipeError))
         except OSError as exc:
             raise can.CanOperationError(f"hmw_ipc: sending to the bus log: {exc}", exc.errno) from None
         if refused and not self._alive(addr.split(b"/rx/")[0]):
             self._prune(addr)
         if self._require_tap:
-            raise can.CanOperationError("hmw_ipc: the bus log tap did not take the frame (gone, restarting or "
-                                        "stalled); nothing sent")
+            raise can.CanOperationError(
+                "hmw_ipc: the bus log tap did not take the frame (gone, restarting or stalled); nothing sent"
+            )
 
     def _alive(self, addr: bytes) -> bool:
         try:
-            self._tap_sock.sendto(b"", socket.MSG_DONTWAIT, addr)   # an empty datagram: counted invalid there
+            self._tap_sock.sendto(b"", socket.MSG_DONTWAIT, addr)  # an empty datagram: counted invalid there
         except (ConnectionRefusedError, FileNotFoundError, BrokenPipeError):
             return False
         except OSError:
@@ -312,26 +346,59 @@ class IpcBus(can.BusABC):
         n = len(data)
         if n > MAX_DATA:
             raise can.CanOperationError(f"hmw_ipc: {n} data bytes, at most {MAX_DATA}")
-        flags = (F_EXTENDED * msg.is_extended_id | F_REMOTE * msg.is_remote_frame | F_ERROR * msg.is_error_frame
-                 | F_FD * msg.is_fd | F_BRS * msg.bitrate_switch | F_ESI * msg.error_state_indicator)
+        flags = (
+            F_EXTENDED * msg.is_extended_id
+            | F_REMOTE * msg.is_remote_frame
+            | F_ERROR * msg.is_error_frame
+            | F_FD * msg.is_fd
+            | F_BRS * msg.bitrate_switch
+            | F_ESI * msg.error_state_indicator
+        )
         mono = time.monotonic_ns()
         bus_ns = self.time_ns if self._sim else mono
-        self._tx[HEADER.size:HEADER.size + n] = data
+        self._tx[HEADER.size : HEADER.size + n] = data
         dur = 0
-        if self._model is not None:          # our own frame occupies our copy of the bus too
-            own = (_message(self._tx, flags, msg.dlc, n, msg.arbitration_id, time.time(), self._name), bus_ns) \
-                if self._own else None
-            dur = self._model.add(bus_ns, msg.arbitration_id, data, self._id, self._seq, own, msg.is_fd,
-                                  msg.bitrate_switch, msg.is_extended_id, msg.is_error_frame)
+        if self._model is not None:  # our own frame occupies our copy of the bus too
+            own = (
+                (_message(self._tx, flags, msg.dlc, n, msg.arbitration_id, time.time(), self._name), bus_ns)
+                if self._own
+                else None
+            )
+            dur = self._model.add(
+                bus_ns,
+                msg.arbitration_id,
+                data,
+                self._id,
+                self._seq,
+                own,
+                msg.is_fd,
+                msg.bitrate_switch,
+                msg.is_extended_id,
+                msg.is_error_frame,
+            )
         carry, self._carry = self._carry, NEVER
         if carry > self.promised_ns:
             self.promised_ns = carry
-        HEADER.pack_into(self._tx, 0, FRAME, flags, msg.dlc, n, msg.arbitration_id, self._id, self._seq,
-                         time.time(), mono, bus_ns, dur, carry)
+        HEADER.pack_into(
+            self._tx,
+            0,
+            FRAME,
+            flags,
+            msg.dlc,
+            n,
+            msg.arbitration_id,
+            self._id,
+            self._seq,
+            time.time(),
+            mono,
+            bus_ns,
+            dur,
+            carry,
+        )
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         self.tx += 1
         view = self._views[n]
-        for addr in self._taps:              # first: the stamp above orders the log
+        for addr in self._taps:  # first: the stamp above orders the log
             self._send_tap(view, addr)
         for addr in self._targets:
             self._sendto(view, addr)
@@ -341,7 +408,7 @@ class IpcBus(can.BusABC):
         if self._is_shutdown:
             raise can.CanOperationError("hmw_ipc: the bus is shut down")
         deadline = None if timeout is None else time.monotonic() + timeout
-        if self._require_tap:                # a node waiting on its peer learns the log is gone, too
+        if self._require_tap:  # a node waiting on its peer learns the log is gone, too
             self._look(False)
         if self._model is not None:
             return self._recv_timed(deadline)
@@ -427,8 +494,19 @@ class IpcBus(can.BusABC):
             if msg is not None:
                 fields = HEADER.unpack_from(self._rx, 0)
                 sender, seq, bus_ns = fields[5], fields[6], fields[9]
-                self._model.add(bus_ns, msg.arbitration_id, msg.data, sender, seq, (msg, bus_ns), msg.is_fd,
-                                msg.bitrate_switch, msg.is_extended_id, msg.is_error_frame, _duration(fields[10]))
+                self._model.add(
+                    bus_ns,
+                    msg.arbitration_id,
+                    msg.data,
+                    sender,
+                    seq,
+                    (msg, bus_ns),
+                    msg.is_fd,
+                    msg.bitrate_switch,
+                    msg.is_extended_id,
+                    msg.is_error_frame,
+                    _duration(fields[10]),
+                )
                 self._promise(sender, max(bus_ns, fields[11]))
 
     def _promise(self, sender: int, t_ns: int) -> None:
@@ -489,10 +567,13 @@ class IpcBus(can.BusABC):
         if self._model is None:
             return None
         names = names or {}
-        return {**self._model.report(names), "clock": "sim" if self._sim else "monotonic",
-                "taken_us": latency_report(self._lat, names)}
+        return {
+            **self._model.report(names),
+            "clock": "sim" if self._sim else "monotonic",
+            "taken_us": latency_report(self._lat, names),
+        }
 
-    def _recv_internal(self, timeout):        # BusABC's abstract hook; recv above is used instead
+    def _recv_internal(self, timeout):  # BusABC's abstract hook; recv above is used instead
         return self.recv(timeout), True
 
     def _decode(self, n: int) -> can.Message | None:
@@ -502,14 +583,14 @@ class IpcBus(can.BusABC):
             return None
         kind, flags, dlc, length, arb, sender, seq, t, _, bus_ns, _, _ = HEADER.unpack_from(buf, 0)
         if kind == HELLO:
-            self._next_scan = 0.0            # a new member: look at the directory at the next send
+            self._next_scan = 0.0  # a new member: look at the directory at the next send
             return None
         if kind == TIME:
             if self._model is not None:
                 self._promise(sender, bus_ns)
             return None
         if sender == self._id and self._model is not None:
-            return None                      # our own, on the model since we sent it
+            return None  # our own, on the model since we sent it
         if kind != FRAME or length != n - HEADER.size or length > MAX_DATA:
             self.rx_invalid += 1
             return None
@@ -521,9 +602,17 @@ class IpcBus(can.BusABC):
         return self._sock.fileno()
 
     def counts(self) -> dict:
-        c = {"tx": self.tx, "tx_dropped": self.tx_dropped, "rx": self.rx, "rx_dropped": self.rx_dropped,
-             "rx_invalid": self.rx_invalid, "members": len([a for a in self._targets if a != self._addr]),
-             "taps": len(self._taps), "tap_dropped": self.tap_dropped, "pruned": self.pruned}
+        c = {
+            "tx": self.tx,
+            "tx_dropped": self.tx_dropped,
+            "rx": self.rx,
+            "rx_dropped": self.rx_dropped,
+            "rx_invalid": self.rx_invalid,
+            "members": len([a for a in self._targets if a != self._addr]),
+            "taps": len(self._taps),
+            "tap_dropped": self.tap_dropped,
+            "pruned": self.pruned,
+        }
         if self._model is not None:
             from link.wire.can_db import frame_names
 
@@ -561,13 +650,18 @@ class IpcTap:
     frame is decided once every sender has queued a later one (their clocks only go
     forward), in realtime also once it was queued ``TAP_HOLD_S`` ago."""
 
-    def __init__(self, channel: str = "hmw", bitrate: float | None = None, sim: bool = False,
-                 data_bitrate: float | None = None):
+    def __init__(
+        self,
+        channel: str = "hmw",
+        bitrate: float | None = None,
+        sim: bool = False,
+        data_bitrate: float | None = None,
+    ):
         self.directory = channel_dir(channel)
         self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         self.name = "_".join(self.directory.name.split()) or "hmw"
         self._stem = f"tap-{os.getpid()}-{secrets.token_hex(4)}"
-        self._main = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)   # our name, alive while we are
+        self._main = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # our name, alive while we are
         self._main.bind(_address(self.directory, self._stem))
         self._socks: dict[str, socket.socket] = {}
         self._last_seq: dict[int, int] = {}
@@ -579,7 +673,7 @@ class IpcTap:
         self.frames = self.dropped = self.late = self.invalid = 0
         self.model = BusModel(float(bitrate), data_bitrate) if bitrate else None
         self._sim = bool(sim)
-        self._sender_ns: dict[int, int] = {}     # each sender's latest queue instant
+        self._sender_ns: dict[int, int] = {}  # each sender's latest queue instant
         (self.directory / (self._stem + SUFFIX)).touch()
 
     def _scan(self) -> None:
@@ -592,7 +686,7 @@ class IpcTap:
         if mtime == self._dir_mtime:
             return
         self._dir_mtime = mtime
-        stems = {n[:-len(SUFFIX)] for n in os.listdir(self.directory) if n.endswith(SUFFIX)}
+        stems = {n[: -len(SUFFIX)] for n in os.listdir(self.directory) if n.endswith(SUFFIX)}
         for stem in [s for s in self._socks if s not in stems]:
             self._drain(self._socks[stem])
             self._socks.pop(stem).close()
@@ -602,7 +696,7 @@ class IpcTap:
                 try:
                     sock.bind(_address(self.directory, f"{self._stem}/rx/{stem}"))
                     sock.connect(_address(self.directory, stem) + b"/tx")
-                except OSError:          # gone already (its marker is stale): look again next change
+                except OSError:  # gone already (its marker is stale): look again next change
                     sock.close()
                     self._dir_mtime = -1
                     continue
@@ -618,7 +712,7 @@ class IpcTap:
             except OSError:
                 return
             if n < HEADER.size:
-                self.invalid += n > 0            # empty: a member asking whether we are connected
+                self.invalid += n > 0  # empty: a member asking whether we are connected
                 continue
             kind, flags, dlc, length, arb, sender, seq, t, t_ns, bus_ns, dur, _ = HEADER.unpack_from(buf, 0)
             if kind != FRAME or length != n - HEADER.size or length > MAX_DATA:
@@ -629,12 +723,25 @@ class IpcTap:
             self._order += 1
             if self.model is not None:
                 msg = _message(buf, flags, dlc, length, arb, t, self.name)
-                self.model.add(bus_ns, arb, msg.data, sender, seq, msg, msg.is_fd, msg.bitrate_switch,
-                               msg.is_extended_id, msg.is_error_frame, _duration(dur))
+                self.model.add(
+                    bus_ns,
+                    arb,
+                    msg.data,
+                    sender,
+                    seq,
+                    msg,
+                    msg.is_fd,
+                    msg.bitrate_switch,
+                    msg.is_extended_id,
+                    msg.is_error_frame,
+                    _duration(dur),
+                )
                 if bus_ns > self._sender_ns.get(sender, NEVER):
                     self._sender_ns[sender] = bus_ns
                 continue
-            heapq.heappush(self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name)))
+            heapq.heappush(
+                self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name))
+            )
 
     def poll(self, final: bool = False) -> list[can.Message]:
         """The frames due for the log; ``final``: the tap closes to new copies first (a
@@ -644,7 +751,7 @@ class IpcTap:
         else:
             self._scan()
         try:
-            while True:                  # the members' "are you there" datagrams (IpcBus._alive)
+            while True:  # the members' "are you there" datagrams (IpcBus._alive)
                 self._main.recv_into(self._buf, 0, socket.MSG_DONTWAIT)
         except OSError:
             pass
@@ -669,7 +776,7 @@ class IpcTap:
         if final:
             known = 1 << 62
         elif self._sim:
-            known -= 1                   # a sender may have more frames queued at its latest instant
+            known -= 1  # a sender may have more frames queued at its latest instant
         else:
             known = max(known, time.monotonic_ns() - round(TAP_HOLD_S * 1e9))
         out = []
@@ -694,8 +801,13 @@ class IpcTap:
                 pass
 
     def counts(self) -> dict:
-        c = {"frames": self.frames, "dropped": self.dropped, "late": self.late, "invalid": self.invalid,
-             "members": len(self._socks)}
+        c = {
+            "frames": self.frames,
+            "dropped": self.dropped,
+            "late": self.late,
+            "invalid": self.invalid,
+            "members": len(self._socks),
+        }
         if self.model is not None:
             from link.wire.can_db import frame_names
 

@@ -26,24 +26,24 @@ from urllib.parse import urlparse
 
 import can
 
+from link.errors import BusDown, HmwError
 from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
-from link.errors import HmwError
 from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
-from link.runtime.rt import become_background
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
-
-
-class BusDown(HmwError):
-    """The bus went away (hub closed, adapter unplugged)."""
 
 
 def hub_url(port: int = DEFAULT_PORT) -> str:
     return f"ws://{LOOPBACK}:{port}/"
 
 
-def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-               require_log: bool = False, timing: dict | None = None) -> dict:
+def bus_config(
+    interface: str | None,
+    channel: str | None,
+    port: int = DEFAULT_PORT,
+    require_log: bool = False,
+    timing: dict | None = None,
+) -> dict:
     """The python-can configuration a node will use (see the module docstring).
     ``require_log``: every frame must reach the bus log too (lockstep under ``hmw run``);
     a remote hub is the log by construction, hmw_ipc is told (``require_tap``), and a bus
@@ -69,8 +69,10 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
         cfg = {"interface": interface, "channel": channel, **(timing or {})}
         return {**cfg, "require_tap": True} if require_log else cfg
     if timing:
-        raise HmwError(f"--bitrate: CAN's timing is modelled on the hmw_ipc bus only, not on {interface!r} "
-                       "(link/data/topology.toml [bus] interface)")
+        raise HmwError(
+            f"--bitrate: CAN's timing is modelled on the hmw_ipc bus only, not on {interface!r} "
+            "(link/data/topology.toml [bus] interface)"
+        )
     if interface == "remote":
         channel = channel or hub_url(port)
         host = urlparse(channel if "://" in channel else "ws://" + channel).hostname
@@ -79,8 +81,14 @@ def bus_config(interface: str | None, channel: str | None, port: int = DEFAULT_P
     return {"interface": interface, "channel": channel}
 
 
-def open_bus(interface: str | None = None, channel: str | None = None, port: int = DEFAULT_PORT,
-             connect_timeout_s: float = 10.0, require_log: bool = False, timing: dict | None = None) -> can.BusABC:
+def open_bus(
+    interface: str | None = None,
+    channel: str | None = None,
+    port: int = DEFAULT_PORT,
+    connect_timeout_s: float = 10.0,
+    require_log: bool = False,
+    timing: dict | None = None,
+) -> can.BusABC:
     """Open the node's bus, retrying for up to ``connect_timeout_s`` while the hub starts."""
     cfg = bus_config(interface, channel, port, require_log, timing)
     deadline = time.monotonic() + connect_timeout_s
@@ -154,16 +162,17 @@ def _bus_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [OSError, can.CanError]
     try:
         from can_remote.websocket import WebsocketClosed
+
         errors.append(WebsocketClosed)
     except ImportError:
         pass
     return tuple(errors)
 
 
-BUS_ERRORS = _bus_errors()   # what a bus may raise when it goes away
-BURST_MAX = 16               # frames one node sends in a tick, at most
-RESEND_S = 0.05              # lockstep, after a reconnection: the last burst again this often
-GIL_SWITCH_S = 2e-4          # the GIL switch interval of a node with a reconnection helper
+BUS_ERRORS = _bus_errors()  # what a bus may raise when it goes away
+BURST_MAX = 16  # frames one node sends in a tick, at most
+RESEND_S = 0.05  # lockstep, after a reconnection: the last burst again this often
+GIL_SWITCH_S = 2e-4  # the GIL switch interval of a node with a reconnection helper
 
 
 class NodeBus:
@@ -184,20 +193,27 @@ class NodeBus:
     ignores it, and one that had not takes them as new.
     """
 
-    def __init__(self, bus: can.BusABC, cfg: dict | None = None, backoff_s: tuple[float, float] = (0.01, 0.05),
-                 on_change=None):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        cfg: dict | None = None,
+        backoff_s: tuple[float, float] = (0.01, 0.05),
+        on_change=None,
+        helper_setup=None,
+    ):
         self.bus = bus
-        self.cfg = cfg                     # None: a bus given by the caller, never reopened
+        self.helper_setup = helper_setup  # called first in the reconnection helper's thread
+        self.cfg = cfg  # None: a bus given by the caller, never reopened
         self.backoff_s = backoff_s
         self.on_change = on_change or (lambda kind, text: None)
         self.up = True
-        self.generation = 0                # +1 per reconnection
+        self.generation = 0  # +1 per reconnection
         self.outages = 0
-        self.tx_lost = 0                   # frames not sent because the bus was down
-        self.attempts = 0                  # connection attempts of the current outage
+        self.tx_lost = 0  # frames not sent because the bus was down
+        self.attempts = 0  # connection attempts of the current outage
         self.last_error = ""
-        self.down_since = 0.0              # time.monotonic() when it went down
-        self.history: list[tuple[float, float]] = []   # (down, up) monotonic times, first 16
+        self.down_since = 0.0  # time.monotonic() when it went down
+        self.history: list[tuple[float, float]] = []  # (down, up) monotonic times, first 16
         self._pending: can.BusABC | None = None
         self._ready = threading.Event()
         self._closing = False
@@ -206,7 +222,7 @@ class NodeBus:
         self._burst_n = 0
         self._burst_gen = 0
         self._last_resend = 0.0
-        self.resends = 0                   # bursts sent again after a reconnection
+        self.resends = 0  # bursts sent again after a reconnection
         self.sock = _socket_of(bus)
         self._thread: threading.Thread | None = None
         if cfg is not None:
@@ -217,11 +233,20 @@ class NodeBus:
             self._thread.start()
 
     @classmethod
-    def open(cls, interface: str | None, channel: str | None, port: int = DEFAULT_PORT,
-             on_change=None, connect_timeout_s: float = 10.0, require_log: bool = False,
-             timing: dict | None = None) -> "NodeBus":
+    def open(
+        cls,
+        interface: str | None,
+        channel: str | None,
+        port: int = DEFAULT_PORT,
+        on_change=None,
+        connect_timeout_s: float = 10.0,
+        require_log: bool = False,
+        helper_setup=None,
+        timing: dict | None = None,
+    ) -> "NodeBus":
         cfg = bus_config(interface, channel, port, require_log, timing)
-        return cls(open_bus(interface, channel, port, connect_timeout_s, require_log, timing), cfg, on_change=on_change)
+        bus = open_bus(interface, channel, port, connect_timeout_s, require_log, timing)
+        return cls(bus, cfg, on_change=on_change, helper_setup=helper_setup)
 
     # --- CAN's timing (hmw_ipc with a bitrate; link.wire.bus_model) ---------------------------
     @property
@@ -328,10 +353,15 @@ class NodeBus:
     def counts(self) -> dict:
         """The link's counts; with a bus that counts too (hmw_ipc), its counts as ``bus``
         (of the bus now open: a reconnection starts them over)."""
-        c = {"outages": self.outages, "reconnects": self.generation, "tx_lost": self.tx_lost,
-             "resends": self.resends,
-             "down_s": round(sum(up - down for down, up in self.history if up), 4),
-             "up": self.up, "history_monotonic_s": [list(h) for h in self.history]}
+        c = {
+            "outages": self.outages,
+            "reconnects": self.generation,
+            "tx_lost": self.tx_lost,
+            "resends": self.resends,
+            "down_s": round(sum(up - down for down, up in self.history if up), 4),
+            "up": self.up,
+            "history_monotonic_s": [list(h) for h in self.history],
+        }
         bus_counts = getattr(self.bus, "counts", None)
         if callable(bus_counts):
             c["bus"] = bus_counts()
@@ -368,7 +398,8 @@ class NodeBus:
     def _reconnector(self) -> None:
         """The helper thread, started with the bus (a thread started later, in a process
         that has locked its memory, faults in and locks a whole stack in the loop's time)."""
-        become_background()
+        if self.helper_setup is not None:
+            self.helper_setup()
         while True:
             self._wake.wait()
             if self._closing:
@@ -405,8 +436,11 @@ class NodeBus:
         now = time.monotonic()
         if self.history and self.history[-1][1] == 0.0:
             self.history[-1] = (self.history[-1][0], now)
-        self.on_change("up", f"reconnected after {(now - self.down_since) * 1e3:.0f} ms, "
-                             f"{self.attempts} attempt(s), {self.tx_lost} frames lost so far")
+        self.on_change(
+            "up",
+            f"reconnected after {(now - self.down_since) * 1e3:.0f} ms, "
+            f"{self.attempts} attempt(s), {self.tx_lost} frames lost so far",
+        )
 
 
 def _socket_of(bus: can.BusABC):
@@ -423,11 +457,11 @@ def _close_quietly(bus: can.BusABC, graceful: bool) -> None:
             sock.close()
         except OSError:
             pass
-        bus._is_shutdown = True            # python-can's flag: no "not shut down" warning
+        bus._is_shutdown = True  # python-can's flag: no "not shut down" warning
         return
     try:
         bus.shutdown()
-    except Exception:                      # noqa: BLE001 - closing a dead bus must not raise
+    except Exception:  # noqa: BLE001 - closing a dead bus must not raise
         if sock is not None:
             sock.close()
         bus._is_shutdown = True
@@ -444,8 +478,8 @@ class TxFrame:
         self.values = [0.0] * len(self.codec.signals)
         self.counter = 0
         self.sent = 0
-        self.saturated = 0             # frames with a value beyond its DBC range (sent as the range end)
-        self.last_saturated = False    # the last one did; ``values`` then holds what was sent
+        self.saturated = 0  # frames with a value beyond its DBC range (sent as the range end)
+        self.last_saturated = False  # the last one did; ``values`` then holds what was sent
 
     def send(self, bus: can.BusABC, corrupt: bool = False) -> None:
         """Encode and send; ``corrupt`` flips the first byte after encoding (fault injection)."""
@@ -459,27 +493,37 @@ class TxFrame:
             ok = bus.send(self.msg)
         except BUS_ERRORS as exc:
             raise BusDown(f"sending {self.codec.name}: {exc}") from None
-        if ok is not False:           # a NodeBus says False when the bus is down (counted there)
+        if ok is not False:  # a NodeBus says False when the bus is down (counted there)
             self.sent += 1
 
 
 class RxFrame:
     """The newest valid copy of one received frame."""
 
-    __slots__ = ("codec", "values", "monitor", "received", "fresh", "t_rx", "rx_tick", "saturated",
-                 "saturated_mask", "reported_mask")
+    __slots__ = (
+        "codec",
+        "values",
+        "monitor",
+        "received",
+        "fresh",
+        "t_rx",
+        "rx_tick",
+        "saturated",
+        "saturated_mask",
+        "reported_mask",
+    )
 
     def __init__(self, name: str):
         self.codec = codec(name)
         self.values = [0.0] * len(self.codec.signals)
         self.monitor = CounterMonitor()
-        self.received = 0      # valid frames
-        self.fresh = False     # set on each valid frame; the consumer clears it
-        self.t_rx = 0.0        # time.monotonic() of the last valid frame
-        self.rx_tick = -1      # the receiver's tick of the last valid frame (set by the node)
-        self.saturated = [0] * len(self.codec.signals)   # frames with signal i at a range end
-        self.saturated_mask = 0                          # ... in the newest frame (bit i: signal i)
-        self.reported_mask = 0                           # signals the node has reported (its business)
+        self.received = 0  # valid frames
+        self.fresh = False  # set on each valid frame; the consumer clears it
+        self.t_rx = 0.0  # time.monotonic() of the last valid frame
+        self.rx_tick = -1  # the receiver's tick of the last valid frame (set by the node)
+        self.saturated = [0] * len(self.codec.signals)  # frames with signal i at a range end
+        self.saturated_mask = 0  # ... in the newest frame (bit i: signal i)
+        self.reported_mask = 0  # signals the node has reported (its business)
 
 
 class RxTable:
@@ -494,7 +538,7 @@ class RxTable:
         self.rx = 0
         self.unknown = 0
         self.invalid = {reason: 0 for reason in DECODE_ERRORS.values()}
-        self.saturated_frames = 0      # valid frames with a signal at a range end (link.wire.codec)
+        self.saturated_frames = 0  # valid frames with a signal at a range end (link.wire.codec)
         self._scratch = {fid: [0.0] * len(f.values) for fid, f in self.frames.items()}
 
     def feed(self, msg: can.Message) -> RxFrame | None:
@@ -511,7 +555,7 @@ class RxTable:
             return None
         sat = counter >> SATURATED_SHIFT
         if not f.monitor.update(counter & 15):
-            return None           # a repeat: counted by the monitor, not used
+            return None  # a repeat: counted by the monitor, not used
         f.saturated_mask = sat
         if sat:
             self.saturated_frames += 1
@@ -531,13 +575,22 @@ class RxTable:
         return sum(f.monitor.repeats for f in self.frames.values())
 
     def counts(self) -> dict:
-        return {"rx": self.rx, "unknown": self.unknown, "lost": self.lost(),
-                "repeats": self.repeats(), "invalid": dict(self.invalid),
-                "backward": sum(f.monitor.backward for f in self.frames.values()),
-                "saturated": self.saturated_frames,
-                "saturated_signals": {f"{f.codec.name}.{n}": c for f in self.frames.values()
-                                      for n, c in zip(f.codec.signals, f.saturated) if c},
-                "per_frame": {f.codec.name: f.received for f in self.frames.values()}}
+        return {
+            "rx": self.rx,
+            "unknown": self.unknown,
+            "lost": self.lost(),
+            "repeats": self.repeats(),
+            "invalid": dict(self.invalid),
+            "backward": sum(f.monitor.backward for f in self.frames.values()),
+            "saturated": self.saturated_frames,
+            "saturated_signals": {
+                f"{f.codec.name}.{n}": c
+                for f in self.frames.values()
+                for n, c in zip(f.codec.signals, f.saturated)
+                if c
+            },
+            "per_frame": {f.codec.name: f.received for f in self.frames.values()},
+        }
 
 
 def poll(bus: can.BusABC, timeout: float | None) -> can.Message | None:

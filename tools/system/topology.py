@@ -21,11 +21,13 @@ _CPU_CHOICES = ("first", "last", "all", "others")
 class Process:
     name: str
     role: str
-    cpu: dict[str, str]          # mode -> first | last | all | others
-    priority: int                # SCHED_FIFO in realtime; 0: the default scheduler
-    nice: int = 0                # niceness added to the launcher's, both modes (a node's helpers go back)
+    cpu: dict[str, str]  # mode -> first | last | all | others
+    priority: int  # SCHED_FIFO in realtime; 0: the default scheduler
+    nice: int = 0  # niceness added to the launcher's, both modes (a node's helpers go back)
 
-    def cpus(self, mode: str, avail: set[int] | list[int], node_cpus: set[int] | None = None) -> list[int] | None:
+    def cpus(
+        self, mode: str, avail: set[int] | list[int], node_cpus: set[int] | None = None
+    ) -> list[int] | None:
         """The CPUs of this process among ``avail`` (None: no pinning)."""
         cpus = sorted(avail)
         if len(cpus) < 2:
@@ -49,7 +51,7 @@ class Topology:
     interface: str
     bus_log: str
     processes: dict[str, Process]
-    bitrate: float = 0.0         # CAN's timing on the bus, bit/s (0: none)
+    bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none)
 
     def __getitem__(self, name: str) -> Process:
         return self.processes[name]
@@ -63,8 +65,14 @@ def load_topology(path: Path | None = None) -> Topology:
     for name, p in doc.get("process", {}).items():
         where = f"process.{name}"
         cpu = p.get("cpu", {})
-        if not isinstance(cpu, dict) or set(cpu) != {"lockstep", "realtime"} or any(v not in _CPU_CHOICES for v in cpu.values()):
-            raise DataFileError(src, f"{where}.cpu", f"expected lockstep and realtime, each one of {list(_CPU_CHOICES)}")
+        if (
+            not isinstance(cpu, dict)
+            or set(cpu) != {"lockstep", "realtime"}
+            or any(v not in _CPU_CHOICES for v in cpu.values())
+        ):
+            raise DataFileError(
+                src, f"{where}.cpu", f"expected lockstep and realtime, each one of {list(_CPU_CHOICES)}"
+            )
         prio = p.get("priority", 0)
         if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
             raise DataFileError(src, f"{where}.priority", f"expected 0-99, got {prio!r}")
@@ -77,6 +85,14 @@ def load_topology(path: Path | None = None) -> Topology:
             raise DataFileError(src, f"process.{need}", "missing")
     bus = doc.get("bus", {})
     bitrate = bus.get("bitrate", 0)
-    if isinstance(bitrate, bool) or not isinstance(bitrate, (int, float)) or not (bitrate == 0 or 1e4 <= bitrate <= 1e7):
-        raise DataFileError(src, "bus.bitrate", f"expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {bitrate!r}")
-    return Topology(str(bus.get("interface", "hmw_ipc")), str(bus.get("log", "can.log")), procs, float(bitrate))
+    if (
+        isinstance(bitrate, bool)
+        or not isinstance(bitrate, (int, float))
+        or not (bitrate == 0 or 1e4 <= bitrate <= 1e7)
+    ):
+        raise DataFileError(
+            src, "bus.bitrate", f"expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {bitrate!r}"
+        )
+    return Topology(
+        str(bus.get("interface", "hmw_ipc")), str(bus.get("log", "can.log")), procs, float(bitrate)
+    )

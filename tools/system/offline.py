@@ -12,14 +12,17 @@ from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE
 from flightsw.params import LAW_MODES, LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.scenarios import DURATION_S, STEP_S
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim import setup
 from plant_sim.dynamics import IDELTA
 from plant_sim.sensors import seed_noise, sensor_record
+from plant_sim.settings import PlantSettings
 from tools.system import closed_loop as cl
-from tools.metrics import compute_metrics
+from tools.system import schema as ls
+from tools.system.metrics import compute_metrics
 
-CONTROL_RATE_REALISTIC_HZ = 1000.0
-LOG_RATE_HZ = 1000.0
+CONTROL_RATE_REALISTIC_HZ = DEFAULT_RATE_HZ
+LOG_RATE_HZ = DEFAULT_RATE_HZ
 IDEAL_DELTA_LIMIT_DEG = 1e4   # the ideal law is not limited, as in the paper
 
 
@@ -39,11 +42,11 @@ class RunSpec:
     duration_s: float = DURATION_S
     step_s: float = STEP_S
     control_rate_hz: float = CONTROL_RATE_REALISTIC_HZ
-    seed: int = 1
+    seed: int = PlantSettings.seed
     servo_wn_rad_s: float | None = None       # realistic: override the vehicle's servo
     servo_rate_deg_s: float | None = None
     params: dict = field(default_factory=dict)  # parameter overrides (flightsw.params names)
-    # Dispersions (tools.campaign); the defaults fly the paper's scenario as written.
+    # Dispersions (tools.analysis.campaign); the defaults fly the paper's scenario as written.
     aero_scales: tuple | None = None          # (lift, drag, moment) factors, instead of 1 + uncertainty
     d_alpha_scale: float = 1.0                # on the amplitude of Eq. 64
     d_omega_scale: float = 1.0                # on the amplitude of Eq. 65
@@ -121,7 +124,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     n_steps = int(round(spec.duration_s / spec.step_s))
     ctrl_div = max(1, int(round(1.0 / (spec.control_rate_hz * spec.step_s)))) if spec.realistic else 1
     log_div = max(1, int(round(1.0 / (LOG_RATE_HZ * spec.step_s))))
-    log = np.full((n_steps // log_div + 1, cl.N_LOG), np.nan)
+    log = np.full((n_steps // log_div + 1, ls.N_LOG), np.nan)
     seed_noise(spec.seed)
     t0 = time.perf_counter()
     flown = cl.simulate(x, spec.step_s, n_steps, ctrl_div, 1 if spec.realistic else 0,
@@ -129,7 +132,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
                         cfg[0], sens[0], params["MRPH_TS"], int(params["MRPH_ENABLE"]),
                         log, log_div)
     wall = time.perf_counter() - t0
-    rows = int(np.count_nonzero(np.isfinite(log[:, cl.L_T])))
+    rows = int(np.count_nonzero(np.isfinite(log[:, ls.L_T])))
     log = log[:rows]
     metrics = compute_metrics(log, lost=flown < n_steps, duration_s=spec.duration_s,
                               rate_limit_rad_s=float(cfg[0]["delta_rate_limit"]) if spec.realistic else None)

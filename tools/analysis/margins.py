@@ -7,8 +7,9 @@ elevator servo and the wing drives; disturbances off) and ``flightsw.laws.contro
 discrete system). The plant is sampled with a zero-order hold at the control period and
 the command reaches it one period later (the one-sample delay of the realistic loop and of
 the two-process flight). python-control then gives the margins of
-L(z) = -C(z) P(z) (from its frequency response on a dense grid up to Nyquist): gain margin, phase margin and the delay margin (phase margin over the
-crossover frequency), and the closed loop's poles.
+L(z) = -C(z) P(z) (from its frequency response on a dense grid up to Nyquist): gain margin,
+phase margin and the delay margin (phase margin over the crossover frequency), and the
+closed loop's poles.
 
 The law's operating point is its own steady state at the flight condition: the law is
 stepped on the (constant) trimmed measurements until its state stops moving, so the
@@ -25,9 +26,9 @@ import numpy as np
 from flightsw.laws import LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_step
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
+from link.wire.protocol import DEFAULT_RATE_HZ
 from plant_sim import setup
-from plant_sim.dynamics import (IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE,
-                                derivatives)
+from plant_sim.dynamics import IALPHA, ICHI1, ICHI2, IDELTA, IOMEGA, ITHETA, IV, N_AUX, N_STATE, derivatives
 from plant_sim.trim import trim_point
 
 # The law's inputs that come from the plant, in the order of the plant's output matrix.
@@ -134,7 +135,7 @@ def _jacobian(fn, x0: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 
 def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertainty: float,
-                rate_hz: float = 1000.0, alpha_deg: float = 5.0, servo_wn_rad_s: float | None = None,
+                rate_hz: float = DEFAULT_RATE_HZ, alpha_deg: float = 5.0, servo_wn_rad_s: float | None = None,
                 servo_rate_deg_s: float | None = None, delay_ticks: int = 1):
     """(L, closed-loop A) of the sampled loop at one flight condition: L is a python-control
     discrete state-space system from the applied elevator to the law's command, with the
@@ -191,7 +192,7 @@ def converged_estimate(vehicle: VehicleData, params: ParameterSet, chi: float, u
     flight of ``duration_s`` at this condition: Scenario 2's reference and disturbances,
     uncertainty u, the wings held at chi = 0 (morph off) or driven to chi = 1 at once
     (Ts = 0.5 s; the wing drive's rate limit gets there in 2 s)."""
-    from tools.offline import RunSpec, run
+    from tools.system.offline import RunSpec, run
 
     over = dict(params.as_dict())
     if chi == 0.0:
@@ -203,7 +204,7 @@ def converged_estimate(vehicle: VehicleData, params: ParameterSet, chi: float, u
     r = run(RunSpec(scenario=2, case=f"margins chi={chi:g}", controller="fixed-time", uncertainty=uncertainty,
                     realistic=True, duration_s=duration_s, params=over,
                     servo_wn_rad_s=kw.get("servo_wn_rad_s"), servo_rate_deg_s=kw.get("servo_rate_deg_s"),
-                    control_rate_hz=kw.get("rate_hz", 1000.0)))
+                    control_rate_hz=kw.get("rate_hz", DEFAULT_RATE_HZ)))
     if r.metrics["lost"]:
         raise RuntimeError(f"the flight for the converged estimate was lost at chi={chi}, u={uncertainty}")
     return float(r.law_state["theta_hat"])
@@ -217,7 +218,9 @@ def margins_at(vehicle: VehicleData, params: ParameterSet, chi: float, uncertain
     # On the frequency response (a dense grid up to Nyquist): the state-space route suffers
     # from the loop's near-integrators (speed, pitch attitude) at z = 1.
     nyquist = math.pi / L.dt
-    gm, pm, _sm, wg, wp, _ws = control.stability_margins(control.frd(L, np.logspace(-1, math.log10(nyquist * 0.999), 4000)))
+    gm, pm, _sm, wg, wp, _ws = control.stability_margins(
+        control.frd(L, np.logspace(-1, math.log10(nyquist * 0.999), 4000))
+    )
     poles = np.linalg.eigvals(closed.A)
     radius = float(np.max(np.abs(poles)))
     gm_db = 20 * math.log10(gm) if gm and math.isfinite(gm) and gm > 0 else math.inf
