@@ -382,3 +382,23 @@ def test_every_scenario_fits_the_dbc_ranges(realistic):
     for frame, name in (("PLANT_ACTUATORS", "delta"), ("FSW_ELEVATOR_CMD", "delta_cmd")):
         s = MESSAGES_BY_NAME[frame].get_signal_by_name(name)
         assert s.minimum < -limit_deg and limit_deg < s.maximum
+
+
+def test_the_node_bus_is_a_python_can_bus():
+    """NodeBus is a BusABC around the bus it opened: send, recv, filters, iteration and the
+    context manager as python-can's own buses have them."""
+    from link.wire.transport import NodeBus
+
+    other = can.Bus(interface="virtual", channel="nodebus-abc")
+    with NodeBus(can.Bus(interface="virtual", channel="nodebus-abc")) as nb:
+        assert isinstance(nb, can.BusABC) and "reopened" in nb.channel_info
+        assert nb.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False)) is True
+        assert other.recv(1.0).arbitration_id == 0x100
+        nb.set_filters([{"can_id": 0x020, "can_mask": 0x7FF, "extended": False}])
+        for i in (0x010, 0x020):
+            other.send(can.Message(arbitration_id=i, data=b"\x00", is_extended_id=False))
+        assert nb.recv(1.0).arbitration_id == 0x020 and nb.recv(0.05) is None    # 0x010 filtered out
+        other.send(can.Message(arbitration_id=0x020, data=b"\x02", is_extended_id=False))
+        assert next(iter(nb)).data == bytearray(b"\x02")
+    assert nb._is_shutdown
+    other.shutdown()

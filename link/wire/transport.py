@@ -112,7 +112,7 @@ def _tune_remote(bus: can.BusABC) -> None:
 class Burst:
     """Frames sent inside ``with Burst(bus):`` leave in one TCP segment (TCP_CORK) when the
     bus is a remote hub client: one wake-up of the hub for a tick's frames instead of one
-    per frame. A no-op on any other bus. Takes a NodeBus (its present socket) or a bus."""
+    per frame. A no-op on any other bus, a NodeBus included whose bus is not a hub client."""
 
     __slots__ = ("_bus", "_sock")
 
@@ -121,8 +121,7 @@ class Burst:
         self._sock = None
 
     def __enter__(self):
-        bus = self._bus
-        sock = bus.sock if isinstance(bus, NodeBus) else _socket_of(bus)
+        sock = _socket_of(self._bus)
         self._sock = sock
         if sock is not None:
             try:
@@ -156,8 +155,9 @@ RESEND_S = 0.05              # lockstep, after a reconnection: the last burst ag
 GIL_SWITCH_S = 2e-4          # the GIL switch interval of a node with a reconnection helper
 
 
-class NodeBus:
-    """The bus a node flies on, reopened with back-off when it goes away.
+class NodeBus(can.BusABC):
+    """The bus a node flies on, reopened with back-off when it goes away: a python-can bus
+    (BusABC) around the bus it opened, so a caller holds a bus whichever it is.
 
     Only the loop's thread uses it. A send or receive that finds the bus gone closes it
     (an ``on_change("down", why)`` call) and wakes a helper thread, started with the bus
@@ -182,6 +182,8 @@ class NodeBus:
         on_change=None,
         helper_setup=None,
     ):
+        super().__init__(channel=getattr(bus, "channel_info", type(bus).__name__))
+        self.channel_info = f"{getattr(bus, 'channel_info', type(bus).__name__)}, reopened when it goes away"
         self.bus = bus
         self.helper_setup = helper_setup   # called first in the reconnection helper's thread
         self.cfg = cfg                     # None: a bus given by the caller, never reopened
@@ -204,7 +206,7 @@ class NodeBus:
         self._burst_gen = 0
         self._last_resend = 0.0
         self.resends = 0                   # bursts sent again after a reconnection
-        self.sock = _socket_of(bus)
+        self.tcp_socket = _socket_of(bus)    # a hub client's socket (Burst), else None
         self._thread: threading.Thread | None = None
         if cfg is not None:
             # The helper runs Python (the WebSocket handshake) while the loop ticks: a short
@@ -222,8 +224,9 @@ class NodeBus:
         return cls(bus, cfg, on_change=on_change, helper_setup=helper_setup)
 
     # --- the loop's side ------------------------------------------------------------------
-    def send(self, msg: can.Message) -> bool:
-        """Send one frame; False (counted) if the bus is down."""
+    def send(self, msg: can.Message, timeout: float | None = None) -> bool:
+        """Send one frame; False (counted) if the bus is down (BusABC.send returns None: a
+        caller that tells the two apart checks ``is not False``)."""
         if self._pending is not None:
             self._adopt()
         if self._burst_n < BURST_MAX:
@@ -240,7 +243,10 @@ class NodeBus:
             return False
         return True
 
-    def recv(self, timeout: float | None) -> can.Message | None:
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame, or None after ``timeout``; while the bus is down, None after waiting
+        up to ``timeout`` for the reconnection (as a receive on a quiet bus would). The bus
+        it holds has applied its own filters."""
         if self._pending is not None:
             self._adopt()
         if not self.up:
@@ -252,6 +258,23 @@ class NodeBus:
         except BUS_ERRORS as exc:
             self._down(f"receiving: {exc}")
             return None
+
+    def _recv_internal(self, timeout: float | None):
+        return self.recv(timeout), True
+
+    def set_filters(self, filters=None) -> None:
+        """Filters go to the bus it holds (and to each one it reopens), which applies them."""
+        self._node_filters = filters
+        inner = getattr(self, "bus", None)          # None while BusABC.__init__ runs
+        if inner is not None:
+            inner.set_filters(filters)
+
+    def fileno(self) -> int:
+        """The present bus's descriptor (hmw_ipc's datagram socket, a hub client's TCP one)."""
+        fileno = getattr(self.bus, "fileno", None) if self.up else None
+        if fileno is None:
+            raise NotImplementedError("the bus is down")
+        return fileno()
 
     def mark(self) -> None:
         """A burst starts: the frames sent from here on are the ones a reconnection resends."""
@@ -300,6 +323,7 @@ class NodeBus:
         for bus in (self.bus, self._pending):
             if bus is not None:
                 _close_quietly(bus, graceful=True)
+        super().shutdown()
 
     # --- going down and coming back ---------------------------------------------------------
     def _down(self, why: str) -> None:
@@ -309,7 +333,7 @@ class NodeBus:
         self.attempts = 0
         self.last_error = why
         _close_quietly(self.bus, graceful=False)
-        self.sock = None
+        self.tcp_socket = None
         if len(self.history) < 16:
             self.history.append((self.down_since, 0.0))
         if self.cfg is None:
@@ -354,7 +378,9 @@ class NodeBus:
             return
         self._ready.clear()
         self.bus = bus
-        self.sock = _socket_of(bus)
+        if self._node_filters is not None:
+            bus.set_filters(self._node_filters)
+        self.tcp_socket = _socket_of(bus)
         self.up = True
         self.generation += 1
         now = time.monotonic()
@@ -365,6 +391,9 @@ class NodeBus:
 
 
 def _socket_of(bus: can.BusABC):
+    """A hub client's TCP socket (a NodeBus: of the bus it holds now), else None."""
+    if isinstance(getattr(bus, "tcp_socket", None), socket.socket):
+        return bus.tcp_socket
     ws = getattr(getattr(bus, "remote_protocol", None), "_ws", None)
     return getattr(ws, "socket", None)
 
