@@ -187,7 +187,7 @@ def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
     import pyarrow.parquet as pq
 
     from tools.analysis.campaign import draw, flight_case, inputs_of
-    from tools.system.flight import node_settings
+    from tools.system.flight import FlightSpec, node_settings
     from tools.system.flight_case import FlightCase
 
     table = load_config(None)
@@ -202,7 +202,7 @@ def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
         # runs.parquet keeps the coefficient factors as (1 + u) - 1: u to the last bit or so
         assert back.dispersion == pytest.approx(drawn.dispersion, rel=1e-12, abs=1e-15)
         assert back.params == {"FLT_LAM1": 5.0}
-        spec = back.flight_spec(out=tmp_path / "f", mode="lockstep")
+        spec = FlightSpec.of(back, out=tmp_path / "f", mode="lockstep")
         assert spec.rate_hz == rows[i]["control_rate_hz"] and spec.seed == rows[i]["seed"]
         settings = {n: node_settings(n, spec) for n in ("fsw", "plant")}
         assert settings["plant"].dispersion["run"] == i and settings["fsw"].params == {"FLT_LAM1": 5.0}

@@ -659,8 +659,11 @@ def flight_spec(args, out: Path, **kw):
     """The FlightSpec of parsed `hmw run` arguments: the case, flown as the options say."""
     fsw = {k: getattr(args, k) for k in ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
            if getattr(args, k, None) is not None}
-    return flight_case(args).flight_spec(mode=args.mode, out=out, rt=not args.no_rt, inject=list(args.inject),
-                                         fsw=fsw, **kw)
+    from tools.system.flight import FlightSpec
+
+    return FlightSpec.of(
+        flight_case(args), mode=args.mode, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw, **kw
+    )
 
 
 def cmd_run(args) -> int:

@@ -68,6 +68,12 @@ class FlightSpec(FlightCase):
     plant: dict = field(default_factory=dict)           # PlantSettings fields
     inject: list[str] = field(default_factory=list)     # link.runtime.faults specs, to both nodes
 
+    @classmethod
+    def of(cls, case: FlightCase, **process) -> FlightSpec:
+        """``case`` flown as ``process`` says (mode, out, rt, quiet, rerun, inject, and
+        node-only settings in ``fsw`` / ``plant``)."""
+        return cls(**{f.name: getattr(case, f.name) for f in dataclasses.fields(FlightCase)}, **process)
+
 
 def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``

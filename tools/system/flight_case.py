@@ -3,8 +3,8 @@
 A ``FlightCase`` says which scenario and case, which controller and law with which
 parameter overrides, which servo, which dispersions, which seed, at which control rate and
 for how long. The offline loop (``run_spec``: a ``tools.system.offline.RunSpec``), a
-campaign's draw, `hmw bound`, `hmw run` (``flight_spec``: a ``tools.system.flight.FlightSpec``,
-from which each node's settings record is derived) and a re-flown campaign run
+campaign's draw, `hmw bound`, `hmw run` (``tools.system.flight.FlightSpec.of``: the case and how it
+is flown, from which each node's settings record is derived) and a re-flown campaign run
 (``campaign_run``: the case of run N, read back from the campaign's runs.parquet) all start
 from it, so re-flying run 139 as three processes is a lookup, not a translation.
 
@@ -24,6 +24,7 @@ from flightsw.settings import FswSettings
 from link.errors import HmwError
 from link.runtime.settings import NodeSettings
 from plant_sim.settings import PlantSettings
+from plant_sim.setup import DISPERSION_FIELDS
 
 # The draws the plant applies, by name (plant_sim.setup.DISPERSION_FIELDS), and those that
 # take the place of the scenario case's own initial alpha, morph duration and right-wing travel.
@@ -71,24 +72,12 @@ class FlightCase:
                        servo_wn_rad_s=self.servo_wn_rad_s, servo_rate_deg_s=self.servo_rate_deg_s,
                        params=dict(self.params), aero_scales=aero, law=self.law, **plant, **extra)
 
-    # --- a flight of three processes ------------------------------------------------------
-    def flight_spec(self, **process):
-        """The launcher's record (tools.system.flight.FlightSpec: this case, and how it is
-        flown: mode, out, rt, quiet, rerun, inject, node-only settings in ``fsw`` / ``plant``)."""
-        from dataclasses import fields
-
-        from tools.system.flight import FlightSpec
-
-        return FlightSpec(**{f.name: getattr(self, f.name) for f in fields(FlightCase)}, **process)
-
     # --- a campaign's runs ----------------------------------------------------------------
     @classmethod
     def campaign_run(cls, campaign: str | Path, run: int | None) -> FlightCase:
         """Run ``run`` of the campaign in folder ``campaign``, from its runs.parquet; HmwError
         naming --campaign or --run when there is no such campaign or run."""
         import pyarrow.parquet as pq
-
-        from tools.analysis.campaign import DISPERSIONS
 
         if run is None:
             raise HmwError("--run: give the run's index with --campaign")
@@ -99,10 +88,9 @@ class FlightCase:
         if not rows:
             raise HmwError(f"--run: no run {run} in {path}")
         r = rows[0]
-        own = {"control_rate_hz", "servo_wn_rad_s", "servo_rate_deg_s"}
         return cls(controller=r["controller"], uncertainty=0.0, law=r.get("law"),
                    params=json.loads(r.get("params") or "{}"), servo_wn_rad_s=r["servo_wn_rad_s"],
                    servo_rate_deg_s=r["servo_rate_deg_s"],
-                   dispersion={k: r[k] for k in DISPERSIONS if k not in own},
+                   dispersion={k: r[k] for k in (*DISPERSION_FIELDS, *CASE_DRAWS)},
                    seed=r["seed"], rate_hz=r["control_rate_hz"], duration_s=r["duration_s"],
                    provenance={"campaign": str(campaign), "run": run})
