@@ -800,7 +800,10 @@ def flight_spec(args, out: Path, **kw):
     }
     if getattr(args, "phase_us", None) is not None:
         fsw["phase_us"] = args.phase_us
-    return flight_case(args).flight_spec(
+    from tools.system.flight import FlightSpec
+
+    return FlightSpec.of(
+        flight_case(args),
         mode=args.mode,
         out=out,
         rt=not args.no_rt,
