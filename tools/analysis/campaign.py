@@ -271,17 +271,27 @@ def write_outputs(result: dict, out: Path, seed: int, command: str) -> dict:
 
 def write_report(result: dict, summary: dict, out: Path) -> None:
     """DIR/report.md with a histogram of the tracking error and max error against each
-    dispersion (DIR/figures/)."""
+    dispersion (DIR/figures/); the rank correlations join DIR/summary.json."""
+    rows = [r for r in result["rows"] if not r["error"]]
+    err = np.array([r["max_abs_err_deg"] if r["max_abs_err_deg"] is not None else np.nan for r in rows])
+    lost = np.array([bool(r["lost"]) for r in rows])
+    _report_figures(rows, err, lost, out / "figures")
+    start = np.array([d_alpha_at_start(r) for r in rows])
+    ok = np.isfinite(err) & ~lost
+    ranks = _rank_correlations(rows, err, ok, start)
+    lines = _report_lines(result, summary, err, ok, start, ranks)
+    (out / "report.md").write_text("\n".join(lines))
+    summary["rank_correlation"] = ranks
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def _report_figures(rows: list[dict], err: np.ndarray, lost: np.ndarray, figs: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in result["rows"] if not r["error"]]
-    figs = out / "figures"
     figs.mkdir(exist_ok=True)
-    err = np.array([r["max_abs_err_deg"] if r["max_abs_err_deg"] is not None else np.nan for r in rows])
-    lost = np.array([bool(r["lost"]) for r in rows])
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     for a, key, label in (
         (ax[0], "rms_err_deg", "rms tracking error (deg)"),
@@ -309,15 +319,22 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(figs / "scatter.png", dpi=90)
     plt.close(fig)
-    # Which dispersion moves the error most: rank correlation with max |error|
-    ok = np.isfinite(err) & ~lost
+
+
+def _rank_correlations(rows: list[dict], err: np.ndarray, ok: np.ndarray, start: np.ndarray) -> dict:
+    """Which dispersion moves the error most: Spearman rank correlation with max |error|."""
     ranks = {}
-    derived = {"d_alpha_at_start_rad_s (derived)": np.array([d_alpha_at_start(r) for r in rows])}
-    for name in [*names, *derived]:
+    derived = {"d_alpha_at_start_rad_s (derived)": start}
+    for name in [*DISPERSIONS, *derived]:
         x = (derived[name] if name in derived else np.array([r[name] for r in rows], dtype=float))[ok]
         if x.size > 2 and np.ptp(x) > 0:
             rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(err[ok]))
             ranks[name] = float(np.corrcoef(rx, ry)[0, 1])
+    return ranks
+
+
+def _report_lines(result: dict, summary: dict, err: np.ndarray, ok: np.ndarray, start: np.ndarray,
+                  ranks: dict) -> list[str]:
     lines = [f"# Campaign: {summary['runs']} runs, seed {summary['seed']}", "",
              f"Command: `{summary['command']}`", "",
              f"- lost: {summary['lost']}, raised: {summary['errors']}",
@@ -332,7 +349,6 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
         " once an engagement transient is over.)",
         "",
     ]
-    start = derived["d_alpha_at_start_rad_s (derived)"]
     lines += ["Max |error| (t >= 1 s) by the disturbance met at engagement, |d_alpha(0)|:", "",
               "| abs d_alpha(0) (rad/s) | runs | p50 (deg) | p95 (deg) |", "|---|---|---|---|"]
     for lo, hi in ((0.0, 0.3), (0.3, 0.7), (0.7, 2.0)):
@@ -360,6 +376,4 @@ def write_report(result: dict, summary: dict, out: Path) -> None:
         "![max error against each dispersion](figures/scatter.png)",
         "",
     ]
-    (out / "report.md").write_text("\n".join(lines))
-    summary["rank_correlation"] = ranks
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return lines
