@@ -105,15 +105,24 @@ def _timed(fn) -> float:
 
 
 # --- 4: codecs against cantools ------------------------------------------------------------
+TICK_FRAMES = (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
+               ("PLANT_ACTUATORS", [1.2, 0.4, 0.4, 0]), ("SIM_TICK", [17]))   # a lockstep tick's sensor frames
+
+
 def bench_codecs(n: int) -> list[dict]:
+    """A tick's frames (the plant's sensor frames and SIM_TICK, which the FSW decodes):
+    encoded in one compiled call of link.wire.frame_table, and decoded in one, against
+    cantools frame by frame; the per-frame codecs of link.wire.codec in the notes and in
+    rows of their own (``*_frame_vs_cantools``). us per frame."""
     from link.wire.can_db import database
     from link.wire.codec import codec
+    from link.wire.frame_table import R_LAST, RxBatch, TxTable
 
-    rows = []
-    enc_p = enc_c = dec_p = dec_c = 0.0
     db = database()
-    for name, values in (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
-                         ("FSW_ELEVATOR_CMD", [6.2, 17])):
+    names = [name for name, _ in TICK_FRAMES]
+    tx, rx = TxTable(names), RxBatch(names, capacity=len(names))
+    enc_p = enc_c = dec_p = dec_c = 0.0
+    for i, (name, values) in enumerate(TICK_FRAMES):
         c = codec(name)
         m = db.get_message_by_name(name)
         msg = c.new_message()
@@ -125,11 +134,56 @@ def bench_codecs(n: int) -> list[dict]:
         enc_c += min(_timed(lambda: [m.encode(d) for _ in range(n)]) for _ in range(3)) / n
         dec_p += min(_timed(lambda: [c.decode(msg.data, out) for _ in range(n)]) for _ in range(3)) / n
         dec_c += min(_timed(lambda: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
-    k = 1e6 / 3
-    rows.append(_row("encode_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
-                     "mean of air data, inertial, elevator command; ours includes counter and checksum"))
-    rows.append(_row("decode_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
-                     "ours checks length, checksum and range"))
+        tx.values[i, :len(values)] = values
+    k = 1e6 / len(TICK_FRAMES)
+    tx.encode(tx.all)
+    enc_t = min(_timed(lambda: [tx.encode(tx.all) for _ in range(n)]) for _ in range(3)) / n * k
+    msgs = tx.msgs
+
+    def tick():                             # each tick new counters: every frame decoded and stored
+        tx.encode(tx.all)
+        for msg in msgs:
+            rx.take(msg)
+        rx.decode()
+
+    pair_t = min(_timed(lambda: [tick() for _ in range(n)]) for _ in range(3)) / n * k
+    dec_t = max(pair_t - enc_t, 1e-3)
+    what = f"{len(TICK_FRAMES)} frames: " + ", ".join(names)
+    return [_row("encode_vs_cantools", "us/frame", enc_t, "cantools encode_message, frame by frame", enc_c * k,
+                 f"a tick's {what}, one compiled call (link.wire.frame_table), counter and checksum included; "
+                 f"{enc_c * k / enc_t:.1f}x faster; per-frame codec {enc_p * k:.2f} us"),
+            _row("decode_vs_cantools", "us/frame", dec_t, "cantools decode_message, frame by frame", dec_c * k,
+                 f"a tick's {what}: each can.Message's bytes taken into the batch (RxBatch.take), then one compiled "
+                 f"call (length, checksum, range, counter monitor, newest values); {dec_c * k / dec_t:.1f}x faster; "
+                 f"measured as encode + decode of a tick less the encode; per-frame codec {dec_p * k:.2f} us"),
+            _row("encode_frame_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
+                 "link.wire.codec, one Python call per frame"),
+            _row("decode_frame_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
+                 "link.wire.codec, one Python call per frame; checks length, checksum and range")]
+
+
+def bench_tick_limits(flight: Path, n: int) -> list[dict]:
+    """Each node's tick compute in a realtime flight against its limit (tools.tick_limit):
+    the same tick's numeric work compiled in a loop plus the raw datagram cost of the
+    frames it moved per tick (from the flight's counts), measured now."""
+    from tools.tick_limit import datagram_costs_us, fsw_compute_us, plant_compute_us, tick_limit_us
+
+    costs = datagram_costs_us(n)
+    rows = []
+    for node, compute in (("fsw", fsw_compute_us(n)), ("plant", plant_compute_us(max(n // 10, 500)))):
+        s = json.loads((flight / f"{node}.json").read_text())
+        ticks = max(1, s["ticks"])
+        frames = s["frames"]
+        tx, rx = frames["tx"] / ticks, frames["rx"] / ticks
+        receivers = 1 + int((s.get("bus") or {}).get("bus", {}).get("taps", 0))
+        limit = tick_limit_us(compute, costs, tx, rx, receivers)
+        c = s["tick_compute_us"]
+        note = (f"realtime {ticks} ticks; limit = compiled work {compute:.2f} us + {tx:.2f} frames sent x {receivers} "
+                f"receivers x sendto {costs['sendto']:.2f} us + {rx:.2f} received x recv_into {costs['recv_into']:.2f} us")
+        rows.append(_row(f"{node}_tick_vs_limit", "us", c["p50"], "tick limit (compiled work + raw datagrams)", limit,
+                         f"p50; target ratio <= 3; {note}"))
+        rows.append(_row(f"{node}_tick_p99_vs_limit", "us", c["p99"], "tick limit (compiled work + raw datagrams)", limit,
+                         "p99; target ratio <= 5"))
     return rows
 
 
@@ -168,6 +222,8 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
                          f"compute p99 {s['tick_compute_us']['p99']} us"))
         rows.append(_row(f"realtime_misses_{tag}", "ticks", float(s["deadline_misses"]), "ticks flown",
                          float(s["ticks"])))
+        if fifo:
+            rows += bench_tick_limits(work / "realtime-fifo", 5000 if quick else 20000)
     rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)

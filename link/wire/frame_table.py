@@ -184,6 +184,17 @@ def decode_frames(meta, ispec, fspec, ids, lens, raw, m, values, scratch, state,
     return fresh
 
 
+@njit(cache=True)
+def decode_batch(ctx):
+    """``decode_frames`` on a batch's one record (one argument: numba's dispatch cost from
+    Python grows with each array passed)."""
+    b = ctx[0]
+    m = b["n"]
+    b["n"] = 0
+    return decode_frames(b["meta"], b["ispec"], b["fspec"], b["ids"], b["lens"], b["raw"], m, b["values"],
+                         b["scratch"], b["state"], b["totals"])
+
+
 class _Table:
     def __init__(self, names):
         self.names = tuple(names)
@@ -210,21 +221,29 @@ class TxTable(_Table):
 
 
 class RxBatch(_Table):
-    """The frames a node receives, decoded a tick at a time: see the module docstring."""
+    """The frames a node receives, decoded a tick at a time: see the module docstring.
+    Its arrays are views of one record (``ctx``), the compiled call's only argument."""
 
     def __init__(self, names, capacity: int = 64):
         super().__init__(names)
+        n, width = len(self.names), self.ispec.shape[1]
         self.capacity = capacity
-        self.ids = np.full(capacity, -1, np.int64)
-        self.lens = np.zeros(capacity, np.int64)
-        self.raw = np.zeros((capacity, MAX_DATA), np.uint8)
-        self._rows = [memoryview(self.raw[k]) for k in range(capacity)]
-        self.n = 0
-        self.overflow = 0        # frames taken beyond the capacity between two decodes (dropped, counted)
-        self.scratch = np.zeros(self.ispec.shape[1], np.float64)
-        self.state = np.zeros((len(self.names), R_SATCOUNT + self.ispec.shape[1]), np.int64)
+        self.ctx = np.zeros(1, np.dtype([
+            ("meta", "i8", self.meta.shape), ("ispec", "i8", self.ispec.shape), ("fspec", "f8", self.fspec.shape),
+            ("ids", "i8", (capacity,)), ("lens", "i8", (capacity,)), ("raw", "u1", (capacity, MAX_DATA)),
+            ("n", "i8"), ("values", "f8", (n, width)), ("scratch", "f8", (width,)),
+            ("state", "i8", (n, R_SATCOUNT + width)), ("totals", "i8", (6,))]))
+        rec = self.ctx[0]
+        rec["meta"], rec["ispec"], rec["fspec"] = self.meta, self.ispec, self.fspec
+        self.meta, self.ispec, self.fspec = rec["meta"], rec["ispec"], rec["fspec"]
+        self.ids, self.lens, self.raw = rec["ids"], rec["lens"], rec["raw"]
+        self.values, self.scratch, self.state, self.totals = rec["values"], rec["scratch"], rec["state"], rec["totals"]
+        self.ids[:] = -1
         self.state[:, R_LAST] = -1
-        self.totals = np.zeros(6, np.int64)
+        self._rows = [memoryview(self.raw[k]) for k in range(capacity)]
+        self._n = self.ctx["n"]  # the record's row count (a view, made once)
+        self.n = 0               # rows taken since the last decode
+        self.overflow = 0        # frames taken beyond the capacity between two decodes (dropped, counted)
 
     def take(self, msg) -> None:
         """A received frame's id and bytes into the next row (decoded at ``decode``)."""
@@ -234,19 +253,19 @@ class RxBatch(_Table):
             return
         data = msg.data
         n = len(data)
-        bad = msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame
-        self.ids[k] = -1 if bad else msg.arbitration_id
+        self.ids[k] = -1 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame else msg.arbitration_id
         self.lens[k] = n
         if n <= MAX_DATA:
             self._rows[k][:n] = data
         self.n = k + 1
 
     def decode(self) -> int:
-        m, self.n = self.n, 0
-        if m == 0:
+        """Every row taken since the last call, in one compiled call: the mask of the frames
+        with a new valid copy."""
+        if self.n == 0:
             return 0
-        return decode_frames(self.meta, self.ispec, self.fspec, self.ids, self.lens, self.raw, m, self.values,
-                             self.scratch, self.state, self.totals)
+        self._n[0], self.n = self.n, 0
+        return decode_batch(self.ctx)
 
 
 def warm_up() -> None:
