@@ -23,7 +23,7 @@ import numpy as np
 from flightsw import schema as sc
 from flightsw.control import AttitudeController, warm_up_loop
 from flightsw.guidance import alpha_reference, morph_command
-from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE, INPUT_INDEX
+from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE
 from flightsw.monitor import Monitor
 from flightsw.params import LAW_MODES, ParameterSet
 from flightsw.settings import FswSettings
@@ -33,14 +33,14 @@ from link.model.vehicle import load_vehicle
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup, percentiles_us
 from link.wire import protocol as pr
+from link.wire.signals import (FSW_ELEVATOR_CMD as ELEV, FSW_MORPH_CMD as MORPH, FSW_STATUS as STATUS,
+                               PLANT_ACTUATORS as ACT, PLANT_AIR_DATA as AIR, PLANT_INERTIAL as IMU, SIM_TICK)
 from link.wire.transport import RxTable, TxFrame, poll
 
 RAD = math.pi / 180.0
 LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}
 MAX_DT_PERIODS = 4          # a longer gap between samples is flown as this many periods (counted)
 
-(_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT, _I_DT) = (
-    INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt"))
 
 
 class FswNode(rn.Node):
@@ -76,8 +76,7 @@ class FswNode(rn.Node):
         self.monitor = Monitor(self)
         self._sim_fresh = lambda: self._sim.fresh    # the lockstep wait's condition and idle hook, built once
         self._standby_hook, self._next_beat = self._standby, 0.0
-        self._in = self.ctl.input_vector
-        self._in[_I_DT] = self.period_s
+        self.ctl.inputs[0]["dt"] = self.period_s
         self.ctl.state[0]["last_good_delta"] = 0.0
 
     def wire(self) -> list[RateGroup]:
@@ -98,10 +97,10 @@ class FswNode(rn.Node):
         if f.saturated_mask & ~f.reported_mask:
             self.monitor.saturated(f)
         if f is self.air:
-            self.monitor.flatline(f.values[0])
+            self.monitor.flatline(f.values[AIR.alpha])
         elif f is self.imu:
             k = self.exec.tick if self.sensor_tick < 0 else self.sensor_tick
-            wire = int(f.values[2])
+            wire = int(f.values[IMU.tick])
             self.sensor_tick = k + ((wire - k + pr.TICK_MOD // 2) % pr.TICK_MOD) - pr.TICK_MOD // 2
             self.t_sensor_ns = time.monotonic_ns()
 
@@ -115,7 +114,7 @@ class FswNode(rn.Node):
             self.mode = pr.NODE_RUN          # the first tick; later ones leave the mode to the watchdog
         k = self.exec.ticks
         self.bus.mark()                      # this tick's frames are the burst to resend
-        return k + ((int(self._sim.values[0]) - k) % pr.TICK_MOD)
+        return k + ((int(self._sim.values[SIM_TICK.tick]) - k) % pr.TICK_MOD)
 
     def _standby(self) -> bool:
         """Lockstep, nothing heard: before the first tick a standalone FSW beats 10 Hz."""
@@ -159,15 +158,19 @@ class FswNode(rn.Node):
                 return                       # no command before every input has been heard
             self.inputs_ready = True
         self.check_injected(k)
-        if self.monitor.watchdog(k):
-            self.law_tick = -1               # FAILSAFE: the command is the trim, set there
+        trim = self.monitor.watchdog(k)
+        if trim is not None:                 # FAILSAFE: the command is the trim of the flight condition
+            self.law_tick = -1
+            row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * self.period_s, self.command(trim, k)
+            row[sc.F_ALPHA], row[sc.F_OMEGA] = self.air.values[AIR.alpha] * RAD, self.imu.values[IMU.omega_z] * RAD
+            row[sc.F_ALPHA_REF] = alpha_reference(k * self.period_s)[0]
             return
         gap = self.sensor_tick - self.law_tick if self.law_tick >= 0 else 1
         if gap <= 0:                         # no new sample: the command it gave stands
             self.law_held_ticks += 1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
-            row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[0] * RAD, 0.0
-            self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample
+            row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[ELEV.delta_cmd] * RAD, 0.0
+            self.tx_elev.values[ELEV.tick] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample
             return
         if gap > MAX_DT_PERIODS:
             self.dt_clamped += 1
@@ -176,45 +179,48 @@ class FswNode(rn.Node):
         t = k * self.period_s
         a_c, a_c_dot = alpha_reference(t)
         air, imu, act = self.air.values, self.imu.values, self.act.values
-        alpha, omega = air[0] * RAD, imu[0] * RAD
-        v = self._in
-        v[_I_ALPHA], v[_I_V], v[_I_OMEGA], v[_I_THETA] = alpha, air[1], omega, imu[1] * RAD
-        v[_I_DELTA], v[_I_CHI1], v[_I_CHI2] = act[0] * RAD, act[1], act[2]
-        v[_I_ALPHA_C], v[_I_ALPHA_C_DOT] = a_c, a_c_dot
-        v[_I_DT] = gap * self.period_s
-        self.ctl.step()
+        alpha, omega = air[AIR.alpha] * RAD, imu[IMU.omega_z] * RAD
+        dt = gap * self.period_s
+        self.ctl.step_on(alpha, air[AIR.airspeed], omega, imu[IMU.theta] * RAD, act[ACT.delta] * RAD, act[ACT.chi_left],
+                         act[ACT.chi_right], a_c, a_c_dot, dt)
         out = self.ctl.outputs[0]
-        d, fault = out["delta_cmd"], out["fault"]
-        lim = self.delta_limit
-        d = lim if d > lim else (-lim if d < -lim else d)
-        self.tx_elev.values[0] = d / RAD
-        self.tx_elev.values[1] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample (DBC)
+        fault = out["fault"]
+        d = self.command(out["delta_cmd"], k if self.s.mode == "lockstep" else self.law_tick)
         if fault != self._law_fault:                 # an event on each change, not each tick
             self._law_fault = fault
             self.faults |= (1 << int(fault)) if fault != FAULT_NONE else 0
             self.event(*(("law-fault", f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, law state "
                                        "re-initialised") if fault != FAULT_NONE else ("law-ok", "the law computes again")))
         self.law_fault_ticks += int(fault != FAULT_NONE)
-        row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK], row[sc.F_DT] = k, t, self.sensor_tick, v[_I_DT]
+        row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK], row[sc.F_DT] = k, t, self.sensor_tick, dt
         row[sc.F_ALPHA], row[sc.F_OMEGA], row[sc.F_ALPHA_REF], row[sc.F_DELTA_CMD] = alpha, omega, a_c, d
         row[sc.F_DA_HAT], row[sc.F_DW_HAT] = out["d_alpha_hat"], out["d_omega_hat"]
         row[sc.F_WZC], row[sc.F_WZD], row[sc.F_FAULT], row[sc.F_CHI_CMD] = out["omega_zc"], out["omega_zd"], fault, self.chi_cmd
         row[sc.F_DELTA_MODEL] = self.monitor.actuator(out["delta_model"])
         row[sc.F_THETA_HAT], row[sc.F_PLANNER] = out["theta_hat"], out["mpc_on"]
 
+    def command(self, delta_rad: float, sample_tick: int) -> float:
+        """The elevator command's one writer (the law's command or the failsafe's trim): clamped at the
+        vehicle's limit, stamped with the sample tick it answers, sent by the output group. Returns it, rad."""
+        lim = self.delta_limit
+        d = lim if delta_rad > lim else (-lim if delta_rad < -lim else delta_rad)
+        v = self.tx_elev.values
+        v[ELEV.delta_cmd], v[ELEV.tick] = d / RAD, pr.wire_tick(sample_tick)
+        return d
+
     def morph(self, k: int) -> None:
         if self.mode == pr.NODE_FAILSAFE:       # wings held where they are
-            chi = self.act.values[1], self.act.values[2]
+            chi = self.act.values[ACT.chi_left], self.act.values[ACT.chi_right]
         else:
             self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
             chi = self.chi_cmd, self.chi_cmd
         v = self.tx_morph.values
-        v[0], v[1], v[2] = chi[0], chi[1], self.params["MRPH_ENABLE"]
+        v[MORPH.chi_left_cmd], v[MORPH.chi_right_cmd], v[MORPH.morph_enable] = chi[0], chi[1], self.params["MRPH_ENABLE"]
         self.tx_morph.send(self.bus)
 
     def status(self, k: int) -> None:
         v = self.tx_status.values
-        v[0], v[1], v[2] = self.mode, self.faults & 0xFFFF, k * self.period_s
+        v[STATUS.mode], v[STATUS.faults], v[STATUS.uptime] = self.mode, self.faults & 0xFFFF, k * self.period_s
         self.tx_status.send(self.bus)
 
     def output(self, k: int) -> None:
@@ -233,23 +239,17 @@ class FswNode(rn.Node):
 
     def tick_done(self, row: np.ndarray, k: int, late_ns: int, compute_ns: int) -> None:
         """The executive's accounting of tick k: completes its log row and publishes it."""
-        m = self.monitor
         row[sc.F_LATE], row[sc.F_COMPUTE], row[sc.F_WALL], row[sc.F_MODE] = late_ns * 1e-3, compute_ns * 1e-3, time.time(), self.mode
-        row[sc.F_RX], row[sc.F_REJECTED], row[sc.F_HEALTH] = self.rx.rx, m.rejected, m.health_bits
         imu, act = self.imu.values, self.act.values
-        row[sc.F_THETA], row[sc.F_DELTA_MEAS], row[sc.F_CHI_L], row[sc.F_CHI_R] = imu[1] * RAD, act[0] * RAD, act[1], act[2]
-        row[sc.F_WORST], row[sc.F_LOAD] = m.worst_cycle_us, m.loop_load
-        r = m.reasons                        # element by element: a slice from a list builds an array
-        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
-        row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
-        row[sc.F_RX_STALE] = self.sensor_misses
+        row[sc.F_THETA], row[sc.F_DELTA_MEAS] = imu[IMU.theta] * RAD, act[ACT.delta] * RAD
+        row[sc.F_CHI_L], row[sc.F_CHI_R] = act[ACT.chi_left], act[ACT.chi_right]
+        self.monitor.log_row(row)
         self.ring.publish(k + 1)
 
     def set_param(self, name: str, value: float) -> None:
         self.ctl.set_param(name, value)      # ParameterError if refused; effective at the next tick
 
     # --- the run (link.runtime.node's hooks) --------------------------------------------------------
-
     def start_helpers(self, cpus) -> None:
         if self.telemetry is not None:
             self.telemetry.start(cpus)      # its start-up overlaps the warm-up

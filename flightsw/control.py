@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightsw.laws import (LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
+from flightsw.laws import (INPUT_INDEX, LAW_INPUTS_DTYPE, LAW_OUTPUTS_DTYPE, LAW_STATE_DTYPE, control_reset,
                           control_step_context)
 from flightsw.params import LAW_PARAMS_DTYPE, ParameterSet, write_law_record
 from link.model.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
@@ -20,6 +20,10 @@ from link.model.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
 # halves numba's dispatch cost per call from Python against five separate arrays.
 CONTEXT_DTYPE = np.dtype([("p", LAW_PARAMS_DTYPE), ("veh", VEHICLE_DTYPE), ("state", LAW_STATE_DTYPE),
                           ("inputs", LAW_INPUTS_DTYPE), ("outputs", LAW_OUTPUTS_DTYPE)])
+
+
+(_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT, _I_DT) = (
+    INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt"))
 
 
 class AttitudeController:
@@ -51,6 +55,13 @@ class AttitudeController:
         control_reset(self._p[0], self.state[0], self.inputs[0])
 
     def step(self) -> None:
+        control_step_context(self._ctx)
+
+    def step_on(self, alpha, v, omega, theta, delta, chi1, chi2, alpha_c, alpha_c_dot, dt) -> None:
+        """Write the inputs (``flightsw.laws``' fields and units), then ``step``."""
+        x = self.input_vector
+        x[_I_ALPHA], x[_I_V], x[_I_OMEGA], x[_I_THETA], x[_I_DELTA] = alpha, v, omega, theta, delta
+        x[_I_CHI1], x[_I_CHI2], x[_I_ALPHA_C], x[_I_ALPHA_C_DOT], x[_I_DT] = chi1, chi2, alpha_c, alpha_c_dot, dt
         control_step_context(self._ctx)
 
 

@@ -22,9 +22,9 @@ import math
 import time
 
 from flightsw import schema as sc
-from flightsw.guidance import alpha_reference
 from flightsw.onboard_model import onboard_trim
 from link.wire import protocol as pr
+from link.wire.signals import PLANT_ACTUATORS as ACT, PLANT_AIR_DATA as AIR, PLANT_INERTIAL as IMU
 
 RAD = math.pi / 180.0
 HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
@@ -105,7 +105,7 @@ class Monitor:
         rate = abs(delta_model_rad - self._model_last) / ((k - self._model_tick) * self.node.period_s) \
             if k > self._model_tick and self._model_last == self._model_last else 0.0
         self._model_last, self._model_tick = delta_model_rad, k
-        r = abs(act.values[0] * RAD - delta_model_rad)
+        r = abs(act.values[ACT.delta] * RAD - delta_model_rad)
         if r > self.residual_max_rad:
             self.residual_max_rad = r
         if not r > self._act_limit + s.actuator_lag_s * rate:
@@ -117,7 +117,7 @@ class Monitor:
             self.elevator_failed = True
             self.latched = self.latched or "elevator mismatch (latched)"
             self.node.faults |= sc.FAULT_BIT_ELEVATOR
-            self.node.event("actuator-mismatch", f"elevator at {act.values[0]:.2f} deg, the servo model at "
+            self.node.event("actuator-mismatch", f"elevator at {act.values[ACT.delta]:.2f} deg, the servo model at "
                                                  f"{delta_model_rad / RAD:.2f} deg: {self._act_over} actuator frames "
                                                  f"beyond the limit (jammed or running away)")
         return delta_model_rad
@@ -129,9 +129,10 @@ class Monitor:
                 "samples": s.actuator_samples, "residual_max_deg": round(self.residual_max_rad / RAD, 4),
                 "frames_beyond": self.residual_over, "tripped": self.elevator_failed}
 
-    def watchdog(self, k: int) -> bool:
-        """The mode logic of the module docstring; True while in FAILSAFE (the elevator
-        command, the trim, is then set here)."""
+    def watchdog(self, k: int) -> float | None:
+        """The mode logic of the module docstring; while in FAILSAFE, the elevator command
+        it asks for, rad: the trim of the present flight condition (the control path, its
+        one owner, clamps, sends and logs it); None otherwise."""
         node = self.node
         any_stale = False
         for f, limit in self._stale_limits:          # no list per tick: names only when stale
@@ -162,18 +163,10 @@ class Monitor:
                 node.mode = pr.NODE_RUN
                 node.event("recovered", f"inputs fresh for {self._fresh_ticks} ticks: law re-initialised")
         if node.mode != pr.NODE_FAILSAFE:
-            return False
+            return None
         air, imu, act = node.air.values, node.imu.values, node.act.values
-        trim = onboard_trim(node.ctl._veh[0], air[1], air[0] * RAD, imu[1] * RAD, act[1], act[2], act[0] * RAD)
-        lim = node.delta_limit
-        trim = lim if trim > lim else (-lim if trim < -lim else trim)
-        node.tx_elev.values[0] = trim / RAD
-        node.tx_elev.values[1] = pr.wire_tick(k)
-        row = node.ring.slot(k)
-        row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * node.period_s, trim
-        row[sc.F_ALPHA], row[sc.F_OMEGA] = air[0] * RAD, imu[0] * RAD
-        row[sc.F_ALPHA_REF] = alpha_reference(k * node.period_s)[0]
-        return True
+        return onboard_trim(node.ctl._veh[0], air[AIR.airspeed], air[AIR.alpha] * RAD, imu[IMU.theta] * RAD,
+                            act[ACT.chi_left], act[ACT.chi_right], act[ACT.delta] * RAD)
 
     # --- 1 Hz --------------------------------------------------------------------------------
     def health(self, k: int) -> None:
@@ -195,6 +188,18 @@ class Monitor:
         r[0], r[1], r[2] = rx.invalid["checksum"], rx.invalid["length"], rx.invalid["range"]
         r[3], r[4], r[5] = rx.lost(), rx.repeats(), rx.unknown
         r[6] = sum(f.monitor.backward for f in rx.frames.values())
+
+    def log_row(self, row) -> None:
+        """The monitor's channels of the tick's log row (flightsw.schema): frames received and
+        refused (by reason, as of the last health call), sensor health, loop load, worst cycle,
+        ticks flown on an older sample."""
+        node = self.node
+        row[sc.F_RX], row[sc.F_REJECTED], row[sc.F_HEALTH] = node.rx.rx, self.rejected, self.health_bits
+        row[sc.F_WORST], row[sc.F_LOAD] = self.worst_cycle_us, self.loop_load
+        r = self.reasons                     # element by element: a slice from a list builds an array
+        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
+        row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
+        row[sc.F_RX_STALE] = node.sensor_misses
 
     def _check_senders(self) -> None:
         """Two senders on one id: many backward counter steps within the last second."""

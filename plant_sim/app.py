@@ -27,6 +27,8 @@ from link.model.vehicle import load_vehicle, vehicle_record
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup
 from link.wire import protocol as pr
+from link.wire.signals import (FSW_ELEVATOR_CMD as ELEV, FSW_MORPH_CMD as MORPH, PLANT_ACTUATORS as ACT,
+                               PLANT_AIR_DATA as AIR, PLANT_INERTIAL as IMU, PLANT_STATUS as STATUS, SIM_TICK)
 from link.wire.transport import Burst, RxTable, TxFrame, poll
 from plant_sim import schema as sc
 from plant_sim.commands import CommandGate
@@ -89,13 +91,13 @@ class PlantNode(rn.Node):
     def take(self, msg) -> None:
         f = self.rx.feed(msg)
         if f is self._morph:
-            self.plant.commands[1] = f.values[0]
-            self.plant.commands[2] = f.values[1]
+            self.plant.commands[1] = f.values[MORPH.chi_left_cmd]
+            self.plant.commands[2] = f.values[MORPH.chi_right_cmd]
 
     def _elev_for(self, want: int) -> bool:
         if self._elev.fresh:
             self._elev.fresh = False
-            return int(self._elev.values[1]) == want
+            return int(self._elev.values[ELEV.tick]) == want
         return False
 
     def next_lockstep_tick(self) -> int | None:
@@ -112,28 +114,33 @@ class PlantNode(rn.Node):
         sent = row[sc.TR_SENT:sc.TR_SENT + N_MEAS]
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
-            f.values[0], f.values[1], f.values[2] = m[M_ALPHA] * DEG, m[M_V], 0.5 * self._rho * m[M_V] ** 2
+            v = f.values
+            v[AIR.alpha], v[AIR.airspeed], v[AIR.qbar] = m[M_ALPHA] * DEG, m[M_V], 0.5 * self._rho * m[M_V] ** 2
             faults.send(f, self.bus)
             if f.last_saturated:                      # log what went out: the range end (link.wire.codec)
-                sent[M_ALPHA], sent[M_V] = f.values[0] / DEG, f.values[1]
+                sent[M_ALPHA], sent[M_V] = v[AIR.alpha] / DEG, v[AIR.airspeed]
                 self._saturated(f)
         if sampled(cfg, M_OMEGA, k):
             f = self.tx["PLANT_INERTIAL"]
-            f.values[0], f.values[1], f.values[2] = m[M_OMEGA] * DEG, m[M_THETA] * DEG, pr.wire_tick(k)
+            v = f.values
+            v[IMU.omega_z], v[IMU.theta], v[IMU.tick] = m[M_OMEGA] * DEG, m[M_THETA] * DEG, pr.wire_tick(k)
             faults.send(f, self.bus)
             if f.last_saturated:
-                sent[M_OMEGA], sent[M_THETA] = f.values[0] / DEG, f.values[1] / DEG
+                sent[M_OMEGA], sent[M_THETA] = v[IMU.omega_z] / DEG, v[IMU.theta] / DEG
                 self._saturated(f)
         if sampled(cfg, M_DELTA, k):
             f = self.tx["PLANT_ACTUATORS"]
-            f.values[0], f.values[1], f.values[2], f.values[3] = m[M_DELTA] * DEG, m[M_CHI1], m[M_CHI2], self._actuator_status()
+            v = f.values
+            v[ACT.delta], v[ACT.chi_left], v[ACT.chi_right] = m[M_DELTA] * DEG, m[M_CHI1], m[M_CHI2]
+            v[ACT.status] = self._actuator_status()
             faults.send(f, self.bus)
             if f.last_saturated:
-                sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = f.values[0] / DEG, f.values[1], f.values[2]
+                sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = v[ACT.delta] / DEG, v[ACT.chi_left], v[ACT.chi_right]
                 self._saturated(f)
         if k % self._status_div == 0:
             f = self.tx["PLANT_STATUS"]
-            f.values[0], f.values[1], f.values[2] = self.mode, 0, k / self.s.rate_hz
+            v = f.values
+            v[STATUS.mode], v[STATUS.faults], v[STATUS.uptime] = self.mode, 0, k / self.s.rate_hz
             f.send(self.bus)
 
     def _saturated(self, f: TxFrame) -> None:
@@ -161,8 +168,8 @@ class PlantNode(rn.Node):
         gate = self.gate
         if self._elev.fresh:
             self._elev.fresh = False
-            if gate.take(k, int(self._elev.values[1])):
-                self.plant.commands[0] = math.radians(self._elev.values[0])
+            if gate.take(k, int(self._elev.values[ELEV.tick])):
+                self.plant.commands[0] = math.radians(self._elev.values[ELEV.delta_cmd])
                 self._last_command_tick = k
                 if self._fsw_silent:
                     self._fsw_silent = 0
@@ -186,7 +193,7 @@ class PlantNode(rn.Node):
             self.send_sensors()
             if lockstep:
                 f = self.tx["SIM_TICK"]
-                f.values[0] = pr.wire_tick(k)
+                f.values[SIM_TICK.tick] = pr.wire_tick(k)
                 f.send(self.bus)
 
     def dynamics(self, k: int) -> None:
@@ -203,7 +210,7 @@ class PlantNode(rn.Node):
                 self.exec.stop()
                 return
             self.plant.commands[0] = self.pending_delta
-            self.pending_delta = math.radians(self._elev.values[0])
+            self.pending_delta = math.radians(self._elev.values[ELEV.delta_cmd])
         self.faults.before_period()
         if not self.fly_period():
             self.exec.stop()
