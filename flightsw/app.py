@@ -33,14 +33,18 @@ from link.model.vehicle import load_vehicle
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup, percentiles_us
 from link.wire import protocol as pr
-from link.wire.signals import (FSW_ELEVATOR_CMD as ELEV, FSW_MORPH_CMD as MORPH, FSW_STATUS as STATUS,
-                               PLANT_ACTUATORS as ACT, PLANT_AIR_DATA as AIR, PLANT_INERTIAL as IMU, SIM_TICK)
+from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
+from link.wire.signals import FSW_MORPH_CMD as MORPH
+from link.wire.signals import FSW_STATUS as STATUS
+from link.wire.signals import PLANT_ACTUATORS as ACT
+from link.wire.signals import PLANT_AIR_DATA as AIR
+from link.wire.signals import PLANT_INERTIAL as IMU
+from link.wire.signals import SIM_TICK
 from link.wire.transport import RxTable, TxFrame, poll
 
 RAD = math.pi / 180.0
 LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}
 MAX_DT_PERIODS = 4          # a longer gap between samples is flown as this many periods (counted)
-
 
 
 class FswNode(rn.Node):
@@ -55,13 +59,24 @@ class FswNode(rn.Node):
         self.ctl = AttitudeController(self.vehicle, self.params)
         self.delta_limit = self.vehicle.elevator_limit_rad
         self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
-        self.air, self.imu, self.act, self._sim = (self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL",
-                                                                                "PLANT_ACTUATORS", "SIM_TICK"))
-        self.tx_elev, self.tx_morph, self.tx_status = (TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"))
+        self.air, self.imu, self.act, self._sim = (
+            self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
+        )
+        self.tx_elev, self.tx_morph, self.tx_status = (
+            TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
+        )
         self.telemetry_counts = None
-        self.telemetry = TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
+        self.telemetry = (
+            TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
+        )
         self.PHASE_NS, self.SPIN_NS = round(s.phase_us * 1e3), round(s.spin_us * 1e3)
-        super().__init__(s, sc.FSW_CHANNELS, tick_column=sc.F_TICK, bus=bus, group_columns=(sc.F_GROUP_COMPUTE, sc.FSW_GROUPS))
+        super().__init__(
+            s,
+            sc.FSW_CHANNELS,
+            tick_column=sc.F_TICK,
+            bus=bus,
+            group_columns=(sc.F_GROUP_COMPUTE, sc.FSW_GROUPS),
+        )
         self.s2a_ns = np.zeros(self.window, dtype=np.int64)
         self.s2a_ns.fill(0)            # pages touched now, not as the flight goes
         self.n_s2a = self.faults = self.epoch_ns = 0
@@ -149,7 +164,7 @@ class FswNode(rn.Node):
     # --- rate groups --------------------------------------------------------------------------
     def control(self, k: int) -> None:
         row = self.ring.slot(k)
-        row.fill(np.nan)                     # the slot's row of the last lap goes; a tick that returns early stays NaN
+        row.fill(np.nan)  # the slot's row of the last lap goes; a tick that returns early stays NaN
         self.drain()
         if self.s.mode == "realtime" and self.sensor_tick < k and self.bus.up:
             self._wait_sample(k)
@@ -162,7 +177,8 @@ class FswNode(rn.Node):
         if trim is not None:                 # FAILSAFE: the command is the trim of the flight condition
             self.law_tick = -1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * self.period_s, self.command(trim, k)
-            row[sc.F_ALPHA], row[sc.F_OMEGA] = self.air.values[AIR.alpha] * RAD, self.imu.values[IMU.omega_z] * RAD
+            row[sc.F_ALPHA] = self.air.values[AIR.alpha] * RAD
+            row[sc.F_OMEGA] = self.imu.values[IMU.omega_z] * RAD
             row[sc.F_ALPHA_REF] = alpha_reference(k * self.period_s)[0]
             return
         gap = self.sensor_tick - self.law_tick if self.law_tick >= 0 else 1
@@ -170,7 +186,9 @@ class FswNode(rn.Node):
             self.law_held_ticks += 1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
             row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[ELEV.delta_cmd] * RAD, 0.0
-            self.tx_elev.values[ELEV.tick] = pr.wire_tick(k if self.s.mode == "lockstep" else self.law_tick)   # its sample
+            self.tx_elev.values[ELEV.tick] = pr.wire_tick(
+                k if self.s.mode == "lockstep" else self.law_tick
+            )  # its sample
             return
         if gap > MAX_DT_PERIODS:
             self.dt_clamped += 1
@@ -181,27 +199,42 @@ class FswNode(rn.Node):
         air, imu, act = self.air.values, self.imu.values, self.act.values
         alpha, omega = air[AIR.alpha] * RAD, imu[IMU.omega_z] * RAD
         dt = gap * self.period_s
-        self.ctl.step_on(alpha, air[AIR.airspeed], omega, imu[IMU.theta] * RAD, act[ACT.delta] * RAD, act[ACT.chi_left],
-                         act[ACT.chi_right], a_c, a_c_dot, dt)
+        self.ctl.step_on(alpha, air[AIR.airspeed], omega, imu[IMU.theta] * RAD, act[ACT.delta] * RAD,
+                         act[ACT.chi_left], act[ACT.chi_right], a_c, a_c_dot, dt)
         out = self.ctl.outputs[0]
         fault = out["fault"]
         d = self.command(out["delta_cmd"], k if self.s.mode == "lockstep" else self.law_tick)
         if fault != self._law_fault:                 # an event on each change, not each tick
             self._law_fault = fault
             self.faults |= (1 << int(fault)) if fault != FAULT_NONE else 0
-            self.event(*(("law-fault", f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, law state "
-                                       "re-initialised") if fault != FAULT_NONE else ("law-ok", "the law computes again")))
+            self.event(
+                *(
+                    (
+                        "law-fault",
+                        f"{LAW_FAULTS.get(int(fault), fault)}: last good command held, law state "
+                        "re-initialised",
+                    )
+                    if fault != FAULT_NONE
+                    else ("law-ok", "the law computes again")
+                )
+            )
         self.law_fault_ticks += int(fault != FAULT_NONE)
         row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK], row[sc.F_DT] = k, t, self.sensor_tick, dt
         row[sc.F_ALPHA], row[sc.F_OMEGA], row[sc.F_ALPHA_REF], row[sc.F_DELTA_CMD] = alpha, omega, a_c, d
         row[sc.F_DA_HAT], row[sc.F_DW_HAT] = out["d_alpha_hat"], out["d_omega_hat"]
-        row[sc.F_WZC], row[sc.F_WZD], row[sc.F_FAULT], row[sc.F_CHI_CMD] = out["omega_zc"], out["omega_zd"], fault, self.chi_cmd
+        row[sc.F_WZC], row[sc.F_WZD], row[sc.F_FAULT], row[sc.F_CHI_CMD] = (
+            out["omega_zc"],
+            out["omega_zd"],
+            fault,
+            self.chi_cmd,
+        )
         row[sc.F_DELTA_MODEL] = self.monitor.actuator(out["delta_model"])
         row[sc.F_THETA_HAT], row[sc.F_PLANNER] = out["theta_hat"], out["mpc_on"]
 
     def command(self, delta_rad: float, sample_tick: int) -> float:
-        """The elevator command's one writer (the law's command or the failsafe's trim): clamped at the
-        vehicle's limit, stamped with the sample tick it answers, sent by the output group. Returns it, rad."""
+        """The elevator command's one writer (the law's command or the failsafe's trim): clamped
+        at the vehicle's elevator limit, stamped with the sample tick it answers (DBC
+        FSW_ELEVATOR_CMD.tick), sent by the output group. Returns the command, rad."""
         lim = self.delta_limit
         d = lim if delta_rad > lim else (-lim if delta_rad < -lim else delta_rad)
         v = self.tx_elev.values
@@ -212,10 +245,13 @@ class FswNode(rn.Node):
         if self.mode == pr.NODE_FAILSAFE:       # wings held where they are
             chi = self.act.values[ACT.chi_left], self.act.values[ACT.chi_right]
         else:
-            self.chi_cmd = morph_command(k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"]))
+            self.chi_cmd = morph_command(
+                k * self.period_s, self.params["MRPH_TS"], int(self.params["MRPH_ENABLE"])
+            )
             chi = self.chi_cmd, self.chi_cmd
         v = self.tx_morph.values
-        v[MORPH.chi_left_cmd], v[MORPH.chi_right_cmd], v[MORPH.morph_enable] = chi[0], chi[1], self.params["MRPH_ENABLE"]
+        v[MORPH.chi_left_cmd], v[MORPH.chi_right_cmd] = chi[0], chi[1]
+        v[MORPH.morph_enable] = self.params["MRPH_ENABLE"]
         self.tx_morph.send(self.bus)
 
     def status(self, k: int) -> None:
@@ -239,7 +275,12 @@ class FswNode(rn.Node):
 
     def tick_done(self, row: np.ndarray, k: int, late_ns: int, compute_ns: int) -> None:
         """The executive's accounting of tick k: completes its log row and publishes it."""
-        row[sc.F_LATE], row[sc.F_COMPUTE], row[sc.F_WALL], row[sc.F_MODE] = late_ns * 1e-3, compute_ns * 1e-3, time.time(), self.mode
+        row[sc.F_LATE], row[sc.F_COMPUTE], row[sc.F_WALL], row[sc.F_MODE] = (
+            late_ns * 1e-3,
+            compute_ns * 1e-3,
+            time.time(),
+            self.mode,
+        )
         imu, act = self.imu.values, self.act.values
         row[sc.F_THETA], row[sc.F_DELTA_MEAS] = imu[IMU.theta] * RAD, act[ACT.delta] * RAD
         row[sc.F_CHI_L], row[sc.F_CHI_R] = act[ACT.chi_left], act[ACT.chi_right]
@@ -250,6 +291,7 @@ class FswNode(rn.Node):
         self.ctl.set_param(name, value)      # ParameterError if refused; effective at the next tick
 
     # --- the run (link.runtime.node's hooks) --------------------------------------------------------
+
     def start_helpers(self, cpus) -> None:
         if self.telemetry is not None:
             self.telemetry.start(cpus)      # its start-up overlaps the warm-up
@@ -285,13 +327,21 @@ class FswNode(rn.Node):
 
     def report(self) -> dict:
         n = min(self.n_s2a, self.s2a_ns.size)
-        return {"sensor_to_actuator_us": percentiles_us(self.s2a_ns[:n]),
-                "sensor_waits": self.sensor_waits, "sensor_misses": self.sensor_misses,
-                "law_held_ticks": self.law_held_ticks, "dt_clamped": self.dt_clamped,
-                "law_fault_ticks": self.law_fault_ticks, "params": self.params.as_dict(),
-                "actuator_monitor": self.monitor.actuator_report(),
-                "telemetry": self.telemetry_counts,
-                "frames": {"tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent, **self.rx.counts()}}
+        return {
+            "sensor_to_actuator_us": percentiles_us(self.s2a_ns[:n]),
+            "sensor_waits": self.sensor_waits,
+            "sensor_misses": self.sensor_misses,
+            "law_held_ticks": self.law_held_ticks,
+            "dt_clamped": self.dt_clamped,
+            "law_fault_ticks": self.law_fault_ticks,
+            "params": self.params.as_dict(),
+            "actuator_monitor": self.monitor.actuator_report(),
+            "telemetry": self.telemetry_counts,
+            "frames": {
+                "tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
+                **self.rx.counts(),
+            },
+        }
 
 
 def main(settings: FswSettings) -> int:

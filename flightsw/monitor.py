@@ -24,7 +24,9 @@ import time
 from flightsw import schema as sc
 from flightsw.onboard_model import onboard_trim
 from link.wire import protocol as pr
-from link.wire.signals import PLANT_ACTUATORS as ACT, PLANT_AIR_DATA as AIR, PLANT_INERTIAL as IMU
+from link.wire.signals import PLANT_ACTUATORS as ACT
+from link.wire.signals import PLANT_AIR_DATA as AIR
+from link.wire.signals import PLANT_INERTIAL as IMU
 
 RAD = math.pi / 180.0
 HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
@@ -71,8 +73,11 @@ class Monitor:
         f.reported_mask |= new
         for i, name in enumerate(f.codec.signals):
             if new >> i & 1:
-                self.node.event("input-saturated", f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
-                                                   f"DBC range: the measurement was clipped by the sender")
+                self.node.event(
+                    "input-saturated",
+                    f"{f.codec.name}.{name} = {f.values[i]:g} is at the end of its "
+                    f"DBC range: the measurement was clipped by the sender",
+                )
 
     def flatline(self, alpha_deg: float) -> None:
         """A live alpha sensor never repeats itself for long: its noise (0.005 deg, 1 sigma)
@@ -117,9 +122,12 @@ class Monitor:
             self.elevator_failed = True
             self.latched = self.latched or "elevator mismatch (latched)"
             self.node.faults |= sc.FAULT_BIT_ELEVATOR
-            self.node.event("actuator-mismatch", f"elevator at {act.values[ACT.delta]:.2f} deg, the servo model at "
-                                                 f"{delta_model_rad / RAD:.2f} deg: {self._act_over} actuator frames "
-                                                 f"beyond the limit (jammed or running away)")
+            self.node.event(
+                "actuator-mismatch",
+                f"elevator at {act.values[ACT.delta]:.2f} deg, the servo model at "
+                f"{delta_model_rad / RAD:.2f} deg: {self._act_over} actuator frames "
+                f"beyond the limit (jammed or running away)",
+            )
         return delta_model_rad
 
     def actuator_report(self) -> dict:
@@ -138,7 +146,9 @@ class Monitor:
         for f, limit in self._stale_limits:          # no list per tick: names only when stale
             if k - f.rx_tick > limit:
                 any_stale = True
-        stale = [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
+        stale = (
+            [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
+        )
         if self.latched:                             # no alpha to fly on, no elevator to trust: latched
             if node.mode != pr.NODE_FAILSAFE:
                 node.mode = pr.NODE_FAILSAFE
@@ -196,7 +206,7 @@ class Monitor:
         node = self.node
         row[sc.F_RX], row[sc.F_REJECTED], row[sc.F_HEALTH] = node.rx.rx, self.rejected, self.health_bits
         row[sc.F_WORST], row[sc.F_LOAD] = self.worst_cycle_us, self.loop_load
-        r = self.reasons                     # element by element: a slice from a list builds an array
+        r = self.reasons  # element by element: a slice from a list builds an array
         row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
         row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
         row[sc.F_RX_STALE] = node.sensor_misses

@@ -30,7 +30,9 @@ def _imports(mods: dict[str, Path]) -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom):
                 base = node.module or ""
                 if node.level:
-                    base = ".".join(pkg.split(".")[:len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                    base = ".".join(
+                        pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else [])
+                    )
                 targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
             else:
                 continue
@@ -102,9 +104,20 @@ def test_the_nodes_share_only_link():
 
 
 def test_node_modules_are_wiring_sized():
+    """A node's module is its wiring and its rate groups: under 400 lines as the formatter
+    lays them out (one statement a line, no packing), the rest lives in link.runtime."""
     for f in ("flightsw/app.py", "plant_sim/app.py"):
         n = len((ROOT / f).read_text().splitlines())
-        assert n < 300, f"{f}: {n} lines"
+        assert n < 400, f"{f}: {n} lines"
+
+
+def test_tools_has_floors():
+    """tools/ keeps the command at its top and the rest in subpackages: the product composed
+    (system), analyses of flights (analysis), studies and benchmarks (studies)."""
+    top = sorted(p.name for p in (ROOT / "tools").glob("*.py"))
+    assert len(top) <= 12, top
+    assert {p.name for p in (ROOT / "tools").iterdir() if (p / "__init__.py").is_file()} >= {
+        "system", "analysis", "studies"}
 
 
 def test_the_control_process_never_loads_pymavlink():
@@ -122,3 +135,65 @@ def test_sensor_health_bits_are_mavlinks():
     assert schema.SENSOR_3D_GYRO == mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
     assert schema.SENSOR_DIFFERENTIAL_PRESSURE == mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
     assert schema.SENSOR_MOTOR_OUTPUTS == mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+
+
+def test_the_code_is_clean_under_the_linter():
+    """ruff, configured in pyproject.toml (pyflakes, pycodestyle at 110 characters, isort,
+    bugbear), finds nothing: `make test` runs it through this test."""
+    ruff = Path(sys.executable).with_name("ruff")
+    res = subprocess.run([str(ruff), "check", "--no-cache", "--output-format", "concise", str(ROOT)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_wire_never_reaches_up_into_the_runtime():
+    """link.wire (frames, codecs, buses) knows nothing of the runtime that uses it."""
+    graph = _imports(_modules())
+    for name, deps in graph.items():
+        if name == "link.wire" or name.startswith("link.wire."):
+            assert not {d for d in deps if d == "link.runtime" or d.startswith("link.runtime.")}, (name, deps)
+
+
+def test_every_exception_of_the_project_is_in_link_errors():
+    """One exception hierarchy (link/errors.py): no module of link defines its own."""
+    for name, f in _modules().items():
+        if not name.startswith("link") or name == "link.errors":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ClassDef):
+                bases = {ast.unparse(b) for b in node.bases}
+                assert not bases & {"Exception", "HmwError", "ValueError", "RuntimeError", "OSError"}, (
+                    name, node.name)
+
+
+def test_only_the_jit_module_imports_numba():
+    for name, f in _modules().items():
+        if name == "link.runtime.jit":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                    else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(m == "numba" or m.startswith("numba.") for m in mods), name
+
+
+def test_importing_the_packages_has_no_side_effect():
+    """Importing link, flightsw, plant_sim or tools neither imports numba nor points its cache
+    anywhere; the first compiled function does (link.runtime.jit)."""
+    code = ("import os, sys; import link, flightsw, plant_sim, tools; "
+            "print('numba' in sys.modules, 'NUMBA_CACHE_DIR' in os.environ)")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert out.stdout.split() == ["False", "False"], out.stdout + out.stderr
+
+
+def test_log_columns_come_only_from_schema_modules():
+    """A log's channels and column numbers (the flight log's L_*, the FSW log's F_*, the truth
+    log's TR_*) are imported from a schema module, never from the code that writes them."""
+    import re
+
+    column = re.compile(r"^(L|F|TR)_[A-Z0-9_]+$|^(LOG|FSW|TRUTH)_CHANNELS$|^N_(LOG|FSW|TRUTH)$")
+    for name, f in _modules().items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[-1] != "schema":
+                bad = [a.name for a in node.names if column.match(a.name)]
+                assert not bad, (name, node.module, bad)

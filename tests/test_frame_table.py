@@ -13,8 +13,10 @@ from hypothesis import strategies as st
 
 from link.wire.can_db import database
 from link.wire.codec import SATURATED_SHIFT, codec
+from link.runtime.frames import rx_batch, tx_table
+from link.wire import frame_table as ft
 from link.wire.frame_table import (G_CHECKSUM, G_LENGTH, G_UNKNOWN, R_BACKWARD, R_LOST, R_RECEIVED, R_REPEATS,
-                                   R_SAME0, R_SATCOUNT, R_SATMASK, RxBatch, TxTable)
+                                   R_SAME0, R_SATCOUNT, R_SATMASK)
 from link.wire.transport import RxTable
 
 NAMES = [m.name for m in sorted(database().messages, key=lambda m: m.frame_id)]
@@ -39,11 +41,13 @@ def ticks(draw):
 @given(ticks())
 def test_one_call_writes_the_bytes_of_the_per_frame_codecs_and_of_cantools(tick):
     mask, values, counters = tick
-    tx = TxTable(NAMES)
-    tx.counters[:] = counters
-    for i, v in enumerate(values):
-        tx.values[i, :len(v)] = v
+    tx, plain = tx_table(NAMES), ft.TxTable(NAMES)      # compiled, and the kernel as plain Python
+    for t in (tx, plain):
+        t.counters[:] = counters
+        for i, v in enumerate(values):
+            t.values[i, :len(v)] = v
     bad = tx.encode(mask)
+    assert plain.encode(mask) == bad and [bytes(m.data) for m in plain.msgs] == [bytes(m.data) for m in tx.msgs]
     for i, n in enumerate(NAMES):
         c = codec(n)
         if not mask >> i & 1:
@@ -65,9 +69,9 @@ def test_one_call_writes_the_bytes_of_the_per_frame_codecs_and_of_cantools(tick)
 @given(st.lists(st.tuples(st.sampled_from(NAMES + ["?"]), st.binary(min_size=0, max_size=8)), max_size=12))
 def test_the_batch_decodes_as_the_rx_table_does(frames):
     """Any bytes, valid or not, in any order: the same verdicts, counters and newest values
-    as RxTable frame by frame."""
-    valid = TxTable(NAMES)
-    batch, table = RxBatch(NAMES), RxTable(NAMES)
+    as RxTable frame by frame; the kernel as plain Python (link.wire alone) agrees too."""
+    valid = tx_table(NAMES)
+    batch, table, plain = rx_batch(NAMES), RxTable(NAMES), ft.RxBatch(NAMES)
     msgs = []
     for k, (name, payload) in enumerate(frames):
         if name == "?":
@@ -83,10 +87,13 @@ def test_the_batch_decodes_as_the_rx_table_does(frames):
     fresh_ref = 0
     for m in msgs:
         batch.take(m)
+        plain.take(m)
         f = table.feed(m)
         if f is not None:
             fresh_ref |= 1 << NAMES.index(f.codec.name)
-    assert batch.decode() == fresh_ref
+    assert batch.decode() == fresh_ref == plain.decode()
+    assert (batch.state == plain.state).all() and (batch.totals == plain.totals).all()
+    assert np.array_equal(batch.values, plain.values, equal_nan=True)
     assert batch.totals[G_UNKNOWN] == table.unknown
     assert batch.totals[G_LENGTH] == table.invalid["length"] and batch.totals[G_CHECKSUM] == table.invalid["checksum"]
     for i, n in enumerate(NAMES):
@@ -100,7 +107,7 @@ def test_the_batch_decodes_as_the_rx_table_does(frames):
 
 
 def test_repeats_of_the_first_signal_and_saturation_are_counted():
-    tx, rx = TxTable(["PLANT_AIR_DATA"]), RxBatch(["PLANT_AIR_DATA"])
+    tx, rx = tx_table(["PLANT_AIR_DATA"]), rx_batch(["PLANT_AIR_DATA"])
     for k in range(5):
         tx.values[0, :3] = (1.0, 2400.0, 1e5) if k < 4 else (70.0, 2400.0, 1e5)   # 70 deg: beyond the range
         assert tx.encode(1) == (0 if k < 4 else 1)
@@ -119,7 +126,7 @@ def test_repeats_of_the_first_signal_and_saturation_are_counted():
 
 def test_a_tick_of_frames_allocates_nothing():
     names = ["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK"]
-    tx, rx = TxTable(names), RxBatch(names)
+    tx, rx = tx_table(names), rx_batch(names)
 
     def tick(k):
         tx.values[0, 0], tx.values[1, 2], tx.values[3, 0] = 0.001 * k, k % 4096, k % 4096

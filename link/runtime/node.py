@@ -27,17 +27,27 @@ import time
 
 import numpy as np
 
+from link.errors import BusDown
 from link.runtime.events import EventLog
 from link.runtime.executive import Executive, RateGroup
 from link.runtime.faults import for_node
 from link.runtime.logstream import LogWriter, ring_capacity
+from link.runtime.peers import LockstepWatch, start_gate, write_node_outputs
 from link.runtime.ring import Ring, ring_name
-from link.runtime.rt import DEFAULT_SPIN_NS, apply_and_report, freeze_gc, process_start_monotonic
+from link.runtime.rt import (
+    DEFAULT_SPIN_NS,
+    apply_and_report,
+    become_background,
+    freeze_gc,
+    process_start_monotonic,
+)
 from link.runtime.settings import NodeSettings
 from link.wire import protocol as pr
-from link.wire.transport import BusDown, NodeBus, poll
+from link.wire.transport import NodeBus, poll
 
-STATS_WINDOW_S = 300.0     # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+STATS_WINDOW_S = (
+    300.0  # timing percentiles over the last 5 min of a longer flight (max and counts: all of it)
+)
 
 
 class Node:
@@ -63,7 +73,11 @@ class Node:
         self.log_counts = None
         self.events = EventLog()
         self._mode = pr.NODE_INIT
-        self.bus: NodeBus | None = NodeBus(bus, on_change=self._bus_change) if bus is not None else None
+        self.bus: NodeBus | None = (
+            NodeBus(bus, on_change=self._bus_change, helper_setup=become_background)
+            if bus is not None
+            else None
+        )
         self.stop_requested = False
         self.completed = False
         self.sched: dict = {}
@@ -73,11 +87,13 @@ class Node:
         self.exec = Executive(s.rate_hz, self.wire(), capacity=self.window, phase_ns=self.PHASE_NS,
                               spin_ns=self.SPIN_NS, catch_up=self.CATCH_UP)
         self.exec.on_slip = self._slipped
-        if group_columns is not None:        # (first column, group names): each group's compute per tick in the log
+        if group_columns is not None:  # (first column, group names): each group's compute per tick in the log
             first, names = group_columns
             self._group_columns = [(g, first + names.index(g.name)) for g in self.exec.groups]
             self.exec.on_tick_done = self._tick_accounted
-        self.exec.on_error = lambda g, exc: self.event("group-error", f"{g.name}: {type(exc).__name__}: {exc}")
+        self.exec.on_error = lambda g, exc: self.event(
+            "group-error", f"{g.name}: {type(exc).__name__}: {exc}"
+        )
         self.kill_tick: int | None = None
         self._slow_tick_spec = ""
         self._lapse_tick: int | None = None      # lockstep: the tick awaited when the other node went
@@ -85,7 +101,10 @@ class Node:
             if f.kind == "kill":
                 self.kill_tick, self._kill_spec = round(f.t_s * s.rate_hz), f.spec
             elif f.kind == "slow_tick":
-                self.exec.slow_tick_at, self.exec.slow_tick_ns = round(f.t_s * s.rate_hz), round(f.value * 1e9)
+                self.exec.slow_tick_at, self.exec.slow_tick_ns = (
+                    round(f.t_s * s.rate_hz),
+                    round(f.value * 1e9),
+                )
                 self._slow_tick_spec = f.spec
 
     # --- what a node provides -------------------------------------------------------------
@@ -167,7 +186,7 @@ class Node:
         """Lockstep: take frames until ``ready()``; True then. False when stopped, or when
         the other node (or the bus) is gone (``on_lapse``). ``on_idle()`` runs when no frame
         came for 50 ms; returning True skips the watchdog (a node still waiting to start)."""
-        watch = pr.LockstepWatch(self.bus)
+        watch = LockstepWatch(self.bus)
         while not self.stop_requested:
             msg = watch.recv(0.05)
             if msg is None:
@@ -215,18 +234,26 @@ class Node:
         t_loop = None
         try:
             if self.bus is None:
-                self.bus = NodeBus.open(s.can_interface, s.can_channel, s.hub_port, on_change=self._bus_change,
-                                       require_log=s.bus_log_required)
+                self.bus = NodeBus.open(
+                    s.can_interface,
+                    s.can_channel,
+                    s.hub_port,
+                    on_change=self._bus_change,
+                    require_log=s.bus_log_required,
+                    helper_setup=become_background,
+                )
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
             self.log_writer = LogWriter(s.out, self.name, ring_name(s.out, self.name))
             self.mode = pr.NODE_STANDBY
-            epoch = pr.start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
+            epoch = start_gate(s.ready_file, s.start_file, lambda: self.stop_requested)
             freeze_gc()
             if epoch is None:
                 self.event("stopped", "stopped before the start")
             else:
-                t_loop = time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9   # the loop starts at the epoch
+                t_loop = (
+                    time.monotonic() + max(0, epoch - time.monotonic_ns()) * 1e-9
+                )  # the loop starts at the epoch
                 self.fly(epoch)
         except BusDown as exc:
             self.event("bus-lost", str(exc))
@@ -279,7 +306,7 @@ class Node:
                    **self.exec.stats(), "events": self.events.kept(), "event_counts": self.events.report(),
                    "log": self.log_counts, "bus": self.bus.counts() if self.bus is not None else None,
                    **self.report()}
-        pr.write_node_outputs(self.s.out, self.name, summary, self.s)
+        write_node_outputs(self.s.out, self.name, summary, self.s)
 
 
 def main(node: Node) -> int:

@@ -21,15 +21,19 @@ functions do every frame of a tick at once:
   masks and counts, the newest values of each frame, and returns the mask of the frames
   that got a new valid copy. Counters: ``rx``, ``unknown``, ``invalid`` by reason.
 
-Nothing here allocates per call; nothing imports ``link.runtime``.
+Nothing here allocates per call. The two kernels, ``encode_frames`` and ``decode_batch``,
+are plain Python here (link.wire compiles nothing and knows nothing of the runtime); the
+tables call the kernels they were built with: ``link.runtime.frames`` builds them with the
+kernels compiled (numba, through link.runtime.jit), which is how the nodes and the bench
+use them; built with the defaults they run as Python (same results, for reading and for
+a reference).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-from link.wire.codec import BAD_CHECKSUM, BAD_LENGTH, OUT_OF_RANGE, SATURATED_SHIFT, codec
+from link.wire.codec import codec
 
 # ispec columns (per signal)
 I_START, I_BITS, I_SIGNED, I_LO, I_HI, I_CHECKED, I_SATURATES = range(7)
@@ -60,7 +64,6 @@ def _spec(names):
     return codecs, meta, ispec, fspec
 
 
-@njit(cache=True)
 def encode_frames(meta, ispec, fspec, mask, values, counters, datas):
     """Encode the frames of ``mask`` (bit i: frame i) into ``datas[i]`` (bytearrays of the
     frames' lengths); their counters advance. Returns the mask of frames with a value
@@ -101,44 +104,17 @@ def encode_frames(meta, ispec, fspec, mask, values, counters, datas):
     return bad
 
 
-@njit(cache=True)
-def decode_one(meta, ispec, fspec, i, data, n, out):
-    """Frame i's bytes (``n`` of them) into ``out``: counter | saturated mask << 4, or
-    BAD_LENGTH, BAD_CHECKSUM, OUT_OF_RANGE (``FrameCodec.decode``'s results)."""
-    if n != meta[i, M_LEN]:
-        return BAD_LENGTH
-    s = meta[i, M_IDSUM] + 1
-    raw = 0
-    for b in range(n):
-        s += data[b]
-        if b < n - 1:                    # the last byte is the checksum's
-            raw |= np.int64(data[b]) << (8 * b)
-    if s & 255:
-        return BAD_CHECKSUM
-    ok = True
-    sat = 0
-    for j in range(meta[i, M_NSIG]):
-        bits = ispec[i, j, I_BITS]
-        m = (1 << bits) - 1
-        r = (raw >> ispec[i, j, I_START]) & m
-        if ispec[i, j, I_SIGNED] and r > (m >> 1):
-            r -= m + 1
-        out[j] = r * fspec[i, j, 0] + fspec[i, j, 1]
-        lo, hi = ispec[i, j, I_LO], ispec[i, j, I_HI]
-        if ispec[i, j, I_CHECKED] and (r < lo or r > hi):
-            ok = False
-        if ispec[i, j, I_SATURATES] and (r == lo or r == hi):
-            sat |= 1 << j
-    if not ok:
-        return OUT_OF_RANGE
-    return ((raw >> meta[i, M_COUNTER]) & 15) | (sat << SATURATED_SHIFT)
-
-
-@njit(cache=True)
-def decode_frames(meta, ispec, fspec, ids, lens, raw, m, values, scratch, state, totals):
-    """Rows 0..m-1 of (``ids``, ``lens``, ``raw``), in arrival order: each validated,
-    counter-checked and, if new, stored as its frame's newest ``values``. Returns the mask
-    of frames with a new valid copy."""
+def decode_batch(ctx):
+    """Rows 0..n-1 of a batch's record (``RxBatch.ctx``), in arrival order: each validated
+    (length, checksum, range: ``FrameCodec.decode``'s verdicts), counter-checked and, if new,
+    stored as its frame's newest ``values``. Returns the mask of frames with a new valid
+    copy. One argument: numba's dispatch cost from Python grows with each array passed."""
+    b = ctx[0]
+    m = b["n"]
+    b["n"] = 0
+    meta, ispec, fspec = b["meta"], b["ispec"], b["fspec"]
+    ids, lens, raw = b["ids"], b["lens"], b["raw"]
+    values, out, state, totals = b["values"], b["scratch"], b["state"], b["totals"]
     fresh = 0
     for k in range(m):
         totals[G_RX] += 1
@@ -150,11 +126,37 @@ def decode_frames(meta, ispec, fspec, ids, lens, raw, m, values, scratch, state,
         if i < 0:
             totals[G_UNKNOWN] += 1
             continue
-        c = decode_one(meta, ispec, fspec, i, raw[k], lens[k], scratch)
-        if c < 0:
-            totals[G_LENGTH if c == BAD_LENGTH else (G_CHECKSUM if c == BAD_CHECKSUM else G_RANGE)] += 1
+        n = lens[k]
+        if n != meta[i, M_LEN]:
+            totals[G_LENGTH] += 1
             continue
-        counter = c & 15
+        data = raw[k]
+        s = meta[i, M_IDSUM] + 1
+        word = 0
+        for j in range(n):
+            s += data[j]
+            if j < n - 1:  # the last byte is the checksum's
+                word |= np.int64(data[j]) << (8 * j)
+        if s & 255:
+            totals[G_CHECKSUM] += 1
+            continue
+        ok = True
+        sat = 0
+        for j in range(meta[i, M_NSIG]):
+            mask = (1 << ispec[i, j, I_BITS]) - 1
+            r = (word >> ispec[i, j, I_START]) & mask
+            if ispec[i, j, I_SIGNED] and r > (mask >> 1):
+                r -= mask + 1
+            out[j] = r * fspec[i, j, 0] + fspec[i, j, 1]
+            lo, hi = ispec[i, j, I_LO], ispec[i, j, I_HI]
+            if ispec[i, j, I_CHECKED] and (r < lo or r > hi):
+                ok = False
+            if ispec[i, j, I_SATURATES] and (r == lo or r == hi):
+                sat |= 1 << j
+        if not ok:
+            totals[G_RANGE] += 1
+            continue
+        counter = (word >> meta[i, M_COUNTER]) & 15
         last = state[i, R_LAST]
         state[i, R_LAST] = counter
         if last >= 0:
@@ -166,33 +168,21 @@ def decode_frames(meta, ispec, fspec, ids, lens, raw, m, values, scratch, state,
                 state[i, R_BACKWARD] += 1
             else:
                 state[i, R_LOST] += step - 1
-        sat = c >> SATURATED_SHIFT
         state[i, R_SATMASK] = sat
         if sat:
             totals[G_SATURATED] += 1
             for j in range(meta[i, M_NSIG]):
                 if (sat >> j) & 1:
                     state[i, R_SATCOUNT + j] += 1
-        if state[i, R_RECEIVED] > 0 and scratch[0] == values[i, 0]:
+        if state[i, R_RECEIVED] > 0 and out[0] == values[i, 0]:
             state[i, R_SAME0] += 1
         else:
             state[i, R_SAME0] = 0
         for j in range(meta[i, M_NSIG]):
-            values[i, j] = scratch[j]
+            values[i, j] = out[j]
         state[i, R_RECEIVED] += 1
         fresh |= 1 << i
     return fresh
-
-
-@njit(cache=True)
-def decode_batch(ctx):
-    """``decode_frames`` on a batch's one record (one argument: numba's dispatch cost from
-    Python grows with each array passed)."""
-    b = ctx[0]
-    m = b["n"]
-    b["n"] = 0
-    return decode_frames(b["meta"], b["ispec"], b["fspec"], b["ids"], b["lens"], b["raw"], m, b["values"],
-                         b["scratch"], b["state"], b["totals"])
 
 
 class _Table:
@@ -209,23 +199,25 @@ class _Table:
 class TxTable(_Table):
     """The frames a node sends: see the module docstring."""
 
-    def __init__(self, names):
+    def __init__(self, names, encode=encode_frames):
         super().__init__(names)
+        self._encode = encode
         self.msgs = [c.new_message() for c in self.codecs]
         self.datas = tuple(m.data for m in self.msgs)
         self.counters = np.zeros(len(self.names), np.int64)
         self.all = (1 << len(self.names)) - 1
 
     def encode(self, mask: int) -> int:
-        return encode_frames(self.meta, self.ispec, self.fspec, mask, self.values, self.counters, self.datas)
+        return self._encode(self.meta, self.ispec, self.fspec, mask, self.values, self.counters, self.datas)
 
 
 class RxBatch(_Table):
     """The frames a node receives, decoded a tick at a time: see the module docstring.
     Its arrays are views of one record (``ctx``), the compiled call's only argument."""
 
-    def __init__(self, names, capacity: int = 64):
+    def __init__(self, names, capacity: int = 64, decode=decode_batch):
         super().__init__(names)
+        self._decode = decode
         n, width = len(self.names), self.ispec.shape[1]
         self.capacity = capacity
         self.ctx = np.zeros(1, np.dtype([
@@ -265,13 +257,4 @@ class RxBatch(_Table):
         if self.n == 0:
             return 0
         self._n[0], self.n = self.n, 0
-        return decode_batch(self.ctx)
-
-
-def warm_up() -> None:
-    """Compile (or load) the table's functions before a loop calls them."""
-    tx = TxTable(["SIM_TICK"])
-    tx.encode(tx.all)
-    rx = RxBatch(["SIM_TICK"], capacity=1)
-    rx.take(tx.msgs[0])
-    rx.decode()
+        return self._decode(self.ctx)
