@@ -44,7 +44,7 @@ from link.wire.transport import RxTable, TxFrame, poll
 
 RAD = math.pi / 180.0
 LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}
-MAX_DT_PERIODS = 4          # a longer gap between samples is flown as this many periods (counted)
+MAX_DT_PERIODS = 4  # a longer gap between samples is flown as this many periods (counted)
 
 
 class FswNode(rn.Node):
@@ -52,8 +52,12 @@ class FswNode(rn.Node):
 
     def __init__(self, s: FswSettings, bus=None):
         _, case = resolve_case(s.scenario, s.case)
-        overrides = {"MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s), "CTL_MODE": LAW_MODES[s.law],
-                     **(s.dispersion or {}).get("params", {}), **(s.params or {})}
+        overrides = {
+            "MRPH_TS": (s.dispersion or {}).get("ts_s", case.ts_s),
+            "CTL_MODE": LAW_MODES[s.law],
+            **(s.dispersion or {}).get("params", {}),
+            **(s.params or {}),
+        }
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)
@@ -78,18 +82,18 @@ class FswNode(rn.Node):
             group_columns=(sc.F_GROUP_COMPUTE, sc.FSW_GROUPS),
         )
         self.s2a_ns = np.zeros(self.window, dtype=np.int64)
-        self.s2a_ns.fill(0)            # pages touched now, not as the flight goes
+        self.s2a_ns.fill(0)  # pages touched now, not as the flight goes
         self.n_s2a = self.faults = self.epoch_ns = 0
-        self.sensor_tick = -1          # unwrapped tick of the newest inertial sample
-        self.t_sensor_ns = 0           # when it arrived
-        self.law_tick = -1             # the sample tick the law last flew on
-        self.sensor_waits = 0          # realtime: ticks that waited for their sample
-        self.sensor_misses = 0         # realtime: ticks that ran on an older sample
-        self.law_held_ticks = self.dt_clamped = 0   # ticks with no new sample (command held); gaps clamped
+        self.sensor_tick = -1  # unwrapped tick of the newest inertial sample
+        self.t_sensor_ns = 0  # when it arrived
+        self.law_tick = -1  # the sample tick the law last flew on
+        self.sensor_waits = 0  # realtime: ticks that waited for their sample
+        self.sensor_misses = 0  # realtime: ticks that ran on an older sample
+        self.law_held_ticks = self.dt_clamped = 0  # ticks with no new sample (command held); gaps clamped
         self.chi_cmd, self.inputs_ready, self._law_fault = 0.0, False, FAULT_NONE
-        self.law_fault_ticks = 0        # ticks whose command came from a law guard
+        self.law_fault_ticks = 0  # ticks whose command came from a law guard
         self.monitor = Monitor(self)
-        self._sim_fresh = lambda: self._sim.fresh    # the lockstep wait's condition and idle hook, built once
+        self._sim_fresh = lambda: self._sim.fresh  # the lockstep wait's condition and idle hook, built once
         self._standby_hook, self._next_beat = self._standby, 0.0
         self.ctl.inputs[0]["dt"] = self.period_s
         self.ctl.state[0]["last_good_delta"] = 0.0
@@ -97,11 +101,14 @@ class FswNode(rn.Node):
     def wire(self) -> list[RateGroup]:
         div = lambda frame_s: max(1, round(frame_s * self.s.rate_hz))  # noqa: E731
         tm = [RateGroup("telemetry", 1, self.telemetry.service)] if self.telemetry is not None else []
-        return [RateGroup("control", 1, self.control),
-                RateGroup("morph", div(self.tx_morph.codec.cycle_time_s), self.morph),
-                RateGroup("status", div(self.tx_status.codec.cycle_time_s), self.status),
-                RateGroup("output", 1, self.output), *tm,
-                RateGroup("health", div(1.0), lambda k: self.monitor.health(k))]
+        return [
+            RateGroup("control", 1, self.control),
+            RateGroup("morph", div(self.tx_morph.codec.cycle_time_s), self.morph),
+            RateGroup("status", div(self.tx_status.codec.cycle_time_s), self.status),
+            RateGroup("output", 1, self.output),
+            *tm,
+            RateGroup("health", div(1.0), lambda k: self.monitor.health(k)),
+        ]
 
     # --- frames in ----------------------------------------------------------------------------
     def take(self, msg) -> None:
@@ -126,9 +133,9 @@ class FswNode(rn.Node):
             return None
         self._sim.fresh = False
         if self.mode == pr.NODE_STANDBY:
-            self.mode = pr.NODE_RUN          # the first tick; later ones leave the mode to the watchdog
+            self.mode = pr.NODE_RUN  # the first tick; later ones leave the mode to the watchdog
         k = self.exec.ticks
-        self.bus.mark()                      # this tick's frames are the burst to resend
+        self.bus.mark()  # this tick's frames are the burst to resend
         return k + ((int(self._sim.values[SIM_TICK.tick]) - k) % pr.TICK_MOD)
 
     def _standby(self) -> bool:
@@ -141,7 +148,7 @@ class FswNode(rn.Node):
             self._next_beat = now + 0.1
         return True
 
-    def on_lapse(self, lapse) -> None:       # the plant (or the bus) is gone: fail safe and stop
+    def on_lapse(self, lapse) -> None:  # the plant (or the bus) is gone: fail safe and stop
         self.event(*lapse)
         self.mode = pr.NODE_FAILSAFE
         self.event("failsafe", f"lockstep: {lapse[0]}")
@@ -170,11 +177,11 @@ class FswNode(rn.Node):
             self._wait_sample(k)
         if not self.inputs_ready:
             if not (self.air.received and self.imu.received and self.act.received):
-                return                       # no command before every input has been heard
+                return  # no command before every input has been heard
             self.inputs_ready = True
         self.check_injected(k)
         trim = self.monitor.watchdog(k)
-        if trim is not None:                 # FAILSAFE: the command is the trim of the flight condition
+        if trim is not None:  # FAILSAFE: the command is the trim of the flight condition
             self.law_tick = -1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * self.period_s, self.command(trim, k)
             row[sc.F_ALPHA] = self.air.values[AIR.alpha] * RAD
@@ -182,7 +189,7 @@ class FswNode(rn.Node):
             row[sc.F_ALPHA_REF] = alpha_reference(k * self.period_s)[0]
             return
         gap = self.sensor_tick - self.law_tick if self.law_tick >= 0 else 1
-        if gap <= 0:                         # no new sample: the command it gave stands
+        if gap <= 0:  # no new sample: the command it gave stands
             self.law_held_ticks += 1
             row[sc.F_TICK], row[sc.F_T], row[sc.F_STICK] = k, k * self.period_s, self.sensor_tick
             row[sc.F_DELTA_CMD], row[sc.F_DT] = self.tx_elev.values[ELEV.delta_cmd] * RAD, 0.0
@@ -199,12 +206,22 @@ class FswNode(rn.Node):
         air, imu, act = self.air.values, self.imu.values, self.act.values
         alpha, omega = air[AIR.alpha] * RAD, imu[IMU.omega_z] * RAD
         dt = gap * self.period_s
-        self.ctl.step_on(alpha, air[AIR.airspeed], omega, imu[IMU.theta] * RAD, act[ACT.delta] * RAD,
-                         act[ACT.chi_left], act[ACT.chi_right], a_c, a_c_dot, dt)
+        self.ctl.step_on(
+            alpha,
+            air[AIR.airspeed],
+            omega,
+            imu[IMU.theta] * RAD,
+            act[ACT.delta] * RAD,
+            act[ACT.chi_left],
+            act[ACT.chi_right],
+            a_c,
+            a_c_dot,
+            dt,
+        )
         out = self.ctl.outputs[0]
         fault = out["fault"]
         d = self.command(out["delta_cmd"], k if self.s.mode == "lockstep" else self.law_tick)
-        if fault != self._law_fault:                 # an event on each change, not each tick
+        if fault != self._law_fault:  # an event on each change, not each tick
             self._law_fault = fault
             self.faults |= (1 << int(fault)) if fault != FAULT_NONE else 0
             self.event(
@@ -242,7 +259,7 @@ class FswNode(rn.Node):
         return d
 
     def morph(self, k: int) -> None:
-        if self.mode == pr.NODE_FAILSAFE:       # wings held where they are
+        if self.mode == pr.NODE_FAILSAFE:  # wings held where they are
             chi = self.act.values[ACT.chi_left], self.act.values[ACT.chi_right]
         else:
             self.chi_cmd = morph_command(
@@ -256,7 +273,11 @@ class FswNode(rn.Node):
 
     def status(self, k: int) -> None:
         v = self.tx_status.values
-        v[STATUS.mode], v[STATUS.faults], v[STATUS.uptime] = self.mode, self.faults & 0xFFFF, k * self.period_s
+        v[STATUS.mode], v[STATUS.faults], v[STATUS.uptime] = (
+            self.mode,
+            self.faults & 0xFFFF,
+            k * self.period_s,
+        )
         self.tx_status.send(self.bus)
 
     def output(self, k: int) -> None:
@@ -265,9 +286,9 @@ class FswNode(rn.Node):
         self.tx_elev.send(self.bus)
         now = time.monotonic_ns()
         if self.sensor_tick >= 0:
-            if self.s.mode == "realtime":   # from the sample instant on the shared clock
+            if self.s.mode == "realtime":  # from the sample instant on the shared clock
                 s2a = now - (self.epoch_ns + self.sensor_tick * self.period_ns)
-            else:                           # lockstep: from the sample's arrival
+            else:  # lockstep: from the sample's arrival
                 s2a = now - self.t_sensor_ns
             self.s2a_ns[self.n_s2a % self.s2a_ns.size] = s2a
             self.n_s2a += 1
@@ -288,16 +309,16 @@ class FswNode(rn.Node):
         self.ring.publish(k + 1)
 
     def set_param(self, name: str, value: float) -> None:
-        self.ctl.set_param(name, value)      # ParameterError if refused; effective at the next tick
+        self.ctl.set_param(name, value)  # ParameterError if refused; effective at the next tick
 
     # --- the run (link.runtime.node's hooks) --------------------------------------------------------
 
     def start_helpers(self, cpus) -> None:
         if self.telemetry is not None:
-            self.telemetry.start(cpus)      # its start-up overlaps the warm-up
+            self.telemetry.start(cpus)  # its start-up overlaps the warm-up
 
     def bus_opened(self) -> None:
-        if self.telemetry is not None:      # up before the first tick: every tick is sent and logged
+        if self.telemetry is not None:  # up before the first tick: every tick is sent and logged
             t1 = time.monotonic()
             self.telemetry.wait_ready(60.0)
             self.startup["telemetry_wait"] = round(time.monotonic() - t1, 3)
@@ -310,11 +331,11 @@ class FswNode(rn.Node):
         warm_up_loop(self.ctl, self.vehicle.velocity0_m_s, self.period_s)
 
     def fly(self, epoch_ns: int) -> None:
-        n = self.n_ticks + 1                 # ticks 0..N: the plant's last sample included
+        n = self.n_ticks + 1  # ticks 0..N: the plant's last sample included
         if self.s.mode == "lockstep":
             self.completed = self.exec.run_lockstep(self.next_lockstep_tick, n)
             return
-        if self.s.start_file is None:        # standalone: align on the first inertial sample
+        if self.s.start_file is None:  # standalone: align on the first inertial sample
             while self.sensor_tick < 0 and not self.stop_requested:
                 msg = poll(self.bus, 0.1)
                 if msg is not None:

@@ -24,12 +24,21 @@ from link.model.vehicle import VEHICLE_DTYPE, VehicleData, vehicle_record
 
 # Every record of the law in one: the compiled step takes it as its only argument, which
 # halves numba's dispatch cost per call from Python against five separate arrays.
-CONTEXT_DTYPE = np.dtype([("p", LAW_PARAMS_DTYPE), ("veh", VEHICLE_DTYPE), ("state", LAW_STATE_DTYPE),
-                          ("inputs", LAW_INPUTS_DTYPE), ("outputs", LAW_OUTPUTS_DTYPE)])
+CONTEXT_DTYPE = np.dtype(
+    [
+        ("p", LAW_PARAMS_DTYPE),
+        ("veh", VEHICLE_DTYPE),
+        ("state", LAW_STATE_DTYPE),
+        ("inputs", LAW_INPUTS_DTYPE),
+        ("outputs", LAW_OUTPUTS_DTYPE),
+    ]
+)
 
 
 (_I_ALPHA, _I_V, _I_OMEGA, _I_THETA, _I_DELTA, _I_CHI1, _I_CHI2, _I_ALPHA_C, _I_ALPHA_C_DOT, _I_DT) = (
-    INPUT_INDEX[n] for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt"))
+    INPUT_INDEX[n]
+    for n in ("alpha", "v", "omega", "theta", "delta", "chi1", "chi2", "alpha_c", "alpha_c_dot", "dt")
+)
 
 
 class AttitudeController:
@@ -40,7 +49,7 @@ class AttitudeController:
         self._ctx = np.zeros(1, dtype=CONTEXT_DTYPE)
         # Views of the context's records (one element each).
         self._veh = self._ctx["veh"]
-        self._veh[0] = vehicle_record(vehicle)[0]    # nominal onboard model data
+        self._veh[0] = vehicle_record(vehicle)[0]  # nominal onboard model data
         self._p = self._ctx["p"]
         self.state = self._ctx["state"]
         self.inputs = self._ctx["inputs"]
@@ -67,7 +76,13 @@ class AttitudeController:
         """Write the inputs (``flightsw.laws``' fields and units), then ``step``."""
         x = self.input_vector
         x[_I_ALPHA], x[_I_V], x[_I_OMEGA], x[_I_THETA], x[_I_DELTA] = alpha, v, omega, theta, delta
-        x[_I_CHI1], x[_I_CHI2], x[_I_ALPHA_C], x[_I_ALPHA_C_DOT], x[_I_DT] = chi1, chi2, alpha_c, alpha_c_dot, dt
+        x[_I_CHI1], x[_I_CHI2], x[_I_ALPHA_C], x[_I_ALPHA_C_DOT], x[_I_DT] = (
+            chi1,
+            chi2,
+            alpha_c,
+            alpha_c_dot,
+            dt,
+        )
         control_step_context(self._ctx)
 
 

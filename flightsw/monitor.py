@@ -29,40 +29,42 @@ from link.wire.signals import PLANT_AIR_DATA as AIR
 from link.wire.signals import PLANT_INERTIAL as IMU
 
 RAD = math.pi / 180.0
-HEALTH_STALE_S = 0.05      # an input older than this is reported unhealthy by the health group
-TWO_SENDERS_PER_S = 10     # backward counter steps per second that mean two senders on one id
+HEALTH_STALE_S = 0.05  # an input older than this is reported unhealthy by the health group
+TWO_SENDERS_PER_S = 10  # backward counter steps per second that mean two senders on one id
 
 
 class Monitor:
     def __init__(self, node):
         self.node = node
         s = node.s
-        self._stale_limits = [(f, s.stale_periods * max(1, round(f.codec.cycle_time_s * s.rate_hz)))
-                              for f in (node.air, node.imu, node.act)]
+        self._stale_limits = [
+            (f, s.stale_periods * max(1, round(f.codec.cycle_time_s * s.rate_hz)))
+            for f in (node.air, node.imu, node.act)
+        ]
         self._failsafe_ticks = max(1, round(s.failsafe_s * s.rate_hz))
         self._stale_since = 0
         self._fresh_ticks = 0
         self._alpha_last = math.nan
         self._alpha_repeats = 0
-        self.alpha_stuck = False         # latched for the flight
-        self.latched = ""                # why FAILSAFE is latched for the flight ("" while not)
+        self.alpha_stuck = False  # latched for the flight
+        self.latched = ""  # why FAILSAFE is latched for the flight ("" while not)
         # the actuator monitor: the flight law's servo model against the measured deflection
         self._act_limit = s.actuator_residual_deg * RAD if int(node.params["CTL_MODE"]) == 1 else 0.0
-        self._act_seen = 0               # actuator frames already compared
-        self._model_last = math.nan      # the model's deflection at the last one, and its tick
+        self._act_seen = 0  # actuator frames already compared
+        self._model_last = math.nan  # the model's deflection at the last one, and its tick
         self._model_tick = 0
-        self._act_over = 0               # in a row beyond the limit
-        self.elevator_failed = False     # latched for the flight
-        self.residual_max_rad = 0.0      # the largest |measured - model| compared (fsw.json)
-        self.residual_over = 0           # comparisons beyond the limit (fsw.json)
+        self._act_over = 0  # in a row beyond the limit
+        self.elevator_failed = False  # latched for the flight
+        self.residual_max_rad = 0.0  # the largest |measured - model| compared (fsw.json)
+        self.residual_over = 0  # comparisons beyond the limit (fsw.json)
         self._backward_seen: dict[str, int] = {}
         self._two_senders: set[str] = set()
         self._health_from = 0
         self.health_bits = 0
         self.rejected = 0
-        self.reasons = [0] * len(sc.RX_REASONS)    # frames refused, by reason (health group, 1 Hz)
-        self.loop_load = 0.0             # mean tick compute over the last second / period
-        self.worst_cycle_us = 0.0        # worst tick compute over the last second
+        self.reasons = [0] * len(sc.RX_REASONS)  # frames refused, by reason (health group, 1 Hz)
+        self.loop_load = 0.0  # mean tick compute over the last second / period
+        self.worst_cycle_us = 0.0  # worst tick compute over the last second
 
     # --- per frame --------------------------------------------------------------------------
     def saturated(self, f) -> None:
@@ -90,8 +92,10 @@ class Monitor:
             if not self.alpha_stuck and 0 < n <= self._alpha_repeats + 1:
                 self.alpha_stuck = True
                 self.latched = self.latched or "alpha sensor stuck (latched)"
-                self.node.event("sensor-stuck", f"alpha {alpha_deg:.3f} deg in {self._alpha_repeats + 1} "
-                                                f"air-data frames in a row")
+                self.node.event(
+                    "sensor-stuck",
+                    f"alpha {alpha_deg:.3f} deg in {self._alpha_repeats + 1} air-data frames in a row",
+                )
         else:
             self._alpha_repeats = 0
         self._alpha_last = alpha_deg
@@ -107,8 +111,11 @@ class Monitor:
             return delta_model_rad
         self._act_seen = act.received
         k, s = self.node.exec.tick, self.node.s
-        rate = abs(delta_model_rad - self._model_last) / ((k - self._model_tick) * self.node.period_s) \
-            if k > self._model_tick and self._model_last == self._model_last else 0.0
+        rate = (
+            abs(delta_model_rad - self._model_last) / ((k - self._model_tick) * self.node.period_s)
+            if k > self._model_tick and self._model_last == self._model_last
+            else 0.0
+        )
         self._model_last, self._model_tick = delta_model_rad, k
         r = abs(act.values[ACT.delta] * RAD - delta_model_rad)
         if r > self.residual_max_rad:
@@ -133,9 +140,15 @@ class Monitor:
     def actuator_report(self) -> dict:
         """fsw.json's ``actuator_monitor``."""
         s = self.node.s
-        return {"on": self._act_limit > 0.0, "limit_deg": s.actuator_residual_deg, "lag_s": s.actuator_lag_s,
-                "samples": s.actuator_samples, "residual_max_deg": round(self.residual_max_rad / RAD, 4),
-                "frames_beyond": self.residual_over, "tripped": self.elevator_failed}
+        return {
+            "on": self._act_limit > 0.0,
+            "limit_deg": s.actuator_residual_deg,
+            "lag_s": s.actuator_lag_s,
+            "samples": s.actuator_samples,
+            "residual_max_deg": round(self.residual_max_rad / RAD, 4),
+            "frames_beyond": self.residual_over,
+            "tripped": self.elevator_failed,
+        }
 
     def watchdog(self, k: int) -> float | None:
         """The mode logic of the module docstring; while in FAILSAFE, the elevator command
@@ -143,13 +156,13 @@ class Monitor:
         one owner, clamps, sends and logs it); None otherwise."""
         node = self.node
         any_stale = False
-        for f, limit in self._stale_limits:          # no list per tick: names only when stale
+        for f, limit in self._stale_limits:  # no list per tick: names only when stale
             if k - f.rx_tick > limit:
                 any_stale = True
         stale = (
             [f.codec.name for f, limit in self._stale_limits if k - f.rx_tick > limit] if any_stale else ()
         )
-        if self.latched:                             # no alpha to fly on, no elevator to trust: latched
+        if self.latched:  # no alpha to fly on, no elevator to trust: latched
             if node.mode != pr.NODE_FAILSAFE:
                 node.mode = pr.NODE_FAILSAFE
                 node.event("failsafe", self.latched)
@@ -161,8 +174,10 @@ class Monitor:
                 node.event("stale-input", ", ".join(stale))
             elif node.mode == pr.NODE_DEGRADED and k - self._stale_since >= self._failsafe_ticks:
                 node.mode = pr.NODE_FAILSAFE
-                node.event("failsafe", f"{', '.join(stale)} stale for "
-                                       f"{(k - self._stale_since) * node.period_s * 1e3:.0f} ms")
+                node.event(
+                    "failsafe",
+                    f"{', '.join(stale)} stale for {(k - self._stale_since) * node.period_s * 1e3:.0f} ms",
+                )
         else:
             self._fresh_ticks += 1
             if node.mode == pr.NODE_DEGRADED:
@@ -175,8 +190,15 @@ class Monitor:
         if node.mode != pr.NODE_FAILSAFE:
             return None
         air, imu, act = node.air.values, node.imu.values, node.act.values
-        return onboard_trim(node.ctl._veh[0], air[AIR.airspeed], air[AIR.alpha] * RAD, imu[IMU.theta] * RAD,
-                            act[ACT.chi_left], act[ACT.chi_right], act[ACT.delta] * RAD)
+        return onboard_trim(
+            node.ctl._veh[0],
+            air[AIR.airspeed],
+            air[AIR.alpha] * RAD,
+            imu[IMU.theta] * RAD,
+            act[ACT.chi_left],
+            act[ACT.chi_right],
+            act[ACT.delta] * RAD,
+        )
 
     # --- 1 Hz --------------------------------------------------------------------------------
     def health(self, k: int) -> None:
@@ -185,7 +207,7 @@ class Monitor:
         x = self.node.exec
         n = x.ticks
         lo = max(self._health_from, n - x.capacity)
-        if n > lo:                              # the ticks since the last call, around the wrap
+        if n > lo:  # the ticks since the last call, around the wrap
             c = x.compute_ns
             a, b = lo % c.size, (n - 1) % c.size + 1
             parts = (c[a:b],) if a < b else (c[a:], c[:b])
@@ -207,7 +229,12 @@ class Monitor:
         row[sc.F_RX], row[sc.F_REJECTED], row[sc.F_HEALTH] = node.rx.rx, self.rejected, self.health_bits
         row[sc.F_WORST], row[sc.F_LOAD] = self.worst_cycle_us, self.loop_load
         r = self.reasons  # element by element: a slice from a list builds an array
-        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = r[0], r[1], r[2], r[3]
+        row[sc.F_RX_CHECKSUM], row[sc.F_RX_LENGTH], row[sc.F_RX_RANGE], row[sc.F_RX_LOST] = (
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+        )
         row[sc.F_RX_REPEATS], row[sc.F_RX_UNKNOWN], row[sc.F_RX_BACKWARD] = r[4], r[5], r[6]
         row[sc.F_RX_STALE] = node.sensor_misses
 
@@ -224,7 +251,7 @@ class Monitor:
         node, now = self.node, time.monotonic()
         ok = lambda f: f.received and now - f.t_rx < HEALTH_STALE_S  # noqa: E731
         bits = 0
-        if ok(node.imu) and not node.imu.saturated_mask:        # a clipped reading is not a healthy one
+        if ok(node.imu) and not node.imu.saturated_mask:  # a clipped reading is not a healthy one
             bits |= sc.SENSOR_3D_GYRO
         if ok(node.air) and not self.alpha_stuck and not node.air.saturated_mask:
             bits |= sc.SENSOR_DIFFERENTIAL_PRESSURE

@@ -61,7 +61,7 @@ DEG = 180.0 / math.pi
 
 class PlantNode(rn.Node):
     name = "plant"
-    SPIN_NS = 100_000          # realtime: spin the last 100 us before a tick (the FSW spins 300)
+    SPIN_NS = 100_000  # realtime: spin the last 100 us before a tick (the FSW spins 300)
     CATCH_UP = True
 
     def __init__(self, s: PlantSettings, bus=None):
@@ -94,18 +94,21 @@ class PlantNode(rn.Node):
             self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
         )
         self._status_div = max(1, round(self.tx["PLANT_STATUS"].codec.cycle_time_s * s.rate_hz))
-        self.tick = 0              # the tick being flown; periods flown when the flight ends
+        self.tick = 0  # the tick being flown; periods flown when the flight ends
         super().__init__(s, sc.TRUTH_CHANNELS, bus=bus)
         self.truth = self.ring.rows
         self.faults = PlantFaults(self, s.inject, s.seed)
-        self.gate = CommandGate(s.rate_hz, s.command_max_age_periods, self.window)   # realtime
+        self.gate = CommandGate(s.rate_hz, s.command_max_age_periods, self.window)  # realtime
         self._burst = None
         self._want = 0
-        self._command_ready = lambda: self._elev_for(self._want)   # the lockstep wait's condition, built once
+        self._command_ready = lambda: self._elev_for(self._want)  # the lockstep wait's condition, built once
 
     def wire(self) -> list[RateGroup]:
-        groups = [RateGroup("faults", 1, self.inject), RateGroup("sensors", 1, self.sense),
-                  RateGroup("dynamics", 1, self.dynamics)]
+        groups = [
+            RateGroup("faults", 1, self.inject),
+            RateGroup("sensors", 1, self.sense),
+            RateGroup("dynamics", 1, self.dynamics),
+        ]
         if self.s.mode == "realtime":
             groups.insert(0, RateGroup("commands", 1, self.commands))
         return groups
@@ -124,7 +127,7 @@ class PlantNode(rn.Node):
         return False
 
     def next_lockstep_tick(self) -> int | None:
-        return self.exec.ticks                 # the plant is the clock: the next tick, always
+        return self.exec.ticks  # the plant is the clock: the next tick, always
 
     def send_sensors(self) -> None:
         p, k, cfg, faults = self.plant, self.tick, self._sens, self.faults
@@ -132,15 +135,19 @@ class PlantNode(rn.Node):
         m = p.meas
         faults.sensors(m)
         row = self.ring.slot(k)
-        row[sc.TR_RAW:sc.TR_RAW + N_MEAS] = p.meas_raw
-        row[sc.TR_SENT:sc.TR_SENT + N_MEAS] = m
-        sent = row[sc.TR_SENT:sc.TR_SENT + N_MEAS]
+        row[sc.TR_RAW : sc.TR_RAW + N_MEAS] = p.meas_raw
+        row[sc.TR_SENT : sc.TR_SENT + N_MEAS] = m
+        sent = row[sc.TR_SENT : sc.TR_SENT + N_MEAS]
         if sampled(cfg, M_ALPHA, k):
             f = self.tx["PLANT_AIR_DATA"]
             v = f.values
-            v[AIR.alpha], v[AIR.airspeed], v[AIR.qbar] = m[M_ALPHA] * DEG, m[M_V], 0.5 * self._rho * m[M_V] ** 2
+            v[AIR.alpha], v[AIR.airspeed], v[AIR.qbar] = (
+                m[M_ALPHA] * DEG,
+                m[M_V],
+                0.5 * self._rho * m[M_V] ** 2,
+            )
             faults.send(f, self.bus)
-            if f.last_saturated:                      # log what went out: the range end (link.wire.codec)
+            if f.last_saturated:  # log what went out: the range end (link.wire.codec)
                 sent[M_ALPHA], sent[M_V] = v[AIR.alpha] / DEG, v[AIR.airspeed]
                 self._saturated(f)
         if sampled(cfg, M_OMEGA, k):
@@ -158,7 +165,11 @@ class PlantNode(rn.Node):
             v[ACT.status] = self._actuator_status()
             faults.send(f, self.bus)
             if f.last_saturated:
-                sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = v[ACT.delta] / DEG, v[ACT.chi_left], v[ACT.chi_right]
+                sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = (
+                    v[ACT.delta] / DEG,
+                    v[ACT.chi_left],
+                    v[ACT.chi_right],
+                )
                 self._saturated(f)
         if k % self._status_div == 0:
             f = self.tx["PLANT_STATUS"]
@@ -179,10 +190,12 @@ class PlantNode(rn.Node):
     def _actuator_status(self) -> int:
         x = self.plant.x
         d_lim, rate_lim, chi1_max, chi2_max = self._limits
-        return ((pr.ACT_ELEVATOR_AT_LIMIT if abs(x[IDELTA]) >= d_lim - 1e-9 else 0)
-                | (pr.ACT_ELEVATOR_RATE_LIMITED if abs(x[IDELTA_DOT]) >= rate_lim - 1e-9 else 0)
-                | (pr.ACT_LEFT_AT_LIMIT if x[ICHI1] >= chi1_max - 1e-9 else 0)
-                | (pr.ACT_RIGHT_AT_LIMIT if x[ICHI2] >= chi2_max - 1e-9 else 0))
+        return (
+            (pr.ACT_ELEVATOR_AT_LIMIT if abs(x[IDELTA]) >= d_lim - 1e-9 else 0)
+            | (pr.ACT_ELEVATOR_RATE_LIMITED if abs(x[IDELTA_DOT]) >= rate_lim - 1e-9 else 0)
+            | (pr.ACT_LEFT_AT_LIMIT if x[ICHI1] >= chi1_max - 1e-9 else 0)
+            | (pr.ACT_RIGHT_AT_LIMIT if x[ICHI2] >= chi2_max - 1e-9 else 0)
+        )
 
     # --- rate groups ------------------------------------------------------------------------------
     def commands(self, k: int) -> None:
@@ -214,7 +227,7 @@ class PlantNode(rn.Node):
         self.record()
         lockstep = self.s.mode == "lockstep"
         if lockstep:
-            self.bus.mark()                  # the frames a reconnection resends
+            self.bus.mark()  # the frames a reconnection resends
         with self._burst:
             self.send_sensors()
             if lockstep:
@@ -223,7 +236,7 @@ class PlantNode(rn.Node):
                 f.send(self.bus)
 
     def dynamics(self, k: int) -> None:
-        if k >= self.n_ticks:                # the last sample is out: the flight is flown
+        if k >= self.n_ticks:  # the last sample is out: the flight is flown
             self.ring.publish(k + 1)
             self.completed = True
             return
@@ -246,18 +259,18 @@ class PlantNode(rn.Node):
     def record(self) -> None:
         p, row = self.plant, self.ring.slot(self.tick)
         row.fill(np.nan)  # the slot's row of the last lap goes (the last tick flies no period)
-        if self._last_command_tick == self.tick and self.s.mode == "realtime":     # taken at this tick
+        if self._last_command_tick == self.tick and self.s.mode == "realtime":  # taken at this tick
             row[sc.TR_CMD_S2A], row[sc.TR_CMD_AGE] = self.gate.last_s2a_us, self.gate.last_age
         row[sc.TR_T] = self.tick / self.s.rate_hz
-        row[sc.TR_X:sc.TR_X + len(p.x)] = p.x
+        row[sc.TR_X : sc.TR_X + len(p.x)] = p.x
         row[sc.TR_TV] = p.tv[0]
         row[sc.TR_CHI_CMD], row[sc.TR_CHI_CMD + 1] = p.commands[1], p.commands[2]
 
     def fly_period(self) -> bool:
         ok = self.plant.advance(pr.PLANT_STEP_S, self.period_steps)
         row = self.ring.slot(self.tick)
-        row[sc.TR_DX:sc.TR_DX + len(self.plant.dx0)] = self.plant.dx0
-        row[sc.TR_AUX:sc.TR_AUX + len(self.plant.aux0)] = self.plant.aux0
+        row[sc.TR_DX : sc.TR_DX + len(self.plant.dx0)] = self.plant.dx0
+        row[sc.TR_AUX : sc.TR_AUX + len(self.plant.aux0)] = self.plant.aux0
         row[sc.TR_DELTA_APPLIED] = self.plant.commands[0]
         self.ring.publish(self.tick + 1)
         if not ok:
@@ -275,8 +288,11 @@ class PlantNode(rn.Node):
         elif self._fsw_silent == 1 and silent_s >= self.s.fsw_safe_s:
             self._fsw_silent = 2
             self.plant.commands[0] = self._trim_delta
-            self.event("actuator-safe", f"no command for {silent_s * 1e3:.0f} ms: elevator to trim "
-                                        f"{math.degrees(self._trim_delta):.2f} deg, wings held")
+            self.event(
+                "actuator-safe",
+                f"no command for {silent_s * 1e3:.0f} ms: elevator to trim "
+                f"{math.degrees(self._trim_delta):.2f} deg, wings held",
+            )
         if self._fsw_silent == 2:
             self.plant.commands[1] = self.plant.x[ICHI1]
             self.plant.commands[2] = self.plant.x[ICHI2]
@@ -312,10 +328,14 @@ class PlantNode(rn.Node):
         return False
 
     def report(self) -> dict:
-        return {"periods": self.tick, "uncertainty": self.uncertainty,
-                "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
-                "saturated": sum(f.saturated for f in self.tx.values()), **self.gate.report(),
-                "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted}}
+        return {
+            "periods": self.tick,
+            "uncertainty": self.uncertainty,
+            "frames": {"tx": sum(f.sent for f in self.tx.values()), **self.rx.counts()},
+            "saturated": sum(f.saturated for f in self.tx.values()),
+            **self.gate.report(),
+            "faults": {"dropped": self.faults.dropped, "corrupted": self.faults.corrupted},
+        }
 
 
 def main(settings: PlantSettings) -> int:

@@ -21,6 +21,11 @@ def test_every_frame_names_its_signals_in_codec_order():
 
 def test_the_nodes_name_every_signal_they_read_or_write():
     positional = re.compile(r"\.values\[\d")
-    found = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("flightsw", "plant_sim") for p in sorted((ROOT / pkg).rglob("*.py"))
-             for i, line in enumerate(p.read_text().splitlines(), 1) if positional.search(line)]
+    found = [
+        f"{p.relative_to(ROOT)}:{i}"
+        for pkg in ("flightsw", "plant_sim")
+        for p in sorted((ROOT / pkg).rglob("*.py"))
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if positional.search(line)
+    ]
     assert found == []

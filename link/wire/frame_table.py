@@ -44,7 +44,7 @@ R_LAST, R_REPEATS, R_LOST, R_BACKWARD, R_RECEIVED, R_SATMASK, R_SAME0 = range(7)
 R_SATCOUNT = 7
 # RxBatch totals
 G_RX, G_UNKNOWN, G_LENGTH, G_CHECKSUM, G_RANGE, G_SATURATED = range(6)
-MAX_DATA = 8                 # classic CAN
+MAX_DATA = 8  # classic CAN
 
 
 def _spec(names):
@@ -54,7 +54,13 @@ def _spec(names):
     ispec = np.zeros((len(codecs), width, 7), np.int64)
     fspec = np.zeros((len(codecs), width, 2), np.float64)
     for i, c in enumerate(codecs):
-        meta[i] = (c.frame_id, c.length, c._counter.start, len(c.signals), (c.frame_id & 0xFF) + (c.frame_id >> 8))
+        meta[i] = (
+            c.frame_id,
+            c.length,
+            c._counter.start,
+            len(c.signals),
+            (c.frame_id & 0xFF) + (c.frame_id >> 8),
+        )
         for j, f in enumerate(c._fields):
             lo, hi = f.raw_limits
             span_lo, span_hi = f.raw_span
@@ -220,22 +226,40 @@ class RxBatch(_Table):
         self._decode = decode
         n, width = len(self.names), self.ispec.shape[1]
         self.capacity = capacity
-        self.ctx = np.zeros(1, np.dtype([
-            ("meta", "i8", self.meta.shape), ("ispec", "i8", self.ispec.shape), ("fspec", "f8", self.fspec.shape),
-            ("ids", "i8", (capacity,)), ("lens", "i8", (capacity,)), ("raw", "u1", (capacity, MAX_DATA)),
-            ("n", "i8"), ("values", "f8", (n, width)), ("scratch", "f8", (width,)),
-            ("state", "i8", (n, R_SATCOUNT + width)), ("totals", "i8", (6,))]))
+        self.ctx = np.zeros(
+            1,
+            np.dtype(
+                [
+                    ("meta", "i8", self.meta.shape),
+                    ("ispec", "i8", self.ispec.shape),
+                    ("fspec", "f8", self.fspec.shape),
+                    ("ids", "i8", (capacity,)),
+                    ("lens", "i8", (capacity,)),
+                    ("raw", "u1", (capacity, MAX_DATA)),
+                    ("n", "i8"),
+                    ("values", "f8", (n, width)),
+                    ("scratch", "f8", (width,)),
+                    ("state", "i8", (n, R_SATCOUNT + width)),
+                    ("totals", "i8", (6,)),
+                ]
+            ),
+        )
         rec = self.ctx[0]
         rec["meta"], rec["ispec"], rec["fspec"] = self.meta, self.ispec, self.fspec
         self.meta, self.ispec, self.fspec = rec["meta"], rec["ispec"], rec["fspec"]
         self.ids, self.lens, self.raw = rec["ids"], rec["lens"], rec["raw"]
-        self.values, self.scratch, self.state, self.totals = rec["values"], rec["scratch"], rec["state"], rec["totals"]
+        self.values, self.scratch, self.state, self.totals = (
+            rec["values"],
+            rec["scratch"],
+            rec["state"],
+            rec["totals"],
+        )
         self.ids[:] = -1
         self.state[:, R_LAST] = -1
         self._rows = [memoryview(self.raw[k]) for k in range(capacity)]
         self._n = self.ctx["n"]  # the record's row count (a view, made once)
-        self.n = 0               # rows taken since the last decode
-        self.overflow = 0        # frames taken beyond the capacity between two decodes (dropped, counted)
+        self.n = 0  # rows taken since the last decode
+        self.overflow = 0  # frames taken beyond the capacity between two decodes (dropped, counted)
 
     def take(self, msg) -> None:
         """A received frame's id and bytes into the next row (decoded at ``decode``)."""
@@ -245,7 +269,9 @@ class RxBatch(_Table):
             return
         data = msg.data
         n = len(data)
-        self.ids[k] = -1 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame else msg.arbitration_id
+        self.ids[k] = (
+            -1 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame else msg.arbitration_id
+        )
         self.lens[k] = n
         if n <= MAX_DATA:
             self._rows[k][:n] = data

@@ -114,7 +114,7 @@ def bench_planner(n: int) -> list[dict]:
     solves_before = int(ctrl.state[0]["mpc_solves"])
     calls = np.asarray(_per_call(ctrl.step, max(n // 10, 200)))
     solved = int(ctrl.state[0]["mpc_solves"]) - solves_before
-    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]      # the slowest steps: the solves
+    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]  # the slowest steps: the solves
     period_us = 1e6 * float(ctrl.params["FLT_MPC_DT"])
     iters = int(ctrl.params["FLT_MPC_ITER"])
     return [
@@ -138,8 +138,12 @@ def _timed(fn) -> float:
 
 
 # --- 4: codecs against cantools ------------------------------------------------------------
-TICK_FRAMES = (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
-               ("PLANT_ACTUATORS", [1.2, 0.4, 0.4, 0]), ("SIM_TICK", [17]))   # a lockstep tick's sensor frames
+TICK_FRAMES = (
+    ("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]),
+    ("PLANT_INERTIAL", [1.5, 5.0, 17]),
+    ("PLANT_ACTUATORS", [1.2, 0.4, 0.4, 0]),
+    ("SIM_TICK", [17]),
+)  # a lockstep tick's sensor frames
 
 
 def _per_frame(n: int) -> tuple[float, float, float, float]:
@@ -158,11 +162,21 @@ def _per_frame(n: int) -> tuple[float, float, float, float]:
         c.encode(values, 3, msg.data)
         d = {k: v for k, v in zip(c.signals, values)} | {"counter": 3, "checksum": msg.data[-1]}
         data = bytes(msg.data)
-        enc_p += min(_timed(lambda c=c, v=values, msg=msg: [c.encode(v, 3, msg.data) for _ in range(n)])
-                     for _ in range(3)) / n
+        enc_p += (
+            min(
+                _timed(lambda c=c, v=values, msg=msg: [c.encode(v, 3, msg.data) for _ in range(n)])
+                for _ in range(3)
+            )
+            / n
+        )
         enc_c += min(_timed(lambda m=m, d=d: [m.encode(d) for _ in range(n)]) for _ in range(3)) / n
-        dec_p += min(_timed(lambda c=c, msg=msg, out=out: [c.decode(msg.data, out) for _ in range(n)])
-                     for _ in range(3)) / n
+        dec_p += (
+            min(
+                _timed(lambda c=c, msg=msg, out=out: [c.decode(msg.data, out) for _ in range(n)])
+                for _ in range(3)
+            )
+            / n
+        )
         dec_c += min(_timed(lambda m=m, data=data: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
     return enc_p, enc_c, dec_p, dec_c
 
@@ -178,14 +192,14 @@ def bench_codecs(n: int) -> list[dict]:
     names = [name for name, _ in TICK_FRAMES]
     tx, rx = tx_table(names), rx_batch(names, capacity=len(names))
     for i, (_, values) in enumerate(TICK_FRAMES):
-        tx.values[i, :len(values)] = values
+        tx.values[i, : len(values)] = values
     enc_p, enc_c, dec_p, dec_c = _per_frame(n)
     k = 1e6 / len(TICK_FRAMES)
     tx.encode(tx.all)
     enc_t = min(_timed(lambda: [tx.encode(tx.all) for _ in range(n)]) for _ in range(3)) / n * k
     msgs = tx.msgs
 
-    def tick():                             # each tick new counters: every frame decoded and stored
+    def tick():  # each tick new counters: every frame decoded and stored
         tx.encode(tx.all)
         for msg in msgs:
             rx.take(msg)
@@ -194,17 +208,44 @@ def bench_codecs(n: int) -> list[dict]:
     pair_t = min(_timed(lambda: [tick() for _ in range(n)]) for _ in range(3)) / n * k
     dec_t = max(pair_t - enc_t, 1e-3)
     what = f"{len(TICK_FRAMES)} frames: " + ", ".join(names)
-    return [_row("encode_vs_cantools", "us/frame", enc_t, "cantools encode_message, frame by frame", enc_c * k,
-                 f"a tick's {what}, one compiled call (link.wire.frame_table), counter and checksum included; "
-                 f"{enc_c * k / enc_t:.1f}x faster; per-frame codec {enc_p * k:.2f} us"),
-            _row("decode_vs_cantools", "us/frame", dec_t, "cantools decode_message, frame by frame", dec_c * k,
-                 f"a tick's {what}: each can.Message's bytes taken into the batch (RxBatch.take), then one compiled "
-                 f"call (length, checksum, range, counter monitor, newest values); {dec_c * k / dec_t:.1f}x faster; "
-                 f"measured as encode + decode of a tick less the encode; per-frame codec {dec_p * k:.2f} us"),
-            _row("encode_frame_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
-                 "link.wire.codec, one Python call per frame"),
-            _row("decode_frame_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
-                 "link.wire.codec, one Python call per frame; checks length, checksum and range")]
+    return [
+        _row(
+            "encode_vs_cantools",
+            "us/frame",
+            enc_t,
+            "cantools encode_message, frame by frame",
+            enc_c * k,
+            f"a tick's {what}, one compiled call (link.wire.frame_table), counter and checksum included; "
+            f"{enc_c * k / enc_t:.1f}x faster; per-frame codec {enc_p * k:.2f} us",
+        ),
+        _row(
+            "decode_vs_cantools",
+            "us/frame",
+            dec_t,
+            "cantools decode_message, frame by frame",
+            dec_c * k,
+            f"a tick's {what}: each can.Message's bytes taken into the batch (RxBatch.take), "
+            f"then one compiled call (length, checksum, range, counter monitor, newest values); "
+            f"{dec_c * k / dec_t:.1f}x faster; measured as encode + decode of a tick less the encode; "
+            f"per-frame codec {dec_p * k:.2f} us",
+        ),
+        _row(
+            "encode_frame_vs_cantools",
+            "us/frame",
+            enc_p * k,
+            "cantools encode_message",
+            enc_c * k,
+            "link.wire.codec, one Python call per frame",
+        ),
+        _row(
+            "decode_frame_vs_cantools",
+            "us/frame",
+            dec_p * k,
+            "cantools decode_message",
+            dec_c * k,
+            "link.wire.codec, one Python call per frame; checks length, checksum and range",
+        ),
+    ]
 
 
 def bench_tick_limits(flight: Path, n: int) -> list[dict]:
@@ -223,12 +264,31 @@ def bench_tick_limits(flight: Path, n: int) -> list[dict]:
         receivers = 1 + int((s.get("bus") or {}).get("bus", {}).get("taps", 0))
         limit = tick_limit_us(compute, costs, tx, rx, receivers)
         c = s["tick_compute_us"]
-        note = (f"realtime {ticks} ticks; limit = compiled work {compute:.2f} us + {tx:.2f} frames sent x {receivers} "
-                f"receivers x sendto {costs['sendto']:.2f} us + {rx:.2f} received x recv_into {costs['recv_into']:.2f} us")
-        rows.append(_row(f"{node}_tick_vs_limit", "us", c["p50"], "tick limit (compiled work + raw datagrams)", limit,
-                         f"p50; target ratio <= 3; {note}"))
-        rows.append(_row(f"{node}_tick_p99_vs_limit", "us", c["p99"], "tick limit (compiled work + raw datagrams)",
-                         limit, "p99; target ratio <= 5"))
+        note = (
+            f"realtime {ticks} ticks; limit = compiled work {compute:.2f} us + {tx:.2f} frames sent "
+            f"x {receivers} receivers x sendto {costs['sendto']:.2f} us + {rx:.2f} received "
+            f"x recv_into {costs['recv_into']:.2f} us"
+        )
+        rows.append(
+            _row(
+                f"{node}_tick_vs_limit",
+                "us",
+                c["p50"],
+                "tick limit (compiled work + raw datagrams)",
+                limit,
+                f"p50; target ratio <= 3; {note}",
+            )
+        )
+        rows.append(
+            _row(
+                f"{node}_tick_p99_vs_limit",
+                "us",
+                c["p99"],
+                "tick limit (compiled work + raw datagrams)",
+                limit,
+                "p99; target ratio <= 5",
+            )
+        )
     return rows
 
 
@@ -263,20 +323,38 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
                 f"{d_ls:g} s flight, completed={s['completed']}",
             )
         )
-    rows.append(bench_lockstep_limit(json.loads((work / "lockstep-1000" / "summary.json").read_text()),
-                                     500 if quick else 2000, d_ls))
+    rows.append(
+        bench_lockstep_limit(
+            json.loads((work / "lockstep-1000" / "summary.json").read_text()), 500 if quick else 2000, d_ls
+        )
+    )
     rows += _sizes(work / "lockstep-1000")
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
         s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
         lat = s["wake_lateness_us"]
         tag = "fifo" if fifo else "other"
-        rows.append(_row(f"realtime_lateness_p999_{tag}", "us", lat["p999"], "control period", 1000.0,
-                         f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
-                         f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
-                         f"compute p99 {s['tick_compute_us']['p99']} us"))
-        rows.append(_row(f"realtime_misses_{tag}", "ticks", float(s["deadline_misses"]), "ticks flown",
-                         float(s["ticks"])))
+        rows.append(
+            _row(
+                f"realtime_lateness_p999_{tag}",
+                "us",
+                lat["p999"],
+                "control period",
+                1000.0,
+                f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
+                f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
+                f"compute p99 {s['tick_compute_us']['p99']} us",
+            )
+        )
+        rows.append(
+            _row(
+                f"realtime_misses_{tag}",
+                "ticks",
+                float(s["deadline_misses"]),
+                "ticks flown",
+                float(s["ticks"]),
+            )
+        )
         if fifo:
             rows += bench_tick_limits(work / "realtime-fifo", 5000 if quick else 20000)
     rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
@@ -322,6 +400,7 @@ def bench_bus(n: int) -> list[dict]:
     by = {(r["candidate"], r["placement"]): r for r in res["rows"]}
     ipc, raw, hub = by[("ipc", "pinned")], by[("raw", "pinned")], by[("remote", "pinned")]
     un_ipc, un_raw = by[("ipc", "unpinned")], by[("raw", "unpinned")]
+
     def note(q):
         return (
             f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "
@@ -359,9 +438,15 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     res = study(n, candidates=("raw", "ipc"), placements=("one-cpu",), progress=False)
     raw = next(r for r in res["rows"] if r["candidate"] == "raw")
     ipc = next(r for r in res["rows"] if r["candidate"] == "ipc")
-    spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2, realistic=True,
-                   duration_s=duration_s)
-    run(spec)                                              # compiled and warm
+    spec = RunSpec(
+        scenario=2,
+        case="bench",
+        controller="fixed-time",
+        uncertainty=0.2,
+        realistic=True,
+        duration_s=duration_s,
+    )
+    run(spec)  # compiled and warm
     ticks = duration_s * spec.control_rate_hz
     compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
     period_us = 1e6 / spec.control_rate_hz
@@ -417,12 +502,34 @@ def _sizes(flight: Path) -> list[dict]:
 
 def bench_offline_scaling() -> list[dict]:
     durations = (10.0, 20.0, 40.0)
-    walls = [min(run(RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0,
-                             disturbance=False, duration_s=d)).wall_s for _ in range(2)) for d in durations]
+    walls = [
+        min(
+            run(
+                RunSpec(
+                    scenario=1,
+                    case="symmetric",
+                    controller="fixed-time",
+                    uncertainty=0.0,
+                    disturbance=False,
+                    duration_s=d,
+                )
+            ).wall_s
+            for _ in range(2)
+        )
+        for d in durations
+    ]
     slope, icpt = np.polyfit(durations, walls, 1)
-    return [_row("offline_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
-                 f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
-                 f"intercept {icpt * 1e3:.1f} ms")]
+    return [
+        _row(
+            "offline_wall_per_sim_s",
+            "wall s / sim s",
+            float(slope),
+            "real time",
+            1.0,
+            f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
+            f"intercept {icpt * 1e3:.1f} ms",
+        )
+    ]
 
 
 def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:
@@ -443,8 +550,13 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
     t0 = time.time()
     for _name, fn in progress_bar(stages, desc="hmw bench", unit="stage", quiet=not progress):
         rows += fn()
-    result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
-              "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}
+    result = {
+        "machine": machine(),
+        "command": "hmw bench" + (" --quick" if quick else ""),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "wall_s": round(time.time() - t0, 1),
+        "rows": rows,
+    }
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
@@ -463,8 +575,10 @@ def print_table(result: dict) -> None:
     print(f"\n{result['command']}  ({result['machine']}, {result['date']}, {result['wall_s']} s)")
     print(f"{'row':<32} {'unit':<15} {'project':>10} {'reference':>10} {'ratio':>8}  reference is")
     for r in result["rows"]:
-        print(f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
-              f"{fmt(r['ratio']):>8}  {r['reference_name']}")
+        print(
+            f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
+            f"{fmt(r['ratio']):>8}  {r['reference_name']}"
+        )
 
 
 def main(quick: bool, json_path: Path | None) -> int:

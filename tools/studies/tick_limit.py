@@ -26,9 +26,9 @@ from flightsw.control import AttitudeController
 from flightsw.laws import control_step
 from flightsw.params import ParameterSet
 from link.model.vehicle import load_vehicle, vehicle_record
-from link.wire import protocol as pr
 from link.runtime.frames import decode_batch, encode_frames, rx_batch, tx_table
 from link.runtime.jit import njit
+from link.wire import protocol as pr
 from link.wire.frame_table import R_LAST, RxBatch
 from plant_sim.plant import advance
 from plant_sim.sensors import N_MEAS, measure, sensor_record
@@ -36,7 +36,7 @@ from plant_sim.setup import initial_state
 from tools.system.offline import RunSpec, plant_config
 
 SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
-DATAGRAM_BYTES = 40          # an hmw_ipc frame of 8 data bytes: 32 bytes of header
+DATAGRAM_BYTES = 40  # an hmw_ipc frame of 8 data bytes: 32 bytes of header
 
 
 @njit(cache=True)
@@ -44,7 +44,7 @@ def _fsw_work(p, veh, s, i, o, ctx, m, tx, n):
     (tmeta, tispec, tfspec, tvalues, counters, datas) = tx
     b = ctx[0]
     for _ in range(n):
-        b["state"][:, R_LAST] = -1                 # each pass a first copy: the full path
+        b["state"][:, R_LAST] = -1  # each pass a first copy: the full path
         b["n"] = m
         decode_batch(ctx)
         control_step(p[0], veh[0], s[0], i[0], o[0])
@@ -59,7 +59,7 @@ def _plant_work(x, dt, steps, veh, cfg, work, aux, dx, aux0, dx0, tv, sens, meas
     x0 = x.copy()
     for k in range(n):
         if k % 200 == 0:
-            x[:] = x0                              # stay in the flight envelope
+            x[:] = x0  # stay in the flight envelope
         advance(x, 0.0, dt, steps, x[4], 0.0, 0.0, veh, cfg, work, aux, dx, aux0, dx0, tv)
         measure(x, sens, meas, meas_raw, k)
         tvalues[0, 0], tvalues[1, 0], tvalues[2, 0], tvalues[3, 0] = meas[0], meas[2], meas[4], k % 4096
@@ -77,7 +77,7 @@ def _filled(names, values) -> RxBatch:
     """A batch holding one valid copy of each frame (values: one list per frame)."""
     tx, rx = tx_table(names), rx_batch(names, capacity=len(names))
     for i, v in enumerate(values):
-        tx.values[i, :len(v)] = v
+        tx.values[i, : len(v)] = v
     tx.encode(tx.all)
     for msg in tx.msgs:
         rx.take(msg)
@@ -99,7 +99,14 @@ def fsw_compute_us(n: int) -> float:
     veh = load_vehicle()
     ctl = AttitudeController(veh, ParameterSet.for_variant("fixed-time"))
     inp = ctl.inputs[0]
-    inp["alpha"], inp["omega"], inp["theta"], inp["v"], inp["delta"], inp["dt"] = 0.09, 0.01, 0.09, 2400.0, 0.1, 1e-3
+    inp["alpha"], inp["omega"], inp["theta"], inp["v"], inp["delta"], inp["dt"] = (
+        0.09,
+        0.01,
+        0.09,
+        2400.0,
+        0.1,
+        1e-3,
+    )
     inp["alpha_c"] = 0.087
     rx = _filled(SENSOR_FRAMES, [[5.0, 2400.0, 1e5], [0.5, 5.0, 17], [1.0, 0.1, 0.1, 0], [17]])
     tx = tx_table(["FSW_ELEVATOR_CMD"])
@@ -121,8 +128,25 @@ def plant_compute_us(n: int, rate_hz: float = 1000.0) -> float:
     tx = tx_table(SENSOR_FRAMES)
     rx = _filled(["FSW_ELEVATOR_CMD"], [[1.0, 17]])
     vr, cfg = vehicle_record(veh, 1.2), plant_config(veh, spec)
-    args = (x, pr.PLANT_STEP_S, pr.period_steps(rate_hz), vr[0], cfg[0], work, aux, dx, aux0, dx0, tv, sens[0], meas,
-            meas_raw, _tx_args(tx), rx.ctx, rx.n)
+    args = (
+        x,
+        pr.PLANT_STEP_S,
+        pr.period_steps(rate_hz),
+        vr[0],
+        cfg[0],
+        work,
+        aux,
+        dx,
+        aux0,
+        dx0,
+        tv,
+        sens[0],
+        meas,
+        meas_raw,
+        _tx_args(tx),
+        rx.ctx,
+        rx.n,
+    )
     return _best_us(lambda k: _plant_work(*args, k), n)
 
 
@@ -148,5 +172,7 @@ def datagram_costs_us(n: int) -> dict:
     return {"sendto": float(np.median(send)) * 1e-3, "recv_into": float(np.median(recv)) * 1e-3}
 
 
-def tick_limit_us(compute_us: float, costs: dict, tx_per_tick: float, rx_per_tick: float, receivers: int) -> float:
+def tick_limit_us(
+    compute_us: float, costs: dict, tx_per_tick: float, rx_per_tick: float, receivers: int
+) -> float:
     return compute_us + tx_per_tick * receivers * costs["sendto"] + rx_per_tick * costs["recv_into"]

@@ -31,18 +31,27 @@ def _p50_us(ns) -> float:
 def profile(n: int = 20000) -> dict:
     channel = tempfile.mkdtemp(prefix="hmw-profile-")
     fsw_bus, plant_bus = IpcBus(channel), IpcBus(channel)
-    node = FswNode(FswSettings(out=Path(tempfile.mkdtemp(prefix="hmw-profile-out-")), mode="lockstep",
-                               duration_s=2 * n / 1000.0 + 1, mavlink="off"), bus=fsw_bus)
+    node = FswNode(
+        FswSettings(
+            out=Path(tempfile.mkdtemp(prefix="hmw-profile-out-")),
+            mode="lockstep",
+            duration_s=2 * n / 1000.0 + 1,
+            mavlink="off",
+        ),
+        bus=fsw_bus,
+    )
     try:
         node.warm_up()
         for b in (fsw_bus, plant_bus):
             b._scan(time.monotonic(), force=True)
-        frames = [TxFrame(name) for name in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")]
+        frames = [
+            TxFrame(name) for name in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
+        ]
         air, imu, act, tick = frames
         node.mode = pr.NODE_RUN
         ex, clock = node.exec, time.perf_counter_ns
 
-        def plant(k):                                   # the plant's frames of tick k (actuators at 500 Hz)
+        def plant(k):  # the plant's frames of tick k (actuators at 500 Hz)
             air.values[:] = [5.0 + 1e-3 * (k % 7), 2400.0, 1e5]
             imu.values[:] = [0.1, 5.0, pr.wire_tick(k)]
             act.values[:] = [1.0, 0.1, 0.1, 0]
@@ -50,7 +59,7 @@ def profile(n: int = 20000) -> dict:
             for f in frames:
                 if f is not act or k % 2 == 0:
                     f.send(plant_bus)
-            while plant_bus.recv(0.0) is not None:      # the FSW's frames to the stand-in: dropped
+            while plant_bus.recv(0.0) is not None:  # the FSW's frames to the stand-in: dropped
                 pass
 
         parts = np.zeros((n, 4))
@@ -68,10 +77,15 @@ def profile(n: int = 20000) -> dict:
             for g in ex.groups:
                 if g.last_tick == k:
                     groups[g.name].append(g.last_ns)
-        w = parts[n // 10:]
-        out = {"tick_p50_us": _p50_us(w[:, 3]), "tick_p99_us": float(np.percentile(w[:, 3], 99)) * 1e-3,
-               "wait_and_frames_us": _p50_us(w[:, 0]), "groups_us": _p50_us(w[:, 1]), "accounting_us": _p50_us(w[:, 2]),
-               "group_p50_us": {g: _p50_us(v[len(v) // 10:]) for g, v in groups.items() if v}}
+        w = parts[n // 10 :]
+        out = {
+            "tick_p50_us": _p50_us(w[:, 3]),
+            "tick_p99_us": float(np.percentile(w[:, 3], 99)) * 1e-3,
+            "wait_and_frames_us": _p50_us(w[:, 0]),
+            "groups_us": _p50_us(w[:, 1]),
+            "accounting_us": _p50_us(w[:, 2]),
+            "group_p50_us": {g: _p50_us(v[len(v) // 10 :]) for g, v in groups.items() if v},
+        }
         m = 5000
         send = np.empty(m)
         for i in range(m):
@@ -96,8 +110,15 @@ def profile(n: int = 20000) -> dict:
             t1 = clock()
             node.tick_done(row, 5, 0, 0)
             law[i], row_done[i] = t1 - t0, clock() - t1
-        out.update({"send_us": _p50_us(send), "recv_us": _p50_us(recv), "take_us": _p50_us(take),
-                    "law_step_us": _p50_us(law), "tick_done_us": _p50_us(row_done)})
+        out.update(
+            {
+                "send_us": _p50_us(send),
+                "recv_us": _p50_us(recv),
+                "take_us": _p50_us(take),
+                "law_step_us": _p50_us(law),
+                "tick_done_us": _p50_us(row_done),
+            }
+        )
         return out
     finally:
         node.release()
@@ -107,12 +128,20 @@ def profile(n: int = 20000) -> dict:
 
 def main(argv: list[str]) -> int:
     r = profile(int(argv[0]) if argv else 20000)
-    print(f"FSW tick, in one process on hmw_ipc: p50 {r['tick_p50_us']:.1f} us, p99 {r['tick_p99_us']:.1f} us")
-    print(f"  lockstep wait + the tick's frames {r['wait_and_frames_us']:.1f}, rate groups {r['groups_us']:.1f}, "
-          f"accounting + log row {r['accounting_us']:.1f} (p50, us)")
+    print(
+        f"FSW tick, in one process on hmw_ipc: p50 {r['tick_p50_us']:.1f} us, p99 {r['tick_p99_us']:.1f} us"
+    )
+    print(
+        f"  lockstep wait + the tick's frames {r['wait_and_frames_us']:.1f}, "
+        f"rate groups {r['groups_us']:.1f}, "
+        f"accounting + log row {r['accounting_us']:.1f} (p50, us)"
+    )
     print("  groups (p50, us): " + ", ".join(f"{g} {v:.1f}" for g, v in r["group_p50_us"].items()))
-    print(f"  per frame: receive {r['recv_us']:.2f}, the node's handling {r['take_us']:.2f}, send {r['send_us']:.2f}; "
-          f"law step {r['law_step_us']:.2f}; log row completion {r['tick_done_us']:.2f} (p50, us)")
+    print(
+        f"  per frame: receive {r['recv_us']:.2f}, the node's handling {r['take_us']:.2f}, "
+        f"send {r['send_us']:.2f}; "
+        f"law step {r['law_step_us']:.2f}; log row completion {r['tick_done_us']:.2f} (p50, us)"
+    )
     return 0
 
 
