@@ -18,6 +18,7 @@ import numpy as np
 
 from link.runtime.executive import percentiles_us
 from link.wire import protocol as pr
+from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 
 
 class CommandGate:
@@ -66,8 +67,8 @@ class CommandGate:
             self.late += k > 0
             return last_rad
         elev.fresh = False
-        self.late += int(elev.values[1]) != pr.wire_tick(k)
-        return math.radians(elev.values[0])
+        self.late += int(elev.values[ELEV.tick]) != pr.wire_tick(k)
+        return math.radians(elev.values[ELEV.delta_cmd])
 
     def report(self) -> dict:
         return {
