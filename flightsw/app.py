@@ -33,6 +33,7 @@ from link.model.vehicle import load_vehicle
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup, percentiles_us
 from link.wire import protocol as pr
+from link.wire.frames import RxTable, TxFrame
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import FSW_STATUS as STATUS
@@ -40,7 +41,7 @@ from link.wire.signals import PLANT_ACTUATORS as ACT
 from link.wire.signals import PLANT_AIR_DATA as AIR
 from link.wire.signals import PLANT_INERTIAL as IMU
 from link.wire.signals import SIM_TICK
-from link.wire.transport import RxTable, TxFrame, poll
+from link.wire.transport import poll
 
 RAD = math.pi / 180.0
 LAW_FAULTS = {FAULT_LOW_G1: "g1 below CTL_G1_MIN", FAULT_NON_FINITE: "non-finite intermediate"}

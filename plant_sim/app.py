@@ -27,6 +27,7 @@ from link.model.vehicle import load_vehicle, vehicle_record
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup
 from link.wire import protocol as pr
+from link.wire.frames import RxTable, TxFrame
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import PLANT_ACTUATORS as ACT
@@ -34,7 +35,7 @@ from link.wire.signals import PLANT_AIR_DATA as AIR
 from link.wire.signals import PLANT_INERTIAL as IMU
 from link.wire.signals import PLANT_STATUS as STATUS
 from link.wire.signals import SIM_TICK
-from link.wire.transport import Burst, RxTable, TxFrame, poll
+from link.wire.transport import Burst, poll
 from plant_sim import schema as sc
 from plant_sim.commands import CommandGate
 from plant_sim.dynamics import ICHI1, ICHI2, IDELTA, IDELTA_DOT

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from link.runtime.faults import for_node
-from link.wire.transport import TxFrame
+from link.wire.frames import TxFrame
 from plant_sim.dynamics import ICHI1, ICHI2, IDELTA_DOT
 from plant_sim.sensors import M_ALPHA, M_OMEGA
 

@@ -19,7 +19,7 @@ from flightsw.telemetry import Telemetry  # noqa: E402
 from link.errors import HmwError  # noqa: E402
 from link.runtime.faults import parse_fault  # noqa: E402
 from link.runtime.logstream import log_path, read_array  # noqa: E402
-from link.wire.transport import RxTable  # noqa: E402
+from link.wire.frames import RxTable  # noqa: E402
 from tools.system.flight import Flight, FlightSpec  # noqa: E402
 
 QUIET = {"quiet": True}

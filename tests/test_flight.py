@@ -27,8 +27,8 @@ from flightsw.schema import F_DELTA_CMD, F_FAULT
 from flightsw.settings import FswSettings
 from link.runtime.logstream import log_path, read_array, read_table
 from link.wire.can_db import database
+from link.wire.frames import TxFrame
 from link.wire.hub import BoundedVirtualBus
-from link.wire.transport import TxFrame
 from tools.system.flight import Flight, FlightSpec, flight_log
 from tools.system.offline import RunSpec, run
 

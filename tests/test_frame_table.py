@@ -27,7 +27,7 @@ from link.wire.frame_table import (
     R_SATCOUNT,
     R_SATMASK,
 )
-from link.wire.transport import RxTable
+from link.wire.frames import RxTable
 
 NAMES = [m.name for m in sorted(database().messages, key=lambda m: m.frame_id)]
 

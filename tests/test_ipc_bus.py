@@ -16,8 +16,9 @@ import can
 import pytest
 
 from link.wire.can_db import database
+from link.wire.frames import TxFrame
 from link.wire.ipc_bus import IpcBus, channel_dir
-from link.wire.transport import NodeBus, TxFrame, bus_config
+from link.wire.transport import NodeBus, bus_config
 
 
 def _frame(i: int, fid: int = 0x100) -> can.Message:

@@ -13,8 +13,9 @@ from link.errors import HmwError
 from link.runtime.peers import LockstepWatch
 from link.wire.can_db import bus_load, database, worst_case_bits
 from link.wire.codec import BAD_CHECKSUM, BAD_LENGTH, SATURATED_SHIFT, CounterMonitor, all_codecs, codec
+from link.wire.frames import RxTable, TxFrame
 from link.wire.hub import BoundedVirtualBus, SimClock, stats
-from link.wire.transport import RxTable, TxFrame, bus_config
+from link.wire.transport import bus_config
 
 MESSAGES = sorted(database().messages, key=lambda m: m.frame_id)
 MESSAGES_BY_NAME = {m.name: m for m in MESSAGES}

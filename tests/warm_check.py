@@ -7,8 +7,9 @@ from pathlib import Path
 
 from flightsw.app import FswNode
 from flightsw.settings import FswSettings
+from link.wire.frames import TxFrame
 from link.wire.hub import BoundedVirtualBus
-from link.wire.transport import NodeBus, TxFrame
+from link.wire.transport import NodeBus
 from plant_sim.app import PlantNode
 from plant_sim.settings import PlantSettings
 from tests.test_flight import _plant_stand_in

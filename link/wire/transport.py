@@ -11,9 +11,7 @@ name; its channel is resolved here to the directory, so both nodes name the same
 it reopens it with back-off from a helper thread, so the loop never waits on a
 connection, and counts what was lost meanwhile.
 
-``TxFrame`` and ``RxTable`` do the per-frame work of a tick from preallocated state: one
-reused ``can.Message`` per transmitted frame, one value list per received frame, the
-rolling counters and the counted reasons a frame was rejected.
+The frame tables a tick works on (TxFrame, RxTable) are link.wire.frames'.
 """
 
 from __future__ import annotations
@@ -27,7 +25,6 @@ from urllib.parse import urlparse
 import can
 
 from link.errors import BusDown, HmwError
-from link.wire.codec import DECODE_ERRORS, SATURATED_SHIFT, CounterMonitor, codec
 from link.wire.hub import DEFAULT_CHANNEL, DEFAULT_PORT, LOOPBACK
 
 _LOOPBACK_NAMES = {LOOPBACK, "localhost"}
@@ -494,132 +491,6 @@ def _close_quietly(bus: can.BusABC, graceful: bool) -> None:
         if sock is not None:
             sock.close()
         bus._is_shutdown = True
-
-
-class TxFrame:
-    """One transmitted frame: ``values`` (in ``codec(name).signals`` order), then ``send``."""
-
-    __slots__ = ("codec", "msg", "values", "counter", "sent", "saturated", "last_saturated")
-
-    def __init__(self, name: str):
-        self.codec = codec(name)
-        self.msg = self.codec.new_message()
-        self.values = [0.0] * len(self.codec.signals)
-        self.counter = 0
-        self.sent = 0
-        self.saturated = 0  # frames with a value beyond its DBC range (sent as the range end)
-        self.last_saturated = False  # the last one did; ``values`` then holds what was sent
-
-    def send(self, bus: can.BusABC, corrupt: bool = False) -> None:
-        """Encode and send; ``corrupt`` flips the first byte after encoding (fault injection)."""
-        self.last_saturated = not self.codec.encode(self.values, self.counter, self.msg.data)
-        if self.last_saturated:
-            self.saturated += 1
-        if corrupt:
-            self.msg.data[0] ^= 0xFF
-        self.counter = (self.counter + 1) & 15
-        try:
-            ok = bus.send(self.msg)
-        except BUS_ERRORS as exc:
-            raise BusDown(f"sending {self.codec.name}: {exc}") from None
-        if ok is not False:  # a NodeBus says False when the bus is down (counted there)
-            self.sent += 1
-
-
-class RxFrame:
-    """The newest valid copy of one received frame."""
-
-    __slots__ = (
-        "codec",
-        "values",
-        "monitor",
-        "received",
-        "fresh",
-        "t_rx",
-        "rx_tick",
-        "saturated",
-        "saturated_mask",
-        "reported_mask",
-    )
-
-    def __init__(self, name: str):
-        self.codec = codec(name)
-        self.values = [0.0] * len(self.codec.signals)
-        self.monitor = CounterMonitor()
-        self.received = 0  # valid frames
-        self.fresh = False  # set on each valid frame; the consumer clears it
-        self.t_rx = 0.0  # time.monotonic() of the last valid frame
-        self.rx_tick = -1  # the receiver's tick of the last valid frame (set by the node)
-        self.saturated = [0] * len(self.codec.signals)  # frames with signal i at a range end
-        self.saturated_mask = 0  # ... in the newest frame (bit i: signal i)
-        self.reported_mask = 0  # signals the node has reported (its business)
-
-
-class RxTable:
-    """Dispatch of received frames by id, with validation and counters."""
-
-    def __init__(self, names: list[str]):
-        self.frames = {}
-        for n in names:
-            f = RxFrame(n)
-            self.frames[f.codec.frame_id] = f
-        self.by_name = {f.codec.name: f for f in self.frames.values()}
-        self.rx = 0
-        self.unknown = 0
-        self.invalid = {reason: 0 for reason in DECODE_ERRORS.values()}
-        self.saturated_frames = 0  # valid frames with a signal at a range end (link.wire.codec)
-        self._scratch = {fid: [0.0] * len(f.values) for fid, f in self.frames.items()}
-
-    def feed(self, msg: can.Message) -> RxFrame | None:
-        """Validate and store one frame; the RxFrame updated, or None (ignored, counted)."""
-        self.rx += 1
-        f = self.frames.get(msg.arbitration_id)
-        if f is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-            self.unknown += 1
-            return None
-        scratch = self._scratch[msg.arbitration_id]
-        counter = f.codec.decode(msg.data, scratch)
-        if counter < 0:
-            self.invalid[DECODE_ERRORS[counter]] += 1
-            return None
-        sat = counter >> SATURATED_SHIFT
-        if not f.monitor.update(counter & 15):
-            return None  # a repeat: counted by the monitor, not used
-        f.saturated_mask = sat
-        if sat:
-            self.saturated_frames += 1
-            for i in range(len(f.saturated)):
-                if sat >> i & 1:
-                    f.saturated[i] += 1
-        f.values[:] = scratch
-        f.received += 1
-        f.fresh = True
-        f.t_rx = time.monotonic()
-        return f
-
-    def lost(self) -> int:
-        return sum(f.monitor.lost for f in self.frames.values())
-
-    def repeats(self) -> int:
-        return sum(f.monitor.repeats for f in self.frames.values())
-
-    def counts(self) -> dict:
-        return {
-            "rx": self.rx,
-            "unknown": self.unknown,
-            "lost": self.lost(),
-            "repeats": self.repeats(),
-            "invalid": dict(self.invalid),
-            "backward": sum(f.monitor.backward for f in self.frames.values()),
-            "saturated": self.saturated_frames,
-            "saturated_signals": {
-                f"{f.codec.name}.{n}": c
-                for f in self.frames.values()
-                for n, c in zip(f.codec.signals, f.saturated)
-                if c
-            },
-            "per_frame": {f.codec.name: f.received for f in self.frames.values()},
-        }
 
 
 def poll(bus: can.BusABC, timeout: float | None) -> can.Message | None:

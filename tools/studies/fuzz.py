@@ -45,8 +45,8 @@ def _frames_target():
     import can
 
     from link.wire.codec import DECODE_ERRORS, all_codecs
+    from link.wire.frames import RxTable
     from link.wire.hub import SimClock
-    from link.wire.transport import RxTable
 
     ids = sorted(all_codecs())
     fsw_names = ["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"]

@@ -20,8 +20,8 @@ import numpy as np
 from flightsw.app import FswNode
 from flightsw.settings import FswSettings
 from link.wire import protocol as pr
+from link.wire.frames import TxFrame
 from link.wire.ipc_bus import IpcBus
-from link.wire.transport import TxFrame
 
 
 def _p50_us(ns) -> float:

@@ -755,7 +755,7 @@ def _frames_summary(fsw: dict, plant: dict, hub: dict) -> dict:
 
 
 def _reasons(frames: dict) -> dict:
-    """A node's refused frames, by reason (link.wire.transport.RxTable.counts)."""
+    """A node's refused frames, by reason (link.wire.frames.RxTable.counts)."""
     return {
         **{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
         **{k: frames.get(k, 0) for k in ("lost", "repeats", "unknown", "backward")},
