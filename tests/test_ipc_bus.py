@@ -437,3 +437,43 @@ def test_the_study_measures_each_candidate_against_raw():
     for r in rows.values():
         assert r["n"] == 60 and 0 < r["p50"] <= r["p99"] <= r["max"]
     assert rows["ipc"]["p50_vs_raw"] == pytest.approx(rows["ipc"]["p50"] / rows["raw"]["p50"])
+
+
+def test_a_lockstep_log_keeps_its_order_when_a_sender_is_held_up(tmp_path, monkeypatch):
+    """A sender preempted between stamping a frame and sending it (a busy machine): in
+    lockstep the tap writes a frame only once every sender has sent past it, so the late
+    frame still goes in its place; realtime's 10 ms hold would have written it late."""
+    import types
+
+    from link.wire import ipc_bus
+    from link.wire.ipc_bus import IpcTap
+
+    clock = [time.monotonic_ns()]
+    fake = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("_")})
+    fake.monotonic_ns = lambda: clock[0]
+    monkeypatch.setattr(ipc_bus, "time", fake)
+    ch = tmp_path / "bus"
+    tap = IpcTap(str(ch), sim=True)
+    a, b = _buses(ch, 2)
+    try:
+        logged = []
+        tap.poll()                                        # the tap connects to both members
+
+        def send(bus, i, at_ms):
+            clock[0] = t0 + at_ms * 1_000_000
+            bus.send(_frame(i))
+            clock[0] = t0 + 100 * 1_000_000              # the tap polls after all of it (10 ms hold: past)
+            logged.extend(tap.poll())
+
+        t0 = clock[0]
+        send(a, 0, 0)
+        send(b, 1, 10)
+        send(b, 2, 70)                                    # a stamped frame 3 at 50 ms but was held up ...
+        send(a, 3, 50)                                    # ... and sends it only now
+        send(a, 4, 90)
+        logged.extend(tap.poll(final=True))
+        assert [m.data[0] for m in logged] == [0, 1, 3, 2, 4]
+        assert tap.counts()["late"] == 0
+    finally:
+        a.shutdown()
+        b.shutdown()

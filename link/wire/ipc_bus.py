@@ -76,7 +76,12 @@ MAX_DATA = 64
 F_EXTENDED, F_REMOTE, F_ERROR, F_FD, F_BRS, F_ESI = 1, 2, 4, 8, 16, 32
 SCAN_S = 0.05  # a sender looks at the channel's directory at most this often
 TAP_POLL_S = 0.002  # a tap reads its sockets this often
-TAP_HOLD_S = 0.010  # ... and writes a frame out this long after it was sent
+TAP_HOLD_S = 0.010  # ... and writes a frame out this long after it was sent (realtime)
+# Lockstep (sim): a frame is written once every sender has sent one stamped at or after it,
+# so a sender held up between stamping a frame and sending it cannot reorder the log; a
+# sender silent this long (gone, or stalled as lockstep's own watchdog would stop it) no
+# longer holds the others back.
+TAP_SIM_HOLD_S = 2.0
 TAP_SNDBUF = 1 << 20  # asked for a member's socket to the taps (the kernel caps it)
 TAP_WAIT_S = 0.25  # require_tap: how long opening waits for the taps to connect
 TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
@@ -640,7 +645,8 @@ class IpcTap:
     role ``tap`` that is never woken by a frame. ``poll()`` (call it every ``TAP_POLL_S``)
     connects a socket to each new member's ``/tx`` socket, reads what they sent, and
     returns, in the order they went on the bus, the frames sent ``TAP_HOLD_S`` ago or
-    earlier; ``poll(final=True)`` returns all the rest. Counters: frames, dropped (frames
+    earlier (lockstep, ``sim``: those every sender has sent past; TAP_SIM_HOLD_S);
+    ``poll(final=True)`` returns all the rest. Counters: frames, dropped (frames
     it missed, from the senders' sequence numbers), late (frames that arrived after a
     later frame had been written: written as they came), invalid, members.
 
@@ -739,6 +745,8 @@ class IpcTap:
                 if bus_ns > self._sender_ns.get(sender, NEVER):
                     self._sender_ns[sender] = bus_ns
                 continue
+            if t_ns > self._sender_ns.get(sender, NEVER):
+                self._sender_ns[sender] = t_ns
             heapq.heappush(
                 self._held, (t_ns, self._order, _message(buf, flags, dlc, length, arb, t, self.name))
             )
@@ -759,7 +767,7 @@ class IpcTap:
             self._drain(sock)
         if self.model is not None:
             return self._timed(final)
-        limit = None if final else time.monotonic_ns() - round(TAP_HOLD_S * 1e9)
+        limit = None if final else self._untimed_limit()
         out = []
         held = self._held
         while held and (limit is None or held[0][0] <= limit):
@@ -770,6 +778,17 @@ class IpcTap:
                 self._written_ns = t_ns
             out.append(msg)
         return out
+
+    def _untimed_limit(self) -> int:
+        """The latest send instant whose frames are decided: realtime, those sent TAP_HOLD_S
+        ago; lockstep, those at or before every sender's newest frame (their clocks only go
+        forward, and a frame a sender has stamped reaches us before its next one), or held
+        TAP_SIM_HOLD_S."""
+        now = time.monotonic_ns()
+        if not self._sim:
+            return now - round(TAP_HOLD_S * 1e9)
+        known = min(self._sender_ns.values()) if self._sender_ns else NEVER
+        return max(known, now - round(TAP_SIM_HOLD_S * 1e9))
 
     def _timed(self, final: bool) -> list[can.Message]:
         known = min(self._sender_ns.values()) if self._sender_ns else NEVER
