@@ -9,7 +9,9 @@
   measured deflection further from the model's than ``actuator_residual_deg`` plus
   ``actuator_lag_s`` times the model's rate (a real servo's lag differs from the model's)
   in ``actuator_samples`` actuator frames in a row is a jammed or runaway elevator, latched
-  FAILSAFE (FSW_STATUS fault bit FAULT_BIT_ELEVATOR); off with the paper law (no model);
+  FAILSAFE (FSW_STATUS fault bit FAULT_BIT_ELEVATOR); off with the paper law (no model); an
+  elevator at or beyond ``actuator_stop_deg`` short of the model, on its side, is at its stop
+  (a travel the vehicle file overstates), not jammed;
 - a reading at the end of its DBC range (clipped by the sender);
 - two senders on one id (many backward counter steps in a second);
 - the 1 Hz health figures telemetry reports: loop load, worst cycle, sensor health bits,
@@ -57,6 +59,7 @@ class Monitor:
         self.elevator_failed = False  # latched for the flight
         self.residual_max_rad = 0.0  # the largest |measured - model| compared (fsw.json)
         self.residual_over = 0  # comparisons beyond the limit (fsw.json)
+        self.at_stop = 0  # comparisons with the elevator at its stop short of the model (fsw.json)
         self._backward_seen: dict[str, int] = {}
         self._two_senders: set[str] = set()
         self._health_from = 0
@@ -117,7 +120,13 @@ class Monitor:
             else 0.0
         )
         self._model_last, self._model_tick = delta_model_rad, k
-        r = abs(act.values[ACT.delta] * RAD - delta_model_rad)
+        measured = act.values[ACT.delta] * RAD
+        r = abs(measured - delta_model_rad)
+        if abs(measured) >= s.actuator_stop_deg * RAD and measured * delta_model_rad > 0 and (
+            abs(delta_model_rad) > abs(measured)
+        ):
+            r = 0.0  # at its stop short of the model's travel: the vehicle's, not a jam
+            self.at_stop += 1
         if r > self.residual_max_rad:
             self.residual_max_rad = r
         if not r > self._act_limit + s.actuator_lag_s * rate:
@@ -147,6 +156,8 @@ class Monitor:
             "samples": s.actuator_samples,
             "residual_max_deg": round(self.residual_max_rad / RAD, 4),
             "frames_beyond": self.residual_over,
+            "frames_at_stop": self.at_stop,
+            "stop_deg": s.actuator_stop_deg,
             "tripped": self.elevator_failed,
         }
 

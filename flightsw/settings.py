@@ -44,6 +44,10 @@ class FswSettings(NodeSettings):
     )
     actuator_lag_s: float = 0.008   # ... this many seconds of the model's rate (the servos' spread of lag)
     actuator_samples: int = 2       # ... in this many actuator frames in a row -> elevator failed
+    # The travel the elevator is sure to reach (the campaign's dispersed travel: 15-20 deg): a
+    # deflection at or beyond it, short of the model on the model's side, is at its stop, not
+    # jammed (the model saturates at the vehicle file's travel, which a vehicle may not reach).
+    actuator_stop_deg: float = 15.0
 
     def check(self) -> "FswSettings":
         super().check()
@@ -72,6 +76,8 @@ class FswSettings(NodeSettings):
             raise SettingsError(
                 f"actuator_residual_deg: expected 0 (off) to 1000 deg, got {self.actuator_residual_deg!r}"
             )
+        if not (0 < self.actuator_stop_deg <= 90):
+            raise SettingsError(f"actuator_stop_deg: expected 0 to 90 deg, got {self.actuator_stop_deg!r}")
         if not (0 <= self.actuator_lag_s <= 1):
             raise SettingsError(f"actuator_lag_s: expected 0 to 1 s, got {self.actuator_lag_s!r}")
         if not self.failsafe_s > 0:

@@ -356,3 +356,25 @@ def test_the_actuator_monitor_is_off_for_a_servo_the_law_does_not_model(tmp_path
     assert on() == on(servo_wn_rad_s=70.0, servo_rate_deg_s=90.0) == 0.1
     assert on(servo_wn_rad_s=600.0) == on(servo_rate_deg_s=2000.0) == 0.0
     assert on(servo_wn_rad_s=600.0, fsw={"actuator_residual_deg": 0.3}) == 0.3
+
+
+def test_an_elevator_at_a_shorter_travel_than_the_model_is_at_its_stop_not_jammed(tmp_path):
+    """Run 45 of a seed-7 campaign: 15.6 deg of travel where the onboard servo model has the
+    vehicle file's 20 deg, and the engagement asks for more. The elevator sits at its stop
+    short of the model: no FAILSAFE (it tripped at 0.30 s before actuator_stop_deg), and the
+    comparisons at the stop are counted."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tools.analysis.campaign import draw, inputs_of, load_config
+    from tools.system.flight_case import FlightCase
+
+    row = {"run": 45, **inputs_of(draw(load_config(None), 7, 45, "fixed-time", 10.0))}
+    assert row["delta_limit_deg"] < 16.0
+    pq.write_table(pa.Table.from_pylist([row]), tmp_path / "runs.parquet")
+    case = FlightCase.campaign_run(tmp_path, 45)
+    case.duration_s = 1.5
+    s = Flight(FlightSpec.of(case, out=tmp_path / "f", quiet=True, rerun="off", fsw={"mavlink": "off"})).fly()
+    assert s["completed"] and s["failsafe"] is None, s["problems"]
+    mon = s["actuator_monitor"]
+    assert mon["on"] and not mon["tripped"] and mon["frames_at_stop"] > 0, mon
