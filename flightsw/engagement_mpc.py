@@ -69,6 +69,8 @@ MPC_STATE_FIELDS = [
     ("mpc_iters", "i8"),           # iterations of the last solve
     ("mpc_resid", "f8"),           # primal residual of the last solve
     ("mpc_acd_prev", "f8"), ("mpc_acdd", "f8"),   # the reference's rate, previous, and its rate
+    ("mpc_since", "f8"),           # s since the last (re)start (the model spread narrows with it)
+    ("mpc_excursion", "f8"),       # rad: the excursion the 1 kHz law is predicted to fly (the gate)
     ("mpc_u", "f8", (MPC_N,)),      # the plan's commands (rad)
     ("mpc_w", "f8", (MPC_N + 1,)),  # the plan's pitch rate at the samples (rad/s)
     ("mpc_e", "f8", (MPC_N + 1,)),  # the plan's alpha error at the samples (rad)
@@ -183,9 +185,11 @@ def _advance(e, z, zn):
 
 
 @njit(cache=True, error_model="numpy")
-def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate):
+def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, scale):
     """Free response (command held at the measured deflection) and pulse responses of the
-    linearised onboard model over the horizon, into the state's workspace."""
+    linearised onboard model over the horizon, into the state's workspace; the pitching
+    moment's slopes in alpha, pitch rate and deflection times ``scale`` (1: the onboard
+    model; the observers' d_omega keeps the present pitch acceleration whatever the scale)."""
     h = p.mpc_h
     f_a, f_w, _ = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2)
     da = 1e-4
@@ -202,9 +206,9 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate):
     m[0, 4] = r_alpha
     m[0, 5] = f_a + inp.omega + d_alpha
     # omega' = f_w + g1 delta + d_omega + r_omega t
-    m[1, 0] = (f_wp - f_w) / da
-    m[1, 1] = (f_ww - f_w) / da
-    m[1, 2] = g1
+    m[1, 0] = scale * (f_wp - f_w) / da
+    m[1, 1] = scale * (f_ww - f_w) / da
+    m[1, 2] = scale * g1
     m[1, 4] = r_omega
     m[1, 5] = f_w + g1 * inp.delta + d_omega
     m[2, 3] = 1.0                                     # the servo (F6's form, unlimited)
@@ -234,33 +238,40 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate):
 
 
 @njit(cache=True, error_model="numpy")
-def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev):
+def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
     """Solve the planner's QP at the present measurement; the plan (its commands, pitch
-    rate and alpha error at the samples) into the state. Returns True if it converged."""
+    rate and alpha error at the samples) into the state. Returns True if it converged.
+    With ``spread`` > 0 the tracking cost is the mean over three models, the pitching
+    moment's slopes times 1 - spread, 1 + spread and 1 (a scenario QP: one plan for all
+    three; the deflection's rows do not depend on the aerodynamics)."""
     n, h = MPC_N, p.mpc_h
     delta0 = inp.delta
-    _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate)
     A, K, q, lo, hi, rs = st.mpc_A, st.mpc_K, st.mpc_q, st.mpc_lo, st.mpc_hi, st.mpc_rs
     lim, rate = p.mpc_auth * p.srv_limit, p.mpc_auth * p.srv_rate
-    # Reference over the horizon, to second order; the tracking residual of the free response.
-    for k in range(n):
-        t = (k + 1) * h
-        ref = inp.alpha_c + inp.alpha_c_dot * t + 0.5 * st.mpc_acdd * t * t
-        st.mpc_t[k] = inp.alpha + st.mpc_fa[k + 1] - ref
-    # Hessian P and gradient q of sum_k w_k (f_k + G_k v)^2 + rho sum (v_k - v_{k-1})^2.
     P = st.mpc_P
     rho = p.mpc_rho
     for i in range(n):
         q[i] = 0.0
         for j in range(n):
             P[i, j] = 0.0
-    for k in range(n):
-        w = p.mpc_q * (TERMINAL_WEIGHT if k == n - 1 else 1.0)
-        for i in range(k + 1):            # G[k, i] = pa[k - i]
-            gi = st.mpc_pa[k - i]
-            q[i] += 2.0 * w * gi * st.mpc_t[k]
-            for j in range(k + 1):
-                P[i, j] += 2.0 * w * gi * st.mpc_pa[k - j]
+    n_models = 3 if spread > 0.0 else 1
+    for mi in range(n_models):            # the onboard model last: its prediction is the plan's
+        scale = 1.0 if mi == n_models - 1 else (1.0 - spread if mi == 0 else 1.0 + spread)
+        _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, scale)
+        # Reference over the horizon, to second order; the tracking residual of the free response.
+        for k in range(n):
+            t = (k + 1) * h
+            ref = inp.alpha_c + inp.alpha_c_dot * t + 0.5 * st.mpc_acdd * t * t
+            st.mpc_t[k] = inp.alpha + st.mpc_fa[k + 1] - ref
+        # Hessian P and gradient q of the mean over the models of sum_k w_k (f_k + G_k v)^2.
+        for k in range(n):
+            w = p.mpc_q * (TERMINAL_WEIGHT if k == n - 1 else 1.0) / n_models
+            for i in range(k + 1):            # G[k, i] = pa[k - i]
+                gi = st.mpc_pa[k - i]
+                q[i] += 2.0 * w * gi * st.mpc_t[k]
+                for j in range(k + 1):
+                    P[i, j] += 2.0 * w * gi * st.mpc_pa[k - j]
+    # + rho sum (v_k - v_{k-1})^2.
     for i in range(n):
         P[i, i] += 2.0 * rho * (2.0 if i < n - 1 else 1.0)
         if i > 0:

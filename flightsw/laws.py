@@ -400,8 +400,11 @@ def flight_reset(p, state, inp):
     state.probe_phase = 0.0
     state.est_phi_c = state.est_phi_s = state.est_y_c = state.est_y_s = 0.0
     state.est_hold = p.est_hold
-    # F10: every (re)start is an engagement: the planner flies until it hands over.
-    state.mpc_on = 1 if p.mpc_enable == 1 else 0
+    # F10: every (re)start is an engagement: the planner flies until it hands over (with
+    # FLT_MPC_GATE > 0 only when the gate asks for it).
+    state.mpc_on = 1 if p.mpc_enable == 1 and p.mpc_gate <= 0.0 else 0
+    state.mpc_since = 0.0
+    state.mpc_excursion = 0.0
     state.mpc_valid = 0
     state.mpc_age = 0.0
     state.mpc_clock = 0.0
@@ -418,6 +421,18 @@ def _push(hist, value):
     for i in range(N_DELAY_SLOTS - 1, 0, -1):
         hist[i] = hist[i - 1]
     hist[0] = value
+
+
+@njit(cache=True, error_model="numpy")
+def predicted_excursion(s1, rate_deficit, qd_max):
+    """F10 gate: how much the alpha error |s1| grows before the pitch rate, built at the
+    command filter's FLT_QD_MAX (the fastest the 1 kHz law changes it), has made up the
+    deficit rate_deficit = alpha_c' - (f_alpha + d_alpha_hat + omega) (rad/s) to what holds
+    alpha on its reference: alpha - alpha_c moves by -sign(D) D^2 / (2 qd_max). Negative
+    when that motion takes the error towards zero (the law's own recovery)."""
+    grow = rate_deficit * rate_deficit / (2.0 * qd_max)
+    e_pred = s1 - grow if rate_deficit > 0.0 else s1 + grow
+    return abs(e_pred) - abs(s1)
 
 
 @njit(cache=True, error_model="numpy")
@@ -471,7 +486,12 @@ def flight_step(p, veh, state, inp, out):
         state.mpc_acd_prev = inp.alpha_c_dot
         if state.mpc_rest > 0.0:
             state.mpc_rest -= dt
-    if p.mpc_enable == 1 and state.mpc_on == 0 and state.mpc_rest <= 0.0 and abs(s1) > p.mpc_eon:
+        state.mpc_since += dt
+        if p.mpc_gate > 0.0:      # F10 gate: the excursion the 1 kHz law is predicted to add
+            state.mpc_excursion = predicted_excursion(s1, inp.alpha_c_dot - f_alpha - d_alpha_hat - inp.omega,
+                                                      p.qd_max)
+    if p.mpc_enable == 1 and state.mpc_on == 0 and state.mpc_rest <= 0.0 and (
+            state.mpc_excursion > p.mpc_gate if p.mpc_gate > 0.0 else abs(s1) > p.mpc_eon):
         state.mpc_on = 1
         state.mpc_valid = 0
         state.mpc_age = 0.0
@@ -483,8 +503,9 @@ def flight_step(p, veh, state, inp, out):
             state.mpc_clock = 0.0
             had_plan = state.mpc_valid == 1 and state.mpc_plan_age < MPC_PLAN_MAX_AGE_S
             u_prev = inp.delta if first else state.last_good_delta    # at engagement: the held deflection
+            spread = p.mpc_spread * max(0.0, 1.0 - state.mpc_since / p.mpc_narrow)
             if plan(p, veh, state, inp, g1_hat_model, d_alpha_hat, state.r_alpha_hat, d_omega_hat,
-                    state.r_omega_hat, state.srv_rate, u_prev):
+                    state.r_omega_hat, state.srv_rate, u_prev, spread):
                 state.mpc_valid = 1
                 state.mpc_plan_age = 0.0
             elif had_plan:        # not converged: the last plan flies on while it is young

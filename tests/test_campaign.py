@@ -151,3 +151,20 @@ def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolv
     assert json.loads((tmp_path / "bound" / "bound.json").read_text())["rows"][3]["gap_deg"] == pytest.approx(1.0)
     stopped = bound_of(draw(table, 7, 0, "fixed-time", 10.0), time_limit_s=1e-6)
     assert stopped["status"] == 1 and stopped["bound_deg"] is None
+
+
+def test_a_bound_is_reused_only_for_the_draws_it_was_solved_for(tmp_path):
+    """hmw bound --bounds DIR: the rows of an earlier bound.json, beside another campaign,
+    refused (one line naming --bounds) when its seed or number of runs differ."""
+    from link.errors import HmwError
+    from tools.engagement_bound import reused_bounds, write_report
+
+    rows = [{"run": 0, "bound_deg": 0.0, "status": 0, "solve_s": 0.5}, {"run": 1, "bound_deg": 1.2, "status": 0,
+                                                                        "solve_s": 0.7}]
+    write_report(rows, tmp_path / "b", "hmw bound --runs 2 --seed 7", 0.5, seed=7)
+    assert reused_bounds(tmp_path / "b", 2, 7) == rows
+    for n, seed in ((2, 8), (3, 7)):
+        with pytest.raises(HmwError, match="--bounds"):
+            reused_bounds(tmp_path / "b", n, seed)
+    with pytest.raises(HmwError, match="--bounds: cannot read"):
+        reused_bounds(tmp_path / "nothing", 2, 7)

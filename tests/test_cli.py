@@ -175,6 +175,7 @@ def test_refused_arguments_leave_no_folder(tmp_path, monkeypatch):
     (tmp_path / "EMPTY").mkdir()
     for argv, words in ((["run", "--case", "7"], "--case"), (["run", "--campaign", "EMPTY", "--run", "1"], "--campaign"),
                         (["bound", "--runs", "2", "--seed", "1", "--campaign", "EMPTY"], "--campaign"),
+                        (["bound", "--runs", "2", "--seed", "1", "--bounds", "EMPTY"], "--bounds"),
                         (["fsw", "--case", "7"], "--case"), (["plant", "--case", "7"], "--case")):
         rc, err = _run_main(argv)
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)

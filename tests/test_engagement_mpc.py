@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from flightsw.control import AttitudeController
-from flightsw.engagement_mpc import MPC_N, TERMINAL_WEIGHT
+from flightsw.engagement_mpc import MPC_N, TERMINAL_WEIGHT, _predict, plan
+from flightsw.laws import predicted_excursion
 from flightsw.params import LAW_MODES, ParameterSet
 from link.model.vehicle import load_vehicle
 from tests.retained import retained_bytes
@@ -27,23 +28,26 @@ def _controller(alpha_deg=9.0, **overrides):
     return c
 
 
-def _reference_qp(st, p, delta0, u_prev):
+def _reference_qp(st, p, delta0, u_prev, models=None):
     """The planner's QP built again in numpy from its prediction (free and pulse
-    responses), solved by scipy's SLSQP: objective and constraints as the docstring says."""
+    responses), solved by scipy's SLSQP: objective and constraints as the docstring says.
+    ``models``: (alpha pulse response, free alpha error) of each model whose tracking cost
+    is averaged (default: the one the state holds)."""
     from scipy.optimize import minimize
 
     n = MPC_N
     G = lambda pulse: np.array([[pulse[k - j] if j <= k else 0.0 for j in range(n)] for k in range(n)])  # noqa: E731
-    Ga, Gd, Gr = G(st["mpc_pa"]), G(st["mpc_pd"]), G(st["mpc_pr"])
-    f = st["mpc_t"].copy()                       # alpha error of the free response at the samples
+    Gd, Gr = G(st["mpc_pd"]), G(st["mpc_pr"])
+    models = [(st["mpc_pa"].copy(), st["mpc_t"].copy())] if models is None else models
+    Gas = [(G(pa), f) for pa, f in models]       # f: alpha error of the free response at the samples
     w = np.full(n, p["mpc_q"])
     w[-1] *= TERMINAL_WEIGHT
     rho, lim, rate = p["mpc_rho"], p["mpc_auth"] * p["srv_limit"], p["mpc_auth"] * p["srv_rate"]
 
     def cost(v):
-        e = f + Ga @ v
+        track = np.mean([np.sum(w * (f + Ga @ v) ** 2) for Ga, f in Gas])
         dv = np.diff(np.r_[u_prev - delta0, v])
-        return float(np.sum(w * e * e) + rho * np.sum(dv * dv))
+        return float(track + rho * np.sum(dv * dv))
 
     big = np.r_[1e3, np.zeros(n - 1)]           # the first sample's deflection and rate are free
     cons = [{"type": "ineq", "fun": lambda v: lim - delta0 - v}, {"type": "ineq", "fun": lambda v: v + lim + delta0},
@@ -117,3 +121,60 @@ def test_the_planner_recovers_an_engagement_the_backstepping_rings_through():
     assert alone > 5.0
     assert planned.metrics["max_abs_err_deg"] < 1.0
     assert planned.law_state["mpc_handovers"] >= 1 and not planned.metrics["lost"]
+
+
+def test_three_models_give_one_plan_that_minimises_their_mean_cost():
+    """FLT_MPC_SPRD: the plan minimises the mean over the onboard model and its pitching
+    moment scaled 0.6 and 1.4 (SLSQP on the three predictions as reference), flies the
+    onboard model's prediction, and is not the one-model plan."""
+    c = _controller(9.0, FLT_MPC_SPRD=0.4)
+    c.step()
+    st, p, inp, veh = c.state[0], c._p[0], c.inputs[0], c._veh[0]
+    g1, delta0 = float(c.outputs[0]["g1"]) / p["g1_scale"], float(inp["delta"])
+    args = (g1, 0.01, 0.0, 0.5, 0.0, 0.0)        # d_alpha, its rate, d_omega, its rate, servo rate
+    assert plan(p, veh, st, inp, *args, delta0, 0.0)
+    single = st["mpc_u"].copy()
+    assert plan(p, veh, st, inp, *args, delta0, 0.4)
+    ours = st["mpc_u"] - delta0
+    t = (np.arange(MPC_N) + 1) * p["mpc_h"]
+    ref = inp["alpha_c"] + inp["alpha_c_dot"] * t + 0.5 * st["mpc_acdd"] * t * t
+    models = []
+    for scale in (0.6, 1.4, 1.0):
+        _predict(p, veh, st, inp, *args, scale)
+        models.append((st["mpc_pa"].copy(), inp["alpha"] + st["mpc_fa"][1:] - ref))
+    r, cost = _reference_qp(st, p, delta0, delta0, models)
+    assert r.success, r.message
+    assert cost(ours) <= r.fun * (1 + 1e-3) + 1e-9
+    assert np.max(np.abs(ours - r.x)) < math.radians(0.2)
+    assert np.max(np.abs(st["mpc_u"] - single)) > math.radians(0.05)     # the spread changes the plan
+    assert st["mpc_e"][-1] == pytest.approx(models[2][1][-1] + models[2][0][::-1] @ ours, abs=1e-9)
+
+
+def test_the_gate_predicts_the_excursion_of_a_rate_built_at_the_filters_limit():
+    qd = 3.0
+    assert predicted_excursion(0.0, 0.6, qd) == pytest.approx(0.06)       # D^2 / (2 qd), either sign
+    assert predicted_excursion(0.0, -0.6, qd) == pytest.approx(0.06)
+    assert predicted_excursion(-0.05, 0.6, qd) == pytest.approx(0.06)      # the error grows away from 0
+    assert predicted_excursion(0.05, 0.6, qd) == pytest.approx(0.01 - 0.05)  # through 0: 0.01 the other side
+    assert predicted_excursion(0.1, 0.6, qd) < 0.0                           # the law's own recovery
+
+
+def test_the_gated_planner_stays_out_of_a_scenario_the_law_flies_and_into_one_it_does_not():
+    """FLT_MPC_GATE: Scenario 3 at -40 % from alpha0 = 0 (where the ungated planner misses
+    the 0.2 deg target, docs/results.md) is flown by the 1 kHz law alone, step for step;
+    run 162 of seed 7 (9.3 deg by the law alone) engages it and ends under 1 deg."""
+    from dataclasses import replace
+
+    from tools.campaign import DISPERSIONS, draw
+    from tools.offline import RunSpec, run
+
+    gated = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
+    s3 = RunSpec(scenario=3, case="s", controller="fixed-time", uncertainty=-0.4, alpha0_deg=0.0, realistic=True,
+                 duration_s=3.0)
+    alone, with_gate = run(s3), run(replace(s3, params=gated))
+    assert with_gate.law_state["mpc_solves"] == 0
+    assert np.array_equal(alone.log, with_gate.log, equal_nan=True)
+    spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
+    planned = run(replace(spec, params=gated))
+    assert planned.law_state["mpc_solves"] > 0 and planned.law_state["mpc_handovers"] >= 1
+    assert planned.metrics["max_abs_err_deg"] < 1.0 and not planned.metrics["lost"]

@@ -75,12 +75,14 @@ def bench_steps(n: int) -> list[dict]:
     return rows
 
 
-def bench_planner(n: int) -> list[dict]:
+def bench_planner(n: int, params: dict | None = None) -> list[dict]:
     """F10's cost: the flight-law step that solves the engagement planner's QP (every 10th
     step while engaged, FLT_MPC_ITER iterations), against the control period and against
-    the planner's own period (its rate group). The planner held engaged on a 15 deg error."""
+    the planner's own period (its rate group). The planner held engaged on a 15 deg error;
+    ``params`` on top (e.g. FLT_MPC_SPRD and a long FLT_MPC_NARW: its three models)."""
     veh = load_vehicle()
-    ctrl = AttitudeController(veh, ParameterSet.for_variant("fixed-time", {"FLT_MPC": 1, "FLT_MPC_EOFF": 1e-4}))
+    ctrl = AttitudeController(veh, ParameterSet.for_variant("fixed-time", {"FLT_MPC": 1, "FLT_MPC_EOFF": 1e-4,
+                                                                            **(params or {})}))
     i = ctrl.inputs[0]
     i["alpha"], i["omega"], i["theta"], i["v"], i["delta"], i["dt"] = -0.17, 0.0, -0.17, 2400.0, 0.1, 1e-3
     i["alpha_c"] = 0.087

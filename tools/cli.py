@@ -461,16 +461,19 @@ def cmd_campaign(args) -> int:
 
 def cmd_bound(args) -> int:
     from tools.campaign import load_config
-    from tools.engagement_bound import TIME_LIMIT_S, bound_campaign, write_report
+    from tools.engagement_bound import TIME_LIMIT_S, bound_campaign, reused_bounds, write_report
 
     table = load_config(args.config)
     if args.campaign is not None and not (Path(args.campaign) / "runs.parquet").exists():
         raise HmwError(f"--campaign: no runs.parquet in {args.campaign}")
+    if args.bounds is not None:      # a bound solved before for the same draws, beside another campaign
+        rows = reused_bounds(args.bounds, args.runs, args.seed)
     out = out_dir(args.out if args.out else _timestamp_dir("bound-"))
-    rows = bound_campaign(args.runs, args.seed, table, workers=args.workers, progress=not args.quiet,
-                          time_limit_s=args.time_limit or TIME_LIMIT_S)
+    if args.bounds is None:
+        rows = bound_campaign(args.runs, args.seed, table, workers=args.workers, progress=not args.quiet,
+                              time_limit_s=args.time_limit or TIME_LIMIT_S)
     command = " ".join(["hmw bound", *sys.argv[2:]])
-    s = write_report(rows, out, command, args.tolerance, args.campaign)
+    s = write_report(rows, out, command, args.tolerance, args.campaign, seed=args.seed)
     p = s["percentiles_deg"]
     print(f"\n{s['runs']} runs: {s['above_tolerance']} cannot reach {args.tolerance:g} deg by any law "
           f"(linearised truth, oracle disturbances); bound p50 {p.get('p50', float('nan')):.3g}, "
@@ -661,6 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--time-limit", type=_positive_float, default=None, metavar="S",
                     help="HiGHS' time limit per run's LP; a run not solved by then is reported unsolved and holds "
                          "up no other (default: tools.engagement_bound.TIME_LIMIT_S, 60 s)")
+    bd.add_argument("--bounds", type=Path, default=None, metavar="DIR",
+                    help="reuse the bounds of an earlier `hmw bound` of the same --runs and --seed (DIR/bound.json) "
+                         "instead of solving them again: a candidate law's campaign against them in seconds")
     bd.add_argument("--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)")
     bd.add_argument("--quiet", action="store_true", help="no progress bar")
     bd.set_defaults(func=cmd_bound)

@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from pathlib import Path
 
 import numpy as np
 
+from link.errors import HmwError
 from link.model.scenarios import D_ALPHA_AMP_RAD_S, D_OMEGA_AMP_RAD_S2
 from link.model.vehicle import VehicleData, load_vehicle, vehicle_record
 from plant_sim import setup
@@ -183,8 +185,26 @@ def _why(run: dict) -> str:
             f"travel {run['delta_limit_deg']:.1f} deg, rate {run['servo_rate_deg_s']:.0f} deg/s")
 
 
+def reused_bounds(bound_dir: Path, n_runs: int, seed: int) -> list[dict]:
+    """The rows of an earlier ``hmw bound`` (DIR/bound.json), checked to be of the same
+    draws: as many runs, the same seed (its "seed", else the --seed of its command)."""
+    f = Path(bound_dir) / "bound.json"
+    try:
+        d = json.loads(f.read_text())
+        rows = [{k: r[k] for k in ("run", "bound_deg", "status", "solve_s")} for r in d["rows"]]
+        m = re.search(r"--seed[ =](-?\d+)", d.get("command", ""))
+        theirs = d.get("seed")
+        if theirs is None:
+            theirs = int(m.group(1)) if m else 1
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise HmwError(f"--bounds: cannot read {f} ({e})") from None
+    if len(rows) != n_runs or theirs != seed:
+        raise HmwError(f"--bounds: {f} holds {len(rows)} runs of seed {theirs}, not {n_runs} of seed {seed}")
+    return rows
+
+
 def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float,
-                 campaign_dir: Path | None = None) -> dict:
+                 campaign_dir: Path | None = None, seed: int | None = None) -> dict:
     """DIR/bound.json and DIR/report.md; with a campaign's folder, each bound beside the
     max |error| (t >= 1 s) that run flew, the gap between them and the runs that miss."""
     out.mkdir(parents=True, exist_ok=True)
@@ -198,7 +218,7 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
     above = [r for r in rows if r["bound_deg"] is not None and r["bound_deg"] > tolerance_deg]
     gaps = gap_summary(rows, flown)
     gap_of = lambda r: (flown[r["run"]] - r["bound_deg"]) if r["bound_deg"] is not None and flown.get(r["run"]) is not None else None  # noqa: E731
-    summary = {"schema": 2, "command": command, "runs": len(rows), "unsolved": sum(r["status"] != 0 for r in rows),
+    summary = {"schema": 2, "command": command, "seed": seed, "runs": len(rows), "unsolved": sum(r["status"] != 0 for r in rows),
                "unsolved_runs": [r["run"] for r in rows if r["status"] != 0],
                "tolerance_deg": tolerance_deg, "above_tolerance": len(above),
                "percentiles_deg": {q: float(np.percentile(solved, float(q[1:]))) for q in ("p50", "p90", "p95", "p99")}
