@@ -505,7 +505,7 @@ def flight_step(p, veh, state, inp, out):
             u_prev = inp.delta if first else state.last_good_delta    # at engagement: the held deflection
             spread = p.mpc_spread * max(0.0, 1.0 - state.mpc_since / p.mpc_narrow)
             if plan(p, veh, state, inp, g1_hat_model, d_alpha_hat, state.r_alpha_hat, d_omega_hat,
-                    state.r_omega_hat, state.srv_rate, u_prev, spread):
+                    clip(state.r_omega_hat, p.mpc_rwmax), state.srv_rate, u_prev, spread):
                 state.mpc_valid = 1
                 state.mpc_plan_age = 0.0
             elif had_plan:        # not converged: the last plan flies on while it is young

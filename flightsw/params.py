@@ -103,6 +103,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FLT_MPC_AUTH", 0.9, "1", 0.1, 1.0, "engagement planner: share of travel and rate it plans with"),
     ParamSpec("FLT_MPC_GATE", 0.0, "rad", 0.0, 1.0, "engagement planner: engage only when the law's predicted excursion exceeds it (0: always)"),
     ParamSpec("FLT_MPC_SPRD", 0.0, "1", 0.0, 0.6, "engagement planner: +- share of the pitching moment its models span (0: one model)"),
+    ParamSpec("FLT_MPC_RWMX", 1e3, "rad/s^3", 0.0, 1e3, "engagement planner: bound on the pitch disturbance's rate it extrapolates"),
     ParamSpec("FLT_MPC_NARW", 3.0, "s", 0.1, 100.0, "engagement planner: time after a (re)start over which the model spread narrows to 0"),
     ParamSpec("FLT_DELAY_TK", 1.0, "ticks", 0.0, 4.0, "transport delay of the elevator command, in control ticks"),
     # Morph manager.
@@ -174,7 +175,7 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("est_init", "f8"), ("prb_amp", "f8"), ("prb_w", "f8"), ("est_hold", "f8"),
     ("mpc_enable", "i8"), ("mpc_dt", "f8"), ("mpc_h", "f8"), ("mpc_q", "f8"), ("mpc_rho", "f8"),
     ("mpc_admm_rho", "f8"), ("mpc_iter", "i8"), ("mpc_eon", "f8"), ("mpc_eoff", "f8"), ("mpc_tmin", "f8"),
-    ("mpc_auth", "f8"), ("mpc_gate", "f8"), ("mpc_spread", "f8"), ("mpc_narrow", "f8"),
+    ("mpc_auth", "f8"), ("mpc_gate", "f8"), ("mpc_spread", "f8"), ("mpc_narrow", "f8"), ("mpc_rwmax", "f8"),
 ])
 
 _RECORD_MAP = {
@@ -191,7 +192,7 @@ _RECORD_MAP = {
     "mpc_dt": "FLT_MPC_DT", "mpc_h": "FLT_MPC_H", "mpc_q": "FLT_MPC_Q", "mpc_rho": "FLT_MPC_R",
     "mpc_admm_rho": "FLT_MPC_ARHO", "mpc_eon": "FLT_MPC_EON", "mpc_eoff": "FLT_MPC_EOFF",
     "mpc_tmin": "FLT_MPC_TMIN", "mpc_auth": "FLT_MPC_AUTH",
-    "mpc_gate": "FLT_MPC_GATE", "mpc_spread": "FLT_MPC_SPRD", "mpc_narrow": "FLT_MPC_NARW",
+    "mpc_gate": "FLT_MPC_GATE", "mpc_spread": "FLT_MPC_SPRD", "mpc_narrow": "FLT_MPC_NARW", "mpc_rwmax": "FLT_MPC_RWMX",
 }
 LAW_MODES = {"paper": 0, "flight": 1}
 

@@ -178,3 +178,23 @@ def test_the_gated_planner_stays_out_of_a_scenario_the_law_flies_and_into_one_it
     planned = run(replace(spec, params=gated))
     assert planned.law_state["mpc_solves"] > 0 and planned.law_state["mpc_handovers"] >= 1
     assert planned.metrics["max_abs_err_deg"] < 1.0 and not planned.metrics["lost"]
+
+
+def test_a_bounded_disturbance_rate_stops_the_plans_ringing_on_a_weak_moment():
+    """Run 106 of seed 11 (pitching moment -40 %, 0.73 rad/s of d_alpha at engagement; the
+    physics' bound 0): extrapolating the pitch observer's disturbance rate, which there is
+    mostly the moment's alpha-slope error following the plan's own alpha, locks planner and
+    vehicle into a 0.75 s cycle at the travel (measured 8.9 deg); bounded by FLT_MPC_RWMX =
+    4 rad/s^3 (about three times what Eq. 65's disturbance can do) it ends under 0.5 deg
+    (measured 0.10)."""
+    from dataclasses import replace
+
+    from tools.campaign import DISPERSIONS, draw
+    from tools.offline import run
+
+    spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 11, 106, "fixed-time", 3.0)
+    gated = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
+    ringing = run(replace(spec, params=gated)).metrics["max_abs_err_deg"]
+    bounded = run(replace(spec, params={**gated, "FLT_MPC_RWMX": 4.0}))
+    assert ringing > 5.0
+    assert bounded.metrics["max_abs_err_deg"] < 0.5 and bounded.law_state["mpc_handovers"] >= 1
