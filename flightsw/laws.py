@@ -24,50 +24,114 @@ Records (field: unit):
 import math
 
 import numpy as np
-from numba import njit
 
-from flightsw.engagement_mpc import MPC_PLAN_MAX_AGE_S, MPC_REST_S, MPC_STATE_FIELDS, plan, plan_command, plan_error_bound, plan_pitch_rate
+from flightsw.engagement_mpc import (
+    MPC_PLAN_MAX_AGE_S,
+    MPC_REST_S,
+    MPC_STATE_FIELDS,
+    plan,
+    plan_command,
+    plan_error_bound,
+    plan_pitch_rate,
+)
 from flightsw.onboard_model import onboard_terms
+from link.runtime.jit import njit
 
-LAW_INPUTS_DTYPE = np.dtype([
-    ("alpha", "f8"), ("omega", "f8"), ("theta", "f8"), ("v", "f8"), ("delta", "f8"),
-    ("chi1", "f8"), ("chi2", "f8"), ("alpha_c", "f8"), ("alpha_c_dot", "f8"), ("dt", "f8"),
-])
-N_DELAY_SLOTS = 4   # the flight law's elevator command history (FLT_DELAY_TK <= 4)
-LAW_STATE_DTYPE = np.dtype([
-    ("alpha_hat", "f8"), ("d_alpha_hat", "f8"), ("omega_hat", "f8"), ("d_omega_hat", "f8"),
-    ("omega_zd", "f8"), ("initialized", "i8"), ("last_good_delta", "f8"),
-    # Flight law only: command filter of the pitch rate (omega_zd above and its rate),
-    # the onboard servo model (deflection and rate), compensating signals, command history.
-    # Each filter and servo model twice: with the limits (what will happen) and without
-    # (what the law asked for); the compensating signals are split the same way.
-    ("omega_zd_dot", "f8"), ("wzu", "f8"), ("wzu_dot", "f8"),
-    ("delta_f", "f8"), ("delta_f_dot", "f8"), ("dfu", "f8"), ("dfu_dot", "f8"),
-    ("srv_delta", "f8"), ("srv_rate", "f8"), ("sru", "f8"), ("sru_rate", "f8"),
-    ("cmd_hist", "f8", (N_DELAY_SLOTS,)), ("cmu_hist", "f8", (N_DELAY_SLOTS,)),
-    ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"),
-    ("r_alpha_hat", "f8"), ("r_omega_hat", "f8"),
-    # Flight law, F9: the elevator-effectiveness estimate theta_hat (share of the model's
-    # g1), the regressor's replica of the pitch observer (e, d, r), the high-pass filters'
-    # low-pass states of the regressor and of the target, the probe's phase, the lock-in's
-    # demodulated regressor and target (cos, sin parts), the hold after a (re)start (s).
-    ("theta_hat", "f8"), ("est_e", "f8"), ("est_d", "f8"), ("est_r", "f8"),
-    ("est_phi_lp", "f8"), ("est_phi_lpd", "f8"), ("est_y_lp", "f8"), ("est_y_lpd", "f8"),
-    ("probe_phase", "f8"), ("est_phi_c", "f8"), ("est_phi_s", "f8"), ("est_y_c", "f8"), ("est_y_s", "f8"),
-    ("est_hold", "f8"),
-    # Flight law, F10: the engagement planner's status and preallocated workspace.
-    *MPC_STATE_FIELDS,
-])
-LAW_OUTPUTS_DTYPE = np.dtype([
-    ("delta_cmd", "f8"), ("omega_zc", "f8"), ("omega_zd", "f8"), ("omega_zd_dot", "f8"),
-    ("s1", "f8"), ("s2", "f8"), ("d_alpha_hat", "f8"), ("d_omega_hat", "f8"),
-    ("f_alpha", "f8"), ("f_omega", "f8"), ("g1", "f8"), ("fault", "i8"),
-    # Flight law only (0 in the paper law): compensating signals, the servo model's
-    # predicted deflection, the unlimited command.
-    ("xi1", "f8"), ("xi2", "f8"), ("xi1s", "f8"), ("xi2s", "f8"), ("delta_model", "f8"),
-    ("delta_demand", "f8"), ("theta_hat", "f8"),
-    ("mpc_on", "i8"),        # F10: 1 while the engagement planner flies the vehicle
-])
+LAW_INPUTS_DTYPE = np.dtype(
+    [
+        ("alpha", "f8"),
+        ("omega", "f8"),
+        ("theta", "f8"),
+        ("v", "f8"),
+        ("delta", "f8"),
+        ("chi1", "f8"),
+        ("chi2", "f8"),
+        ("alpha_c", "f8"),
+        ("alpha_c_dot", "f8"),
+        ("dt", "f8"),
+    ]
+)
+N_DELAY_SLOTS = 4  # the flight law's elevator command history (FLT_DELAY_TK <= 4)
+LAW_STATE_DTYPE = np.dtype(
+    [
+        ("alpha_hat", "f8"),
+        ("d_alpha_hat", "f8"),
+        ("omega_hat", "f8"),
+        ("d_omega_hat", "f8"),
+        ("omega_zd", "f8"),
+        ("initialized", "i8"),
+        ("last_good_delta", "f8"),
+        # Flight law only: command filter of the pitch rate (omega_zd above and its rate),
+        # the onboard servo model (deflection and rate), compensating signals, command history.
+        # Each filter and servo model twice: with the limits (what will happen) and without
+        # (what the law asked for); the compensating signals are split the same way.
+        ("omega_zd_dot", "f8"),
+        ("wzu", "f8"),
+        ("wzu_dot", "f8"),
+        ("delta_f", "f8"),
+        ("delta_f_dot", "f8"),
+        ("dfu", "f8"),
+        ("dfu_dot", "f8"),
+        ("srv_delta", "f8"),
+        ("srv_rate", "f8"),
+        ("sru", "f8"),
+        ("sru_rate", "f8"),
+        ("cmd_hist", "f8", (N_DELAY_SLOTS,)),
+        ("cmu_hist", "f8", (N_DELAY_SLOTS,)),
+        ("xi1", "f8"),
+        ("xi2", "f8"),
+        ("xi1s", "f8"),
+        ("xi2s", "f8"),
+        ("r_alpha_hat", "f8"),
+        ("r_omega_hat", "f8"),
+        # Flight law, F9: the elevator-effectiveness estimate theta_hat (share of the model's
+        # g1), the regressor's replica of the pitch observer (e, d, r), the high-pass filters'
+        # low-pass states of the regressor and of the target, the probe's phase, the lock-in's
+        # demodulated regressor and target (cos, sin parts), the hold after a (re)start (s).
+        ("theta_hat", "f8"),
+        ("est_e", "f8"),
+        ("est_d", "f8"),
+        ("est_r", "f8"),
+        ("est_phi_lp", "f8"),
+        ("est_phi_lpd", "f8"),
+        ("est_y_lp", "f8"),
+        ("est_y_lpd", "f8"),
+        ("probe_phase", "f8"),
+        ("est_phi_c", "f8"),
+        ("est_phi_s", "f8"),
+        ("est_y_c", "f8"),
+        ("est_y_s", "f8"),
+        ("est_hold", "f8"),
+        # Flight law, F10: the engagement planner's status and preallocated workspace.
+        *MPC_STATE_FIELDS,
+    ]
+)
+LAW_OUTPUTS_DTYPE = np.dtype(
+    [
+        ("delta_cmd", "f8"),
+        ("omega_zc", "f8"),
+        ("omega_zd", "f8"),
+        ("omega_zd_dot", "f8"),
+        ("s1", "f8"),
+        ("s2", "f8"),
+        ("d_alpha_hat", "f8"),
+        ("d_omega_hat", "f8"),
+        ("f_alpha", "f8"),
+        ("f_omega", "f8"),
+        ("g1", "f8"),
+        ("fault", "i8"),
+        # Flight law only (0 in the paper law): compensating signals, the servo model's
+        # predicted deflection, the unlimited command.
+        ("xi1", "f8"),
+        ("xi2", "f8"),
+        ("xi1s", "f8"),
+        ("xi2s", "f8"),
+        ("delta_model", "f8"),
+        ("delta_demand", "f8"),
+        ("theta_hat", "f8"),
+        ("mpc_on", "i8"),  # F10: 1 while the engagement planner flies the vehicle
+    ]
+)
 
 FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
 
@@ -76,7 +140,7 @@ FAULT_NONE, FAULT_LOW_G1, FAULT_NON_FINITE = 0, 1, 2
 def sig(x, r):
     """sig(x)^r = |x|^r sign(x)."""
     if x > 0.0:
-        return x ** r
+        return x**r
     if x < 0.0:
         return -((-x) ** r)
     return 0.0
@@ -115,8 +179,9 @@ def reset_state(state, inp):
 
 
 @njit(cache=True, error_model="numpy")
-def write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
-                  f_alpha, f_omega, g1):
+def write_outputs(
+    out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat, f_alpha, f_omega, g1
+):
     """The outputs both laws report."""
     out.fault = fault
     out.omega_zc = omega_zc
@@ -140,15 +205,22 @@ def law_step(p, veh, state, inp, out):
         state.d_alpha_hat = 0.0
         state.d_omega_hat = 0.0
     dt = inp.dt
-    f_alpha, f_omega, g1 = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega,
-                                         inp.delta, inp.chi1, inp.chi2)
+    f_alpha, f_omega, g1 = onboard_terms(
+        veh, inp.v, inp.alpha, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2
+    )
     d_alpha_hat = state.d_alpha_hat
     d_omega_hat = state.d_omega_hat
 
     # Controller, Eq. 44: virtual control of the alpha loop.
     s1 = inp.alpha - inp.alpha_c
-    omega_zc = -(f_alpha - inp.alpha_c_dot + p.a1 * sig(s1, p.r1) + p.c1 * sig(s1, p.r2)
-                 + d_alpha_hat + p.b1 * sign(s1))
+    omega_zc = -(
+        f_alpha
+        - inp.alpha_c_dot
+        + p.a1 * sig(s1, p.r1)
+        + p.c1 * sig(s1, p.r2)
+        + d_alpha_hat
+        + p.b1 * sign(s1)
+    )
     if state.initialized == 0:
         state.omega_zd = omega_zc
         state.initialized = 1
@@ -157,11 +229,18 @@ def law_step(p, veh, state, inp, out):
     omega_zd_dot = filter_rate(omega_zd - omega_zc, p.tau, p.r1, p.r2)
     # Controller, Eq. 45: elevator command of the pitch-rate loop.
     s2 = inp.omega - omega_zd
-    demand = (f_omega - omega_zd_dot + p.a2 * sig(s2, p.r1) + p.c2 * sig(s2, p.r2) + s1
-              + d_omega_hat + p.b2 * sign(s2))
+    demand = (
+        f_omega
+        - omega_zd_dot
+        + p.a2 * sig(s2, p.r1)
+        + p.c2 * sig(s2, p.r2)
+        + s1
+        + d_omega_hat
+        + p.b2 * sign(s2)
+    )
 
     fault = FAULT_NONE
-    if not (g1 > p.g1_min):   # also catches NaN
+    if not (g1 > p.g1_min):  # also catches NaN
         fault = FAULT_LOW_G1
     delta_cmd = -demand / g1 if fault == FAULT_NONE else state.last_good_delta
     if delta_cmd > p.delta_limit:
@@ -179,7 +258,8 @@ def law_step(p, veh, state, inp, out):
     omega_zd_next = omega_zd + dt * omega_zd_dot
 
     if fault == FAULT_NONE and not math.isfinite(
-            delta_cmd + alpha_hat + d_alpha_hat_next + omega_hat + d_omega_hat_next + omega_zd_next):
+        delta_cmd + alpha_hat + d_alpha_hat_next + omega_hat + d_omega_hat_next + omega_zd_next
+    ):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
         # Safe output, and never propagate a bad state: start over from the measurement.
@@ -193,8 +273,9 @@ def law_step(p, veh, state, inp, out):
         state.omega_hat = omega_hat
         state.d_omega_hat = d_omega_hat_next
         state.omega_zd = omega_zd_next
-    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat,
-                  f_alpha, f_omega, g1)
+    write_outputs(
+        out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat, d_omega_hat, f_alpha, f_omega, g1
+    )
 
 
 # Index of each input field in the input record viewed as float64 (every field is f8).
@@ -207,12 +288,13 @@ assert all(LAW_INPUTS_DTYPE[n] == np.float64 for n in LAW_INPUTS_DTYPE.names)
 # backstepping and command filter, made to fly the vehicle's elevator servo.
 # ---------------------------------------------------------------------------------------
 
+
 @njit(cache=True, error_model="numpy")
 def capped_sig(x, r):
     """sig(x)^r outside |x| < 1, x inside: continuous, slope 1 at zero (for the observers'
     scaled errors, whose layer is |y - y_hat| < eps)."""
     if x > 1.0:
-        return x ** r
+        return x**r
     if x < -1.0:
         return -((-x) ** r)
     return x
@@ -238,7 +320,7 @@ def homogeneous(v, k, layer, r1, r2, w1):
     Continuous at the layer; linear gain k there (the budgeted bandwidth)."""
     z = v / layer
     if z > 1.0:
-        return k * layer * (w1 * z ** r1 + (1.0 - w1) * z ** r2)
+        return k * layer * (w1 * z**r1 + (1.0 - w1) * z**r2)
     if z < -1.0:
         return -k * layer * (w1 * (-z) ** r1 + (1.0 - w1) * (-z) ** r2)
     return k * v
@@ -324,9 +406,10 @@ def effectiveness_update(p, state, g1_model_delta, d_omega_hat, in_layer, dt):
     phi, state.est_phi_lp, state.est_phi_lpd = high_pass(d, state.est_phi_lp, state.est_phi_lpd, p.est_wh, dt)
     # d_omega_hat + theta_hat T[g1_model delta] = T[omega' - f_omega]: what the observer
     # would hold with no elevator term at all, whatever theta_hat it was run with.
-    y, state.est_y_lp, state.est_y_lpd = high_pass(d_omega_hat + theta * d, state.est_y_lp, state.est_y_lpd,
-                                                   p.est_wh, dt)
-    if state.est_hold > 0.0:     # after a (re)start: the filters settle, nothing is learnt
+    y, state.est_y_lp, state.est_y_lpd = high_pass(
+        d_omega_hat + theta * d, state.est_y_lp, state.est_y_lpd, p.est_wh, dt
+    )
+    if state.est_hold > 0.0:  # after a (re)start: the filters settle, nothing is learnt
         state.est_hold -= dt
         return theta
     if not in_layer:
@@ -339,13 +422,13 @@ def effectiveness_update(p, state, g1_model_delta, d_omega_hat, in_layer, dt):
     state.est_y_s += k * (y * sn - state.est_y_s)
     if p.est_gain > 0.0:
         pc, ps = state.est_phi_c, state.est_phi_s
-        ec, es = state.est_y_c - theta * pc, state.est_y_s - theta * ps     # the lock-in's error
+        ec, es = state.est_y_c - theta * pc, state.est_y_s - theta * ps  # the lock-in's error
         theta += dt * p.est_gain * (pc * ec + ps * es) / (p.est_nu + pc * pc + ps * ps)
         theta = p.est_min if theta < p.est_min else (p.est_max if theta > p.est_max else theta)
     return theta
 
 
-EST_DEMOD_W = 0.3   # rad/s: low-pass of the lock-in's products (F9)
+EST_DEMOD_W = 0.3  # rad/s: low-pass of the lock-in's products (F9)
 
 
 @njit(cache=True, error_model="numpy")
@@ -396,7 +479,9 @@ def flight_reset(p, state, inp):
     # an estimate outside its bounds (the zeroed record at start, a non-finite value) is
     # replaced by FLT_EST_INIT. Its filters restart at rest on the first step.
     if not (p.est_min <= state.theta_hat <= p.est_max):
-        state.theta_hat = p.est_min if p.est_init < p.est_min else (p.est_max if p.est_init > p.est_max else p.est_init)
+        state.theta_hat = (
+            p.est_min if p.est_init < p.est_min else (p.est_max if p.est_init > p.est_max else p.est_init)
+        )
     state.probe_phase = 0.0
     state.est_phi_c = state.est_phi_s = state.est_y_c = state.est_y_s = 0.0
     state.est_hold = p.est_hold
@@ -442,8 +527,9 @@ def flight_step(p, veh, state, inp, out):
     first = state.initialized == 0
     if first:
         flight_reset(p, state, inp)
-    f_alpha, f_omega, g1_model = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega,
-                                               inp.delta, inp.chi1, inp.chi2)
+    f_alpha, f_omega, g1_model = onboard_terms(
+        veh, inp.v, inp.alpha, inp.theta, inp.omega, inp.delta, inp.chi1, inp.chi2
+    )
     # F9: the estimated effectiveness theta_hat g1_model, what the observer predicts with
     # (f_omega + g1 delta below is f_model + theta_hat g1_model delta).
     theta_hat = state.theta_hat
@@ -453,7 +539,7 @@ def flight_step(p, veh, state, inp, out):
     g1 = p.g1_scale * g1_hat_model
     f_omega += (g1_hat_model - g1) * inp.delta
     if first:
-        state.d_omega_hat = -(f_omega + g1 * inp.delta)     # bumpless: first command = held deflection
+        state.d_omega_hat = -(f_omega + g1 * inp.delta)  # bumpless: first command = held deflection
         # F9's filters at rest on the present signals (no step through the high-passes).
         state.est_e = 0.0
         state.est_d = g1_model * inp.delta
@@ -473,25 +559,37 @@ def flight_step(p, veh, state, inp, out):
     # F1-F2: alpha loop on the compensated error v1 = s1 - xi1.
     s1 = inp.alpha - inp.alpha_c
     v1 = s1 - xi1
-    omega_zc = -(f_alpha - inp.alpha_c_dot + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
-                 + p.k1f * state.xi1 + p.lam1 * state.xi1s + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
+    omega_zc = -(
+        f_alpha
+        - inp.alpha_c_dot
+        + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
+        + p.k1f * state.xi1
+        + p.lam1 * state.xi1s
+        + d_alpha_hat
+        + p.b1 * saturate(v1 / p.l1f)
+    )
     # F3: the pitch-rate command filter's present output (limited), and its unlimited twin.
     omega_zd = state.omega_zd
     omega_zd_dot = state.omega_zd_dot
     # F10: the engagement planner (a 100 Hz rate group of this step): while engaged, a
     # solution every FLT_MPC_DT; the plan's pitch rate replaces the command filter's.
-    if p.mpc_enable == 1:         # the reference's second derivative and the rest after a refusal
+    if p.mpc_enable == 1:  # the reference's second derivative and the rest after a refusal
         if not first:
             state.mpc_acdd = (inp.alpha_c_dot - state.mpc_acd_prev) / dt if dt > 0.0 else 0.0
         state.mpc_acd_prev = inp.alpha_c_dot
         if state.mpc_rest > 0.0:
             state.mpc_rest -= dt
         state.mpc_since += dt
-        if p.mpc_gate > 0.0:      # F10 gate: the excursion the 1 kHz law is predicted to add
-            state.mpc_excursion = predicted_excursion(s1, inp.alpha_c_dot - f_alpha - d_alpha_hat - inp.omega,
-                                                      p.qd_max)
-    if p.mpc_enable == 1 and state.mpc_on == 0 and state.mpc_rest <= 0.0 and (
-            state.mpc_excursion > p.mpc_gate if p.mpc_gate > 0.0 else abs(s1) > p.mpc_eon):
+        if p.mpc_gate > 0.0:  # F10 gate: the excursion the 1 kHz law is predicted to add
+            state.mpc_excursion = predicted_excursion(
+                s1, inp.alpha_c_dot - f_alpha - d_alpha_hat - inp.omega, p.qd_max
+            )
+    if (
+        p.mpc_enable == 1
+        and state.mpc_on == 0
+        and state.mpc_rest <= 0.0
+        and (state.mpc_excursion > p.mpc_gate if p.mpc_gate > 0.0 else abs(s1) > p.mpc_eon)
+    ):
         state.mpc_on = 1
         state.mpc_valid = 0
         state.mpc_age = 0.0
@@ -502,16 +600,28 @@ def flight_step(p, veh, state, inp, out):
             state.mpc_solves += 1
             state.mpc_clock = 0.0
             had_plan = state.mpc_valid == 1 and state.mpc_plan_age < MPC_PLAN_MAX_AGE_S
-            u_prev = inp.delta if first else state.last_good_delta    # at engagement: the held deflection
+            u_prev = inp.delta if first else state.last_good_delta  # at engagement: the held deflection
             spread = p.mpc_spread * max(0.0, 1.0 - state.mpc_since / p.mpc_narrow)
-            if plan(p, veh, state, inp, g1_hat_model, d_alpha_hat, state.r_alpha_hat, d_omega_hat,
-                    clip(state.r_omega_hat, p.mpc_rwmax), state.srv_rate, u_prev, spread):
+            if plan(
+                p,
+                veh,
+                state,
+                inp,
+                g1_hat_model,
+                d_alpha_hat,
+                state.r_alpha_hat,
+                d_omega_hat,
+                clip(state.r_omega_hat, p.mpc_rwmax),
+                state.srv_rate,
+                u_prev,
+                spread,
+            ):
                 state.mpc_valid = 1
                 state.mpc_plan_age = 0.0
-            elif had_plan:        # not converged: the last plan flies on while it is young
+            elif had_plan:  # not converged: the last plan flies on while it is young
                 state.mpc_stale += 1
                 state.mpc_clock = state.mpc_plan_age
-            else:                 # no plan to fly: the 1 kHz law alone, counted
+            else:  # no plan to fly: the 1 kHz law alone, counted
                 state.mpc_valid = 0
                 state.mpc_fallbacks += 1
                 state.mpc_on = 0
@@ -523,8 +633,16 @@ def flight_step(p, veh, state, inp, out):
     # F4-F5: pitch-rate loop on v2 = s2 - xi2, cross term v1 (Farrell et al. 2009).
     s2 = inp.omega - omega_zd
     v2 = s2 - xi2
-    demand = (f_omega - omega_zd_dot + homogeneous(v2, p.k2f, p.l2f, p.r1, p.r2, w2)
-              + p.k2f * state.xi2 + p.lam2 * state.xi2s + v1 + d_omega_hat + p.b2 * saturate(v2 / p.l2f))
+    demand = (
+        f_omega
+        - omega_zd_dot
+        + homogeneous(v2, p.k2f, p.l2f, p.r1, p.r2, w2)
+        + p.k2f * state.xi2
+        + p.lam2 * state.xi2s
+        + v1
+        + d_omega_hat
+        + p.b2 * saturate(v2 / p.l2f)
+    )
     fault = FAULT_NONE
     if not (g1 > p.g1_min):
         fault = FAULT_LOW_G1
@@ -533,15 +651,16 @@ def flight_step(p, veh, state, inp, out):
     # cancels part of the servo's lag, the transport delay and half a hold; the same
     # without the limits.
     lag_s = 2.0 * p.srv_zeta / p.srv_wn + (p.delay_ticks + 0.5) * dt
-    delta_f, delta_f_dot = tracking_filter(state.delta_f, state.delta_f_dot, delta_demand, p.wfe,
-                                           p.srv_limit, p.srv_rate, dt)
+    delta_f, delta_f_dot = tracking_filter(
+        state.delta_f, state.delta_f_dot, delta_demand, p.wfe, p.srv_limit, p.srv_rate, dt
+    )
     dfu, dfu_dot = tracking_filter(state.dfu, state.dfu_dot, delta_demand, p.wfe, UNLIMITED, UNLIMITED, dt)
     # F9: the probe rides on both commands (the servo models see it, so the compensating
     # signals take the pitch response it causes out of the tracking errors).
     probe, probe_phase_next = probe_signal(p, state, dt)
     delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot + probe, p.srv_limit)
     cmd_unlimited = dfu + p.lead * lag_s * dfu_dot + probe
-    if mpc_active:     # F10: the plan's command, the pitch rate held to the plan at the loop's gain
+    if mpc_active:  # F10: the plan's command, the pitch rate held to the plan at the loop's gain
         delta_demand = plan_command(p, state) + p.k2f * (w_plan - inp.omega) / g1
         delta_cmd = clip(delta_demand + probe, p.srv_limit)
         cmd_unlimited = delta_cmd
@@ -553,23 +672,25 @@ def flight_step(p, veh, state, inp, out):
     nd = p.delay_ticks
     arriving = delta_cmd if nd <= 0 else state.cmd_hist[nd - 1]
     arriving_unl = cmd_unlimited if nd <= 0 else state.cmu_hist[nd - 1]
-    srv_delta, srv_rate = second_order_limited(state.srv_delta, state.srv_rate, arriving,
-                                               p.srv_wn, p.srv_zeta, p.srv_rate, dt)
+    srv_delta, srv_rate = second_order_limited(
+        state.srv_delta, state.srv_rate, arriving, p.srv_wn, p.srv_zeta, p.srv_rate, dt
+    )
     srv_delta = clip(srv_delta, p.srv_limit)
-    sru, sru_rate = second_order_limited(state.sru, state.sru_rate, arriving_unl, p.srv_wn,
-                                         p.srv_zeta, UNLIMITED, dt)
+    sru, sru_rate = second_order_limited(
+        state.sru, state.sru_rate, arriving_unl, p.srv_wn, p.srv_zeta, UNLIMITED, dt
+    )
     # F3: both pitch-rate command filters advanced towards the new virtual command.
-    wzd_next, wzd_dot_next = tracking_filter(omega_zd, omega_zd_dot, omega_zc, p.wf, p.q_max,
-                                             p.qd_max, dt)
-    wzu_next, wzu_dot_next = tracking_filter(state.wzu, state.wzu_dot, omega_zc, p.wf, UNLIMITED,
-                                             UNLIMITED, dt)
+    wzd_next, wzd_dot_next = tracking_filter(omega_zd, omega_zd_dot, omega_zc, p.wf, p.q_max, p.qd_max, dt)
+    wzu_next, wzu_dot_next = tracking_filter(
+        state.wzu, state.wzu_dot, omega_zc, p.wf, UNLIMITED, UNLIMITED, dt
+    )
     # F7: compensating signals. The linear part (lag of the servo, the delay and the filters)
     # decays at the loop's gain; the part the limits took away at the slower lam1, lam2.
     xi2l = state.xi2 + dt * (-p.k2f * state.xi2 + g1 * (delta_model_unl - delta_demand))
     xi2s = state.xi2s + dt * (-p.lam2 * state.xi2s + g1 * (delta_model - delta_model_unl))
     xi1l = state.xi1 + dt * (-p.k1f * state.xi1 + (state.wzu - omega_zc) + state.xi2)
     xi1s = state.xi1s + dt * (-p.lam1 * state.xi1s + (omega_zd - state.wzu) + state.xi2s)
-    if mpc_active:     # F10: the command filters follow the plan, nothing is left to compensate
+    if mpc_active:  # F10: the command filters follow the plan, nothing is left to compensate
         state.mpc_clock += dt
         state.mpc_plan_age += dt
         state.mpc_age += dt
@@ -577,7 +698,7 @@ def flight_step(p, veh, state, inp, out):
         wzu_next, wzu_dot_next = wzd_next, wzd_dot_next
         xi1l = xi1s = xi2l = xi2s = 0.0
         if state.mpc_age >= p.mpc_tmin and abs(s1) < p.mpc_eoff and plan_error_bound(state) < p.mpc_eoff:
-            state.mpc_on = 0          # hand over to the backstepping law, bumpless
+            state.mpc_on = 0  # hand over to the backstepping law, bumpless
             state.mpc_valid = 0
             state.mpc_handovers += 1
     # F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
@@ -597,9 +718,31 @@ def flight_step(p, veh, state, inp, out):
     theta_next = effectiveness_update(p, state, g1_model * inp.delta, d_omega_hat, in_layer, dt)
 
     if fault == FAULT_NONE and not math.isfinite(
-            delta_cmd + alpha_hat + d_alpha_hat_next + r_alpha_hat + omega_hat + d_omega_hat_next
-            + r_omega_hat + theta_next + wzd_next + wzd_dot_next + wzu_next + wzu_dot_next + xi1l + xi1s + xi2l
-            + xi2s + srv_delta + srv_rate + sru + sru_rate + dfu + dfu_dot + delta_f + delta_f_dot):
+        delta_cmd
+        + alpha_hat
+        + d_alpha_hat_next
+        + r_alpha_hat
+        + omega_hat
+        + d_omega_hat_next
+        + r_omega_hat
+        + theta_next
+        + wzd_next
+        + wzd_dot_next
+        + wzu_next
+        + wzu_dot_next
+        + xi1l
+        + xi1s
+        + xi2l
+        + xi2s
+        + srv_delta
+        + srv_rate
+        + sru
+        + sru_rate
+        + dfu
+        + dfu_dot
+        + delta_f
+        + delta_f_dot
+    ):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
         out.delta_cmd = state.last_good_delta
@@ -635,8 +778,20 @@ def flight_step(p, veh, state, inp, out):
         _push(state.cmu_hist, cmd_unlimited)
     # The pitch disturbance reported is the lumped d_omega of Eq. 28, i.e. against the nominal
     # model's g1: the observer's estimate plus the effectiveness error it no longer carries.
-    write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat,
-                  d_omega_hat + (theta_hat - 1.0) * g1_model * inp.delta, f_alpha, f_omega, g1)
+    write_outputs(
+        out,
+        fault,
+        omega_zc,
+        omega_zd,
+        omega_zd_dot,
+        s1,
+        s2,
+        d_alpha_hat,
+        d_omega_hat + (theta_hat - 1.0) * g1_model * inp.delta,
+        f_alpha,
+        f_omega,
+        g1,
+    )
     out.xi1 = xi1
     out.xi2 = xi2
     out.xi1s = xi1s_now
