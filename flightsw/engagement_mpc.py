@@ -34,6 +34,12 @@ numba's np.linalg would need SciPy in the flight process). A solution whose prim
 residual is above MPC_TOL or that is not finite is refused: the step falls back to the
 1 kHz law alone and counts the event (``mpc_fallbacks``). Every array is preallocated in the
 law's state record (``MPC_STATE_FIELDS``); nothing is allocated per call.
+
+Options (issue 22, off by default; docs/control.md, F10): FLT_MPC_GATE engages the planner
+only when the 1 kHz law's predicted excursion (``flightsw.laws.predicted_excursion``) asks
+for it; FLT_MPC_SPRD averages the tracking cost over three models whose pitching-moment
+slopes are scaled 1 -+ spread (narrowing over FLT_MPC_NARW after a (re)start);
+FLT_MPC_RWMX bounds the pitch disturbance's rate the prediction extrapolates.
 """
 
 import math
