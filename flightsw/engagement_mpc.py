@@ -49,71 +49,51 @@ import numpy as np
 from flightsw.onboard_model import onboard_terms
 from link.runtime.jit import njit
 
-MPC_N = 25  # horizon, samples of FLT_MPC_H
-MPC_NX = 6  # prediction state: alpha, omega, delta, delta', time, one
-MPC_NC = 3 * MPC_N  # constraint rows: command, deflection, deflection rate
-MPC_PLAN_MAX_AGE_S = 0.04  # s a plan may fly on when its successors are refused
-MPC_REST_S = 0.1  # s off after a refused solution before it may engage again
-MPC_TOL = 5e-3  # rad, rad/s: largest primal residual a plan is flown with
+MPC_N = 25            # horizon, samples of FLT_MPC_H
+MPC_NX = 6            # prediction state: alpha, omega, delta, delta', time, one
+MPC_NC = 3 * MPC_N    # constraint rows: command, deflection, deflection rate
+MPC_PLAN_MAX_AGE_S = 0.04   # s a plan may fly on when its successors are refused
+MPC_REST_S = 0.1      # s off after a refused solution before it may engage again
+MPC_TOL = 5e-3        # rad, rad/s: largest primal residual a plan is flown with
 ADMM_SIGMA = 1e-6
 RUIZ_PASSES = 10
 UNLIMITED_ROW = 1e3
 RHO_UPDATE_EVERY = 15
-ADMM_ALPHA = 1.6  # over-relaxation (OSQP's default)
+ADMM_ALPHA = 1.6      # over-relaxation (OSQP's default)
 TERMINAL_WEIGHT = 5.0
 
 # The planner's preallocated workspace and its status, fields of the law's state record.
 MPC_STATE_FIELDS = [
-    ("mpc_on", "i8"),  # 1 while the planner flies the vehicle
-    ("mpc_clock", "f8"),  # s since the last solution
-    ("mpc_age", "f8"),  # s since the planner was engaged
-    ("mpc_plan_age", "f8"),  # s since the plan flown was solved
-    ("mpc_stale", "i8"),  # solutions refused while an older plan flew on
-    ("mpc_rest", "f8"),  # s the planner stays off after a refused solution
-    ("mpc_valid", "i8"),  # 1 when the plan held is a converged solution
-    ("mpc_solves", "i8"),
-    ("mpc_fallbacks", "i8"),
-    ("mpc_handovers", "i8"),
-    ("mpc_iters", "i8"),  # iterations of the last solve
-    ("mpc_resid", "f8"),  # primal residual of the last solve
-    ("mpc_acd_prev", "f8"),
-    ("mpc_acdd", "f8"),  # the reference's rate, previous, and its rate
-    ("mpc_since", "f8"),  # s since the last (re)start (the model spread narrows with it)
-    ("mpc_excursion", "f8"),  # rad: the excursion the 1 kHz law is predicted to fly (the gate)
-    ("mpc_u", "f8", (MPC_N,)),  # the plan's commands (rad)
+    ("mpc_on", "i8"),              # 1 while the planner flies the vehicle
+    ("mpc_clock", "f8"),           # s since the last solution
+    ("mpc_age", "f8"),             # s since the planner was engaged
+    ("mpc_plan_age", "f8"),        # s since the plan flown was solved
+    ("mpc_stale", "i8"),           # solutions refused while an older plan flew on
+    ("mpc_rest", "f8"),            # s the planner stays off after a refused solution
+    ("mpc_valid", "i8"),           # 1 when the plan held is a converged solution
+    ("mpc_solves", "i8"), ("mpc_fallbacks", "i8"), ("mpc_handovers", "i8"),
+    ("mpc_iters", "i8"),           # iterations of the last solve
+    ("mpc_resid", "f8"),           # primal residual of the last solve
+    ("mpc_acd_prev", "f8"), ("mpc_acdd", "f8"),   # the reference's rate, previous, and its rate
+    ("mpc_since", "f8"),           # s since the last (re)start (the model spread narrows with it)
+    ("mpc_excursion", "f8"),       # rad: the excursion the 1 kHz law is predicted to fly (the gate)
+    ("mpc_u", "f8", (MPC_N,)),      # the plan's commands (rad)
     ("mpc_w", "f8", (MPC_N + 1,)),  # the plan's pitch rate at the samples (rad/s)
     ("mpc_e", "f8", (MPC_N + 1,)),  # the plan's alpha error at the samples (rad)
-    ("mpc_x", "f8", (MPC_N,)),
-    ("mpc_z", "f8", (MPC_NC,)),
-    ("mpc_y", "f8", (MPC_NC,)),
-    ("mpc_lo", "f8", (MPC_NC,)),
-    ("mpc_hi", "f8", (MPC_NC,)),
-    ("mpc_rs", "f8", (MPC_NC,)),
-    ("mpc_A", "f8", (MPC_NC, MPC_N)),
-    ("mpc_K", "f8", (MPC_N, MPC_N)),
-    ("mpc_P", "f8", (MPC_N, MPC_N)),
-    ("mpc_AtA", "f8", (MPC_N, MPC_N)),
-    ("mpc_D", "f8", (MPC_N,)),
-    ("mpc_Er", "f8", (MPC_NC,)),
-    ("mpc_Ax", "f8", (MPC_NC,)),
-    ("mpc_rho", "f8"),  # the ADMM step the last solve ended with (scaled problem)
-    ("mpc_q", "f8", (MPC_N,)),
-    ("mpc_r", "f8", (MPC_N,)),
-    ("mpc_t", "f8", (MPC_N,)),
-    ("mpc_fa", "f8", (MPC_N + 1,)),
-    ("mpc_fw", "f8", (MPC_N + 1,)),
-    ("mpc_fd", "f8", (MPC_N + 1,)),
-    ("mpc_fr", "f8", (MPC_N + 1,)),
-    ("mpc_pa", "f8", (MPC_N,)),
-    ("mpc_pw", "f8", (MPC_N,)),
-    ("mpc_pd", "f8", (MPC_N,)),
-    ("mpc_pr", "f8", (MPC_N,)),
-    ("mpc_M", "f8", (MPC_NX + 1, MPC_NX + 1)),
-    ("mpc_E", "f8", (MPC_NX + 1, MPC_NX + 1)),
-    ("mpc_T", "f8", (MPC_NX + 1, MPC_NX + 1)),
-    ("mpc_S", "f8", (MPC_NX + 1, MPC_NX + 1)),
-    ("mpc_v", "f8", (MPC_NX,)),
-    ("mpc_v2", "f8", (MPC_NX,)),
+    ("mpc_x", "f8", (MPC_N,)), ("mpc_z", "f8", (MPC_NC,)), ("mpc_y", "f8", (MPC_NC,)),
+    ("mpc_lo", "f8", (MPC_NC,)), ("mpc_hi", "f8", (MPC_NC,)), ("mpc_rs", "f8", (MPC_NC,)),
+    ("mpc_A", "f8", (MPC_NC, MPC_N)), ("mpc_K", "f8", (MPC_N, MPC_N)),
+    ("mpc_P", "f8", (MPC_N, MPC_N)), ("mpc_AtA", "f8", (MPC_N, MPC_N)),
+    ("mpc_D", "f8", (MPC_N,)), ("mpc_Er", "f8", (MPC_NC,)), ("mpc_Ax", "f8", (MPC_NC,)),
+    ("mpc_rho", "f8"),             # the ADMM step the last solve ended with (scaled problem)
+    ("mpc_q", "f8", (MPC_N,)), ("mpc_r", "f8", (MPC_N,)), ("mpc_t", "f8", (MPC_N,)),
+    ("mpc_fa", "f8", (MPC_N + 1,)), ("mpc_fw", "f8", (MPC_N + 1,)),
+    ("mpc_fd", "f8", (MPC_N + 1,)), ("mpc_fr", "f8", (MPC_N + 1,)),
+    ("mpc_pa", "f8", (MPC_N,)), ("mpc_pw", "f8", (MPC_N,)),
+    ("mpc_pd", "f8", (MPC_N,)), ("mpc_pr", "f8", (MPC_N,)),
+    ("mpc_M", "f8", (MPC_NX + 1, MPC_NX + 1)), ("mpc_E", "f8", (MPC_NX + 1, MPC_NX + 1)),
+    ("mpc_T", "f8", (MPC_NX + 1, MPC_NX + 1)), ("mpc_S", "f8", (MPC_NX + 1, MPC_NX + 1)),
+    ("mpc_v", "f8", (MPC_NX,)), ("mpc_v2", "f8", (MPC_NX,)),
 ]
 
 
@@ -143,7 +123,7 @@ def expm_into(m, e, term, tmp):
     while norm > 0.5 and s < 30:
         norm *= 0.5
         s += 1
-    scale = 0.5**s
+    scale = 0.5 ** s
     for i in range(n):
         for j in range(n):
             e[i, j] = 1.0 if i == j else 0.0
@@ -241,11 +221,11 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, 
     m[1, 2] = scale * g1
     m[1, 4] = r_omega
     m[1, 5] = f_w + g1 * inp.delta + d_omega
-    m[2, 3] = 1.0  # the servo (F6's form, unlimited)
+    m[2, 3] = 1.0                                     # the servo (F6's form, unlimited)
     m[3, 2] = -wn * wn
     m[3, 3] = -2.0 * zeta * wn
-    m[3, 6] = wn * wn  # the command's deviation from delta0
-    m[4, 5] = 1.0  # time
+    m[3, 6] = wn * wn                                 # the command's deviation from delta0
+    m[4, 5] = 1.0                                     # time
     for i in range(MPC_NX + 1):
         for j in range(MPC_NX + 1):
             m[i, j] *= h
@@ -257,10 +237,10 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, 
     z[3] = srv_rate
     z[5] = 1.0
     st.mpc_fa[0], st.mpc_fw[0], st.mpc_fd[0], st.mpc_fr[0] = 0.0, 0.0, 0.0, srv_rate
-    for k in range(MPC_N):  # free response, deviations
+    for k in range(MPC_N):                            # free response, deviations
         _advance(e, z, zn)
         st.mpc_fa[k + 1], st.mpc_fw[k + 1], st.mpc_fd[k + 1], st.mpc_fr[k + 1] = z[0], z[1], z[2], z[3]
-    for i in range(MPC_NX):  # pulse: a unit command over one sample
+    for i in range(MPC_NX):                           # pulse: a unit command over one sample
         z[i] = e[i, 6]
     for k in range(MPC_N):
         st.mpc_pa[k], st.mpc_pw[k], st.mpc_pd[k], st.mpc_pr[k] = z[0], z[1], z[2], z[3]
@@ -285,7 +265,7 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
         for j in range(n):
             P[i, j] = 0.0
     n_models = 3 if spread > 0.0 else 1
-    for mi in range(n_models):  # the onboard model last: its prediction is the plan's
+    for mi in range(n_models):            # the onboard model last: its prediction is the plan's
         scale = 1.0 if mi == n_models - 1 else (1.0 - spread if mi == 0 else 1.0 + spread)
         _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, scale)
         # Reference over the horizon, to second order; the tracking residual of the free response.
@@ -296,7 +276,7 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
         # Hessian P and gradient q of the mean over the models of sum_k w_k (f_k + G_k v)^2.
         for k in range(n):
             w = p.mpc_q * (TERMINAL_WEIGHT if k == n - 1 else 1.0) / n_models
-            for i in range(k + 1):  # G[k, i] = pa[k - i]
+            for i in range(k + 1):            # G[k, i] = pa[k - i]
                 gi = st.mpc_pa[k - i]
                 q[i] += 2.0 * w * gi * st.mpc_t[k]
                 for j in range(k + 1):
@@ -327,7 +307,7 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
         )
         lo[2 * n + k], hi[2 * n + k] = -rate - st.mpc_fr[k + 1] - slack, rate - st.mpc_fr[k + 1] + slack
     for r in range(MPC_NC):
-        if lo[r] > hi[r]:  # the free motion already past a limit: the row asks the nearest
+        if lo[r] > hi[r]:       # the free motion already past a limit: the row asks the nearest
             mid = 0.5 * (lo[r] + hi[r])
             lo[r], hi[r] = mid, mid
     # Ruiz equilibration (OSQP's scaling): D P D, E A D, cost scaled by c.
@@ -383,7 +363,7 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
             AtA[j, i] = s
     # Warm start: the last plan's commands (scaled), duals from zero.
     x, z, y, rhs, ax = st.mpc_x, st.mpc_z, st.mpc_y, st.mpc_r, st.mpc_Ax
-    for j in range(n):  # the last plan's commands, as deviations from the measured deflection
+    for j in range(n):        # the last plan's commands, as deviations from the measured deflection
         xj = st.mpc_u[j] - delta0 if st.mpc_valid == 1 else 0.0
         x[j] = xj / D[j] if math.isfinite(xj) else 0.0
     for r in range(MPC_NC):
@@ -444,7 +424,7 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
                 rho_a = min(max(rho_a * ratio, 1e-6), 1e6)
                 refactor = True
     st.mpc_rho = rho_a
-    for j in range(n):  # back to deflections (rad)
+    for j in range(n):        # back to deflections (rad)
         x[j] *= D[j]
     st.mpc_iters = iters
     st.mpc_resid = resid

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from link.errors import DataFileError
+from link.errors import DataFileError, HmwError
 from tools.analysis.campaign import DISPERSIONS, campaign, draw, load_config, write_outputs, write_report
 
 
@@ -63,42 +63,25 @@ def assert_tables_render(markdown: str) -> None:
 
 def test_a_failing_run_is_captured_and_the_campaign_goes_on(tmp_path):
     cfg = tmp_path / "bad-ts.toml"
-    cfg.write_text("[dispersion.ts_s]\nlow = 0.1\nhigh = 0.2\n")  # below the morph law's 0.5 s
+    cfg.write_text("[dispersion.ts_s]\nlow = 0.1\nhigh = 0.2\n")   # below the morph law's 0.5 s
     res = campaign(4, 1, 2, None, "fixed-time", load_config(cfg), 1.0, progress=False)
     assert len(res["rows"]) == 4
     assert all("MRPH_TS" in r["error"] for r in res["rows"])
-    assert all(0.1 <= r["ts_s"] <= 0.2 for r in res["rows"])  # the inputs are kept
+    assert all(0.1 <= r["ts_s"] <= 0.2 for r in res["rows"])      # the inputs are kept
 
 
-@pytest.mark.parametrize(
-    "text, field",
-    [
-        ("[dispersion.no_such]\nvalue = 1.0\n", "dispersion.no_such"),
-        ("[dispersion.chi1]\nlow = 1.0\nhigh = 0.5\n", "dispersion.chi1.low"),
-        ("[dispersion.alpha0_deg]\nlow = 'a'\nhigh = 2\n", "dispersion.alpha0_deg"),
-    ],
-)
+@pytest.mark.parametrize("text, field", [
+    ("[dispersion.no_such]\nvalue = 1.0\n", "dispersion.no_such"),
+    ("[dispersion.chi1]\nlow = 1.0\nhigh = 0.5\n", "dispersion.chi1.low"),
+    ("[dispersion.alpha0_deg]\nlow = 'a'\nhigh = 2\n", "dispersion.alpha0_deg"),
+])
 def test_bad_configuration_is_refused(tmp_path, text, field):
     cfg = tmp_path / "c.toml"
     cfg.write_text(text)
     with pytest.raises(DataFileError, match=field.replace(".", r"\.")):
         load_config(cfg)
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "tools.cli",
-            "campaign",
-            "--runs",
-            "2",
-            "--config",
-            str(cfg),
-            "--out",
-            str(tmp_path / "o"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", "--runs", "2", "--config", str(cfg),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and field in r.stderr
 
 
@@ -171,31 +154,17 @@ def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolv
     from tools.analysis.engagement_bound import bound_of, gap_summary, write_report
 
     flown = {0: 0.10, 1: 0.40, 2: 2.0, 3: 1.2}
-    rows = [
-        {"run": 0, "bound_deg": 0.0, "status": 0},
-        {"run": 1, "bound_deg": 0.0, "status": 0},
-        {"run": 2, "bound_deg": 1.9, "status": 0},
-        {"run": 3, "bound_deg": 0.2, "status": 0},
-        {"run": 4, "bound_deg": None, "status": 1},
-    ]
+    rows = [{"run": 0, "bound_deg": 0.0, "status": 0}, {"run": 1, "bound_deg": 0.0, "status": 0},
+            {"run": 2, "bound_deg": 1.9, "status": 0}, {"run": 3, "bound_deg": 0.2, "status": 0},
+            {"run": 4, "bound_deg": None, "status": 1}]
     g = gap_summary(rows, flown)
-    assert g["runs"] == 4 and g["runs_over_gap"] == [3, 1]  # gaps 1.0 and 0.4, worst first
+    assert g["runs"] == 4 and g["runs_over_gap"] == [3, 1]          # gaps 1.0 and 0.4, worst first
     assert g["easy_runs"] == 3 and g["easy_flown_below_share"] == pytest.approx(2 / 3)
     assert g["gap_p50_deg"] == pytest.approx(np.percentile([0.1, 0.4, 0.1, 1.0], 50))
     table = {k: dict(v) for k, v in DISPERSIONS.items()}
-    runs = [
-        {
-            "run": i,
-            **{
-                k: v
-                for k, v in vars(draw(table, 7, i, "fixed-time", 10.0)).items()
-                if k in ("d_alpha_scale", "d_phase_rad", "delta_limit_deg", "servo_rate_deg_s")
-            },
-            "aero_moment": -0.2,
-            "max_abs_err_deg": flown.get(i),
-        }
-        for i in range(5)
-    ]
+    runs = [{"run": i, **{k: v for k, v in vars(draw(table, 7, i, "fixed-time", 10.0)).items()
+                          if k in ("d_alpha_scale", "d_phase_rad", "delta_limit_deg", "servo_rate_deg_s")},
+             "aero_moment": -0.2, "max_abs_err_deg": flown.get(i)} for i in range(5)]
     camp = tmp_path / "camp"
     camp.mkdir()
     pq.write_table(pa.Table.from_pylist(runs), camp / "runs.parquet")
@@ -212,18 +181,48 @@ def test_bound_gap_report_names_the_runs_that_miss_and_a_time_limit_is_an_unsolv
 
 def test_a_bound_is_reused_only_for_the_draws_it_was_solved_for(tmp_path):
     """hmw bound --bounds DIR: the rows of an earlier bound.json, beside another campaign,
-    refused (one line naming --bounds) when its seed or number of runs differ."""
+    refused (one line naming --bounds) when its seed or number of runs differ; a bound
+    written without a campaign has no gap figures."""
     from link.errors import HmwError
     from tools.analysis.engagement_bound import reused_bounds, write_report
 
-    rows = [
-        {"run": 0, "bound_deg": 0.0, "status": 0, "solve_s": 0.5},
-        {"run": 1, "bound_deg": 1.2, "status": 0, "solve_s": 0.7},
-    ]
-    write_report(rows, tmp_path / "b", "hmw bound --runs 2 --seed 7", 0.5, seed=7)
+    rows = [{"run": 0, "bound_deg": 0.0, "status": 0, "solve_s": 0.5},
+            {"run": 1, "bound_deg": 1.2, "status": 0, "solve_s": 0.7}]
+    assert write_report(rows, tmp_path / "b", "hmw bound --runs 2 --seed 7", 0.5, seed=7)["gap"] == {}
     assert reused_bounds(tmp_path / "b", 2, 7) == rows
     for n, seed in ((2, 8), (3, 7)):
         with pytest.raises(HmwError, match="--bounds"):
             reused_bounds(tmp_path / "b", n, seed)
     with pytest.raises(HmwError, match="--bounds: cannot read"):
         reused_bounds(tmp_path / "nothing", 2, 7)
+
+
+def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
+    """One description of a flight (tools.system.flight_case.FlightCase): run N read back from
+    a campaign's runs.parquet is the very case the campaign drew, so the offline loop, `hmw
+    bound` and a re-flown process flight all start from the same record."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tools.analysis.campaign import draw, flight_case, inputs_of
+    from tools.system.flight import FlightSpec, node_settings
+    from tools.system.flight_case import FlightCase
+
+    table = load_config(None)
+    rows = [
+        {"run": i, **inputs_of(draw(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0}))} for i in range(6)
+    ]
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "runs.parquet")
+    for i in range(6):
+        back = FlightCase.campaign_run(tmp_path, i)
+        drawn = flight_case(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0})
+        assert back.run_spec() == drawn.run_spec() == draw(table, 7, i, "fixed-time", 10.0, {"FLT_LAM1": 5.0})
+        # runs.parquet keeps the coefficient factors as (1 + u) - 1: u to the last bit or so
+        assert back.dispersion == pytest.approx(drawn.dispersion, rel=1e-12, abs=1e-15)
+        assert back.params == {"FLT_LAM1": 5.0}
+        spec = FlightSpec.of(back, out=tmp_path / "f", mode="lockstep")
+        assert spec.rate_hz == rows[i]["control_rate_hz"] and spec.seed == rows[i]["seed"]
+        settings = {n: node_settings(n, spec) for n in ("fsw", "plant")}
+        assert settings["plant"].dispersion["run"] == i and settings["fsw"].params == {"FLT_LAM1": 5.0}
+    with pytest.raises(HmwError, match="--run: no run 9"):
+        FlightCase.campaign_run(tmp_path, 9)

@@ -66,12 +66,11 @@ def test_unwritable_out_is_one_line_and_nothing_starts(tmp_path, command, monkey
     ):
         rc, err = _run_main([*command, "--out", str(out)])
         _one_line_error(rc, err, "--out", str(out), words)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # no runs/ folder, no logs
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]      # no runs/ folder, no logs
 
 
 def _patch_work(monkeypatch):
     """Every command's work raises _Started: the fuzz only reaches what checks arguments."""
-
     def started(*_a, **_k):
         raise _Started
 
@@ -214,11 +213,8 @@ def test_fuzzed_arguments_are_refused_in_one_line(tmp_path, monkeypatch, argv):
     (tmp_path / "a-file").write_text("x")
     _patch_work(monkeypatch)
     command, pairs = argv
-    args = [command] + [
-        x
-        for o, v in pairs
-        for x in ((o,) if o in ("--realistic", "--quiet", "--no-rt", "--no-figures") else (o, v))
-    ]
+    args = [command] + [x for o, v in pairs for x in ((o,) if o in ("--realistic", "--quiet", "--no-rt",
+                                                                    "--no-figures") else (o, v))]
     rc, err = _run_main(args)
     if rc in ("started", 0):
         return
@@ -228,32 +224,17 @@ def test_fuzzed_arguments_are_refused_in_one_line(tmp_path, monkeypatch, argv):
 def test_events_are_merged_in_causal_order_and_collapsed_for_the_table():
     from tools.system.flight import collapse_events, merge_events
 
-    events = merge_events(
-        {
-            "plant": [
-                {"t_s": 0.0, "kind": "mode", "text": "standby"},
-                {"t_s": 0.0, "kind": "mode", "text": "run"},
-                {"t_s": 5.0, "kind": "fault", "text": "injected plant:kill@5s"},
-            ],
-            "fsw": [
-                {"t_s": 0.0, "kind": "mode", "text": "standby"},
-                {"t_s": 0.0, "kind": "mode", "text": "run"},
-                {"t_s": 4.5, "kind": "slip", "text": "tick 4500"},
-                {"t_s": 5.0, "kind": "plant-silent", "text": "nothing"},
-            ],
-            "flight": [{"t_s": None, "kind": "stop", "text": "SIGINT received"}],
-        }
-    )
+    events = merge_events({"plant": [{"t_s": 0.0, "kind": "mode", "text": "standby"},
+                                     {"t_s": 0.0, "kind": "mode", "text": "run"},
+                                     {"t_s": 5.0, "kind": "fault", "text": "injected plant:kill@5s"}],
+                           "fsw": [{"t_s": 0.0, "kind": "mode", "text": "standby"},
+                                   {"t_s": 0.0, "kind": "mode", "text": "run"},
+                                   {"t_s": 4.5, "kind": "slip", "text": "tick 4500"},
+                                   {"t_s": 5.0, "kind": "plant-silent", "text": "nothing"}],
+                           "flight": [{"t_s": None, "kind": "stop", "text": "SIGINT received"}]})
     assert [(e["node"], e["kind"], e["t_s"]) for e in events] == [
-        ("plant", "mode", 0.0),
-        ("plant", "mode", 0.0),
-        ("fsw", "mode", 0.0),
-        ("fsw", "mode", 0.0),
-        ("fsw", "slip", 4.5),
-        ("plant", "fault", 5.0),
-        ("fsw", "plant-silent", 5.0),
-        ("flight", "stop", None),
-    ]
+        ("plant", "mode", 0.0), ("plant", "mode", 0.0), ("fsw", "mode", 0.0), ("fsw", "mode", 0.0),
+        ("fsw", "slip", 4.5), ("plant", "fault", 5.0), ("fsw", "plant-silent", 5.0), ("flight", "stop", None)]
     assert collapse_events(events[:4]) == ["plant, fsw mode @0s: standby, run"]
     assert collapse_events(events[4:]) == [
         "fsw slip @4.5s",
@@ -277,11 +258,11 @@ def test_ctrl_c_during_start_up_is_a_stop(tmp_path):
         text=True,
     )
     t_end = time.monotonic() + 120
-    while not (out / "hub.log").exists() and time.monotonic() < t_end:  # the hub is starting
+    while not (out / "hub.log").exists() and time.monotonic() < t_end:    # the hub is starting
         time.sleep(0.01)
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 1, (stdout, stderr)  # not completed, as a SIGTERM'd flight (test_flight.py)
+    assert p.returncode == 1, (stdout, stderr)       # not completed, as a SIGTERM'd flight (test_flight.py)
     assert "Traceback" not in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["reason"] == "stopped: SIGINT received", summary["reason"]
@@ -312,7 +293,7 @@ def test_refused_arguments_leave_no_folder(tmp_path, monkeypatch):
     ):
         rc, err = _run_main(argv)
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)
-        assert sorted(p.name for p in tmp_path.iterdir()) == ["EMPTY"], argv  # no runs/<timestamp>/
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["EMPTY"], argv     # no runs/<timestamp>/
 
 
 def test_trim_of_an_empty_vehicle_file_prints_only_the_error(tmp_path):
@@ -325,18 +306,15 @@ def test_trim_of_an_empty_vehicle_file_prints_only_the_error(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "tools.cli", "trim"], capture_output=True, text=True).stdout
     budget = ok.split("Pitch-authority budget")[1].splitlines()[1:]
     units = {line.split()[0]: line.split()[-1] for line in budget if line.strip()}
-    assert units["g1_min_s2"] == "1/s^2" and units["delta_max_deg"] == "deg"  # each row its own unit
+    assert units["g1_min_s2"] == "1/s^2" and units["delta_max_deg"] == "deg"          # each row its own unit
     assert units["demand_worst_sum_rad_s2"] == "rad/s^2" and units["margin_beyond_trim"] == "ratio"
 
 
 def test_help_lists_the_user_commands_only_and_reads_as_written():
     top = cli.build_parser().format_help()
-    listed = [
-        line.split()[0]
-        for line in top.split("COMMAND\n")[-1].split("options:")[0].splitlines()
-        if line.startswith("    ") and not line.startswith("      ")
-    ]
-    assert "run" in listed and "record" not in listed, listed  # internal: hmw run starts it
+    listed = [line.split()[0] for line in top.split("COMMAND\n")[-1].split("options:")[0].splitlines()
+              if line.startswith("    ") and not line.startswith("      ")]
+    assert "run" in listed and "record" not in listed, listed       # internal: hmw run starts it
     sub = next(a for a in cli.build_parser()._actions if isinstance(a, cli.argparse._SubParsersAction))
     for name, p in sub.choices.items():
         text = p.format_help()
@@ -347,24 +325,9 @@ def test_help_lists_the_user_commands_only_and_reads_as_written():
 def test_bench_table_names_each_column_once(capsys):
     from tools.studies.bench import print_table
 
-    print_table(
-        {
-            "command": "hmw bench",
-            "machine": "m",
-            "date": "d",
-            "wall_s": 1,
-            "rows": [
-                {
-                    "name": "x",
-                    "unit": "us",
-                    "project": 1.0,
-                    "reference": 2.0,
-                    "ratio": 0.5,
-                    "reference_name": "cantools",
-                }
-            ],
-        }
-    )
+    print_table({"command": "hmw bench", "machine": "m", "date": "d", "wall_s": 1,
+                 "rows": [{"name": "x", "unit": "us", "project": 1.0, "reference": 2.0, "ratio": 0.5,
+                           "reference_name": "cantools"}]})
     header = capsys.readouterr().out.splitlines()[2]
     names = [w for w in header.replace("reference is", "reference_is").split()]
     assert len(names) == len(set(names)) == 6, header
@@ -396,7 +359,7 @@ def test_run_takes_law_parameters(tmp_path):
         text=True,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert json.loads((out / "fsw.json").read_text())["params"]["FLT_LAM1"] == 6.0  # flown with it
+    assert json.loads((out / "fsw.json").read_text())["params"]["FLT_LAM1"] == 6.0     # flown with it
 
 
 def test_a_standalone_node_prints_the_summary_and_the_cause(tmp_path):
@@ -428,23 +391,9 @@ def test_a_flight_logged_to_a_file_writes_no_progress_bar(tmp_path):
     out, log = tmp_path / "run", tmp_path / "console.log"
     with open(log, "w") as f:
         p = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "tools.cli",
-                "run",
-                "--duration",
-                "1",
-                "--out",
-                str(out),
-                "--mavlink",
-                "off",
-                "--rerun",
-                "off",
-            ],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            timeout=300,
+            [sys.executable, "-m", "tools.cli", "run", "--duration", "1", "--out", str(out),
+             "--mavlink", "off", "--rerun", "off"],
+            stdout=f, stderr=subprocess.STDOUT, timeout=300,
         )
     text = log.read_text()
     assert p.returncode == 0, text

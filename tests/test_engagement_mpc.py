@@ -39,7 +39,7 @@ def _reference_qp(st, p, delta0, u_prev, models=None):
     G = lambda pulse: np.array([[pulse[k - j] if j <= k else 0.0 for j in range(n)] for k in range(n)])  # noqa: E731
     Gd, Gr = G(st["mpc_pd"]), G(st["mpc_pr"])
     models = [(st["mpc_pa"].copy(), st["mpc_t"].copy())] if models is None else models
-    Gas = [(G(pa), f) for pa, f in models]  # f: alpha error of the free response at the samples
+    Gas = [(G(pa), f) for pa, f in models]       # f: alpha error of the free response at the samples
     w = np.full(n, p["mpc_q"])
     w[-1] *= TERMINAL_WEIGHT
     rho, lim, rate = p["mpc_rho"], p["mpc_auth"] * p["srv_limit"], p["mpc_auth"] * p["srv_rate"]
@@ -62,17 +62,17 @@ def _reference_qp(st, p, delta0, u_prev, models=None):
     return r, cost
 
 
-@pytest.mark.parametrize("alpha_deg", [9.0, 1.0, -10.0])  # 4 deg either side; -10: the travel binds
+@pytest.mark.parametrize("alpha_deg", [9.0, 1.0, -10.0])   # 4 deg either side; -10: the travel binds
 def test_the_planner_solves_its_qp_as_a_reference_solver_does(alpha_deg):
-    c = _controller(alpha_deg)  # the iterations that fly (FLT_MPC_ITER)
-    c.step()  # the engagement: the first solution
+    c = _controller(alpha_deg)                    # the iterations that fly (FLT_MPC_ITER)
+    c.step()                                      # the engagement: the first solution
     st, p = c.state[0], c._p[0]
     assert st["mpc_on"] == 1 and st["mpc_valid"] == 1 and st["mpc_solves"] == 1
     delta0 = float(c.inputs[0]["delta"])
     ref, cost = _reference_qp(st, p, delta0, u_prev=delta0)
     assert ref.success, ref.message
     ours = st["mpc_u"] - delta0
-    assert cost(ours) <= ref.fun * (1 + 1e-3) + 1e-9  # as good as SLSQP's optimum
+    assert cost(ours) <= ref.fun * (1 + 1e-3) + 1e-9         # as good as SLSQP's optimum
     assert np.max(np.abs(ours - ref.x)) < math.radians(0.2)  # and the same commands
     assert abs(st["mpc_u"]).max() <= p["mpc_auth"] * p["srv_limit"] + 1e-3
     # the plan brings alpha towards the reference, not away
@@ -93,7 +93,7 @@ def test_a_refused_solution_is_counted_and_the_law_flies_on():
 
 
 def test_the_planner_allocates_nothing():
-    c = _controller(FLT_MPC_ITER=20, FLT_MPC_EOFF=1e-4)  # never hands over: solves every 10 steps
+    c = _controller(FLT_MPC_ITER=20, FLT_MPC_EOFF=1e-4)      # never hands over: solves every 10 steps
     grown = retained_bytes(c.step, warm=500, n=5000)
     assert c.state[0]["mpc_solves"] >= 500
     assert grown < 64 * 1024, f"{grown} bytes retained over 5000 steps"
@@ -134,7 +134,7 @@ def test_three_models_give_one_plan_that_minimises_their_mean_cost():
     c.step()
     st, p, inp, veh = c.state[0], c._p[0], c.inputs[0], c._veh[0]
     g1, delta0 = float(c.outputs[0]["g1"]) / p["g1_scale"], float(inp["delta"])
-    args = (g1, 0.01, 0.0, 0.5, 0.0, 0.0)  # d_alpha, its rate, d_omega, its rate, servo rate
+    args = (g1, 0.01, 0.0, 0.5, 0.0, 0.0)        # d_alpha, its rate, d_omega, its rate, servo rate
     assert plan(p, veh, st, inp, *args, delta0, 0.0)
     single = st["mpc_u"].copy()
     assert plan(p, veh, st, inp, *args, delta0, 0.4)
@@ -149,17 +149,17 @@ def test_three_models_give_one_plan_that_minimises_their_mean_cost():
     assert r.success, r.message
     assert cost(ours) <= r.fun * (1 + 1e-3) + 1e-9
     assert np.max(np.abs(ours - r.x)) < math.radians(0.2)
-    assert np.max(np.abs(st["mpc_u"] - single)) > math.radians(0.05)  # the spread changes the plan
+    assert np.max(np.abs(st["mpc_u"] - single)) > math.radians(0.05)     # the spread changes the plan
     assert st["mpc_e"][-1] == pytest.approx(models[2][1][-1] + models[2][0][::-1] @ ours, abs=1e-9)
 
 
 def test_the_gate_predicts_the_excursion_of_a_rate_built_at_the_filters_limit():
     qd = 3.0
-    assert predicted_excursion(0.0, 0.6, qd) == pytest.approx(0.06)  # D^2 / (2 qd), either sign
+    assert predicted_excursion(0.0, 0.6, qd) == pytest.approx(0.06)       # D^2 / (2 qd), either sign
     assert predicted_excursion(0.0, -0.6, qd) == pytest.approx(0.06)
-    assert predicted_excursion(-0.05, 0.6, qd) == pytest.approx(0.06)  # the error grows away from 0
+    assert predicted_excursion(-0.05, 0.6, qd) == pytest.approx(0.06)      # the error grows away from 0
     assert predicted_excursion(0.05, 0.6, qd) == pytest.approx(0.01 - 0.05)  # through 0: 0.01 the other side
-    assert predicted_excursion(0.1, 0.6, qd) < 0.0  # the law's own recovery
+    assert predicted_excursion(0.1, 0.6, qd) < 0.0                           # the law's own recovery
 
 
 def test_the_gated_planner_stays_out_of_a_scenario_the_law_flies_and_into_one_it_does_not():
@@ -172,15 +172,8 @@ def test_the_gated_planner_stays_out_of_a_scenario_the_law_flies_and_into_one_it
     from tools.system.offline import RunSpec, run
 
     gated = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
-    s3 = RunSpec(
-        scenario=3,
-        case="s",
-        controller="fixed-time",
-        uncertainty=-0.4,
-        alpha0_deg=0.0,
-        realistic=True,
-        duration_s=3.0,
-    )
+    s3 = RunSpec(scenario=3, case="s", controller="fixed-time", uncertainty=-0.4, alpha0_deg=0.0,
+                 realistic=True, duration_s=3.0)
     alone, with_gate = run(s3), run(replace(s3, params=gated))
     assert with_gate.law_state["mpc_solves"] == 0
     assert np.array_equal(alone.log, with_gate.log, equal_nan=True)

@@ -24,7 +24,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-_MADE: list[Path] = []  # folders out_dir made in this command, parents first
+_MADE: list[Path] = []     # folders out_dir made in this command, parents first
 
 
 def out_dir(text: str | Path, option: str = "--out") -> Path:
@@ -54,7 +54,7 @@ def _unmake() -> None:
         try:
             _MADE.pop().rmdir()
         except OSError:
-            pass  # not empty (something was written) or gone: kept as it is
+            pass            # not empty (something was written) or gone: kept as it is
 
 
 def _scenario_list(text: str) -> list[int]:
@@ -72,7 +72,6 @@ def _scenario_list(text: str) -> list[int]:
 
 def _int_at_least(lowest: int, words: str):
     """An argparse type: a whole number >= lowest."""
-
     def parse(text: str) -> int:
         try:
             v = int(text)
@@ -81,7 +80,6 @@ def _int_at_least(lowest: int, words: str):
         if v < lowest:
             raise argparse.ArgumentTypeError(f"expected {words}, got {v}")
         return v
-
     return parse
 
 
@@ -105,7 +103,6 @@ def _float_above(lowest: float, strict: bool, words: str):
         if not (math.isfinite(v) and (v > lowest if strict else v >= lowest)):
             raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}")
         return v
-
     return parse
 
 
@@ -140,29 +137,17 @@ def cmd_reproduce(args) -> int:
     if args.param:
         servo["params"] = dict(args.param)
     out = out_dir(args.out if args.out else _timestamp_dir("reproduce-"))
-    res = reproduce(
-        args.scenario,
-        args.realistic,
-        out,
-        args.jobs,
-        progress=not args.quiet,
-        duration_s=args.duration,
-        figures=not args.no_figures,
-        servo=servo,
-    )
-    print(
-        f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
-        f"{'settle':>7} {'tv':>9} {'max_elev':>8}"
-    )
+    res = reproduce(args.scenario, args.realistic, out, args.jobs, progress=not args.quiet,
+                    duration_s=args.duration, figures=not args.no_figures, servo=servo)
+    print(f"\n{'scenario':>8} {'case':>10} {'controller':>13} {'u':>5} {'rms_err':>9} {'max_err':>9} "
+          f"{'settle':>7} {'tv':>9} {'max_elev':>8}")
     for sid, runs in res["scenarios"].items():
         for r in runs:
             m = r["metrics"]
             f = lambda k, w, m=m: f"{m[k]:>{w}.4g}" if m.get(k) is not None else f"{'-':>{w}}"  # noqa: E731
-            print(
-                f"{sid:>8} {r['case']:>10} {r['controller']:>13} {r['uncertainty']:>+5.2g} "
-                f"{f('rms_err_deg', 9)} {f('max_abs_err_deg', 9)} {f('settle_s', 7)} "
-                f"{f('elev_tv_deg_per_s', 9)} {f('max_abs_elev_deg', 8)}" + ("  LOST" if m["lost"] else "")
-            )
+            print(f"{sid:>8} {r['case']:>10} {r['controller']:>13} {r['uncertainty']:>+5.2g} "
+                  f"{f('rms_err_deg', 9)} {f('max_abs_err_deg', 9)} {f('settle_s', 7)} "
+                  f"{f('elev_tv_deg_per_s', 9)} {f('max_abs_elev_deg', 8)}" + ("  LOST" if m["lost"] else ""))
     for name, c in res["claims"].items():
         print(f"{name}: {'holds' if c['holds'] else 'DOES NOT HOLD'}")
     print(f"simulation {res['wall_s']:.2f} s, total {res['total_wall_s']:.2f} s -> {out}")
@@ -184,19 +169,15 @@ def cmd_margins(args) -> int:
     result = {}
     for kind in kinds:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # python-control's notes on its numerics
+            warnings.simplefilter("ignore")        # python-control's notes on its numerics
             rows, loops = margins_table(args.controller, rate_hz=args.rate, estimate=kind, **servo)
         print(titles[kind] + ":")
-        print(
-            f"{'chi':>4} {'u':>5} {'theta':>6} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} "
-            f"{'w180 rad/s':>10} {'closed loop':>12}"
-        )
+        print(f"{'chi':>4} {'u':>5} {'theta':>6} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} "
+              f"{'w180 rad/s':>10} {'closed loop':>12}")
         for m in rows:
-            print(
-                f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.theta_hat:>6.3f} {m.gain_margin_db:>7.1f} "
-                f"{m.phase_margin_deg:>7.1f} {m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} "
-                f"{m.phase_crossover_rad_s:>10.1f} {'stable' if m.closed_loop_stable else 'UNSTABLE':>12}"
-            )
+            print(f"{m.chi:>4g} {m.uncertainty:>+5.1f} {m.theta_hat:>6.3f} {m.gain_margin_db:>7.1f} "
+                  f"{m.phase_margin_deg:>7.1f} {m.delay_margin_ms:>7.1f} {m.crossover_rad_s:>9.1f} "
+                  f"{m.phase_crossover_rad_s:>10.1f} {'stable' if m.closed_loop_stable else 'UNSTABLE':>12}")
         plot(
             rows,
             loops,
@@ -290,7 +271,7 @@ def _flight_common_args(p: argparse.ArgumentParser) -> None:
         choices=("lockstep", "realtime"),
         default=F.mode,
         help="lockstep: deterministic, the tick is the clock (default); realtime: both nodes on the wall "
-        "clock",
+             "clock",
     )
     p.add_argument(
         "--rate",
@@ -299,18 +280,10 @@ def _flight_common_args(p: argparse.ArgumentParser) -> None:
         metavar="HZ",
         help=f"control rate; must divide 10 kHz (default: {F.rate_hz:g})",
     )
-    p.add_argument(
-        "--duration",
-        type=_flight_duration,
-        default=F.duration_s,
-        metavar="S",
-        help=f"simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: {F.duration_s:g})",
-    )
-    p.add_argument(
-        "--no-rt",
-        action="store_true",
-        help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)",
-    )
+    p.add_argument("--duration", type=_flight_duration, default=F.duration_s, metavar="S",
+                   help=f"simulated seconds; 0 or inf: until Ctrl-C or SIGTERM (default: {F.duration_s:g})")
+    p.add_argument("--no-rt", action="store_true",
+                   help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)")
     p.add_argument(
         "--inject",
         action="append",
@@ -331,23 +304,13 @@ def _plant_args(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="U",
         help="aerodynamic uncertainty factor (default: the scenario's positive value, e.g. +0.2 in "
-        "Scenario 2)",
+             "Scenario 2)",
     )
     p.add_argument("--seed", type=int, default=P.seed, help=f"sensor-noise seed (default: {P.seed})")
-    p.add_argument(
-        "--servo-wn",
-        type=_positive_float,
-        default=None,
-        metavar="RAD_S",
-        help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)",
-    )
-    p.add_argument(
-        "--servo-rate",
-        type=_positive_float,
-        default=None,
-        metavar="DEG_S",
-        help="elevator servo rate limit (default: the vehicle file's 80 deg/s)",
-    )
+    p.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                   help="elevator servo natural frequency (default: the vehicle file's 80 rad/s)")
+    p.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
+                   help="elevator servo rate limit (default: the vehicle file's 80 deg/s)")
 
 
 def _fsw_args(p: argparse.ArgumentParser) -> None:
@@ -380,16 +343,12 @@ def _fsw_args(p: argparse.ArgumentParser) -> None:
         type=_sysid,
         default=F.sysid,
         metavar="ID",
-        help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two ids",
+        help=f"MAVLink system id, 1-255 (default: {F.sysid}); two flights to one ground station need two "
+             "ids",
     )
-    p.add_argument(
-        "--stuck-samples",
-        type=_non_negative_int,
-        default=F.stuck_samples,
-        metavar="N",
-        help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
-        f"latched (default: {F.stuck_samples}; 0 turns the check off)",
-    )
+    p.add_argument("--stuck-samples", type=_non_negative_int, default=F.stuck_samples, metavar="N",
+                   help="alpha bit-identical in N air-data frames in a row is a stuck sensor: FAILSAFE, "
+                        f"latched (default: {F.stuck_samples}; 0 turns the check off)")
     p.add_argument(
         "--param",
         action="append",
@@ -434,26 +393,13 @@ def _node_process_args(p: argparse.ArgumentParser, node: str) -> None:
         default=None,
         help="python-can interface, e.g. socketcan, remote (default: python-can's config, else the hub)",
     )
-    p.add_argument(
-        "--can-channel",
-        default=None,
-        help=f"python-can channel, e.g. can0, ws://127.0.0.1:{DEFAULT_HUB_PORT}/",
-    )
-    p.add_argument(
-        "--hub-port",
-        type=_positive_int,
-        default=F.hub_port,
-        help=f"port of the hub when no interface is configured (default: {F.hub_port})",
-    )
+    p.add_argument("--can-channel", default=None, help=f"python-can channel, e.g. can0, ws://127.0.0.1:{DEFAULT_HUB_PORT}/")
+    p.add_argument("--hub-port", type=_positive_int, default=F.hub_port,
+                   help=f"port of the hub when no interface is configured (default: {F.hub_port})")
     p.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     p.add_argument("--start-file", type=Path, default=None, help=argparse.SUPPRESS)
-    p.add_argument(
-        "--dispersion",
-        type=_dispersion_file,
-        default=None,
-        metavar="FILE",
-        help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)",
-    )
+    p.add_argument("--dispersion", type=_dispersion_file, default=None, metavar="FILE",
+                   help="a campaign run's dispersions (JSON, written by `hmw run --campaign`)")
 
 
 def _node_settings_of_command(node: str, args):
@@ -475,24 +421,12 @@ def _node_settings_of_command(node: str, args):
     )
     from tools.system.flight import placement
 
-    common = dict(
-        scenario=args.scenario,
-        case=args.case,
-        mode=args.mode,
-        rate_hz=args.rate,
-        duration_s=args.duration,
-        inject=list(args.inject),
-        **extra,
-        **placement(node, args.mode, not args.no_rt),
-    )
+    common = dict(scenario=args.scenario, case=args.case, mode=args.mode, rate_hz=args.rate,
+                  duration_s=args.duration, inject=list(args.inject), **extra,
+                  **placement(node, args.mode, not args.no_rt))
     if node == "plant":
-        rec = cls(
-            **common,
-            uncertainty=args.uncertainty,
-            seed=args.seed,
-            servo_wn_rad_s=args.servo_wn,
-            servo_rate_deg_s=args.servo_rate,
-        )
+        rec = cls(**common, uncertainty=args.uncertainty, seed=args.seed, servo_wn_rad_s=args.servo_wn,
+                  servo_rate_deg_s=args.servo_rate)
     else:
         rec = cls(**common, **_fsw_fields(args), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
     return rec.check()
@@ -500,11 +434,8 @@ def _node_settings_of_command(node: str, args):
 
 def _fsw_fields(args) -> dict:
     """The FSW settings fields `hmw run` and `hmw fsw` take from their options."""
-    fsw = {
-        k: getattr(args, k)
-        for k in ("controller", "law", "mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
-        if getattr(args, k, None) is not None
-    }
+    fsw = {k: getattr(args, k) for k in ("controller", "law", "mavlink", "sysid", "stuck_samples",
+                                         "actuator_residual_deg") if getattr(args, k, None) is not None}
     if getattr(args, "param", None):
         fsw["params"] = dict(args.param)
     return fsw
@@ -541,17 +472,8 @@ def cmd_hub(args) -> int:
 
         hub = load_topology()["hub"]
         apply_and_report("hub", hub.priority, hub.cpus("realtime", os.sched_getaffinity(0)))
-    return run_hub(
-        args.port,
-        args.channel,
-        args.log,
-        args.sim_rate,
-        args.stats,
-        args.ready_file,
-        append=args.append,
-        sim_start_s=args.sim_start,
-        transport=args.transport,
-    )
+    return run_hub(args.port, args.channel, args.log, args.sim_rate, args.stats, args.ready_file,
+                   append=args.append, sim_start_s=args.sim_start, transport=args.transport)
 
 
 def _fly_node(node: str, args) -> int:
@@ -624,10 +546,8 @@ def cmd_bench(args) -> int:
         import control  # noqa: F401
         import scipy  # noqa: F401
     except ImportError as exc:
-        raise HmwError(
-            f"hmw bench needs the bench extra ({exc.name} is missing): "
-            "pip install -e '.[bench]' or make bench"
-        ) from None
+        raise HmwError(f"hmw bench needs the bench extra ({exc.name} is missing): "
+                       "pip install -e '.[bench]' or make bench") from None
     from tools.studies.bench import main as bench_main
 
     out = Path(args.json) if args.json else _timestamp_dir("bench-") / "bench.json"
@@ -658,25 +578,14 @@ def cmd_campaign(args) -> int:
         raise HmwError("--workers: not with --scheduler (the cluster has its own workers)")
     table = load_config(args.config)
     out = out_dir(args.out if args.out else _timestamp_dir("campaign-"))
-    res = campaign(
-        args.runs,
-        args.seed,
-        args.workers,
-        args.scheduler,
-        args.controller,
-        table,
-        args.duration,
-        progress=not args.quiet,
-        params=dict(args.param),
-    )
+    res = campaign(args.runs, args.seed, args.workers, args.scheduler, args.controller, table, args.duration,
+                   progress=not args.quiet, params=dict(args.param))
     command = " ".join(["hmw campaign", *sys.argv[2:]])
     s = write_outputs(res, out, args.seed, command)
     write_report(res, s, out)
     t = res["timing"]
-    print(
-        f"\n{s['runs']} runs, {s['lost']} lost, {s['errors']} raised; {t['workers']} workers, "
-        f"{t['runs_per_s']:.2f} runs/s ({t['wall_s']:.1f} s)"
-    )
+    print(f"\n{s['runs']} runs, {s['lost']} lost, {s['errors']} raised; {t['workers']} workers, "
+          f"{t['runs_per_s']:.2f} runs/s ({t['wall_s']:.1f} s)")
     fmt = lambda v: "-" if v is None else f"{v:.4g}"  # noqa: E731 - a metric no run has (t >= 3 s of a 1 s run)
     for k, p in s["percentiles"].items():
         print(f"  {k:<20} " + "  ".join(f"{q} {fmt(p.get(q))}" for q in ("p50", "p90", "p95", "p99")))
@@ -691,18 +600,12 @@ def cmd_bound(args) -> int:
     table = load_config(args.config)
     if args.campaign is not None and not (Path(args.campaign) / "runs.parquet").exists():
         raise HmwError(f"--campaign: no runs.parquet in {args.campaign}")
-    if args.bounds is not None:  # a bound solved before for the same draws, beside another campaign
+    if args.bounds is not None:      # a bound solved before for the same draws, beside another campaign
         rows = reused_bounds(args.bounds, args.runs, args.seed)
     out = out_dir(args.out if args.out else _timestamp_dir("bound-"))
     if args.bounds is None:
-        rows = bound_campaign(
-            args.runs,
-            args.seed,
-            table,
-            workers=args.workers,
-            progress=not args.quiet,
-            time_limit_s=args.time_limit or TIME_LIMIT_S,
-        )
+        rows = bound_campaign(args.runs, args.seed, table, workers=args.workers, progress=not args.quiet,
+                              time_limit_s=args.time_limit or TIME_LIMIT_S)
     command = " ".join(["hmw bound", *sys.argv[2:]])
     s = write_report(rows, out, command, args.tolerance, args.campaign, seed=args.seed)
     p = s["percentiles_deg"]
@@ -739,34 +642,30 @@ def cmd_bus_schedule(args) -> int:
     return 0
 
 
+def flight_case(args):
+    """What `hmw run` flies (tools.system.flight_case.FlightCase): from its options, or run N
+    of a campaign (--campaign DIR --run N) with the options' --param overrides on top."""
+    from tools.system.flight_case import FlightCase
+
+    if args.campaign is not None:
+        case = FlightCase.campaign_run(args.campaign, args.run)
+        case.params.update(dict(args.param))
+        case.law = args.law
+        return case
+    return FlightCase(scenario=args.scenario, case=args.case, controller=args.controller,
+                      uncertainty=args.uncertainty, law=args.law, params=dict(args.param),
+                      servo_wn_rad_s=args.servo_wn, servo_rate_deg_s=args.servo_rate, seed=args.seed,
+                      rate_hz=args.rate, duration_s=args.duration)
+
+
 def flight_spec(args, out: Path, **kw):
-    """The FlightSpec of parsed `hmw run` arguments."""
+    """The FlightSpec of parsed `hmw run` arguments: the case, flown as the options say."""
+    fsw = {k: getattr(args, k) for k in ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
+           if getattr(args, k, None) is not None}
     from tools.system.flight import FlightSpec
 
-    fsw = {k: v for k, v in _fsw_fields(args).items() if k != "controller"}  # a field of the spec
-    node_only = {
-        f: getattr(args, a)
-        for f, a in (
-            ("controller", "controller"),
-            ("uncertainty", "uncertainty"),
-            ("seed", "seed"),
-            ("servo_wn_rad_s", "servo_wn"),
-            ("servo_rate_deg_s", "servo_rate"),
-        )
-        if hasattr(args, a)
-    }
-    return FlightSpec(
-        scenario=args.scenario,
-        case=args.case,
-        mode=args.mode,
-        rate_hz=args.rate,
-        duration_s=args.duration,
-        out=out,
-        rt=not args.no_rt,
-        inject=list(args.inject),
-        fsw=fsw,
-        **node_only,
-        **kw,
+    return FlightSpec.of(
+        flight_case(args), mode=args.mode, out=out, rt=not args.no_rt, inject=list(args.inject), fsw=fsw, **kw
     )
 
 
@@ -775,20 +674,8 @@ def cmd_run(args) -> int:
 
     _rerun_mode(args.rerun)
     out = out_dir(args.out if args.out else _timestamp_dir(""))
-    node_extra: dict = {}
-    if args.campaign is not None:  # re-fly run N of a campaign
-        from tools.analysis.campaign import refly_args
-
-        args, node_extra = refly_args(args, out)
-    spec = flight_spec(
-        args,
-        out,
-        quiet=args.quiet,
-        rerun=args.rerun[0],
-        rerun_url=args.rerun[1] if len(args.rerun) > 1 else None,
-    )
-    spec.fsw.update(node_extra)
-    spec.plant.update(node_extra)
+    spec = flight_spec(args, out, quiet=args.quiet, rerun=args.rerun[0],
+                       rerun_url=args.rerun[1] if len(args.rerun) > 1 else None)
     summary = Flight(spec).fly()  # the nodes' records are checked here: exit 2 before anything starts
     print_summary(summary, out, verbose=args.verbose)
     if not summary["completed"]:
@@ -809,28 +696,17 @@ def cmd_run(args) -> int:
 
 
 def _parser_reproduce(sub) -> None:
-    r = sub.add_parser(
-        "reproduce",
-        help="fly the paper's five scenarios offline; results, figures, report",
-        description=(
-            "Fly every case of the chosen scenarios (Tables 3-5; in Scenarios 1-2 all "
-            "three controllers; both signs of the uncertainty) in parallel worker "
-            "processes, and write DIR/results.json, DIR/figures/figNN.png (Figures "
-            "3-27) and DIR/report.md with the verdict on the paper's claims C1-C4."
-        ),
-    )
-    r.add_argument(
-        "--scenario",
-        type=_scenario_list,
-        default=[1, 2, 3, 4, 5],
-        help="1-5, a comma list (e.g. 1,2) or 'all' (default: all)",
-    )
-    r.add_argument(
-        "--realistic",
-        action="store_true",
-        help="fly as flight software would: 1 kHz sampling with one sample of delay, "
-        "elevator servo with limits, sensor noise and CAN quantization, rate-limited wings",
-    )
+    r = sub.add_parser("reproduce", help="fly the paper's five scenarios offline; results, figures, report",
+                       description=(
+                           "Fly every case of the chosen scenarios (Tables 3-5; in Scenarios 1-2 all "
+                           "three controllers; both signs of the uncertainty) in parallel worker "
+                           "processes, and write DIR/results.json, DIR/figures/figNN.png (Figures "
+                           "3-27) and DIR/report.md with the verdict on the paper's claims C1-C4."))
+    r.add_argument("--scenario", type=_scenario_list, default=[1, 2, 3, 4, 5],
+                   help="1-5, a comma list (e.g. 1,2) or 'all' (default: all)")
+    r.add_argument("--realistic", action="store_true",
+                   help="fly as flight software would: 1 kHz sampling with one sample of delay, "
+                        "elevator servo with limits, sensor noise and CAN quantization, rate-limited wings")
     r.add_argument("--out", metavar="DIR", help="output folder (default: runs/reproduce-<timestamp>/)")
     r.add_argument("--jobs", type=_positive_int, default=None, help="worker processes (default: one per CPU)")
     r.add_argument(
@@ -846,21 +722,10 @@ def _parser_reproduce(sub) -> None:
         metavar="RAD_S",
         help="with --realistic: elevator servo natural frequency (default: the vehicle file's 80 rad/s)",
     )
-    r.add_argument(
-        "--servo-rate",
-        type=_positive_float,
-        default=None,
-        metavar="DEG_S",
-        help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)",
-    )
-    r.add_argument(
-        "--param",
-        action="append",
-        type=_param_override,
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked",
-    )
+    r.add_argument("--servo-rate", type=_positive_float, default=None, metavar="DEG_S",
+                   help="with --realistic: elevator rate limit (default: the vehicle file's 80 deg/s)")
+    r.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
+                   help="override a law parameter (flightsw/params.py, e.g. FLT_LAM1=6), repeatable; checked")
     r.add_argument(
         "--law",
         choices=("flight", "paper"),
@@ -901,20 +766,10 @@ def _parser_margins(sub) -> None:
         default="fixed-time",
         help="variant (default: fixed-time)",
     )
-    mg.add_argument(
-        "--rate",
-        type=_rate,
-        default=DEFAULT_RATE_HZ,
-        metavar="HZ",
-        help=f"control rate (default: {DEFAULT_RATE_HZ:g})",
-    )
-    mg.add_argument(
-        "--servo-wn",
-        type=_positive_float,
-        default=None,
-        metavar="RAD_S",
-        help="the plant's servo natural frequency (default: the vehicle file's)",
-    )
+    mg.add_argument("--rate", type=_rate, default=DEFAULT_RATE_HZ, metavar="HZ",
+                    help=f"control rate (default: {DEFAULT_RATE_HZ:g})")
+    mg.add_argument("--servo-wn", type=_positive_float, default=None, metavar="RAD_S",
+                    help="the plant's servo natural frequency (default: the vehicle file's)")
     mg.add_argument(
         "--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS
     )
@@ -955,26 +810,16 @@ def _parser_run(sub) -> None:
         help="re-fly one run of a campaign (DIR of `hmw campaign`) as a two-process flight; with --run",
     )
     f.add_argument("--run", type=int, default=None, metavar="N", help="with --campaign: the run's index")
-    f.add_argument(
-        "--rerun",
-        nargs="+",
-        default=["save"],
-        metavar="MODE",
-        help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
-        "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'",
-    )
+    f.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
+                   help="flight recording: 'save' (DIR/flight.rrd, default), 'spawn' (open the viewer live), "
+                        "'connect URL' (a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy), or 'off'")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.add_argument(
         "--verbose", action="store_true", help="the summary also shows each start-up stage's seconds"
     )
-    f.add_argument(
-        "--fail-on",
-        action="append",
-        choices=("failsafe", "problems"),
-        default=[],
-        help="exit 1 also when the flight completed but the FSW entered FAILSAFE ('failsafe') or "
-        "anything went wrong ('problems': the summary's 'went wrong' row); repeatable",
-    )
+    f.add_argument("--fail-on", action="append", choices=("failsafe", "problems"), default=[],
+                   help="exit 1 also when the flight completed but the FSW entered FAILSAFE ('failsafe') or "
+                        "anything went wrong ('problems': the summary's 'went wrong' row); repeatable")
     f.set_defaults(func=cmd_run)
 
 
@@ -1015,14 +860,8 @@ def _parser_campaign(sub) -> None:
     c.add_argument(
         "--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions"
     )
-    c.add_argument(
-        "--param",
-        action="append",
-        type=_param_override,
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a law parameter in every run (e.g. FLT_QD_MAX=6), repeatable; checked",
-    )
+    c.add_argument("--param", action="append", type=_param_override, default=[], metavar="NAME=VALUE",
+                   help="override a law parameter in every run (e.g. FLT_QD_MAX=6), repeatable; checked")
     c.add_argument(
         "--duration",
         type=_positive_float,
@@ -1054,20 +893,10 @@ def _parser_bound(sub) -> None:
     bd.add_argument(
         "--config", type=Path, default=None, metavar="FILE", help="TOML overrides of the dispersions"
     )
-    bd.add_argument(
-        "--campaign",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="a campaign's folder: report each bound beside the max error the run flew",
-    )
-    bd.add_argument(
-        "--tolerance",
-        type=_positive_float,
-        default=0.5,
-        metavar="DEG",
-        help="the target on max error (default: 0.5, the issue's p95 target)",
-    )
+    bd.add_argument("--campaign", type=Path, default=None, metavar="DIR",
+                    help="a campaign's folder: report each bound beside the max error the run flew")
+    bd.add_argument("--tolerance", type=_positive_float, default=0.5, metavar="DEG",
+                    help="the target on max error (default: 0.5, the issue's p95 target)")
     bd.add_argument("--workers", type=_positive_int, default=2, help="processes (default: 2)")
     bd.add_argument(
         "--time-limit",
@@ -1105,34 +934,15 @@ def _parser_bus_schedule(sub) -> None:
             "(link/wire/can_timing.py)."
         ),
     )
-    bs.add_argument(
-        "--bitrate",
-        type=_positive_float,
-        default=1e6,
-        metavar="BIT_S",
-        help="nominal bit rate (default: 1e6)",
-    )
+    bs.add_argument("--bitrate", type=_positive_float, default=1e6, metavar="BIT_S",
+                    help="nominal bit rate (default: 1e6)")
     bs.add_argument("--fd", action="store_true", help="CAN FD frames with bit-rate switch")
-    bs.add_argument(
-        "--data-bitrate",
-        type=_positive_float,
-        default=5e6,
-        metavar="BIT_S",
-        help="with --fd: the data-phase bit rate (default: 5e6)",
-    )
-    bs.add_argument(
-        "--mode",
-        choices=("realtime", "lockstep"),
-        default="realtime",
-        help="lockstep adds SIM_TICK to the bus (default: realtime)",
-    )
-    bs.add_argument(
-        "--rate",
-        type=_positive_float,
-        default=DEFAULT_RATE_HZ,
-        metavar="HZ",
-        help=f"control rate of the 1 ms frames (default: {DEFAULT_RATE_HZ:g})",
-    )
+    bs.add_argument("--data-bitrate", type=_positive_float, default=5e6, metavar="BIT_S",
+                    help="with --fd: the data-phase bit rate (default: 5e6)")
+    bs.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                    help="lockstep adds SIM_TICK to the bus (default: realtime)")
+    bs.add_argument("--rate", type=_positive_float, default=DEFAULT_RATE_HZ, metavar="HZ",
+                    help=f"control rate of the 1 ms frames (default: {DEFAULT_RATE_HZ:g})")
     bs.set_defaults(func=cmd_bus_schedule)
 
 
@@ -1168,18 +978,14 @@ def _parser_fuzz(sub) -> None:
 
 
 def _parser_bench(sub) -> None:
-    b = sub.add_parser(
-        "bench",
-        help="benchmarks against references measured in the same run",
-        description=(
-            "Measure the project's figures and their references in one run: control and "
-            "plant steps against the compiled limit, the offline Scenario 1 against "
-            "python-control and solve_ivp, codecs against cantools, hub round trip, lockstep "
-            "real-time factor at 100-2000 Hz, realtime lateness with and without SCHED_FIFO, "
-            "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
-            "(default runs/bench-<timestamp>/bench.json). A full run takes about 7 minutes."
-        ),
-    )
+    b = sub.add_parser("bench", help="benchmarks against references measured in the same run",
+                       description=(
+                           "Measure the project's figures and their references in one run: control and "
+                           "plant steps against the compiled limit, the offline Scenario 1 against "
+                           "python-control and solve_ivp, codecs against cantools, hub round trip, lockstep "
+                           "real-time factor at 100-2000 Hz, realtime lateness with and without SCHED_FIFO, "
+                           "telemetry cost, and how cost grows with duration. Prints a table, writes JSON "
+                           "(default runs/bench-<timestamp>/bench.json). A full run takes about 7 minutes."))
     b.add_argument(
         "--quick",
         action="store_true",
@@ -1191,14 +997,9 @@ def _parser_bench(sub) -> None:
         default=None,
         help="where the JSON goes (with --soak: its folder takes the soak's files)",
     )
-    b.add_argument(
-        "--soak",
-        type=_positive_float,
-        default=None,
-        metavar="MINUTES",
-        help="instead: a lockstep flight of MINUTES wall minutes, every process's memory sampled "
-        "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)",
-    )
+    b.add_argument("--soak", type=_positive_float, default=None, metavar="MINUTES",
+                   help="instead: a lockstep flight of MINUTES wall minutes, every process's memory sampled "
+                        "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)")
     b.set_defaults(func=cmd_bench)
 
 
@@ -1215,38 +1016,23 @@ def _parser_view(sub) -> None:
     v.add_argument(
         "--web", action="store_true", help="serve the web viewer (127.0.0.1) instead of opening a window"
     )
-    v.add_argument(
-        "--port",
-        type=_positive_int,
-        default=None,
-        metavar="PORT",
-        help="with --web: the web viewer's HTTP port (default: a free one)",
-    )
+    v.add_argument("--port", type=_positive_int, default=None, metavar="PORT",
+                   help="with --web: the web viewer's HTTP port (default: a free one)")
     v.set_defaults(func=cmd_view)
 
 
 def _parser_hub(sub) -> None:
-    h = sub.add_parser(
-        "hub",
-        help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
-        description=(
-            "Serve a python-can virtual bus over python-can-remote's WebSocket protocol "
-            "on 127.0.0.1, with bounded per-client queues; optionally log every frame. "
-            "Clients: can.Bus(interface='remote', channel='ws://127.0.0.1:PORT/')."
-        ),
-    )
+    h = sub.add_parser("hub", help="the CAN bus between processes (python-can-remote on 127.0.0.1)",
+                       description=(
+                           "Serve a python-can virtual bus over python-can-remote's WebSocket protocol "
+                           "on 127.0.0.1, with bounded per-client queues; optionally log every frame. "
+                           "Clients: can.Bus(interface='remote', channel='ws://127.0.0.1:PORT/')."))
+    h.add_argument("--transport", choices=("remote", "ipc"), default="remote",
+                   help="remote: python-can-remote WebSocket hub; ipc: the hmw_ipc bus's log tap, clients "
+                        "can.Bus(interface='hmw_ipc', channel=CHANNEL) (default: remote)")
     h.add_argument(
-        "--transport",
-        choices=("remote", "ipc"),
-        default="remote",
-        help="remote: python-can-remote WebSocket hub; ipc: the hmw_ipc bus's log tap, clients "
-        "can.Bus(interface='hmw_ipc', channel=CHANNEL) (default: remote)",
-    )
-    h.add_argument(
-        "--port",
-        type=int,
-        default=DEFAULT_HUB_PORT,
-        help=f"TCP port on 127.0.0.1; 0 picks a free one (default: {DEFAULT_HUB_PORT})",
+        "--port", type=int, default=DEFAULT_HUB_PORT,
+        help=f"TCP port on 127.0.0.1; 0 picks a free one (default: {DEFAULT_HUB_PORT})"
     )
     h.add_argument("--channel", default="hmw", help="virtual channel name (default: hmw)")
     h.add_argument(
@@ -1268,13 +1054,8 @@ def _parser_hub(sub) -> None:
         action="store_true",
         help="append to the --log file instead of replacing it (a restarted hub)",
     )
-    h.add_argument(
-        "--sim-start",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)",
-    )
+    h.add_argument("--sim-start", type=float, default=0.0, metavar="S",
+                   help="with --sim-rate: the simulated time the bus is at (a hub restarted during a flight)")
     h.add_argument(
         "--stats", type=Path, default=None, metavar="FILE", help="write frame counts to FILE (JSON) on exit"
     )
@@ -1282,7 +1063,7 @@ def _parser_hub(sub) -> None:
         "--rt",
         action="store_true",
         help="SCHED_FIFO at the hub's priority and CPU of link/data/topology.toml (the FSW's CPU: same-CPU "
-        "wake-ups are cheaper)",
+             "wake-ups are cheaper)",
     )
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
     h.set_defaults(func=cmd_hub)
@@ -1293,7 +1074,7 @@ def _parser_plant(sub) -> None:
         "plant",
         help="the plant simulator process on its own",
         description="Run the plant simulator node against a CAN bus (the hub by default, or any python-can "
-        "bus).",
+                    "bus).",
     )
     _flight_args(pl, "plant")
     pl.set_defaults(func=cmd_plant)
@@ -1304,35 +1085,27 @@ def _parser_fsw(sub) -> None:
         "fsw",
         help="the flight software process on its own",
         description="Run the flight software node against a CAN bus (the hub by default, or any python-can "
-        "bus).",
+                    "bus).",
     )
     _flight_args(fs, "fsw")
     from flightsw.settings import FswSettings as F
 
-    fs.add_argument(
-        "--phase-us",
-        type=float,
-        default=F.phase_us,
-        help=f"realtime: tick phase after the plant's sample (default: {F.phase_us:g})",
-    )
+    fs.add_argument("--phase-us", type=float, default=F.phase_us,
+                    help=f"realtime: tick phase after the plant's sample (default: {F.phase_us:g})")
     fs.add_argument(
         "--sensor-wait-us",
         type=float,
         default=F.sensor_wait_us,
         help="realtime: how long a tick may wait for its own inertial sample (default: "
-        f"{F.sensor_wait_us:g})",
+             f"{F.sensor_wait_us:g})",
     )
     fs.set_defaults(func=cmd_fsw)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="hmw",
-        description=(
-            "Flight software of a hypersonic morphing waverider (Fang et al. 2024) and its plant "
-            "simulator. Outputs go under runs/."
-        ),
-    )
+    p = _Parser(prog="hmw", description=(
+        "Flight software of a hypersonic morphing waverider (Fang et al. 2024) and its plant "
+        "simulator. Outputs go under runs/."))
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _parser_reproduce(sub)

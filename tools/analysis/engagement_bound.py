@@ -39,9 +39,9 @@ from plant_sim.trim import trim_point
 
 STEP_S = 0.01
 HORIZON_S = 3.0
-FROM_S = 1.0  # the campaign's metrics start at t = 1 s
-TIME_LIMIT_S = 60.0  # HiGHS' time limit per run: an LP not solved by then is reported unsolved
-GAP_TOLERANCE_DEG = 0.3  # issue 22: flown - bound at most this in 95 % of the runs
+FROM_S = 1.0          # the campaign's metrics start at t = 1 s
+TIME_LIMIT_S = 60.0   # HiGHS' time limit per run: an LP not solved by then is reported unsolved
+GAP_TOLERANCE_DEG = 0.3   # issue 22: flown - bound at most this in 95 % of the runs
 
 
 def _discrete_model(vehicle: VehicleData, spec, h: float):
@@ -50,14 +50,8 @@ def _discrete_model(vehicle: VehicleData, spec, h: float):
     from scipy.linalg import expm
 
     vt = vehicle_record(vehicle, aero_scale=spec.aero_scales or 1.0 + spec.uncertainty)
-    cfg = setup.plant_config(
-        vehicle,
-        realistic=True,
-        disturbance=False,
-        chi1=1.0,
-        servo_wn_rad_s=spec.servo_wn_rad_s,
-        servo_rate_deg_s=spec.servo_rate_deg_s,
-    )
+    cfg = setup.plant_config(vehicle, realistic=True, disturbance=False, chi1=1.0,
+                             servo_wn_rad_s=spec.servo_wn_rad_s, servo_rate_deg_s=spec.servo_rate_deg_s)
     a5 = math.radians(5.0)
     x0 = np.zeros(N_STATE)
     x0[IV], x0[IALPHA], x0[ITHETA] = vehicle.velocity0_m_s, a5, a5
@@ -88,14 +82,8 @@ def _discrete_model(vehicle: VehicleData, spec, h: float):
     return E[:N_STATE, :N_STATE], E[:N_STATE, N_STATE:], x0, u0
 
 
-def bound_of(
-    spec,
-    vehicle: VehicleData | None = None,
-    h: float = STEP_S,
-    horizon_s: float = HORIZON_S,
-    from_s: float = FROM_S,
-    time_limit_s: float = TIME_LIMIT_S,
-) -> dict:
+def bound_of(spec, vehicle: VehicleData | None = None, h: float = STEP_S, horizon_s: float = HORIZON_S,
+             from_s: float = FROM_S, time_limit_s: float = TIME_LIMIT_S) -> dict:
     """The least max |alpha - alpha_ref| (deg) over from_s <= t <= horizon_s of one run
     (a ``tools.system.offline.RunSpec``), the LP's status (0: solved; 1: HiGHS' time or iteration
     limit, the bound then None) and the solver's wall time."""
@@ -110,17 +98,17 @@ def bound_of(
     z = setup.initial_state(vehicle, vehicle_record(vehicle), spec.alpha0_deg) - x0
     d_alpha = spec.d_alpha_scale * D_ALPHA_AMP_RAD_S * np.sin(t + spec.d_phase_rad)
     d_omega = spec.d_omega_scale * D_OMEGA_AMP_RAD_S2 * np.cos(t + spec.d_phase_rad)
-    free = np.zeros((n + 1, 3))  # response without command changes
+    free = np.zeros((n + 1, 3))          # response without command changes
     free[0] = z[list(rows)]
     for k in range(n):
         z = Ad @ z + Bd[:, 1] * d_alpha[k] + Bd[:, 2] * d_omega[k] + Bd[:, 3]
         free[k + 1] = z[list(rows)]
-    pulse = np.zeros((n, 3))  # response at k + 1 to a unit command held over sample 0
+    pulse = np.zeros((n, 3))             # response at k + 1 to a unit command held over sample 0
     y = Bd[:, 0].copy()
     for k in range(n):
         pulse[k] = y[list(rows)]
         y = Ad @ y
-    G = [toeplitz(pulse[:, c], np.zeros(n)) for c in range(3)]  # rows: samples 1..n
+    G = [toeplitz(pulse[:, c], np.zeros(n)) for c in range(3)]     # rows: samples 1..n
     ref = np.radians(5.0 + 5.0 * np.sin(t)) - math.radians(5.0)
     travel = math.radians(
         spec.delta_limit_deg if spec.delta_limit_deg else math.degrees(vehicle.elevator_limit_rad)
@@ -131,34 +119,17 @@ def bound_of(
     one, zero = np.ones((late.size, 1)), np.zeros((n, 1))
     gd, cd = G[1], free[1:, 1] + u0
     gr, cr = G[2], free[1:, 2]
-    A_ub = np.vstack(
-        [
-            np.hstack([ga, -one]),
-            np.hstack([-ga, -one]),
-            np.hstack([gd, zero]),
-            np.hstack([-gd, zero]),
-            np.hstack([gr, zero]),
-            np.hstack([-gr, zero]),
-        ]
-    )
+    A_ub = np.vstack([np.hstack([ga, -one]), np.hstack([-ga, -one]), np.hstack([gd, zero]),
+                      np.hstack([-gd, zero]), np.hstack([gr, zero]), np.hstack([-gr, zero])])
     b_ub = np.r_[-ca, ca, travel - cd, travel + cd, rate - cr, rate + cr]
     cost = np.zeros(n + 1)
     cost[-1] = 1.0
     bounds = [(-travel - u0, travel - u0)] * n + [(0.0, None)]
     t0 = time.perf_counter()
-    r = linprog(
-        cost,
-        A_ub=A_ub,
-        b_ub=b_ub,
-        bounds=bounds,
-        method="highs-ipm",
-        options={"time_limit": float(time_limit_s)},
-    )
-    return {
-        "bound_deg": max(0.0, math.degrees(r.x[-1])) if r.status == 0 else None,
-        "status": int(r.status),
-        "solve_s": round(time.perf_counter() - t0, 3),
-    }
+    r = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs-ipm",
+                options={"time_limit": float(time_limit_s)})
+    return {"bound_deg": max(0.0, math.degrees(r.x[-1])) if r.status == 0 else None, "status": int(r.status),
+            "solve_s": round(time.perf_counter() - t0, 3)}
 
 
 def _bound_row(item) -> dict:
@@ -166,14 +137,8 @@ def _bound_row(item) -> dict:
     return {"run": i, **bound_of(spec, time_limit_s=time_limit_s)}
 
 
-def bound_campaign(
-    n_runs: int,
-    seed: int,
-    table: dict,
-    workers: int = 2,
-    progress: bool = True,
-    time_limit_s: float = TIME_LIMIT_S,
-) -> list[dict]:
+def bound_campaign(n_runs: int, seed: int, table: dict, workers: int = 2, progress: bool = True,
+                   time_limit_s: float = TIME_LIMIT_S) -> list[dict]:
     """The bound of every run of `hmw campaign --runs n_runs --seed seed` (same draws), in
     run order. Each LP has HiGHS' time limit; results are taken as they finish, so a slow
     run holds up no other."""
@@ -193,21 +158,13 @@ def bound_campaign(
     return sorted(rows, key=lambda r: r["run"])
 
 
-def gap_summary(
-    rows: list[dict],
-    flown: dict,
-    easy_deg: float = 0.5,
-    easy_flown_deg: float = 0.75,
-    gap_tolerance_deg: float = GAP_TOLERANCE_DEG,
-) -> dict:
+def gap_summary(rows: list[dict], flown: dict, easy_deg: float = 0.5, easy_flown_deg: float = 0.75,
+                gap_tolerance_deg: float = GAP_TOLERANCE_DEG) -> dict:
     """Issue 22's figures of a campaign beside its bounds: per run gap = flown - bound, its
     percentiles, the flown p95 against the bound's, and the share of the runs the bound
     allows below easy_deg flown below easy_flown_deg."""
-    pairs = [
-        (r["run"], flown[r["run"]], r["bound_deg"])
-        for r in rows
-        if r["bound_deg"] is not None and flown.get(r["run"]) is not None
-    ]
+    pairs = [(r["run"], flown[r["run"]], r["bound_deg"]) for r in rows
+             if r["bound_deg"] is not None and flown.get(r["run"]) is not None]
     if not pairs:
         return {}
     gap = np.array([f - b for _, f, b in pairs])
@@ -233,10 +190,8 @@ def _why(run: dict) -> str:
     """What a campaign run meets at engagement: the drivers of the tail (docs/results.md)."""
     from tools.analysis.campaign import d_alpha_at_start
 
-    return (
-        f"d_alpha(0) {d_alpha_at_start(run):.2f} rad/s, moment {run['aero_moment']:+.0%}, "
-        f"travel {run['delta_limit_deg']:.1f} deg, rate {run['servo_rate_deg_s']:.0f} deg/s"
-    )
+    return (f"d_alpha(0) {d_alpha_at_start(run):.2f} rad/s, moment {run['aero_moment']:+.0%}, "
+            f"travel {run['delta_limit_deg']:.1f} deg, rate {run['servo_rate_deg_s']:.0f} deg/s")
 
 
 def reused_bounds(bound_dir: Path, n_runs: int, seed: int) -> list[dict]:
@@ -257,14 +212,8 @@ def reused_bounds(bound_dir: Path, n_runs: int, seed: int) -> list[dict]:
     return rows
 
 
-def write_report(
-    rows: list[dict],
-    out: Path,
-    command: str,
-    tolerance_deg: float,
-    campaign_dir: Path | None = None,
-    seed: int | None = None,
-) -> dict:
+def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float,
+                 campaign_dir: Path | None = None, seed: int | None = None) -> dict:
     """DIR/bound.json and DIR/report.md; with a campaign's folder, each bound beside the
     max |error| (t >= 1 s) that run flew, the gap between them and the runs that miss."""
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +227,6 @@ def write_report(
     above = [r for r in rows if r["bound_deg"] is not None and r["bound_deg"] > tolerance_deg]
     gaps = gap_summary(rows, flown)
     easy_share = gaps.get("easy_flown_below_share")
-
     def gap_of(r):
         if r["bound_deg"] is None or flown.get(r["run"]) is None:
             return None
@@ -341,30 +289,16 @@ def write_report(
             "|---|---|---|---|---|",
         ]
         by_run = {r["run"]: r for r in rows}
-        lines += [
-            f"| {i} | {fmt(by_run[i]['bound_deg'])} | {fmt(flown[i])} | {fmt(gap_of(by_run[i]))} | "
-            f"{_why(runs[i])} |"
-            for i in gaps["runs_over_gap"]
-        ]
+        lines += [f"| {i} | {fmt(by_run[i]['bound_deg'])} | {fmt(flown[i])} | {fmt(gap_of(by_run[i]))} | "
+                  f"{_why(runs[i])} |" for i in gaps["runs_over_gap"]]
         lines += [""]
-    lines += [
-        "Runs above the tolerance (and what the flight law flew, if a campaign was given):",
-        "",
-        "| run | bound (deg) | flown (deg) |",
-        "|---|---|---|",
-    ]
-    lines += [
-        f"| {r['run']} | {fmt(r['bound_deg'])} | {fmt(flown.get(r['run']))} |"
-        for r in sorted(above, key=lambda r: -r["bound_deg"])
-    ]
+    lines += ["Runs above the tolerance (and what the flight law flew, if a campaign was given):", "",
+              "| run | bound (deg) | flown (deg) |", "|---|---|---|"]
+    lines += [f"| {r['run']} | {fmt(r['bound_deg'])} | {fmt(flown.get(r['run']))} |"
+              for r in sorted(above, key=lambda r: -r["bound_deg"])]
     if flown:
-        below = [
-            r
-            for r in rows
-            if r["bound_deg"] is not None
-            and flown.get(r["run"]) is not None
-            and flown[r["run"]] < r["bound_deg"] - 1e-9
-        ]
+        below = [r for r in rows if r["bound_deg"] is not None and flown.get(r["run"]) is not None
+                 and flown[r["run"]] < r["bound_deg"] - 1e-9]
         lines += ["", f"Runs flown below their bound (the linearisation's error): {len(below)}", ""]
         lines += [
             f"- run {r['run']}: bound {fmt(r['bound_deg'])}, flown {fmt(flown[r['run']])} deg" for r in below

@@ -115,7 +115,7 @@ def bench_planner(n: int, params: dict | None = None) -> list[dict]:
     solves_before = int(ctrl.state[0]["mpc_solves"])
     calls = np.asarray(_per_call(ctrl.step, max(n // 10, 200)))
     solved = int(ctrl.state[0]["mpc_solves"]) - solves_before
-    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]  # the slowest steps: the solves
+    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]      # the slowest steps: the solves
     period_us = 1e6 * float(ctrl.params["FLT_MPC_DT"])
     iters = int(ctrl.params["FLT_MPC_ITER"])
     return [
@@ -146,11 +146,8 @@ def bench_codecs(n: int) -> list[dict]:
     rows = []
     enc_p = enc_c = dec_p = dec_c = 0.0
     db = database()
-    for name, values in (
-        ("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]),
-        ("PLANT_INERTIAL", [1.5, 5.0, 17]),
-        ("FSW_ELEVATOR_CMD", [6.2, 17]),
-    ):
+    for name, values in (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
+                         ("FSW_ELEVATOR_CMD", [6.2, 17])):
         c = codec(name)
         m = db.get_message_by_name(name)
         msg = c.new_message()
@@ -175,26 +172,10 @@ def bench_codecs(n: int) -> list[dict]:
         )
         dec_c += min(_timed(lambda m=m, data=data: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
     k = 1e6 / 3
-    rows.append(
-        _row(
-            "encode_vs_cantools",
-            "us/frame",
-            enc_p * k,
-            "cantools encode_message",
-            enc_c * k,
-            "mean of air data, inertial, elevator command; ours includes counter and checksum",
-        )
-    )
-    rows.append(
-        _row(
-            "decode_vs_cantools",
-            "us/frame",
-            dec_p * k,
-            "cantools decode_message",
-            dec_c * k,
-            "ours checks length, checksum and range",
-        )
-    )
+    rows.append(_row("encode_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
+                     "mean of air data, inertial, elevator command; ours includes counter and checksum"))
+    rows.append(_row("decode_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
+                     "ours checks length, checksum and range"))
     return rows
 
 
@@ -229,38 +210,20 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
                 f"{d_ls:g} s flight, completed={s['completed']}",
             )
         )
-    rows.append(
-        bench_lockstep_limit(
-            json.loads((work / "lockstep-1000" / "summary.json").read_text()), 500 if quick else 2000, d_ls
-        )
-    )
+    rows.append(bench_lockstep_limit(json.loads((work / "lockstep-1000" / "summary.json").read_text()),
+                                     500 if quick else 2000, d_ls))
     rows += _sizes(work / "lockstep-1000")
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
         s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
         lat = s["wake_lateness_us"]
         tag = "fifo" if fifo else "other"
-        rows.append(
-            _row(
-                f"realtime_lateness_p999_{tag}",
-                "us",
-                lat["p999"],
-                "control period",
-                1000.0,
-                f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
-                f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
-                f"compute p99 {s['tick_compute_us']['p99']} us",
-            )
-        )
-        rows.append(
-            _row(
-                f"realtime_misses_{tag}",
-                "ticks",
-                float(s["deadline_misses"]),
-                "ticks flown",
-                float(s["ticks"]),
-            )
-        )
+        rows.append(_row(f"realtime_lateness_p999_{tag}", "us", lat["p999"], "control period", 1000.0,
+                         f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
+                         f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
+                         f"compute p99 {s['tick_compute_us']['p99']} us"))
+        rows.append(_row(f"realtime_misses_{tag}", "ticks", float(s["deadline_misses"]), "ticks flown",
+                         float(s["ticks"])))
     rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
@@ -304,7 +267,6 @@ def bench_bus(n: int) -> list[dict]:
     by = {(r["candidate"], r["placement"]): r for r in res["rows"]}
     ipc, raw, hub = by[("ipc", "pinned")], by[("raw", "pinned")], by[("remote", "pinned")]
     un_ipc, un_raw = by[("ipc", "unpinned")], by[("raw", "unpinned")]
-
     def note(q):
         return (
             f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "
@@ -342,15 +304,9 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     res = study(n, candidates=("raw", "ipc"), placements=("one-cpu",), progress=False)
     raw = next(r for r in res["rows"] if r["candidate"] == "raw")
     ipc = next(r for r in res["rows"] if r["candidate"] == "ipc")
-    spec = RunSpec(
-        scenario=2,
-        case="bench",
-        controller="fixed-time",
-        uncertainty=0.2,
-        realistic=True,
-        duration_s=duration_s,
-    )
-    run(spec)  # compiled and warm
+    spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2, realistic=True,
+                   duration_s=duration_s)
+    run(spec)                                              # compiled and warm
     ticks = duration_s * spec.control_rate_hz
     compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
     period_us = 1e6 / spec.control_rate_hz
@@ -406,34 +362,12 @@ def _sizes(flight: Path) -> list[dict]:
 
 def bench_offline_scaling() -> list[dict]:
     durations = (10.0, 20.0, 40.0)
-    walls = [
-        min(
-            run(
-                RunSpec(
-                    scenario=1,
-                    case="symmetric",
-                    controller="fixed-time",
-                    uncertainty=0.0,
-                    disturbance=False,
-                    duration_s=d,
-                )
-            ).wall_s
-            for _ in range(2)
-        )
-        for d in durations
-    ]
+    walls = [min(run(RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0,
+                             disturbance=False, duration_s=d)).wall_s for _ in range(2)) for d in durations]
     slope, icpt = np.polyfit(durations, walls, 1)
-    return [
-        _row(
-            "offline_wall_per_sim_s",
-            "wall s / sim s",
-            float(slope),
-            "real time",
-            1.0,
-            f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
-            f"intercept {icpt * 1e3:.1f} ms",
-        )
-    ]
+    return [_row("offline_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
+                 f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
+                 f"intercept {icpt * 1e3:.1f} ms")]
 
 
 def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:
@@ -454,13 +388,8 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
     t0 = time.time()
     for _name, fn in progress_bar(stages, desc="hmw bench", unit="stage", quiet=not progress):
         rows += fn()
-    result = {
-        "machine": machine(),
-        "command": "hmw bench" + (" --quick" if quick else ""),
-        "date": time.strftime("%Y-%m-%d %H:%M"),
-        "wall_s": round(time.time() - t0, 1),
-        "rows": rows,
-    }
+    result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
+              "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
@@ -479,10 +408,8 @@ def print_table(result: dict) -> None:
     print(f"\n{result['command']}  ({result['machine']}, {result['date']}, {result['wall_s']} s)")
     print(f"{'row':<32} {'unit':<15} {'project':>10} {'reference':>10} {'ratio':>8}  reference is")
     for r in result["rows"]:
-        print(
-            f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
-            f"{fmt(r['ratio']):>8}  {r['reference_name']}"
-        )
+        print(f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
+              f"{fmt(r['ratio']):>8}  {r['reference_name']}")
 
 
 def main(quick: bool, json_path: Path | None) -> int:
