@@ -54,20 +54,31 @@ class Node:
     name = "node"
     PHASE_NS = 0
     SPIN_NS = DEFAULT_SPIN_NS
-    CATCH_UP = False             # True: every tick runs, late ones back to back (the plant)
+    CATCH_UP = False  # True: every tick runs, late ones back to back (the plant)
 
-    def __init__(self, s: NodeSettings, channels: tuple[str, ...], tick_column: int = -1, bus=None,
-                 group_columns: tuple[int, tuple[str, ...]] | None = None):
+    def __init__(
+        self,
+        s: NodeSettings,
+        channels: tuple[str, ...],
+        tick_column: int = -1,
+        bus=None,
+        group_columns: tuple[int, tuple[str, ...]] | None = None,
+    ):
         self.s = s
         self.period_s = 1.0 / s.rate_hz
         self.period_ns = round(1e9 / s.rate_hz)
         self.n_ticks = pr.flight_ticks(s.duration_s, s.rate_hz)
-        self.window = min(self.n_ticks + 1, round(STATS_WINDOW_S * s.rate_hz))   # percentile window, ticks
+        self.window = min(self.n_ticks + 1, round(STATS_WINDOW_S * s.rate_hz))  # percentile window, ticks
         s.out.mkdir(parents=True, exist_ok=True)
         # The per-tick log lives in a shared-memory ring that wraps: the log writer, the
         # recorder and telemetry read it (link.runtime.ring, link.runtime.logstream).
-        self.ring = Ring.create(ring_name(s.out, self.name), ring_capacity(s.rate_hz, self.n_ticks),
-                                len(channels), channels, tick_column=tick_column)
+        self.ring = Ring.create(
+            ring_name(s.out, self.name),
+            ring_capacity(s.rate_hz, self.n_ticks),
+            len(channels),
+            channels,
+            tick_column=tick_column,
+        )
         self.log = self.ring.rows
         self.log_writer: LogWriter | None = None
         self.log_counts = None
@@ -84,8 +95,14 @@ class Node:
         self.wall_s = 0.0
         self.loop_wall_s = 0.0
         self.startup: dict = {}
-        self.exec = Executive(s.rate_hz, self.wire(), capacity=self.window, phase_ns=self.PHASE_NS,
-                              spin_ns=self.SPIN_NS, catch_up=self.CATCH_UP)
+        self.exec = Executive(
+            s.rate_hz,
+            self.wire(),
+            capacity=self.window,
+            phase_ns=self.PHASE_NS,
+            spin_ns=self.SPIN_NS,
+            catch_up=self.CATCH_UP,
+        )
         self.exec.on_slip = self._slipped
         if group_columns is not None:  # (first column, group names): each group's compute per tick in the log
             first, names = group_columns
@@ -96,7 +113,7 @@ class Node:
         )
         self.kill_tick: int | None = None
         self._slow_tick_spec = ""
-        self._lapse_tick: int | None = None      # lockstep: the tick awaited when the other node went
+        self._lapse_tick: int | None = None  # lockstep: the tick awaited when the other node went
         for f in for_node(s.inject, self.name):
             if f.kind == "kill":
                 self.kill_tick, self._kill_spec = round(f.t_s * s.rate_hz), f.spec
@@ -155,9 +172,14 @@ class Node:
 
     def _slipped(self, k: int, skipped: int) -> None:
         t = k * self.period_s
-        if self.events.admit("slip", t):         # a storm of slips builds no strings
-            self.events.record(round(t, 6), "slip", f"tick {k}: {skipped} deadline(s) missed" if skipped
-                               else f"tick {k}: started after the next deadline (caught up)")
+        if self.events.admit("slip", t):  # a storm of slips builds no strings
+            self.events.record(
+                round(t, 6),
+                "slip",
+                f"tick {k}: {skipped} deadline(s) missed"
+                if skipped
+                else f"tick {k}: started after the next deadline (caught up)",
+            )
 
     def _bus_change(self, kind: str, text: str) -> None:
         """The bus went away or came back (NodeBus): an event either way."""
@@ -170,7 +192,7 @@ class Node:
             self.event("fault", f"injected {self._slow_tick_spec}")
         if self.kill_tick is not None and k >= self.kill_tick:
             self.event("fault", f"injected {self._kill_spec}")
-            self.write_outputs()                 # the records so far, then the death
+            self.write_outputs()  # the records so far, then the death
             os.kill(os.getpid(), signal.SIGKILL)
 
     # --- frames -----------------------------------------------------------------------------
@@ -192,16 +214,81 @@ class Node:
             if msg is None:
                 if on_idle is not None and on_idle():
                     continue
-                lapse = watch.expired(peer)
-                if lapse is not None:
-                    self._lapse_tick = self.exec.ticks
-                    self.on_lapse(lapse)
+                if self._lapsed(watch, peer):
                     return False
                 continue
             self.take(msg)
             if ready():
                 return True
         return False
+
+    def _lapsed(self, watch: LockstepWatch, peer: str) -> bool:
+        """The other node (or the bus) gone for the watchdog: on_lapse, True."""
+        lapse = watch.expired(peer)
+        if lapse is None:
+            return False
+        self._lapse_tick = self.exec.ticks
+        self.on_lapse(lapse)
+        return True
+
+    def wait_bus_time(self, t_ns: int, peer: str) -> bool:
+        """Lockstep on CAN's timing (link.wire.bus_model): the bus's simulated time to
+        ``t_ns`` (promised to the other node, unless it has promised past it already:
+        nothing is sent here before it), then frames taken until the other node has
+        promised that far, so every frame whose last bit has
+        crossed by ``t_ns`` is taken. False as ``wait_lockstep``: stopped, or the other node
+        (or the bus) gone."""
+        bus = self.bus
+        if bus.reached(t_ns):  # within the other's promise already: nothing to say
+            bus.set_time_ns(t_ns)
+            self.drain()
+            return True
+        bus.advance(t_ns)
+        watch = LockstepWatch(bus)
+        known = bus.bus.known_ns() if bus.up else 0
+        while not self.stop_requested:
+            if bus.reached(t_ns):
+                self.drain()
+                return True
+            msg = watch.recv(0.05)
+            if msg is not None:
+                self.take(msg)
+                continue
+            if bus.up and bus.bus.known_ns() != known:  # a promise came: the other node is there
+                known, watch.last = bus.bus.known_ns(), time.monotonic()
+                continue
+            if self._lapsed(watch, peer):
+                return False
+            bus.advance(t_ns)  # again: a reopened bus has not heard it
+        return False
+
+    def wait_input(self, done, wait_ns: int, peer: str) -> bool:
+        """Frames taken until ``done()`` (True), for at most ``wait_ns`` (False): realtime on
+        the monotonic clock, lockstep on CAN's timing in bus time (``wait_bus_for``)."""
+        if self.s.mode == "lockstep":
+            return self.wait_bus_for(done, self.bus.time_ns + wait_ns, peer)
+        t_end = time.monotonic_ns() + wait_ns
+        while not done():
+            left = t_end - time.monotonic_ns()
+            if left <= 0:
+                return False
+            msg = poll(self.bus, left * 1e-9)
+            if msg is not None:
+                self.take(msg)
+        return True
+
+    def wait_bus_for(self, done, t_end_ns: int, peer: str) -> bool:
+        """Lockstep on CAN's timing: the bus's time forward, one crossing at a time, until
+        ``done()`` (True) or ``t_end_ns`` (False, the bus's time then at ``t_end_ns``)."""
+        bus = self.bus
+        while not done():
+            nxt = bus.next_crossing_ns()
+            if nxt is None or nxt > t_end_ns:
+                self.wait_bus_time(t_end_ns, peer)
+                return done()
+            if not self.wait_bus_time(max(nxt, bus.time_ns), peer):
+                return False
+        return True
 
     def on_lapse(self, lapse: tuple[str, str]) -> None:
         self.event(lapse[0], f"tick {self.exec.tick}: {lapse[1]}")
@@ -222,10 +309,10 @@ class Node:
     def run(self) -> int:
         s = self.s
         t_run = time.monotonic()
-        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}   # start-up, seconds
+        self.startup = {"imports_init": round(t_run - process_start_monotonic(), 3)}  # start-up, seconds
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        cpus = s.cpus                        # placement: the launcher's (link/data/topology.toml)
+        cpus = s.cpus  # placement: the launcher's (link/data/topology.toml)
         self.start_helpers(cpus)
         self.warm_up()
         self.startup["warm_up"] = round(time.monotonic() - t_run, 3)
@@ -234,6 +321,11 @@ class Node:
         t_loop = None
         try:
             if self.bus is None:
+                timing = (
+                    {"bitrate": s.bus_bitrate, "bus_clock": "sim" if s.mode == "lockstep" else "monotonic"}
+                    if s.bus_bitrate
+                    else None
+                )
                 self.bus = NodeBus.open(
                     s.can_interface,
                     s.can_channel,
@@ -241,6 +333,7 @@ class Node:
                     on_change=self._bus_change,
                     require_log=s.bus_log_required,
                     helper_setup=become_background,
+                    timing=timing,
                 )
             self.startup["bus"] = round(time.monotonic() - t0, 3)
             self.bus_opened()
@@ -285,7 +378,7 @@ class Node:
         return self.s.duration_s == 0 and self.stop_requested and self.mode != pr.NODE_FAILSAFE
 
     def fly(self, epoch_ns: int) -> None:
-        n = self.n_ticks + 1                 # ticks 0..N: the plant's last sample included
+        n = self.n_ticks + 1  # ticks 0..N: the plant's last sample included
         self.mode = pr.NODE_RUN
         if self.s.mode == "lockstep":
             self.exec.run_lockstep(self.next_lockstep_tick, n)
@@ -301,11 +394,20 @@ class Node:
 
     # --- outputs ----------------------------------------------------------------------------
     def write_outputs(self) -> None:
-        summary = {"completed": self.completed, "mode": self.s.mode, "wall_s": self.wall_s,
-                   "loop_wall_s": self.loop_wall_s, "sched": self.sched, "startup_s": self.startup,
-                   **self.exec.stats(), "events": self.events.kept(), "event_counts": self.events.report(),
-                   "log": self.log_counts, "bus": self.bus.counts() if self.bus is not None else None,
-                   **self.report()}
+        summary = {
+            "completed": self.completed,
+            "mode": self.s.mode,
+            "wall_s": self.wall_s,
+            "loop_wall_s": self.loop_wall_s,
+            "sched": self.sched,
+            "startup_s": self.startup,
+            **self.exec.stats(),
+            "events": self.events.kept(),
+            "event_counts": self.events.report(),
+            "log": self.log_counts,
+            "bus": self.bus.counts() if self.bus is not None else None,
+            **self.report(),
+        }
         write_node_outputs(self.s.out, self.name, summary, self.s)
 
 
@@ -313,6 +415,9 @@ def main(node: Node) -> int:
     """`hmw fsw` / `hmw plant`: fly the node, print one line, exit 0 if it completed."""
     code = node.run()
     x = node.exec
-    print(f"hmw {node.name}: {'completed' if node.completed else 'stopped'} after {x.ticks} ticks; "
-          f"{x.deadline_misses} deadline misses; {len(node.events)} events", flush=True)
+    print(
+        f"hmw {node.name}: {'completed' if node.completed else 'stopped'} after {x.ticks} ticks; "
+        f"{x.deadline_misses} deadline misses; {len(node.events)} events",
+        flush=True,
+    )
     return code

@@ -17,6 +17,12 @@ def database() -> cantools.database.can.Database:
     return cantools.database.load_file(str(DBC_FILE))
 
 
+@lru_cache(maxsize=1)
+def frame_names() -> dict[int, str]:
+    """Frame id -> the DBC's name."""
+    return {m.frame_id: m.name for m in database().messages}
+
+
 def signal_resolution(frame: str, signal: str) -> float:
     """Scale (one LSB, in the signal's unit) of a signal of the DBC."""
     return float(database().get_message_by_name(frame).get_signal_by_name(signal).scale)
@@ -36,17 +42,31 @@ def bus_load(control_rate_hz: float = DEFAULT_RATE_HZ, lockstep: bool = True, bi
             continue
         rate = control_rate_hz if m.cycle_time == 1 else 1000.0 / m.cycle_time
         bits = worst_case_bits(m.length)
-        rows.append({"id": m.frame_id, "name": m.name, "dlc": m.length, "cycle_ms": m.cycle_time,
-                     "rate_hz": rate, "bits": bits, "bit_s": bits * rate})
+        rows.append(
+            {
+                "id": m.frame_id,
+                "name": m.name,
+                "dlc": m.length,
+                "cycle_ms": m.cycle_time,
+                "rate_hz": rate,
+                "bits": bits,
+                "bit_s": bits * rate,
+            }
+        )
     total = sum(r["bit_s"] for r in rows)
     return {"rows": rows, "bit_s": total, "load": total / bitrate}
 
 
-SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")   # the FSW's inputs of a tick
+SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")  # the FSW's inputs of a tick
 
 
-def schedule(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, lockstep: bool = False,
-             control_rate_hz: float = DEFAULT_RATE_HZ) -> dict:
+def schedule(
+    bitrate: float = 1e6,
+    fd: bool = False,
+    data_bitrate: float = 5e6,
+    lockstep: bool = False,
+    control_rate_hz: float = DEFAULT_RATE_HZ,
+) -> dict:
     """The DBC's frames at their rates (GenMsgCycleTime; the 1 ms frames at the control
     rate; SIM_TICK only in lockstep): worst-case transmission time, response time against
     the period as deadline, utilisation, and the smallest FSW phase offset after the plant's
@@ -64,14 +84,32 @@ def schedule(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, 
         frames.append(Frame(m.name, m.frame_id, period, c, period, 0.0, (m.senders or [""])[0]))
     r = response_times(frames, 1.0 / bitrate)
     sensors = [r[f.name] for f in frames if f.name in SENSOR_FRAMES]
-    burst = sum(f.c_s for f in frames if f.name in SENSOR_FRAMES)     # the tick's own sensor frames alone
-    rows = [{"name": f.name, "id": f.can_id, "sender": f.sender, "period_s": f.period_s, "c_s": f.c_s,
-             "response_s": r[f.name], "deadline_s": f.deadline_s, "meets": r[f.name] <= f.deadline_s + 1e-12}
-            for f in frames]
-    return {"bitrate": bitrate, "fd": fd, "data_bitrate": data_bitrate if fd else None, "lockstep": lockstep,
-            "control_rate_hz": control_rate_hz, "utilisation": sum(f.c_s / f.period_s for f in frames),
-            "rows": rows, "sensor_offset_s": max(sensors) if sensors else 0.0, "sensor_burst_s": burst,
-            "missing": [x["name"] for x in rows if not x["meets"]]}
+    burst = sum(f.c_s for f in frames if f.name in SENSOR_FRAMES)  # the tick's own sensor frames alone
+    rows = [
+        {
+            "name": f.name,
+            "id": f.can_id,
+            "sender": f.sender,
+            "period_s": f.period_s,
+            "c_s": f.c_s,
+            "response_s": r[f.name],
+            "deadline_s": f.deadline_s,
+            "meets": r[f.name] <= f.deadline_s + 1e-12,
+        }
+        for f in frames
+    ]
+    return {
+        "bitrate": bitrate,
+        "fd": fd,
+        "data_bitrate": data_bitrate if fd else None,
+        "lockstep": lockstep,
+        "control_rate_hz": control_rate_hz,
+        "utilisation": sum(f.c_s / f.period_s for f in frames),
+        "rows": rows,
+        "sensor_offset_s": max(sensors) if sensors else 0.0,
+        "sensor_burst_s": burst,
+        "missing": [x["name"] for x in rows if not x["meets"]],
+    }
 
 
 def _print_table() -> None:
@@ -83,8 +121,10 @@ def _print_table() -> None:
         )
         print(f"{'id':>6} {'frame':<18} {'dlc':>3} {'cycle':>6} {'rate':>6} {'bits':>5} {'kbit/s':>7}")
         for r in b["rows"]:
-            print(f"0x{r['id']:03X} {r['name']:<18} {r['dlc']:>3} {r['cycle_ms']:>4}ms {r['rate_hz']:>6.0f} "
-                  f"{r['bits']:>5} {r['bit_s'] / 1e3:>7.2f}")
+            print(
+                f"0x{r['id']:03X} {r['name']:<18} {r['dlc']:>3} {r['cycle_ms']:>4}ms {r['rate_hz']:>6.0f} "
+                f"{r['bits']:>5} {r['bit_s'] / 1e3:>7.2f}"
+            )
         print(f"total {b['bit_s'] / 1e3:.2f} kbit/s = {100 * b['load']:.1f} % of 1 Mbit/s")
 
 

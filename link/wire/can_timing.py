@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 CRC15_POLY = 0x4599
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-TAIL_BITS = 1 + 1 + 1 + 7 + 3         # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
+TAIL_BITS = 1 + 1 + 1 + 7 + 3  # CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
 
 
 def crc15(bits: list[int]) -> int:
@@ -62,7 +62,7 @@ def stuff_count(bits: list[int]) -> int:
             run, last = 1, b
         if run == 5:
             count += 1
-            run, last = 1, 1 - b          # the stuff bit, of the opposite value
+            run, last = 1, 1 - b  # the stuff bit, of the opposite value
     return count
 
 
@@ -97,7 +97,7 @@ def fd_worst_case_bits(data_bytes: int) -> tuple[int, int]:
     """(nominal-rate bits, data-rate bits) of a CAN FD frame with an 11-bit identifier and
     BRS, worst-case dynamic stuffing, IFS included."""
     n = fd_payload(data_bytes)
-    arb, dat = 17, 5 + 8 * n                         # SOF..BRS; ESI, DLC, data
+    arb, dat = 17, 5 + 8 * n  # SOF..BRS; ESI, DLC, data
     dynamic = (arb + dat - 1) // 4
     arb_stuff = round(dynamic * arb / (arb + dat))
     crc = 17 if n <= 16 else 21
@@ -110,7 +110,7 @@ class Frame:
     name: str
     can_id: int
     period_s: float
-    c_s: float                # worst-case transmission time
+    c_s: float  # worst-case transmission time
     deadline_s: float
     jitter_s: float = 0.0
     sender: str = ""
@@ -141,8 +141,11 @@ def response_times(frames: list[Frame], bit_s: float, max_iter: int = 10_000) ->
         for q in range(math.ceil((t + m.jitter_s) / m.period_s - 1e-12)):
             w = block + q * m.c_s
             for _ in range(max_iter):
-                nxt = block + q * m.c_s + sum(math.ceil((w + k.jitter_s + bit_s) / k.period_s - 1e-12) * k.c_s
-                                              for k in hp)
+                nxt = (
+                    block
+                    + q * m.c_s
+                    + sum(math.ceil((w + k.jitter_s + bit_s) / k.period_s - 1e-12) * k.c_s for k in hp)
+                )
                 if abs(nxt - w) <= 1e-15:
                     break
                 w = nxt
@@ -153,8 +156,11 @@ def response_times(frames: list[Frame], bit_s: float, max_iter: int = 10_000) ->
 
 def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
     """The analysis as the lines `hmw bus-schedule` prints."""
-    kind = (f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s" if s["fd"]
-            else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s")
+    kind = (
+        f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s"
+        if s["fd"]
+        else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s"
+    )
     us = lambda v: "inf" if not math.isfinite(v) else f"{v * 1e6:.0f}"  # noqa: E731
     lines = [
         f"{kind}, {'lockstep' if s['lockstep'] else 'realtime'} at {s['control_rate_hz']:g} Hz, worst-case "
@@ -168,9 +174,11 @@ def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
             f"{x['c_s'] * 1e6:>6.1f} "
             f"{us(x['response_s']):>7} {x['deadline_s'] * 1e6:>8.0f}  {'yes' if x['meets'] else 'NO'}"
         )
-    lines.append(f"utilisation {100 * s['utilisation']:.1f} %; every sensor frame of a tick has arrived "
-                 f"{us(s['sensor_offset_s'])} us after the plant's tick at worst (their own burst alone: "
-                 f"{us(s['sensor_burst_s'])} us)")
+    lines.append(
+        f"utilisation {100 * s['utilisation']:.1f} %; every sensor frame of a tick has arrived "
+        f"{us(s['sensor_offset_s'])} us after the plant's tick at worst (their own burst alone: "
+        f"{us(s['sensor_burst_s'])} us)"
+    )
     if fsw_phase_s is not None:
         ok = s["sensor_offset_s"] <= fsw_phase_s
         lines.append(
@@ -178,3 +186,75 @@ def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
         )
     lines.append("frames that miss their deadlines: " + (", ".join(s["missing"]) if s["missing"] else "none"))
     return lines
+
+
+# --- the same exact length, table-driven (the bus timing model's per-frame cost) ----------------
+def _crc_byte(i: int) -> int:
+    """The CRC-15 register after shifting in byte ``i`` from 0 (MSB first)."""
+    crc = 0
+    for b in _bits_of(i, 8):
+        top = ((crc >> 14) & 1) ^ b
+        crc = (crc << 1) & 0x7FFF
+        if top:
+            crc ^= CRC15_POLY
+    return crc
+
+
+def _stuff_next(state: int, bit: int) -> tuple[int, int]:
+    """The stuffing state machine: state 0 nothing sent yet, else 1 + 4 * last + (run - 1) with
+    run 1-4 equal bits of value last; returns (state after bit, stuff bits inserted)."""
+    if state == 0:
+        return 1 + 4 * bit, 0
+    last, run = divmod(state - 1, 4)
+    if bit != last:
+        return 1 + 4 * bit, 0
+    if run + 2 == 5:  # the fifth equal bit: a stuff bit of the other value follows
+        return 1 + 4 * (1 - bit), 1
+    return 1 + 4 * bit + run + 1, 0
+
+
+def _stuff_table(nbits: int, states: range = range(9)) -> list[tuple[int, int]]:
+    """(state after, stuff bits) for each state and each ``nbits``-bit chunk, MSB first."""
+    table = []
+    for state in states:
+        for chunk in range(1 << nbits):
+            s, n = state, 0
+            for b in _bits_of(chunk, nbits):
+                s, c = _stuff_next(s, b)
+                n += c
+            table.append((s, n))
+    return table
+
+
+_CRC_T = [_crc_byte(i) for i in range(256)]
+_STUFF_T = _stuff_table(8)  # index state * 256 + byte
+_STUFF_HEAD = _stuff_table(3, range(1))  # the first 3 bits, from nothing sent
+_STUFF_TAIL = _stuff_table(7)  # the CRC's last 7 bits: state * 128 + chunk
+
+
+def frame_bits_fast(can_id: int, data) -> int:
+    """``frame_bits`` by tables (a byte at a time): the same number, several times faster.
+    The CRC over SOF..data is computed with 5 leading zero bits (which leave CRC-15 from 0
+    unchanged) so that it falls on byte boundaries."""
+    n = len(data)
+    if not 0 <= can_id < 2048 or n > 8:
+        raise ValueError(f"classic CAN frame: id {can_id} (11 bits) and {n} data bytes (at most 8)")
+    head = (can_id << 7) | n  # SOF (0), 11 id bits, RTR, IDE, r0 (0), 4 DLC: 19 bits
+    crc_t, stuff_t = _CRC_T, _STUFF_T
+    b1, b2 = (head >> 8) & 0xFF, head & 0xFF
+    crc = crc_t[head >> 16]
+    crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ b1) & 0xFF]
+    crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ b2) & 0xFF]
+    state, stuff = _STUFF_HEAD[head >> 16]
+    state, c = stuff_t[state * 256 + b1]
+    stuff += c
+    state, c = stuff_t[state * 256 + b2]
+    stuff += c
+    for byte in data:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_t[((crc >> 7) ^ byte) & 0xFF]
+        state, c = stuff_t[state * 256 + byte]
+        stuff += c
+    state, c = stuff_t[state * 256 + (crc >> 7)]
+    stuff += c
+    stuff += _STUFF_TAIL[state * 128 + (crc & 0x7F)][1]
+    return 34 + 8 * n + stuff + TAIL_BITS

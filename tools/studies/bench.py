@@ -115,7 +115,7 @@ def bench_planner(n: int, params: dict | None = None) -> list[dict]:
     solves_before = int(ctrl.state[0]["mpc_solves"])
     calls = np.asarray(_per_call(ctrl.step, max(n // 10, 200)))
     solved = int(ctrl.state[0]["mpc_solves"]) - solves_before
-    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]      # the slowest steps: the solves
+    solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]  # the slowest steps: the solves
     period_us = 1e6 * float(ctrl.params["FLT_MPC_DT"])
     iters = int(ctrl.params["FLT_MPC_ITER"])
     return [
@@ -139,15 +139,23 @@ def _timed(fn) -> float:
 
 
 # --- 4: codecs against cantools ------------------------------------------------------------
-def bench_codecs(n: int) -> list[dict]:
+TICK_FRAMES = (
+    ("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]),
+    ("PLANT_INERTIAL", [1.5, 5.0, 17]),
+    ("PLANT_ACTUATORS", [1.2, 0.4, 0.4, 0]),
+    ("SIM_TICK", [17]),
+)  # a lockstep tick's sensor frames
+
+
+def _per_frame(n: int) -> tuple[float, float, float, float]:
+    """Seconds per frame, summed over TICK_FRAMES: link.wire.codec's encode and decode, and
+    cantools' encode_message and decode_message, one Python call per frame."""
     from link.wire.can_db import database
     from link.wire.codec import codec
 
-    rows = []
-    enc_p = enc_c = dec_p = dec_c = 0.0
     db = database()
-    for name, values in (("PLANT_AIR_DATA", [5.0, 2400.0, 100000.0]), ("PLANT_INERTIAL", [1.5, 5.0, 17]),
-                         ("FSW_ELEVATOR_CMD", [6.2, 17])):
+    enc_p = enc_c = dec_p = dec_c = 0.0
+    for name, values in TICK_FRAMES:
         c = codec(name)
         m = db.get_message_by_name(name)
         msg = c.new_message()
@@ -157,7 +165,7 @@ def bench_codecs(n: int) -> list[dict]:
         data = bytes(msg.data)
         enc_p += (
             min(
-                _timed(lambda c=c, values=values, msg=msg: [c.encode(values, 3, msg.data) for _ in range(n)])
+                _timed(lambda c=c, v=values, msg=msg: [c.encode(v, 3, msg.data) for _ in range(n)])
                 for _ in range(3)
             )
             / n
@@ -171,11 +179,117 @@ def bench_codecs(n: int) -> list[dict]:
             / n
         )
         dec_c += min(_timed(lambda m=m, data=data: [m.decode(data) for _ in range(n)]) for _ in range(3)) / n
-    k = 1e6 / 3
-    rows.append(_row("encode_vs_cantools", "us/frame", enc_p * k, "cantools encode_message", enc_c * k,
-                     "mean of air data, inertial, elevator command; ours includes counter and checksum"))
-    rows.append(_row("decode_vs_cantools", "us/frame", dec_p * k, "cantools decode_message", dec_c * k,
-                     "ours checks length, checksum and range"))
+    return enc_p, enc_c, dec_p, dec_c
+
+
+def bench_codecs(n: int) -> list[dict]:
+    """A tick's frames (the plant's sensor frames and SIM_TICK, which the FSW decodes):
+    encoded in one compiled call of the frame table (link.wire.frame_table, compiled by
+    link.runtime.frames), and decoded in one, against cantools frame by frame; the per-frame
+    codecs of link.wire.codec in the notes and in rows of their own (``*_frame_vs_cantools``).
+    us per frame."""
+    from link.runtime.frames import rx_batch, tx_table
+
+    names = [name for name, _ in TICK_FRAMES]
+    tx, rx = tx_table(names), rx_batch(names, capacity=len(names))
+    for i, (_, values) in enumerate(TICK_FRAMES):
+        tx.values[i, : len(values)] = values
+    enc_p, enc_c, dec_p, dec_c = _per_frame(n)
+    k = 1e6 / len(TICK_FRAMES)
+    tx.encode(tx.all)
+    enc_t = min(_timed(lambda: [tx.encode(tx.all) for _ in range(n)]) for _ in range(3)) / n * k
+    msgs = tx.msgs
+
+    def tick():  # each tick new counters: every frame decoded and stored
+        tx.encode(tx.all)
+        for msg in msgs:
+            rx.take(msg)
+        rx.decode()
+
+    pair_t = min(_timed(lambda: [tick() for _ in range(n)]) for _ in range(3)) / n * k
+    dec_t = max(pair_t - enc_t, 1e-3)
+    what = f"{len(TICK_FRAMES)} frames: " + ", ".join(names)
+    return [
+        _row(
+            "encode_vs_cantools",
+            "us/frame",
+            enc_t,
+            "cantools encode_message, frame by frame",
+            enc_c * k,
+            f"a tick's {what}, one compiled call (link.wire.frame_table), counter and checksum included; "
+            f"{enc_c * k / enc_t:.1f}x faster; per-frame codec {enc_p * k:.2f} us",
+        ),
+        _row(
+            "decode_vs_cantools",
+            "us/frame",
+            dec_t,
+            "cantools decode_message, frame by frame",
+            dec_c * k,
+            f"a tick's {what}: each can.Message's bytes taken into the batch (RxBatch.take), "
+            f"then one compiled call (length, checksum, range, counter monitor, newest values); "
+            f"{dec_c * k / dec_t:.1f}x faster; measured as encode + decode of a tick less the encode; "
+            f"per-frame codec {dec_p * k:.2f} us",
+        ),
+        _row(
+            "encode_frame_vs_cantools",
+            "us/frame",
+            enc_p * k,
+            "cantools encode_message",
+            enc_c * k,
+            "link.wire.codec, one Python call per frame",
+        ),
+        _row(
+            "decode_frame_vs_cantools",
+            "us/frame",
+            dec_p * k,
+            "cantools decode_message",
+            dec_c * k,
+            "link.wire.codec, one Python call per frame; checks length, checksum and range",
+        ),
+    ]
+
+
+def bench_tick_limits(flight: Path, n: int) -> list[dict]:
+    """Each node's tick compute in a realtime flight against its limit (tools.studies.tick_limit):
+    the same tick's numeric work compiled in a loop plus the raw datagram cost of the
+    frames it moved per tick (from the flight's counts), measured now."""
+    from tools.studies.tick_limit import datagram_costs_us, fsw_compute_us, plant_compute_us, tick_limit_us
+
+    costs = datagram_costs_us(n)
+    rows = []
+    for node, compute in (("fsw", fsw_compute_us(n)), ("plant", plant_compute_us(max(n // 10, 500)))):
+        s = json.loads((flight / f"{node}.json").read_text())
+        ticks = max(1, s["ticks"])
+        frames = s["frames"]
+        tx, rx = frames["tx"] / ticks, frames["rx"] / ticks
+        receivers = 1 + int((s.get("bus") or {}).get("bus", {}).get("taps", 0))
+        limit = tick_limit_us(compute, costs, tx, rx, receivers)
+        c = s["tick_compute_us"]
+        note = (
+            f"realtime {ticks} ticks; limit = compiled work {compute:.2f} us + {tx:.2f} frames sent "
+            f"x {receivers} receivers x sendto {costs['sendto']:.2f} us + {rx:.2f} received "
+            f"x recv_into {costs['recv_into']:.2f} us"
+        )
+        rows.append(
+            _row(
+                f"{node}_tick_vs_limit",
+                "us",
+                c["p50"],
+                "tick limit (compiled work + raw datagrams)",
+                limit,
+                f"p50; target ratio <= 3; {note}",
+            )
+        )
+        rows.append(
+            _row(
+                f"{node}_tick_p99_vs_limit",
+                "us",
+                c["p99"],
+                "tick limit (compiled work + raw datagrams)",
+                limit,
+                "p99; target ratio <= 5",
+            )
+        )
     return rows
 
 
@@ -210,20 +324,40 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
                 f"{d_ls:g} s flight, completed={s['completed']}",
             )
         )
-    rows.append(bench_lockstep_limit(json.loads((work / "lockstep-1000" / "summary.json").read_text()),
-                                     500 if quick else 2000, d_ls))
+    rows.append(
+        bench_lockstep_limit(
+            json.loads((work / "lockstep-1000" / "summary.json").read_text()), 500 if quick else 2000, d_ls
+        )
+    )
     rows += _sizes(work / "lockstep-1000")
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
         s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
         lat = s["wake_lateness_us"]
         tag = "fifo" if fifo else "other"
-        rows.append(_row(f"realtime_lateness_p999_{tag}", "us", lat["p999"], "control period", 1000.0,
-                         f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
-                         f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
-                         f"compute p99 {s['tick_compute_us']['p99']} us"))
-        rows.append(_row(f"realtime_misses_{tag}", "ticks", float(s["deadline_misses"]), "ticks flown",
-                         float(s["ticks"])))
+        rows.append(
+            _row(
+                f"realtime_lateness_p999_{tag}",
+                "us",
+                lat["p999"],
+                "control period",
+                1000.0,
+                f"{d_rt:g} s; p50 {lat['p50']}, p99 {lat['p99']}, max {lat['max']}; "
+                f"misses {s['deadline_misses']}; s2a p99 {s['sensor_to_actuator_us']['p99']} us; "
+                f"compute p99 {s['tick_compute_us']['p99']} us",
+            )
+        )
+        rows.append(
+            _row(
+                f"realtime_misses_{tag}",
+                "ticks",
+                float(s["deadline_misses"]),
+                "ticks flown",
+                float(s["ticks"]),
+            )
+        )
+        if fifo:
+            rows += bench_tick_limits(work / "realtime-fifo", 5000 if quick else 20000)
     rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
@@ -267,6 +401,7 @@ def bench_bus(n: int) -> list[dict]:
     by = {(r["candidate"], r["placement"]): r for r in res["rows"]}
     ipc, raw, hub = by[("ipc", "pinned")], by[("raw", "pinned")], by[("remote", "pinned")]
     un_ipc, un_raw = by[("ipc", "unpinned")], by[("raw", "unpinned")]
+
     def note(q):
         return (
             f"hmw_ipc vs AF_UNIX datagrams, ping/pong on CPUs {res['cpus']['pinned']}; "
@@ -304,9 +439,15 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     res = study(n, candidates=("raw", "ipc"), placements=("one-cpu",), progress=False)
     raw = next(r for r in res["rows"] if r["candidate"] == "raw")
     ipc = next(r for r in res["rows"] if r["candidate"] == "ipc")
-    spec = RunSpec(scenario=2, case="bench", controller="fixed-time", uncertainty=0.2, realistic=True,
-                   duration_s=duration_s)
-    run(spec)                                              # compiled and warm
+    spec = RunSpec(
+        scenario=2,
+        case="bench",
+        controller="fixed-time",
+        uncertainty=0.2,
+        realistic=True,
+        duration_s=duration_s,
+    )
+    run(spec)  # compiled and warm
     ticks = duration_s * spec.control_rate_hz
     compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
     period_us = 1e6 / spec.control_rate_hz
@@ -362,12 +503,34 @@ def _sizes(flight: Path) -> list[dict]:
 
 def bench_offline_scaling() -> list[dict]:
     durations = (10.0, 20.0, 40.0)
-    walls = [min(run(RunSpec(scenario=1, case="symmetric", controller="fixed-time", uncertainty=0.0,
-                             disturbance=False, duration_s=d)).wall_s for _ in range(2)) for d in durations]
+    walls = [
+        min(
+            run(
+                RunSpec(
+                    scenario=1,
+                    case="symmetric",
+                    controller="fixed-time",
+                    uncertainty=0.0,
+                    disturbance=False,
+                    duration_s=d,
+                )
+            ).wall_s
+            for _ in range(2)
+        )
+        for d in durations
+    ]
     slope, icpt = np.polyfit(durations, walls, 1)
-    return [_row("offline_wall_per_sim_s", "wall s / sim s", float(slope), "real time", 1.0,
-                 f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
-                 f"intercept {icpt * 1e3:.1f} ms")]
+    return [
+        _row(
+            "offline_wall_per_sim_s",
+            "wall s / sim s",
+            float(slope),
+            "real time",
+            1.0,
+            f"Scenario 1 ideal, 1e-4 s steps; durations {durations}: {[round(w, 3) for w in walls]} s, "
+            f"intercept {icpt * 1e3:.1f} ms",
+        )
+    ]
 
 
 def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dict:
@@ -388,8 +551,13 @@ def run_bench(quick: bool, json_path: Path | None, progress: bool = True) -> dic
     t0 = time.time()
     for _name, fn in progress_bar(stages, desc="hmw bench", unit="stage", quiet=not progress):
         rows += fn()
-    result = {"machine": machine(), "command": "hmw bench" + (" --quick" if quick else ""),
-              "date": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.time() - t0, 1), "rows": rows}
+    result = {
+        "machine": machine(),
+        "command": "hmw bench" + (" --quick" if quick else ""),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "wall_s": round(time.time() - t0, 1),
+        "rows": rows,
+    }
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
@@ -408,8 +576,10 @@ def print_table(result: dict) -> None:
     print(f"\n{result['command']}  ({result['machine']}, {result['date']}, {result['wall_s']} s)")
     print(f"{'row':<32} {'unit':<15} {'project':>10} {'reference':>10} {'ratio':>8}  reference is")
     for r in result["rows"]:
-        print(f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
-              f"{fmt(r['ratio']):>8}  {r['reference_name']}")
+        print(
+            f"{r['name']:<32} {r['unit']:<15} {fmt(r['project']):>10} {fmt(r['reference']):>10} "
+            f"{fmt(r['ratio']):>8}  {r['reference_name']}"
+        )
 
 
 def main(quick: bool, json_path: Path | None) -> int:

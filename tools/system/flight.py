@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -34,7 +35,7 @@ from tools.system.topology import load_topology
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
 # artifacts are read, after the flight: the launcher starts its processes without them.
 
-READY_TIMEOUT_S = 180.0     # a cold numba cache compiles for a minute or more
+READY_TIMEOUT_S = 180.0  # a cold numba cache compiles for a minute or more
 START_LEAD_S = 0.2
 HUB_READY_TIMEOUT_S = 60.0
 GRACE_S = (
@@ -58,15 +59,17 @@ class FlightSpec(FlightCase):
     record's defaults (``fsw``, ``plant``: field -> value of FswSettings, PlantSettings).
     The records are built and checked once, here in the parent (``node_settings``), and
     each node process reads its own from one file."""
+
     mode: str = NodeSettings.mode
     out: Path = Path("runs/flight")
     rt: bool = True
     quiet: bool = False
-    rerun: str = "save"              # save | spawn | connect | off
+    rerun: str = "save"  # save | spawn | connect | off
     rerun_url: str | None = None
-    fsw: dict = field(default_factory=dict)             # FswSettings fields, e.g. {"mavlink": "off"}
-    plant: dict = field(default_factory=dict)           # PlantSettings fields
-    inject: list[str] = field(default_factory=list)     # link.runtime.faults specs, to both nodes
+    fsw: dict = field(default_factory=dict)  # FswSettings fields, e.g. {"mavlink": "off"}
+    plant: dict = field(default_factory=dict)  # PlantSettings fields
+    inject: list[str] = field(default_factory=list)  # link.runtime.faults specs, to both nodes
+    bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
 
     @classmethod
     def of(cls, case: FlightCase, **process) -> FlightSpec:
@@ -78,9 +81,17 @@ class FlightSpec(FlightCase):
 def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
     """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``
     on top: the one place a flight's options become a node's settings."""
-    common = dict(scenario=spec.scenario, case=spec.case, mode=spec.mode, rate_hz=spec.rate_hz,
-                  duration_s=spec.duration_s, out=spec.out, inject=list(spec.inject),
-                  **placement(node, spec.mode, spec.rt))
+    common = dict(
+        scenario=spec.scenario,
+        case=spec.case,
+        mode=spec.mode,
+        rate_hz=spec.rate_hz,
+        duration_s=spec.duration_s,
+        out=spec.out,
+        inject=list(spec.inject),
+        bus_bitrate=spec.bitrate,
+        **placement(node, spec.mode, spec.rt),
+    )
     if spec.dispersion or spec.provenance:
         common["dispersion"] = {**spec.dispersion, **(spec.provenance or {})}
     if node == "plant":
@@ -99,7 +110,7 @@ def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
         if spec.params:
             rec.params = dict(spec.params)
         if not servo_is_monitored(spec.servo_wn_rad_s, spec.servo_rate_deg_s):
-            rec.actuator_residual_deg = 0.0      # unless asked for: off, the model is not this servo
+            rec.actuator_residual_deg = 0.0  # unless asked for: off, the model is not this servo
         over = spec.fsw
     for k, v in {**over, **fields}.items():
         if not hasattr(rec, k):
@@ -122,8 +133,10 @@ def placement(node: str, mode: str, rt: bool) -> dict:
     # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
     # in lockstep the two would otherwise import and compile on the one CPU they fly on
     pinned = mode == "lockstep" or rt
-    return {"realtime_priority": proc.realtime_priority(mode, rt),
-            "cpus": proc.cpus(mode, os.sched_getaffinity(0)) if pinned else None}
+    return {
+        "realtime_priority": proc.realtime_priority(mode, rt),
+        "cpus": proc.cpus(mode, os.sched_getaffinity(0)) if pinned else None,
+    }
 
 
 def servo_is_monitored(wn_rad_s: float | None, rate_deg_s: float | None) -> bool:
@@ -132,9 +145,13 @@ def servo_is_monitored(wn_rad_s: float | None, rate_deg_s: float | None) -> bool
     from link.model.vehicle import load_vehicle
 
     veh = load_vehicle()
-    return all(v is None or abs(v / nominal - 1.0) <= MONITORED_SERVO_SPREAD + 1e-9
-               for v, nominal in ((wn_rad_s, veh.elevator_wn_rad_s),
-                                  (rate_deg_s, math.degrees(veh.elevator_rate_limit_rad_s))))
+    return all(
+        v is None or abs(v / nominal - 1.0) <= MONITORED_SERVO_SPREAD + 1e-9
+        for v, nominal in (
+            (wn_rad_s, veh.elevator_wn_rad_s),
+            (rate_deg_s, math.degrees(veh.elevator_rate_limit_rad_s)),
+        )
+    )
 
 
 class Flight:
@@ -147,16 +164,16 @@ class Flight:
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
         self.events: list[dict] = []
-        self.hub_faults = for_node(spec.inject, "flight")    # hub:restart, hub:kill (carried out here)
+        self.hub_faults = for_node(spec.inject, "flight")  # hub:restart, hub:kill (carried out here)
         self.hub_restarts: list[dict] = []
         self._hub_args: list[str] = []
         self._hub_port = 0
         self._interface = TOPOLOGY.interface
-        self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}   # counts of the hubs before this one
+        self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}  # counts of the hubs before this one
         self._epoch_ns = 0
         self._plant_ring: Ring | None = None
-        self._hub_counts_lost = 0     # hubs that died without writing their counts
-        self.stages: dict[str, float] = {}   # start-up: monotonic time at the end of each stage
+        self._hub_counts_lost = 0  # hubs that died without writing their counts
+        self.stages: dict[str, float] = {}  # start-up: monotonic time at the end of each stage
 
     def _spawn(self, name: str, args: list[str], append_log: bool = False) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "a" if append_log else "w")
@@ -174,7 +191,7 @@ class Flight:
             if nice:
                 try:
                     os.nice(nice)
-                except OSError:            # no CAP_SYS_NICE for a negative one: as it is
+                except OSError:  # no CAP_SYS_NICE for a negative one: as it is
                     pass
             placed = cpus(os.sched_getaffinity(0)) if cpus is not None else None
             if placed:
@@ -184,10 +201,20 @@ class Flight:
                     pass
 
         # the CPUs this flight may use (the user's taskset), for helper processes placing themselves
-        env = {**os.environ, ALLOWED_CPUS_ENV: ",".join(str(c) for c in sorted(os.sched_getaffinity(0))),
-               BASE_NICE_ENV: str(os.getpriority(os.PRIO_PROCESS, 0))}
-        p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, preexec_fn=child_setup, cwd=os.getcwd(), env=env)
+        env = {
+            **os.environ,
+            ALLOWED_CPUS_ENV: ",".join(str(c) for c in sorted(os.sched_getaffinity(0))),
+            BASE_NICE_ENV: str(os.getpriority(os.PRIO_PROCESS, 0)),
+        }
+        p = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=child_setup,
+            cwd=os.getcwd(),
+            env=env,
+        )
         log.close()
         self.procs[name] = p
         return p
@@ -250,10 +277,21 @@ class Flight:
         t0 = time.monotonic()
         self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
-            hub_args = ["hub", "--port", "0", "--log", str(self.out / TOPOLOGY.bus_log),
-                        "--stats", str(self.out / "hub.json"), "--ready-file", str(self.out / "hub.ready")]
+            hub_args = [
+                "hub",
+                "--port",
+                "0",
+                "--log",
+                str(self.out / TOPOLOGY.bus_log),
+                "--stats",
+                str(self.out / "hub.json"),
+                "--ready-file",
+                str(self.out / "hub.ready"),
+            ]
             if TOPOLOGY.interface == "hmw_ipc":  # the bus is the channel directory; the hub is its log tap
                 hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
+                if s.bitrate:
+                    hub_args += ["--bitrate", repr(s.bitrate)]
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
@@ -298,7 +336,7 @@ class Flight:
             self._terminate(["plant", "fsw"])
             self._terminate(["record"])
             self._terminate(["hub"])
-        try:        # a stop during the collection (a long flight's logs) must not lose summary.json
+        try:  # a stop during the collection (a long flight's logs) must not lose summary.json
             return self.collect(time.monotonic() - t0)
         finally:
             for sig, h in old.items():
@@ -329,7 +367,7 @@ class Flight:
                 done = [self.procs[n].poll() is not None for n in ("plant", "fsw")]
                 if all(done):
                     break
-                if any(done):    # one node ended: give the other time to see it, then stop it
+                if any(done):  # one node ended: give the other time to see it, then stop it
                     try:
                         self.procs["fsw" if done[0] else "plant"].wait(LOCKSTEP_TIMEOUT_S + GRACE_S)
                     except subprocess.TimeoutExpired:
@@ -342,7 +380,7 @@ class Flight:
                 elif self.procs["hub"].poll() is not None:
                     self._restart_hub("died", t_sim, f"the hub exited with {self.procs['hub'].returncode}")
                 now = time.monotonic()
-                if now >= next_draw:                 # the bar at 10 Hz, whatever the polling rate
+                if now >= next_draw:  # the bar at 10 Hz, whatever the polling rate
                     bar.n = max(0.0, t_sim) if unlimited else min(s.duration_s, max(0.0, t_sim))
                     bar.refresh()
                     next_draw = now + 0.1
@@ -382,7 +420,7 @@ class Flight:
             for k, v in json.loads(stats.read_text()).items():
                 self._hub_prior[k] = self._hub_prior.get(k, 0) + v
             stats.unlink()
-        else:                     # killed: its counts died with it (its log lines are in can.log)
+        else:  # killed: its counts died with it (its log lines are in can.log)
             self._hub_counts_lost += 1
         (self.out / "hub.ready").unlink(missing_ok=True)
         args = list(self._hub_args)
@@ -391,13 +429,21 @@ class Flight:
         if self.spec.mode == "lockstep":
             args += ["--sim-start", repr(self._sim_time())]
         self._spawn("hub", args, append_log=True)
-        record = {"t_s": round(t_sim, 3), "kind": kind, "why": why, "exit_code": old.returncode,
-                  "stop_monotonic_s": t_stop, "ready_monotonic_s": None}
+        record = {
+            "t_s": round(t_sim, 3),
+            "kind": kind,
+            "why": why,
+            "exit_code": old.returncode,
+            "stop_monotonic_s": t_stop,
+            "ready_monotonic_s": None,
+        }
         try:
             self._wait_files(["hub"], HUB_READY_TIMEOUT_S)
             record["ready_monotonic_s"] = time.monotonic()
-            text = f"{why}: hub exited with {old.returncode}, back on port {self._hub_port} after " \
-                   f"{(record['ready_monotonic_s'] - t_stop) * 1e3:.0f} ms"
+            text = (
+                f"{why}: hub exited with {old.returncode}, back on port {self._hub_port} after "
+                f"{(record['ready_monotonic_s'] - t_stop) * 1e3:.0f} ms"
+            )
         except HmwError as exc:
             text = f"{why}: the hub did not come back: {exc}"
         self.hub_restarts.append(record)
@@ -406,10 +452,10 @@ class Flight:
     def _reason(self, plant: dict, fsw: dict, lost: bool) -> str:
         """One line: why the flight did not complete."""
         stop = next((e for e in self.events if e["kind"] == "stop"), None)
-        if stop is not None:          # the user's Ctrl-C or a SIGTERM: the processes died of our stop
+        if stop is not None:  # the user's Ctrl-C or a SIGTERM: the processes died of our stop
             return f"stopped: {stop['text']}"
         failed = next((e for e in self.events if e["kind"] == "start-failed"), None)
-        if failed is not None:        # then we stopped the others (SIGTERM): not why it failed
+        if failed is not None:  # then we stopped the others (SIGTERM): not why it failed
             return f"start-failed: {failed['text']}"
         for n in ("plant", "fsw", "hub"):
             p = self.procs.get(n)
@@ -429,19 +475,20 @@ class Flight:
         s = self.spec
         read = lambda n: json.loads((self.out / n).read_text()) if (self.out / n).exists() else {}  # noqa: E731
         plant, fsw, hub = read("plant.json"), read("fsw.json"), read("hub.json")
+        hub_timing = hub.get("timing")
         if standalone is not None:
             plant, fsw = (plant, {}) if standalone == "plant" else ({}, fsw)
-        hub = {k: v + hub.get(k, 0) for k, v in self._hub_prior.items()}    # every hub of the flight
+        hub = {k: v + hub.get(k, 0) for k, v in self._hub_prior.items()}  # every hub of the flight
         sc, case = resolve_case(s.scenario, s.case)
         uncertainty = plant.get("uncertainty", sc.uncertainty if s.uncertainty is None else s.uncertainty)
         lost = any(e["kind"] == "vehicle-lost" for e in plant.get("events", []))
         metrics = self._metrics(lost)
         own = [n for n, name in ((plant, "plant"), (fsw, "fsw")) if standalone in (None, name)]
         completed = bool(all(n.get("completed") for n in own) and not lost)
-        loop = plant if standalone == "plant" else fsw          # the loop the table's timing rows describe
+        loop = plant if standalone == "plant" else fsw  # the loop the table's timing rows describe
         reason = None if completed else self._reason(plant, fsw, lost)
         if s.duration_s == 0 and self._stopped_cleanly(lost):
-            completed, reason = True, "stopped"     # a flight until stopped ends when it is stopped
+            completed, reason = True, "stopped"  # a flight until stopped ends when it is stopped
         self._note_helpers(fsw)
         events = merge_events(
             {"plant": plant.get("events", []), "fsw": fsw.get("events", []), "flight": self.events}
@@ -481,6 +528,7 @@ class Flight:
                 "hub_restarts": self._restart_report(fsw, plant),
                 "hub_counts_lost": self._hub_counts_lost,
             },
+            "bus_timing": bus_timing(s, hub_timing, fsw, plant),
             "wall_s": round(wall_s, 3),
             "startup_s": self._startup()[0],
             "startup_stages_s": self._startup()[1],
@@ -501,12 +549,17 @@ class Flight:
         from tools.system.flight_log import flight_log_array
         from tools.system.metrics import compute_metrics
 
-        log = flight_log_array(self.out)          # the metrics' layout, as the offline runs'
+        log = flight_log_array(self.out)  # the metrics' layout, as the offline runs'
         return compute_metrics(log, lost=lost, duration_s=self.spec.duration_s) if len(log) else {}
 
     def _artifacts(self) -> dict:
-        files = (("can_log", "can.log"), ("plant_log", "plant.arrows"), ("fsw_log", "fsw.arrows"),
-                 ("tlog", "telemetry.tlog"), ("rrd", "flight.rrd"))
+        files = (
+            ("can_log", "can.log"),
+            ("plant_log", "plant.arrows"),
+            ("fsw_log", "fsw.arrows"),
+            ("tlog", "telemetry.tlog"),
+            ("rrd", "flight.rrd"),
+        )
         return {k: v for k, v in files if (self.out / v).exists()}
 
     def _note_helpers(self, fsw: dict) -> None:
@@ -532,7 +585,6 @@ class Flight:
                     f"({tm['sysid_conflicts']} times; telemetry.log): fly one with --sysid",
                 }
             )
-
 
     def _startup(self) -> tuple[float | None, dict]:
         """Launch of `hmw run` to the first tick (the start epoch), and each stage's share:
@@ -566,8 +618,13 @@ class Flight:
         report = []
         for r in self.hub_restarts:
             t0 = r["stop_monotonic_s"]
-            row = {"t_s": r["t_s"], "kind": r["kind"], "why": r["why"], "exit_code": r["exit_code"],
-                   "hub_ready_s": round(r["ready_monotonic_s"] - t0, 4) if r["ready_monotonic_s"] else None}
+            row = {
+                "t_s": r["t_s"],
+                "kind": r["kind"],
+                "why": r["why"],
+                "exit_code": r["exit_code"],
+                "hub_ready_s": round(r["ready_monotonic_s"] - t0, 4) if r["ready_monotonic_s"] else None,
+            }
             for name, node in (("fsw", fsw), ("plant", plant)):
                 ups = [
                     up
@@ -598,6 +655,55 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
         uncertainty=getattr(settings, "uncertainty", None),
     )
     return Flight(spec).collect(wall_s, standalone=node)
+
+
+def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict) -> dict | None:
+    """summary.json bus_timing (with --bitrate): the bus model's schedule as the log tap
+    computed it (per frame: latency from queued to its last bit, us), beside each frame's
+    bounds by the analysis (best case: its bits with no stuffing, alone on the bus; worst
+    case: Davis et al. 2007, link.wire.can_db.schedule), and what each node took (queued to
+    handed over: in realtime the receiver's wake-up included)."""
+    if not spec.bitrate:
+        return None
+    from link.wire.can_db import database, schedule
+
+    sch = schedule(spec.bitrate, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz)
+    dlc = {m.name: m.length for m in database().messages}
+    bounds = {
+        r["name"]: {
+            "best_us": round((47 + 8 * dlc[r["name"]]) / spec.bitrate * 1e6, 3),
+            "worst_us": round(r["response_s"] * 1e6, 3) if math.isfinite(r["response_s"]) else None,
+            "deadline_us": round(r["deadline_s"] * 1e6, 3),
+        }
+        for r in sch["rows"]
+    }
+    took = {
+        n: ((d.get("bus") or {}).get("bus") or {}).get("timing") or {}
+        for n, d in (("fsw", fsw), ("plant", plant))
+    }
+    model = hub_timing or {}
+    frames = {}
+    for name, lat in model.get("latency_us", {}).items():
+        frames[name] = {
+            "model_us": lat,
+            "analysis_us": bounds.get(name),
+            **{
+                f"{n}_took_us": t.get("taken_us", {}).get(name)
+                for n, t in took.items()
+                if t.get("taken_us", {}).get(name)
+            },
+        }
+    return {
+        "bitrate": spec.bitrate,
+        "utilisation": model.get("utilisation"),
+        "analysis_utilisation": round(sch["utilisation"], 4),
+        "analysis_missing": sch["missing"],
+        "frames": frames,
+        "late_knowledge": {
+            "hub": model.get("late_knowledge"),
+            **{n: t.get("late_knowledge") for n, t in took.items()},
+        },
+    }
 
 
 def _loop_summary(s, loop: dict, plant: dict, fsw: dict, completed: bool) -> dict:
@@ -650,8 +756,10 @@ def _frames_summary(fsw: dict, plant: dict, hub: dict) -> dict:
 
 def _reasons(frames: dict) -> dict:
     """A node's refused frames, by reason (link.wire.transport.RxTable.counts)."""
-    return {**{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
-            **{k: frames.get(k, 0) for k in ("lost", "repeats", "unknown", "backward")}}
+    return {
+        **{k: frames.get("invalid", {}).get(k, 0) for k in ("checksum", "length", "range")},
+        **{k: frames.get(k, 0) for k in ("lost", "repeats", "unknown", "backward")},
+    }
 
 
 def _sched(d: dict) -> dict:
@@ -679,7 +787,7 @@ def flight_log(out: Path):
     return join(out)
 
 
-SUMMARY_EVENTS = 6     # events named in the summary table; summary.json has them all
+SUMMARY_EVENTS = 6  # events named in the summary table; summary.json has them all
 # events that say nothing went wrong; every other kind (failsafe, faults injected or found,
 # refusals, silences, slips...) leads the summary as a problem
 ROUTINE_EVENTS = frozenset(
@@ -695,16 +803,25 @@ def merge_events(by_node: dict[str, list[dict]]) -> list[dict]:
     """Every node's events with its name, in causal order: by time, an injected fault before
     what it caused at the same instant (then the nodes' own order); events without a time
     (the launcher's stop, start failures) last."""
-    tagged = [{"t_s": e["t_s"], "node": node, "kind": e["kind"], "text": e["text"]}
-              for node, events in by_node.items() for e in events]
+    tagged = [
+        {"t_s": e["t_s"], "node": node, "kind": e["kind"], "text": e["text"]}
+        for node, events in by_node.items()
+        for e in events
+    ]
     timed = sorted((e for e in tagged if e["t_s"] is not None), key=lambda e: (e["t_s"], not _injected(e)))
     return timed + [e for e in tagged if e["t_s"] is None]
 
 
 def failsafe_of(events: list[dict]) -> dict | None:
     """The first time the FSW entered FAILSAFE, and why; None if it never did."""
-    return next(({"t_s": e["t_s"], "text": e["text"]} for e in events
-                 if e["node"] == "fsw" and e["kind"] == "failsafe"), None)
+    return next(
+        (
+            {"t_s": e["t_s"], "text": e["text"]}
+            for e in events
+            if e["node"] == "fsw" and e["kind"] == "failsafe"
+        ),
+        None,
+    )
 
 
 def collapse_events(events: list[dict]) -> list[str]:
@@ -719,8 +836,10 @@ def collapse_events(events: list[dict]) -> list[str]:
         else:
             items.append(((e["kind"], e["t_s"]), [e["node"]], [e["text"]]))
     when = lambda t: f" @{t:g}s" if t is not None else ""  # noqa: E731
-    return [f"{', '.join(nodes)} {kind}{when(t)}" + (f": {', '.join(texts)}" if kind == "mode" else "")
-            for (kind, t), nodes, texts in items]
+    return [
+        f"{', '.join(nodes)} {kind}{when(t)}" + (f": {', '.join(texts)}" if kind == "mode" else "")
+        for (kind, t), nodes, texts in items
+    ]
 
 
 def _problem(e: dict) -> str:
@@ -737,8 +856,8 @@ def _more(n: int) -> str:
 def _budget_line(groups: dict) -> str:
     """A node's rate groups in one line: each one's mean share of its period (divider /
     rate), then its p99 / max compute in us; "all" is the sum of the groups' shares."""
-    pct = lambda v: "-" if v is None else f"{100 * v:.1f}%"   # noqa: E731
-    us = lambda v: "-" if v is None else f"{v:.0f}"          # noqa: E731
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+    us = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
     total = sum(g["share"]["mean"] or 0.0 for g in groups.values())
     return (
         ", ".join(
@@ -760,10 +879,12 @@ def _flight_line(summary: dict) -> str:
     law = f"{summary['controller']} ({summary['law']} law)"
     timing = f"{summary['mode']} at {summary['rate_hz']:g} Hz"
     c = summary.get("campaign_run")
-    if c:                         # its scenario case is only where the file settings came from
+    if c:  # its scenario case is only where the file settings came from
         return f"campaign run {c['run']} of {c['campaign']} (its dispersions), {law}, {timing}"
-    return (f"scenario {summary['scenario']} ({summary['case_name']}), {law}, "
-            f"u = {summary['uncertainty']:+g}, {timing}")
+    return (
+        f"scenario {summary['scenario']} ({summary['case_name']}), {law}, "
+        f"u = {summary['uncertainty']:+g}, {timing}"
+    )
 
 
 def _fmt(v, spec: str) -> str:
