@@ -287,6 +287,7 @@ def test_refused_arguments_leave_no_folder(tmp_path, monkeypatch):
         (["run", "--case", "7"], "--case"),
         (["run", "--campaign", "EMPTY", "--run", "1"], "--campaign"),
         (["bound", "--runs", "2", "--seed", "1", "--campaign", "EMPTY"], "--campaign"),
+        (["bound", "--runs", "2", "--seed", "1", "--bounds", "EMPTY"], "--bounds"),
         (["fsw", "--case", "7"], "--case"),
         (["plant", "--case", "7"], "--case"),
     ):
