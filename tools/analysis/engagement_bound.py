@@ -226,7 +226,7 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
     solved = np.array([r["bound_deg"] for r in rows if r["bound_deg"] is not None], dtype=float)
     above = [r for r in rows if r["bound_deg"] is not None and r["bound_deg"] > tolerance_deg]
     gaps = gap_summary(rows, flown)
-    easy_share = gaps.get("easy_flown_below_share")
+
     def gap_of(r):
         if r["bound_deg"] is None or flown.get(r["run"]) is None:
             return None
@@ -250,6 +250,14 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
         "rows": [{**r, "flown_max_abs_err_deg": flown.get(r["run"]), "gap_deg": gap_of(r)} for r in rows],
     }
     (out / "bound.json").write_text(json.dumps(summary, indent=1))
+    lines = _report_lines(rows, summary, command, tolerance_deg, above, gaps, flown, runs, gap_of)
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return summary
+
+
+def _report_lines(rows, summary, command, tolerance_deg, above, gaps, flown, runs, gap_of) -> list[str]:
+    """report.md of write_report: the bound's percentiles, the law against it, the runs."""
+    easy_share = gaps.get("easy_flown_below_share")
     fmt = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
     lines = [
         f"# What the physics allows: {len(rows)} campaign runs",
@@ -303,5 +311,4 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
         lines += [
             f"- run {r['run']}: bound {fmt(r['bound_deg'])}, flown {fmt(flown[r['run']])} deg" for r in below
         ]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
-    return summary
+    return lines

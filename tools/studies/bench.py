@@ -311,6 +311,17 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
     )
     rows.append(_row("hub_rtt_p99", "us", rtt["p99"], "control period", 1000.0))
     rows += bench_bus(500 if quick else 2000)
+    rows += _bench_lockstep(quick, work)
+    rows += _bench_realtime(quick, work)
+    rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
+    rows += _bench_telemetry_cost(quick, work)
+    rows += _bench_lockstep_scaling(quick, work)
+    return rows
+
+
+def _bench_lockstep(quick: bool, work: Path) -> list[dict]:
+    """Lockstep's real-time factor at each control rate, its limit, the outputs' sizes."""
+    rows = []
     d_ls = 2.0 if quick else 10.0
     for rate in (100, 250, 500, 1000, 2000):
         s = _fly(work / f"lockstep-{rate}", rate_hz=float(rate), duration_s=d_ls)
@@ -330,6 +341,12 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
         )
     )
     rows += _sizes(work / "lockstep-1000")
+    return rows
+
+
+def _bench_realtime(quick: bool, work: Path) -> list[dict]:
+    """Realtime lateness and misses with and without SCHED_FIFO; the tick against its limit."""
+    rows = []
     d_rt = 5.0 if quick else 60.0
     for fifo in (True, False):
         s = _fly(work / f"realtime-{'fifo' if fifo else 'other'}", mode="realtime", duration_s=d_rt, rt=fifo)
@@ -358,7 +375,11 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
         )
         if fifo:
             rows += bench_tick_limits(work / "realtime-fifo", 5000 if quick else 20000)
-    rows += vs_cyclictest(6.0 if quick else 60.0, 2 if quick else 3, work)
+    return rows
+
+
+def _bench_telemetry_cost(quick: bool, work: Path) -> list[dict]:
+    rows = []
     d_tm = 5.0 if quick else 20.0
     on = _fly(work / "telemetry-on", mode="realtime", duration_s=d_tm)
     off = _fly(work / "telemetry-off", mode="realtime", duration_s=d_tm, fsw={"mavlink": "off"}, rerun="off")
@@ -372,6 +393,12 @@ def bench_flights(quick: bool, work: Path) -> list[dict]:
             f"realtime {d_tm:g} s each",
         )
     )
+    return rows
+
+
+def _bench_lockstep_scaling(quick: bool, work: Path) -> list[dict]:
+    """Wall seconds per simulated second, from flights of three lengths."""
+    rows = []
     durations = (1.0, 2.0, 4.0) if quick else (2.5, 5.0, 10.0)
     walls = []
     for d in durations:

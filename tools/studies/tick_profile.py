@@ -86,44 +86,47 @@ def profile(n: int = 20000) -> dict:
             "accounting_us": _p50_us(w[:, 2]),
             "group_p50_us": {g: _p50_us(v[len(v) // 10 :]) for g, v in groups.items() if v},
         }
-        m = 5000
-        send = np.empty(m)
-        for i in range(m):
-            t0 = clock()
-            node.tx_elev.send(node.bus)
-            send[i] = clock() - t0
-        while plant_bus.recv(0.0) is not None:
-            pass
-        recv, take = np.empty(m), np.empty(m)
-        for i in range(m):
-            air.send(plant_bus)
-            t0 = clock()
-            msg = node.bus.recv(0.0)
-            t1 = clock()
-            node.take(msg)
-            recv[i], take[i] = t1 - t0, clock() - t1
-        law, row_done = np.empty(m), np.empty(m)
-        row = node.ring.slot(5)
-        for i in range(m):
-            t0 = clock()
-            node.ctl.step()
-            t1 = clock()
-            node.tick_done(row, 5, 0, 0)
-            law[i], row_done[i] = t1 - t0, clock() - t1
-        out.update(
-            {
-                "send_us": _p50_us(send),
-                "recv_us": _p50_us(recv),
-                "take_us": _p50_us(take),
-                "law_step_us": _p50_us(law),
-                "tick_done_us": _p50_us(row_done),
-            }
-        )
+        out.update(_parts(node, air, plant_bus, clock))
         return out
     finally:
         node.release()
         fsw_bus.shutdown()
         plant_bus.shutdown()
+
+def _parts(node, air, plant_bus, clock, m: int = 5000) -> dict:
+    """The tick's parts one by one, each timed alone ``m`` times: a send, a receive, the
+    frame's handling, the law's step, the log row."""
+    send = np.empty(m)
+    for i in range(m):
+        t0 = clock()
+        node.tx_elev.send(node.bus)
+        send[i] = clock() - t0
+    while plant_bus.recv(0.0) is not None:
+        pass
+    recv, take = np.empty(m), np.empty(m)
+    for i in range(m):
+        air.send(plant_bus)
+        t0 = clock()
+        msg = node.bus.recv(0.0)
+        t1 = clock()
+        node.take(msg)
+        recv[i], take[i] = t1 - t0, clock() - t1
+    law, row_done = np.empty(m), np.empty(m)
+    row = node.ring.slot(5)
+    for i in range(m):
+        t0 = clock()
+        node.ctl.step()
+        t1 = clock()
+        node.tick_done(row, 5, 0, 0)
+        law[i], row_done[i] = t1 - t0, clock() - t1
+    return {
+        "send_us": _p50_us(send),
+        "recv_us": _p50_us(recv),
+        "take_us": _p50_us(take),
+        "law_step_us": _p50_us(law),
+        "tick_done_us": _p50_us(row_done),
+    }
+
 
 
 def main(argv: list[str]) -> int:
