@@ -501,42 +501,11 @@ def _node_settings_of_command(node: str, args):
         start_file=args.start_file,
         dispersion=args.dispersion,
     )
-    from tools.system.flight import placement
+    if node == "fsw":
+        extra.update(sensor_wait_us=args.sensor_wait_us)
+    from tools.system.flight import node_settings
 
-    common = dict(
-        scenario=args.scenario,
-        case=args.case,
-        mode=args.mode,
-        rate_hz=args.rate,
-        duration_s=args.duration,
-        inject=list(args.inject),
-        bus_bitrate=args.bitrate,
-        **extra,
-        **placement(node, args.mode, not args.no_rt),
-    )
-    if node == "plant":
-        rec = cls(
-            **common,
-            uncertainty=args.uncertainty,
-            seed=args.seed,
-            servo_wn_rad_s=args.servo_wn,
-            servo_rate_deg_s=args.servo_rate,
-        )
-    else:
-        rec = cls(**common, **_fsw_fields(args), phase_us=args.phase_us, sensor_wait_us=args.sensor_wait_us)
-    return rec.check()
-
-
-def _fsw_fields(args) -> dict:
-    """The FSW settings fields `hmw run` and `hmw fsw` take from their options."""
-    fsw = {
-        k: getattr(args, k)
-        for k in ("controller", "law", "mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
-        if getattr(args, k, None) is not None
-    }
-    if getattr(args, "param", None):
-        fsw["params"] = dict(args.param)
-    return fsw
+    return node_settings(node, flight_spec(args, extra["out"]), **extra)
 
 
 def _fault_spec(text: str) -> str:
@@ -770,32 +739,26 @@ def cmd_bus_schedule(args) -> int:
 
 
 def flight_case(args):
-    """What `hmw run` flies (tools.system.flight_case.FlightCase): from its options, or run N
-    of a campaign (--campaign DIR --run N) with the options' --param overrides on top."""
+    """What `hmw run`, `hmw fsw` or `hmw plant` flies (tools.system.flight_case.FlightCase):
+    from its options (a node's own only), or run N of a campaign (`hmw run --campaign DIR
+    --run N`) with the options' --param overrides on top."""
     from tools.system.flight_case import FlightCase
 
-    if args.campaign is not None:
+    if getattr(args, "campaign", None) is not None:
         case = FlightCase.campaign_run(args.campaign, args.run)
         case.params.update(dict(args.param))
         case.law = args.law
         return case
-    return FlightCase(
-        scenario=args.scenario,
-        case=args.case,
-        controller=args.controller,
-        uncertainty=args.uncertainty,
-        law=args.law,
-        params=dict(args.param),
-        servo_wn_rad_s=args.servo_wn,
-        servo_rate_deg_s=args.servo_rate,
-        seed=args.seed,
-        rate_hz=args.rate,
-        duration_s=args.duration,
-    )
+    own = (("controller", "controller"), ("uncertainty", "uncertainty"), ("law", "law"), ("seed", "seed"),
+           ("servo_wn_rad_s", "servo_wn"), ("servo_rate_deg_s", "servo_rate"))
+    return FlightCase(scenario=args.scenario, case=args.case, params=dict(getattr(args, "param", [])),
+                      rate_hz=args.rate, duration_s=args.duration,
+                      **{f: getattr(args, a) for f, a in own if hasattr(args, a)})
 
 
 def flight_spec(args, out: Path, **kw):
-    """The FlightSpec of parsed `hmw run` arguments: the case, flown as the options say."""
+    """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments: the case, flown
+    as the options say (node_settings derives each node's record from it)."""
     fsw = {
         k: getattr(args, k)
         for k in ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
