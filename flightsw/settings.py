@@ -3,10 +3,12 @@ Each default is written here once; `hmw run` and `hmw fsw` fill it and check it 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 from link.errors import HmwError, SettingsError
 from link.model.scenarios import CONTROLLERS
+from link.records import Record
 from link.runtime.settings import NodeSettings
 
 LAWS = ("flight", "paper")
@@ -89,3 +91,37 @@ class FswSettings(NodeSettings):
 
             ParameterSet.for_variant(self.controller, dict(self.params))     # a bad name or value: named
         return self
+
+
+@dataclass
+class TelemetrySettings(Record):
+    """The telemetry process's settings (flightsw.telemetry), derived from the FSW's own
+    (``of``) and handed over as DIR/telemetry.settings.json: the flight's folder (its rings),
+    the ground station's URL, the control rate, the MAVLink system id, the ready file the FSW
+    waits for, and the FSW's CPUs, which the process keeps off."""
+
+    out: Path = Path(".")
+    url: str = FswSettings.mavlink
+    rate_hz: float = FswSettings.rate_hz
+    sysid: int = FswSettings.sysid
+    ready_file: Path | None = None
+    node_cpus: list[int] = field(default_factory=list)
+
+    @classmethod
+    def of(cls, fsw: FswSettings, ready_file: Path | None, node_cpus) -> TelemetrySettings:
+        return cls(fsw.out, fsw.mavlink, fsw.rate_hz, fsw.sysid, ready_file, sorted(node_cpus or ())).check()
+
+    def check(self) -> TelemetrySettings:
+        try:
+            parse_url(self.url)
+        except HmwError as exc:
+            raise SettingsError(f"url: {str(exc).removeprefix('--mavlink: ')}") from None
+        rate = self.rate_hz
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+            raise SettingsError(f"rate_hz: expected a positive number, got {self.rate_hz!r}")
+        if not (isinstance(self.sysid, int) and 1 <= self.sysid <= 255):
+            raise SettingsError(f"sysid: expected 1-255, got {self.sysid!r}")
+        if not all(isinstance(c, int) and c >= 0 for c in self.node_cpus):
+            raise SettingsError(f"node_cpus: expected CPU numbers, got {self.node_cpus!r}")
+        return self
+

@@ -71,7 +71,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from flightsw.params import PARAMS  # noqa: E402
 from flightsw.schema import FSW_GROUPS  # noqa: E402
-from flightsw.settings import FswSettings, parse_url  # noqa: E402
+from flightsw.settings import FswSettings, TelemetrySettings, parse_url  # noqa: E402
 from link.wire import protocol as pr  # noqa: E402
 
 DEFAULT_SYSID = FswSettings.sysid
@@ -639,23 +639,15 @@ class RingView:
 
 
 def main(argv=None) -> int:
-    import argparse
     import json
     import select
     import signal
 
-    p = argparse.ArgumentParser(prog="python -m flightsw.telemetry", description=__doc__)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--url", default=FswSettings.mavlink)        # the FSW passes its own settings'
-    p.add_argument("--rate", type=float, required=True)
-    p.add_argument("--sysid", type=int, default=FswSettings.sysid)
-    p.add_argument("--ready-file", type=Path, default=None)
-    p.add_argument("--node-cpus", default="", help="the FSW's CPUs, to stay off (comma list)")
-    a = p.parse_args(argv)
+    a = TelemetrySettings.from_command_line(argv, "flightsw.telemetry", __doc__)
     from link.runtime.rt import become_background
 
-    view = RingView(a.out, a.rate)
-    tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate, a.sysid)
+    view = RingView(a.out, a.rate_hz)
+    tm = Telemetry(view, a.url, a.out / "telemetry.tlog", a.rate_hz, a.sysid)
     tm.take_sysid_lock()
     tm.queue.append(tm.autopilot_version())
     stop = []
@@ -664,7 +656,7 @@ def main(argv=None) -> int:
     if a.ready_file is not None:                     # the FSW waits for this before its SIGTERM
         a.ready_file.write_text(str(os.getpid()))
     # set up at the FSW's priority (the FSW's start gate waits for it), then in the background
-    become_background({int(c) for c in a.node_cpus.split(",") if c} or None)
+    become_background(set(a.node_cpus) or None)
     done = 0
     while True:
         finishing = bool(stop)

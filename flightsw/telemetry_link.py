@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsw.params import PARAMS
+from flightsw.settings import TelemetrySettings
 from link.errors import ParameterError
 from link.runtime.ring import Ring, ring_name
 from link.runtime.rt import die_with_parent
@@ -92,10 +93,10 @@ class TelemetryLink:
         self._ready = self.out / "telemetry.ready"
         self._down_reported = False
         self._ready.unlink(missing_ok=True)
+        settings = TelemetrySettings.of(self.node.s, self._ready, node_cpus)
+        path = settings.save(self.out / "telemetry.settings.json")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "flightsw.telemetry", "--out", str(self.out), "--url", self.url,
-             "--rate", repr(self.rate_hz), "--sysid", str(self.sysid), "--ready-file", str(self._ready),
-             "--node-cpus", ",".join(str(c) for c in node_cpus or ())],
+            [sys.executable, "-m", "flightsw.telemetry", "--settings", str(path)],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         log.close()
 

@@ -205,7 +205,7 @@ def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
     import pyarrow.parquet as pq
 
     from tools.analysis.campaign import draw, flight_case, inputs_of
-    from tools.system.flight import FlightSpec, node_settings
+    from tools.system.flight import FlightSpec
     from tools.system.flight_case import FlightCase
 
     table = load_config(None)
@@ -222,7 +222,7 @@ def test_a_campaign_run_read_back_is_the_case_that_was_drawn(tmp_path):
         assert back.params == {"FLT_LAM1": 5.0}
         spec = FlightSpec.of(back, out=tmp_path / "f", mode="lockstep")
         assert spec.rate_hz == rows[i]["control_rate_hz"] and spec.seed == rows[i]["seed"]
-        settings = {n: node_settings(n, spec) for n in ("fsw", "plant")}
+        settings = {n: spec.node_settings(n) for n in ("fsw", "plant")}
         assert settings["plant"].dispersion["run"] == i and settings["fsw"].params == {"FLT_LAM1": 5.0}
     with pytest.raises(HmwError, match="--run: no run 9"):
         FlightCase.campaign_run(tmp_path, 9)

@@ -399,3 +399,28 @@ def test_a_flight_logged_to_a_file_writes_no_progress_bar(tmp_path):
     assert p.returncode == 0, text
     assert "\r" not in text and "sim s [" not in text, text[:2000]
     assert "completed" in text.lower()
+
+
+def test_a_standalone_node_builds_its_record_without_the_launcher(tmp_path):
+    """`hmw fsw` / `hmw plant` derive their record from the flight's description
+    (tools.system.node_records), not from the launcher's FlightSpec: the launcher's module is
+    never imported, and the record is the one `hmw run` hands the node for the same options."""
+    code = (
+        "import sys, json; from tools import cli; "
+        "a = cli.build_parser().parse_args("
+        f"['fsw', '--scenario', '3', '--mavlink', 'off', '--out', {str(tmp_path)!r}]); "
+        "s = cli._node_settings_of_command('fsw', a); "
+        "print(json.dumps([s.scenario, s.mavlink, 'tools.system.flight' in sys.modules]))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.splitlines()[-1]) == [3, "off", False]
+    from tools.system.flight import FlightSpec
+    from tools.system.flight_case import FlightCase
+
+    own = FlightSpec.of(FlightCase(scenario=3), out=tmp_path, fsw={"mavlink": "off"}).node_settings("fsw")
+    from tools import cli
+
+    argv = ["fsw", "--scenario", "3", "--mavlink", "off", "--out", str(tmp_path)]
+    args = cli.build_parser().parse_args(argv)
+    assert cli._node_settings_of_command("fsw", args) == own

@@ -350,9 +350,7 @@ def test_a_runaway_elevator_is_caught_within_50_ms(tmp_path):
 def test_the_actuator_monitor_is_off_for_a_servo_the_law_does_not_model(tmp_path):
     """Validated on the campaign's servo spread (70-90 about 80 rad/s and 80 deg/s); a flight
     on another servo (the paper law's 600 rad/s) is flown without it unless asked for."""
-    from tools.system.flight import node_settings
-
-    on = lambda **kw: node_settings("fsw", FlightSpec(out=tmp_path, **kw)).actuator_residual_deg  # noqa: E731
+    on = lambda **kw: FlightSpec(out=tmp_path, **kw).node_settings("fsw").actuator_residual_deg  # noqa: E731
     assert on() == on(servo_wn_rad_s=70.0, servo_rate_deg_s=90.0) == 0.1
     assert on(servo_wn_rad_s=600.0) == on(servo_rate_deg_s=2000.0) == 0.0
     assert on(servo_wn_rad_s=600.0, fsw={"actuator_residual_deg": 0.3}) == 0.3

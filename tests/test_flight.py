@@ -57,6 +57,26 @@ def test_lockstep_flight_completes_in_three_processes(lockstep):
     assert a["real_time_factor"] > 0.3          # generous: the benchmark holds the real figure
 
 
+def test_every_process_of_a_flight_takes_its_settings_as_one_file(lockstep):
+    """The hub, both nodes, the recorder, the telemetry and both log writers: each started
+    with ``--settings FILE`` alone, the file a record that loads back, checked."""
+    from flightsw.settings import FswSettings, TelemetrySettings
+    from link.runtime.logstream import LogWriterSettings
+    from link.wire.hub_settings import HubSettings
+    from plant_sim.settings import PlantSettings
+    from tools.system.recorder_settings import RecorderSettings
+
+    base, a, _ = lockstep
+    out = base / "a"
+    records = {"hub": HubSettings, "fsw": FswSettings, "plant": PlantSettings, "record": RecorderSettings,
+               "telemetry": TelemetrySettings, "fsw_log": LogWriterSettings, "plant_log": LogWriterSettings}
+    for name, cls in records.items():
+        rec = cls.load(out / f"{name}.settings.json")
+        assert getattr(rec, "out", out) in (out, out / f"{name.removesuffix('_log')}.arrows"), (name, rec)
+    assert HubSettings.load(out / "hub.settings.json").sim_rate_hz == 1000.0
+    assert a["exit_codes"]["record"] == 0 and (out / "telemetry.json").exists()
+
+
 def test_plant_logs_each_sample_before_and_after_quantization(lockstep):
     """plant.arrows holds every sensor's sample before quantization and as sent: the first is
     the truth plus the sensor's noise, the second that rounded to the frame's LSB."""

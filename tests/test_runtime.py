@@ -184,3 +184,20 @@ def test_a_helper_goes_back_to_the_launchers_niceness():
                              env={**os.environ, "HMW_BASE_NICE": str(base)})
         assert out.returncode == 0, out.stderr
         assert int(out.stdout) == max(base, ours + 3)
+
+
+def test_a_helper_process_given_a_bad_settings_file_names_the_field_and_exits_2(tmp_path):
+    """The log writer and the telemetry take one argument, --settings FILE (link.records)."""
+    import json
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"ring": "r", "out": str(tmp_path / "x.csv")}))
+    r = subprocess.run([sys.executable, "-m", "link.runtime.logstream", "--settings", str(bad)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "out: expected a .arrows file" in r.stdout, (r.stdout, r.stderr)
+    bad.write_text(json.dumps({"out": str(tmp_path), "url": "udpout:10.0.0.1:14550", "rate_hz": 1000.0}))
+    r = subprocess.run([sys.executable, "-m", "flightsw.telemetry", "--settings", str(bad)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "url: the ground station must be on 127.0.0.1" in r.stdout, (r.stdout, r.stderr)

@@ -502,10 +502,11 @@ def _node_settings_of_command(node: str, args):
         dispersion=args.dispersion,
     )
     if node == "fsw":
-        extra.update(sensor_wait_us=args.sensor_wait_us)
-    from tools.system.flight import node_settings
+        extra.update(sensor_wait_us=args.sensor_wait_us, **_fsw_own(args))
+    from tools.system.node_records import node_settings
 
-    return node_settings(node, flight_spec(args, extra["out"]), **extra)
+    return node_settings(node, flight_case(args), mode=args.mode, out=extra["out"], rt=not args.no_rt,
+                         inject=args.inject, bitrate=args.bitrate, own=extra)
 
 
 def _fault_spec(text: str) -> str:
@@ -532,25 +533,23 @@ def _dispersion_file(text: str) -> dict:
 
 def cmd_hub(args) -> int:
     from link.wire.hub import run_hub
+    from link.wire.hub_settings import HubSettings
 
-    if args.rt:
+    if args.settings is not None:
+        settings = HubSettings.load(args.settings)
+    else:
+        settings = HubSettings(
+            transport=args.transport, port=args.port, channel=args.channel, log=args.log,
+            stats=args.stats, ready_file=args.ready_file, sim_rate_hz=args.sim_rate,
+            append=args.append, sim_start_s=args.sim_start, bitrate=args.bitrate, rt=args.rt,
+        ).check()
+    if settings.rt:
         from link.runtime.rt import apply_and_report
         from tools.system.topology import load_topology
 
         hub = load_topology()["hub"]
         apply_and_report("hub", hub.priority, hub.cpus("realtime", os.sched_getaffinity(0)))
-    return run_hub(
-        args.port,
-        args.channel,
-        args.log,
-        args.sim_rate,
-        args.stats,
-        args.ready_file,
-        append=args.append,
-        sim_start_s=args.sim_start,
-        transport=args.transport,
-        bitrate=args.bitrate or None,
-    )
+    return run_hub(settings)
 
 
 def _fly_node(node: str, args) -> int:
@@ -604,8 +603,13 @@ def _rerun_mode(values: list[str]) -> list[str]:
 
 def cmd_record(args) -> int:
     from tools.system.recorder import main as record_main
+    from tools.system.recorder_settings import RecorderSettings
 
-    return record_main(args.out, args.mode, args.url, args.ready_file)
+    if args.settings is not None:
+        return record_main(RecorderSettings.load(args.settings))
+    if args.out is None:
+        raise HmwError("--out: the flight's folder is required (or --settings FILE)")
+    return record_main(RecorderSettings(args.out, args.mode, args.url, args.ready_file).check())
 
 
 def cmd_view(args) -> int:
@@ -756,16 +760,16 @@ def flight_case(args):
                       **{f: getattr(args, a) for f, a in own if hasattr(args, a)})
 
 
+def _fsw_own(args) -> dict:
+    """The FSW's own settings among the options (those given)."""
+    names = ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg", "phase_us")
+    return {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+
+
 def flight_spec(args, out: Path, **kw):
-    """The FlightSpec of parsed `hmw run` / `hmw fsw` / `hmw plant` arguments: the case, flown
-    as the options say (node_settings derives each node's record from it)."""
-    fsw = {
-        k: getattr(args, k)
-        for k in ("mavlink", "sysid", "stuck_samples", "actuator_residual_deg")
-        if getattr(args, k, None) is not None
-    }
-    if getattr(args, "phase_us", None) is not None:
-        fsw["phase_us"] = args.phase_us
+    """The FlightSpec of parsed `hmw run` arguments: the case, flown as the options say
+    (tools.system.node_records derives each node's record from it)."""
+    fsw = _fsw_own(args)
     from tools.system.flight import FlightSpec
 
     return FlightSpec.of(
@@ -996,10 +1000,18 @@ def _parser_record(sub) -> None:
         description="The flight recorder, started by `hmw run`: read the nodes' "
         "shared-memory logs of the flight in DIR and write them into one Rerun recording.",
     )
-    rc.add_argument("--out", type=Path, required=True, metavar="DIR", help="the flight's folder")
+    rc.add_argument("--out", type=Path, default=None, metavar="DIR", help="the flight's folder")
     rc.add_argument("--mode", choices=("save", "spawn", "connect"), default="save")
     rc.add_argument("--url", default=None, help="with --mode connect: the viewer's URL")
     rc.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+    rc.add_argument(
+        "--settings",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the recorder's whole settings record (JSON, as `hmw run` writes it: "
+        "DIR/record.settings.json); the other options are then ignored",
+    )
     rc.set_defaults(func=cmd_record)
 
 
@@ -1305,6 +1317,14 @@ def _parser_hub(sub) -> None:
         "wake-ups are cheaper)",
     )
     h.add_argument("--ready-file", type=Path, default=None, help=argparse.SUPPRESS)
+    h.add_argument(
+        "--settings",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the hub's whole settings record (JSON, as `hmw run` writes it: DIR/hub.settings.json); "
+        "the other options are then ignored",
+    )
     h.set_defaults(func=cmd_hub)
 
 

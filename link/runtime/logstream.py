@@ -29,9 +29,13 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from link.errors import SettingsError
+from link.records import Record
 
 CHUNK_S = 0.5                 # wall seconds between batches
 RING_SECONDS = (
@@ -71,24 +75,35 @@ def log_path(out: Path, node: str) -> Path:
     return Path(out) / f"{node}.arrows"
 
 
+@dataclass
+class LogWriterSettings(Record):
+    """A log writer's settings (link.records): the node's shared-memory ring
+    (link.runtime.ring.ring_name) and the .arrows file it streams to."""
+
+    ring: str = ""
+    out: Path = Path("log.arrows")
+
+    def check(self) -> LogWriterSettings:
+        if not self.ring:
+            raise SettingsError("ring: the node's ring name is required")
+        if self.out.suffix != ".arrows":
+            raise SettingsError(f"out: expected a .arrows file, got {str(self.out)!r}")
+        return self
+
+
 class LogWriter:
-    """Owned by a node: starts and stops its log-writer process."""
+    """Owned by a node: starts and stops its log-writer process, its settings handed over
+    as DIR/<node>_log.settings.json."""
 
     def __init__(self, out: Path, node: str, ring_name: str):
         from link.runtime.rt import die_with_parent
 
         self.out, self.node = Path(out), node
+        settings = LogWriterSettings(ring_name, log_path(out, node)).check()
+        path = settings.save(self.out / f"{node}_log.settings.json")
         log = open(self.out / f"{node}_log.log", "w")
         self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "link.runtime.logstream",
-                "--ring",
-                ring_name,
-                "--out",
-                str(log_path(out, node)),
-            ],
+            [sys.executable, "-m", "link.runtime.logstream", "--settings", str(path)],
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -181,15 +196,11 @@ def read_array(path: Path, columns: list[str] | None = None) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    import argparse
 
     from link.runtime.ring import Ring
     from link.runtime.rt import become_background, return_large_allocations
 
-    p = argparse.ArgumentParser(prog="python -m link.runtime.logstream", description=__doc__)
-    p.add_argument("--ring", required=True, help="shared-memory ring name (link.runtime.ring.ring_name)")
-    p.add_argument("--out", type=Path, required=True, help="the .arrows file")
-    a = p.parse_args(argv)
+    a = LogWriterSettings.from_command_line(argv, "link.runtime.logstream", __doc__)
     become_background()
     return_large_allocations()
     stop: list = []

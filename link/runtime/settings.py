@@ -10,22 +10,18 @@ it is: no value crosses a process boundary as a re-parsed command-line string.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from link.errors import HmwError, SettingsError
 from link.model.scenarios import DURATION_S
+from link.records import Record
 from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
-
-_PATH_FIELDS = ("out", "ready_file", "start_file")
 
 
 @dataclass
-class NodeSettings:
+class NodeSettings(Record):
     scenario: int = 2
     case: str | None = None  # the scenario's case: 1-based index or name; None: the first
     mode: str = "lockstep"  # lockstep | realtime
@@ -87,36 +83,6 @@ class NodeSettings:
             except HmwError as exc:
                 raise SettingsError(f"inject: {exc}") from None
         return self
-
-    # --- one file per node ------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
-
-    def save(self, path: Path) -> Path:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1))
-        tmp.replace(path)
-        return path
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]):
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise SettingsError(f"{unknown[0]}: not a setting of {cls.__name__}")
-        d = {k: (Path(v) if k in _PATH_FIELDS and v is not None else v) for k, v in d.items()}
-        return cls(**d)
-
-    @classmethod
-    def load(cls, path: Path):
-        """The record a launcher saved, checked again (a hand-edited file is input too)."""
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise SettingsError(f"--settings: cannot read {str(path)!r}: {exc}") from None
-        if not isinstance(d, dict):
-            raise SettingsError(f"--settings: {str(path)!r}: expected a JSON object")
-        return cls.from_dict(d).check()
 
 
 def _positive(name: str, v) -> None:

@@ -43,6 +43,7 @@ import can
 from can.interfaces.virtual import VirtualBus
 
 from link.wire.codec import codec
+from link.wire.hub_settings import HubSettings
 from link.wire.protocol import DEFAULT_HUB_PORT
 
 LOOPBACK = "127.0.0.1"
@@ -411,61 +412,40 @@ class IpcHub:
         self._stopping.set()
 
 
-TRANSPORTS = ("remote", "ipc")
-# `hmw hub` alone: nodes started by hand find it with no configuration; `hmw run` uses the topology's bus
-DEFAULT_TRANSPORT = "remote"
-
-
-def run_hub(
-    port: int,
-    channel: str,
-    log_path: Path | None,
-    sim_rate_hz: float | None,
-    stats_path: Path | None,
-    ready_file: Path | None,
-    append: bool = False,
-    sim_start_s: float = 0.0,
-    transport: str = DEFAULT_TRANSPORT,
-    bitrate: float | None = None,
-) -> int:
+def run_hub(s: HubSettings) -> int:
     """`hmw hub`: serve until SIGTERM or SIGINT, then flush the log and write the stats.
-    ``bitrate``: CAN's timing (hmw_ipc only): the log in the order the frames' last bits
-    left the bus, each stamped with that instant."""
-    if transport == "ipc":
+    With a bitrate (hmw_ipc only), the log is in the order the frames' last bits left the
+    bus, each stamped with that instant."""
+    s.check()
+    if s.transport == "ipc":
         hub = IpcHub(
-            channel=channel,
-            log_path=log_path,
-            sim_rate_hz=sim_rate_hz,
-            append=append,
-            sim_start_s=sim_start_s,
-            bitrate=bitrate,
+            channel=s.channel,
+            log_path=s.log,
+            sim_rate_hz=s.sim_rate_hz,
+            append=s.append,
+            sim_start_s=s.sim_start_s,
+            bitrate=s.bitrate or None,
         )
         where = f"hmw_ipc channel {hub.channel} (Unix datagrams, no relay)"
         counts = hub.counts
-    elif bitrate:
-        print(
-            "hmw hub: --bitrate: CAN's timing is modelled on the hmw_ipc bus only (--transport ipc)",
-            file=sys.stderr,
-        )
-        return 2
     else:
         hub = Hub(
-            port=port,
-            channel=channel,
-            log_path=log_path,
-            sim_rate_hz=sim_rate_hz,
-            append=append,
-            sim_start_s=sim_start_s,
+            port=s.port,
+            channel=s.channel,
+            log_path=s.log,
+            sim_rate_hz=s.sim_rate_hz,
+            append=s.append,
+            sim_start_s=s.sim_start_s,
         )
-        where = f"{hub.url} (python-can-remote, virtual channel {channel!r})"
+        where = f"{hub.url} (python-can-remote, virtual channel {s.channel!r})"
         counts = lambda: {"frames": stats["frames"], "dropped": stats["dropped"], "logged": hub.log.logged}  # noqa: E731
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: hub.stop())
     print(f"hmw hub: serving {where}", flush=True)
-    hub.serve(ready_file)
+    hub.serve(s.ready_file)
     result = counts()
-    if stats_path is not None:
-        stats_path.write_text(json.dumps(result))
+    if s.stats is not None:
+        s.stats.write_text(json.dumps(result))
     print(
         f"hmw hub: stopped; {result['frames']} frames, {result['dropped']} dropped, "
         f"{result['logged']} logged",

@@ -20,17 +20,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from flightsw.settings import FswSettings
-from link.errors import HmwError, SettingsError
+from link.errors import HmwError
 from link.model.scenarios import resolve_case
 from link.runtime.faults import for_node
 from link.runtime.ring import Ring, ring_name
 from link.runtime.rt import ALLOWED_CPUS_ENV, BASE_NICE_ENV, die_with_parent, process_start_monotonic
 from link.runtime.settings import NodeSettings
+from link.wire.hub_settings import HubSettings
 from link.wire.protocol import LOCKSTEP_TIMEOUT_S
-from plant_sim.settings import PlantSettings
 from tools.system.flight_case import FlightCase
-from tools.system.topology import load_topology
+from tools.system.node_records import TOPOLOGY, node_settings
+from tools.system.recorder_settings import RecorderSettings
 
 # The nodes' and the offline loop's modules (numba, the vehicle data) are imported where the
 # artifacts are read, after the flight: the launcher starts its processes without them.
@@ -48,7 +48,6 @@ SUMMARY_METRICS = ("rms_err_deg", "max_abs_err_deg", "settle_s", "elev_tv_deg_pe
 # plant and FSW take turns, so all three share one CPU; a wake-up on the same CPU is a
 # context switch, across CPUs of a virtual machine an inter-processor interrupt, and a hub
 # round trip costs 260 us instead of 150 (docs/timing.md).
-TOPOLOGY = load_topology()
 
 
 @dataclass
@@ -57,7 +56,7 @@ class FlightSpec(FlightCase):
     controller, law, servo, dispersions, seed, rate, duration) and how it is flown (mode,
     output, real-time set-up, recording), with each node's own settings on top of its
     record's defaults (``fsw``, ``plant``: field -> value of FswSettings, PlantSettings).
-    The records are built and checked once, here in the parent (``node_settings``), and
+    The records are built and checked once, in the parent (tools.system.node_records), and
     each node process reads its own from one file."""
 
     mode: str = NodeSettings.mode
@@ -71,6 +70,28 @@ class FlightSpec(FlightCase):
     inject: list[str] = field(default_factory=list)  # link.runtime.faults specs, to both nodes
     bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
 
+    def hub_settings(self, out: Path, interface: str, bus_log: str) -> HubSettings:
+        """The hub of this flight: its CAN log and counts in ``out``; on hmw_ipc the log tap of
+        the channel folder out/hmw (with CAN's timing at ``bitrate``), else the WebSocket hub."""
+        ipc = interface == "hmw_ipc"
+        return HubSettings(
+            transport="ipc" if ipc else "remote",
+            port=0,
+            channel=str(out / "hmw") if ipc else HubSettings.channel,
+            log=out / bus_log,
+            stats=out / "hub.json",
+            ready_file=out / "hub.ready",
+            sim_rate_hz=self.rate_hz if self.mode == "lockstep" else None,
+            bitrate=self.bitrate if ipc else 0.0,
+            rt=self.mode != "lockstep" and self.rt,
+        ).check()
+
+    def node_settings(self, node: str, **fields) -> NodeSettings:
+        """The checked record of ``node`` ("fsw" or "plant") for this flight, ``fields`` on top."""
+        own = self.plant if node == "plant" else self.fsw
+        return node_settings(node, self, mode=self.mode, out=self.out, rt=self.rt, inject=self.inject,
+                             bitrate=self.bitrate, own={**own, **fields})
+
     @classmethod
     def of(cls, case: FlightCase, **process) -> FlightSpec:
         """``case`` flown as ``process`` says (mode, out, rt, quiet, rerun, inject, and
@@ -78,87 +99,11 @@ class FlightSpec(FlightCase):
         return cls(**{f.name: getattr(case, f.name) for f in dataclasses.fields(FlightCase)}, **process)
 
 
-def node_settings(node: str, spec: FlightSpec, **fields) -> NodeSettings:
-    """The checked settings record of ``node`` ("fsw" or "plant") for ``spec``, ``fields``
-    on top: the one place a flight's options become a node's settings."""
-    common = dict(
-        scenario=spec.scenario,
-        case=spec.case,
-        mode=spec.mode,
-        rate_hz=spec.rate_hz,
-        duration_s=spec.duration_s,
-        out=spec.out,
-        inject=list(spec.inject),
-        bus_bitrate=spec.bitrate,
-        **placement(node, spec.mode, spec.rt),
-    )
-    if spec.dispersion or spec.provenance:
-        common["dispersion"] = {**spec.dispersion, **(spec.provenance or {})}
-    if node == "plant":
-        rec = PlantSettings(
-            **common,
-            uncertainty=spec.uncertainty,
-            seed=spec.seed,
-            servo_wn_rad_s=spec.servo_wn_rad_s,
-            servo_rate_deg_s=spec.servo_rate_deg_s,
-        )
-        over = spec.plant
-    else:
-        rec = FswSettings(**common, controller=spec.controller)
-        if spec.law is not None:
-            rec.law = spec.law
-        if spec.params:
-            rec.params = dict(spec.params)
-        if not servo_is_monitored(spec.servo_wn_rad_s, spec.servo_rate_deg_s):
-            rec.actuator_residual_deg = 0.0  # unless asked for: off, the model is not this servo
-        over = spec.fsw
-    for k, v in {**over, **fields}.items():
-        if not hasattr(rec, k):
-            raise SettingsError(f"{k}: not a setting of the {node} node")
-        setattr(rec, k, v)
-    return rec.check()
-
-
-# The plant's servo within this share of the vehicle file's (the campaign's spread, 70-90 about
-# 80 rad/s and 80 deg/s) is one the actuator monitor was validated on (docs/reliability.md);
-# another servo (e.g. --servo-wn 600 --servo-rate 2000) is not the one the law's servo model
-# describes, and the FSW flies it with the monitor off unless --actuator-residual is given.
-MONITORED_SERVO_SPREAD = 0.125
-
-
-def placement(node: str, mode: str, rt: bool) -> dict:
-    """A node's real-time priority and CPUs for ``mode`` (link/data/topology.toml), as its
-    settings record's fields; ``rt`` False (--no-rt): realtime without SCHED_FIFO, unpinned."""
-    proc = TOPOLOGY[node]
-    # the node pins itself once warmed up (link.runtime.node), so both start on every CPU:
-    # in lockstep the two would otherwise import and compile on the one CPU they fly on
-    pinned = mode == "lockstep" or rt
-    return {
-        "realtime_priority": proc.realtime_priority(mode, rt),
-        "cpus": proc.cpus(mode, os.sched_getaffinity(0)) if pinned else None,
-    }
-
-
-def servo_is_monitored(wn_rad_s: float | None, rate_deg_s: float | None) -> bool:
-    import math
-
-    from link.model.vehicle import load_vehicle
-
-    veh = load_vehicle()
-    return all(
-        v is None or abs(v / nominal - 1.0) <= MONITORED_SERVO_SPREAD + 1e-9
-        for v, nominal in (
-            (wn_rad_s, veh.elevator_wn_rad_s),
-            (rate_deg_s, math.degrees(veh.elevator_rate_limit_rad_s)),
-        )
-    )
-
-
 class Flight:
     def __init__(self, spec: FlightSpec):
         self.spec = spec
         self.settings = {
-            n: node_settings(n, spec) for n in ("plant", "fsw")
+            n: spec.node_settings(n) for n in ("plant", "fsw")
         }  # checked before anything starts
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
@@ -166,7 +111,7 @@ class Flight:
         self.events: list[dict] = []
         self.hub_faults = for_node(spec.inject, "flight")  # hub:restart, hub:kill (carried out here)
         self.hub_restarts: list[dict] = []
-        self._hub_args: list[str] = []
+        self._hub: HubSettings | None = None
         self._hub_port = 0
         self._interface = TOPOLOGY.interface
         self._hub_prior = {"frames": 0, "dropped": 0, "logged": 0}  # counts of the hubs before this one
@@ -218,6 +163,9 @@ class Flight:
         log.close()
         self.procs[name] = p
         return p
+
+    def _spawn_hub(self, hub: HubSettings, append_log: bool = False) -> None:
+        self._spawn("hub", ["hub", "--settings", str(hub.save(self.out / "hub.settings.json"))], append_log)
 
     def _node_args(self, url: str, name: str) -> list[str]:
         """The node's record, with the bus and the start gate of this flight, as one file."""
@@ -277,27 +225,8 @@ class Flight:
         t0 = time.monotonic()
         self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
-            hub_args = [
-                "hub",
-                "--port",
-                "0",
-                "--log",
-                str(self.out / TOPOLOGY.bus_log),
-                "--stats",
-                str(self.out / "hub.json"),
-                "--ready-file",
-                str(self.out / "hub.ready"),
-            ]
-            if TOPOLOGY.interface == "hmw_ipc":  # the bus is the channel directory; the hub is its log tap
-                hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
-                if s.bitrate:
-                    hub_args += ["--bitrate", repr(s.bitrate)]
-            if s.mode == "lockstep":
-                hub_args += ["--sim-rate", repr(s.rate_hz)]
-            elif s.rt:
-                hub_args += ["--rt"]
-            self._hub_args = hub_args
-            self._spawn("hub", hub_args)
+            self._hub = s.hub_settings(self.out, TOPOLOGY.interface, TOPOLOGY.bus_log)
+            self._spawn_hub(self._hub)
             self._wait_files(["hub"], HUB_READY_TIMEOUT_S)
             self.stages["hub"] = time.monotonic()
             ready = json.loads((self.out / "hub.ready").read_text())
@@ -306,18 +235,9 @@ class Flight:
             self._spawn("plant", self._node_args(url, "plant"))
             self._spawn("fsw", self._node_args(url, "fsw"))
             if s.rerun != "off":  # at the same time: it attaches to the nodes' rings when they exist
-                rec = [
-                    "record",
-                    "--out",
-                    str(self.out),
-                    "--mode",
-                    s.rerun,
-                    "--ready-file",
-                    str(self.out / "record.ready"),
-                ]
-                if s.rerun_url:
-                    rec += ["--url", s.rerun_url]
-                self._spawn("record", rec)
+                rec = RecorderSettings(self.out, s.rerun, s.rerun_url, self.out / "record.ready").check()
+                path = rec.save(self.out / "record.settings.json")
+                self._spawn("record", ["record", "--settings", str(path)])
             self._wait_files(["plant", "fsw"], READY_TIMEOUT_S)
             self.stages["nodes"] = time.monotonic()
             if s.rerun != "off":
@@ -423,12 +343,15 @@ class Flight:
         else:  # killed: its counts died with it (its log lines are in can.log)
             self._hub_counts_lost += 1
         (self.out / "hub.ready").unlink(missing_ok=True)
-        args = list(self._hub_args)
-        args[args.index("--port") + 1] = str(self._hub_port)
-        args.append("--append")
-        if self.spec.mode == "lockstep":
-            args += ["--sim-start", repr(self._sim_time())]
-        self._spawn("hub", args, append_log=True)
+        self._spawn_hub(
+            dataclasses.replace(
+                self._hub,
+                port=self._hub_port,
+                append=True,
+                sim_start_s=self._sim_time() if self.spec.mode == "lockstep" else 0.0,
+            ),
+            append_log=True,
+        )
         record = {
             "t_s": round(t_sim, 3),
             "kind": kind,

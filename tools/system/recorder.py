@@ -60,6 +60,7 @@ from plant_sim.dynamics import (
     ITHETA,
     IV,
 )
+from tools.system.recorder_settings import RecorderSettings
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2  # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
@@ -377,12 +378,14 @@ def _decimate(entity: str, ticks, t, values, wall):
     return ticks[starts], t[starts], values, (wall[starts] if wall is not None else None)
 
 
-def main(out: Path, mode: str, url: str | None, ready_file: Path | None) -> int:
+def main(settings: RecorderSettings) -> int:
     from link.runtime.rt import back_to_base_nice, return_large_allocations
+
+    out, mode, ready_file = settings.out, settings.mode, settings.ready_file
 
     return_large_allocations()
     os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(1 << 20))
-    rec = Recorder(out, mode, url)
+    rec = Recorder(out, mode, settings.url)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: setattr(rec, "stop_requested", True))
     if ready_file is not None:
