@@ -200,4 +200,5 @@ def test_a_helper_process_given_a_bad_settings_file_names_the_field_and_exits_2(
     bad.write_text(json.dumps({"out": str(tmp_path), "url": "udpout:10.0.0.1:14550", "rate_hz": 1000.0}))
     r = subprocess.run([sys.executable, "-m", "flightsw.telemetry", "--settings", str(bad)],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "url: the ground station must be on 127.0.0.1" in r.stdout, (r.stdout, r.stderr)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "url: the ground station must be on 127.0.0.1" in r.stdout, r.stdout
