@@ -94,17 +94,20 @@ def test_slow_tick_is_a_slip_and_the_phase_recovers(bounds):
     assert sum(slip.values()) == ex.deadline_misses          # every miss is a counted slip
     assert set(range(n)) - set(calls) == {k + i for k, s in slips for i in range(s)}
     assert abs(elapsed - n * 1e-3) < bounds["loop_elapsed_tol_s"]    # no drift: the original grid
-    after = ex.lateness_ns[ex.ticks - 500:ex.ticks] * 1e-3
-    assert np.median(after) < bounds["recovered_lateness_us"]
+    # the ticks that ran after the slip, each measured against its deadline on the original
+    # grid (a starved loop may have run few of them, never none: the last deadlines are 700 on)
+    after = ex.lateness_ns[calls.index(ks) + 1:ex.ticks] * 1e-3
+    assert after.size > 0 and np.median(after) < bounds["recovered_lateness_us"]
 
 
 def test_a_slip_past_the_last_tick_counts_only_the_deadlines_of_the_flight():
     """A slow tick near the end: the deadlines it makes miss stop at the flight's last one
     (a slip of 5 periods there used to count 5, ticks + misses > n). Whichever tick from
-    n - 3 on runs first (a loaded machine may skip one), 5.5 ms of work covers the rest."""
+    n - 50 on runs first (a loaded machine may skip many: under cpu-hog and a load of 20 all
+    of the last 3 were skipped once), 60 ms of work covers the rest and 10 periods more."""
     calls, slow = [], []
-    n = 200
-    ex = Executive(1000.0, [_slow_from(n - 3, 5_500_000, calls, slow)], capacity=10_000)
+    n = 300
+    ex = Executive(1000.0, [_slow_from(n - 50, 60_000_000, calls, slow)], capacity=10_000)
     assert ex.run_realtime(time.monotonic_ns() + 5_000_000, n)
     assert ex.ticks + ex.deadline_misses == n                # not n + 3
     assert slow and calls[-1] == slow[0]                     # nothing ran after the slow tick
