@@ -11,6 +11,9 @@ default 0), VALUE a number with an optional unit (``%`` for probabilities, ``ms`
 | ``sensor.alpha:noise=0.001@2s`` | plant | likewise on alpha |
 | ``bus:drop=5%`` | plant | each sensor frame is not sent with this probability |
 | ``bus:corrupt=1%`` | plant | each sensor frame goes out with one byte flipped |
+| ``bus:ber=1e-4`` | bus | each bit in error with this probability (``--bitrate``) |
+| ``bus.plant:busoff=50ms@1s`` | bus | the plant bus-off at 1 s, recovering from 50 ms later |
+| ``bus.fsw:busoff=50ms@1s`` | bus | likewise the FSW (link.wire.bus_errors: the rules) |
 | ``elevator:jam@5s`` | plant | the elevator servo freezes where it is |
 | ``elevator:runaway@5s`` | plant | the elevator servo runs to its upper travel limit, whatever the command |
 | ``wing.right:stuck@2s``, ``wing.left:stuck@2s`` | plant | that wing's actuator holds its position |
@@ -20,7 +23,9 @@ default 0), VALUE a number with an optional unit (``%`` for probabilities, ``ms`
 | ``hub:restart@4s`` | flight | the hub is stopped (SIGTERM: its log flushed) and started again on its port |
 | ``hub:kill@4s`` | flight | the hub dies (SIGKILL: its unflushed log is lost) and is started again |
 
-``flight`` faults are carried out by `hmw run`, which supervises the hub: it restarts a
+``bus`` faults are carried out by the bus model every member of the bus runs (each node's
+and the log tap's; link.wire.bus_errors), identically; they need CAN's timing
+(``--bitrate``). ``flight`` faults are carried out by `hmw run`, which supervises the hub: it restarts a
 hub that dies for any reason, injected or not, and both nodes reconnect with back-off
 (link.wire.transport.NodeBus).
 
@@ -43,6 +48,9 @@ FAULTS = {
     ("sensor.omega_z", "noise"): "plant",
     ("bus", "drop"): "plant",
     ("bus", "corrupt"): "plant",
+    ("bus", "ber"): "bus",
+    ("bus.plant", "busoff"): "bus",
+    ("bus.fsw", "busoff"): "bus",
     ("elevator", "jam"): "plant",
     ("elevator", "runaway"): "plant",
     ("wing.right", "stuck"): "plant",
@@ -53,7 +61,7 @@ FAULTS = {
     ("hub", "restart"): "flight",
     ("hub", "kill"): "flight",
 }
-NEEDS_VALUE = {"noise", "drop", "corrupt", "slow_tick"}
+NEEDS_VALUE = {"noise", "drop", "corrupt", "slow_tick", "ber", "busoff"}
 _SPEC = re.compile(r"^(?P<target>[a-z_.]+):(?P<fault>[a-z_]+)(=(?P<value>[-+0-9.eE]+)(?P<unit>%|ms|s)?)?"
                    r"(@(?P<time>[0-9.eE+]+)s?)?$")
 
@@ -98,6 +106,10 @@ def parse_fault(spec: str) -> Fault:
         raise HmwError(f"--inject {spec!r}: {kind} {'needs' if kind in NEEDS_VALUE else 'takes no'} =VALUE")
     if kind in ("drop", "corrupt") and m["unit"] != "%":
         raise HmwError(f"--inject {spec!r}: {kind} takes a percentage, e.g. {kind}=5%")
+    if kind == "ber" and (m["unit"] is not None or not 0.0 < value < 1.0):
+        raise HmwError(f"--inject {spec!r}: ber is a bit-error probability in (0, 1), e.g. ber=1e-4")
+    if kind == "busoff" and (m["unit"] not in ("ms", "s") or value < 0.0):
+        raise HmwError(f"--inject {spec!r}: busoff takes its hold before recovery, e.g. busoff=50ms@1s")
     try:
         t_s = float(m["time"]) if m["time"] else 0.0
     except ValueError:

@@ -32,10 +32,10 @@ from __future__ import annotations
 import math
 from bisect import insort
 
+from link.wire.bus_errors import ERROR_FRAME_BITS, IFS_BITS, RECESSIVE_RUN_BITS, BusErrors
 from link.wire.can_timing import fd_worst_case_bits, frame_bits_fast, worst_case_bits
 
 EXT_EXTRA_BITS = 20  # a 29-bit identifier: SRR, IDE and 18 more identifier bits
-ERROR_FRAME_BITS = 17  # an error frame: 6 flag bits, 8 delimiter bits, 3 interframe space
 
 
 def transmission_ns(
@@ -93,7 +93,7 @@ class BusModel:
     ``pop`` the frames that have crossed. Per-identifier latency (queue to last bit) and the
     bus's busy time are kept as it goes (``report``)."""
 
-    def __init__(self, bitrate: float, data_bitrate: float | None = None):
+    def __init__(self, bitrate: float, data_bitrate: float | None = None, errors: BusErrors | None = None):
         if not (math.isfinite(bitrate) and bitrate > 0):
             raise ValueError(f"bitrate: expected a positive number of bit/s, got {bitrate!r}")
         self.bitrate = float(bitrate)
@@ -110,6 +110,8 @@ class BusModel:
         self.max_pending = 0
         self.latency: dict[int, list] = {}  # can_id -> [n, sum ns, min ns, max ns]
         self.overwritten: dict[int, int] = {}  # can_id -> frames replaced before they could start
+        self.errors = errors  # bit errors and bus-off (link.wire.bus_errors); None: an error-free bus
+        self._bit_ns = 1e9 / self.bitrate
 
     def add(
         self,
@@ -154,13 +156,26 @@ class BusModel:
         return None  # not reached: the earliest queued is always eligible
 
     def next_end_ns(self) -> int | None:
+        """When the bus's next attempt ends (with errors: an error frame's end, if destroyed)."""
+        if self.errors is not None:
+            nxt = self._peek_alive()
+            return None if nxt is None else self._attempt(nxt[2], nxt[0])[1]
         nxt = self.peek()
         return None if nxt is None else nxt[1]
+
+    def _attempt(self, e: tuple, start: int) -> tuple[int | None, int]:
+        """The attempt of ``e`` starting at ``start``: its errored bit (None: it crosses) and end."""
+        k = self.errors.error_bit(e[0][0], e[1], e[0], round(e[2] / self._bit_ns) - IFS_BITS)
+        return k, start + (e[2] if k is None else round((k + 1 + ERROR_FRAME_BITS) * self._bit_ns))
 
     def pop(self, until_ns: int, known_ns: int | None = None) -> tuple[int, int, int, object] | None:
         """The next frame whose last bit has crossed by ``until_ns`` and whose start is no later
         than ``known_ns`` (every frame queued up to there is known; default ``until_ns``):
-        (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None."""
+        (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None.
+        With ``errors``: the attempts destroyed by then, and the bus-off nodes' recoveries,
+        are decided on the way (``_pop_errors``)."""
+        if self.errors is not None:
+            return self._pop_errors(until_ns, until_ns if known_ns is None else known_ns)
         self._purge()
         while True:
             nxt = self.peek()
@@ -171,6 +186,10 @@ class BusModel:
                 return None
             if not self._overwritten(e, start):
                 break
+        return self._cross(e, start, end)
+
+    def _cross(self, e: tuple, start: int, end: int) -> tuple[int, int, int, object]:
+        """``e`` has crossed the bus, from ``start`` to ``end``."""
         self.pending.remove(e)
         self.free_ns = end
         self._last_start = start
@@ -182,6 +201,82 @@ class BusModel:
         can_id, queued = e[0][0], e[1]
         count_latency(self.latency, can_id, end - queued)
         return queued, end, can_id, e[3]
+
+    # --- errors (link.wire.bus_errors) -------------------------------------------------------
+    def _pop_errors(self, until_ns: int, known_ns: int) -> tuple[int, int, int, object] | None:
+        """``pop`` on a bus with errors: forced bus-offs and recoveries in time order, the
+        frames of bus-off nodes discarded, destroyed attempts as error frames (the frame
+        re-arbitrates), until a frame crosses (returned) or the next decision is not known."""
+        err, bit = self.errors, self._bit_ns
+        while True:
+            self._purge()
+            nxt = self._peek_alive()
+            start = known_ns if nxt is None else nxt[0]
+            forced = err.next_forced_ns()
+            if forced is not None and forced <= min(start, known_ns):
+                err.apply_forced(self.free_ns)
+                continue
+            if self._recover_idle(start if nxt is not None else None, known_ns):
+                continue
+            if nxt is None or start > known_ns:
+                return None
+            self._discard_off(start)
+            nxt = self.peek()
+            if nxt is None:
+                continue
+            start, end, e = nxt
+            if self._overwritten(e, start):
+                continue
+            k, end = self._attempt(e, start)
+            can_id = e[0][0]
+            if end > until_ns:
+                return None
+            err.count_run(self.free_ns - RECESSIVE_RUN_BITS * bit, start, bit)
+            if k is None:
+                err.on_success(e[0], can_id, end)
+                return self._cross(e, start, end)
+            self.free_ns, self._last_start = end, start  # the error frame's bus time
+            self.busy_ns += end - start
+            err.on_error(e[0], can_id, end)
+
+    def _peek_alive(self) -> tuple[int, int, tuple] | None:
+        """``peek`` among the frames of nodes not bus-off (theirs will be discarded)."""
+        err = self.errors
+        off = err.off_nodes()
+        if not off:
+            return self.peek()
+        live = [e for e in self.pending if err.transmitter(e[0][0]) not in off]
+        saved, self.pending = self.pending, live
+        try:
+            return self.peek()
+        finally:
+            self.pending = saved
+
+    def _recover_idle(self, next_start: int | None, known_ns: int) -> bool:
+        """A bus-off node whose recovery completes on the idle bus before ``next_start`` (None:
+        no frame waiting) and within what is known: recovered, and True."""
+        err, bit = self.errors, self._bit_ns
+        run_start = self.free_ns - RECESSIVE_RUN_BITS * bit
+        for node in err.off_nodes():
+            t = err.recovery_ns(node, run_start, bit)
+            if (next_start is None or t <= next_start) and t <= known_ns:
+                self._discard_off(t - 1, node)  # a frame queued at t finds it recovered
+                err.recover(node, t)
+                # the run so far counted for the nodes still off: it goes on from here
+                return True
+        return False
+
+    def _discard_off(self, t_ns: int, node: str | None = None) -> None:
+        """Frames queued by ``t_ns`` by bus-off nodes (``node``: that one only) are discarded."""
+        err = self.errors
+        off = err.off_nodes() if node is None else [node]
+        keep = []
+        for e in self.pending:
+            if e[1] <= t_ns and err.transmitter(e[0][0]) in off:
+                err.discard(e[0], e[0][0])
+            else:
+                keep.append(e)
+        self.pending = keep
 
     def _purge(self) -> None:
         """Mailboxes of frames that cannot win (a busy bus starves them): a waiting frame
@@ -229,4 +324,5 @@ class BusModel:
             "max_pending": self.max_pending,
             "overwritten": {names.get(i, f"0x{i:03X}"): n for i, n in sorted(self.overwritten.items())},
             "latency_us": latency_report(self.latency, names),
+            **({"errors": self.errors.report(self.last_end_ns)} if self.errors is not None else {}),
         }

@@ -23,6 +23,12 @@ def frame_names() -> dict[int, str]:
     return {m.frame_id: m.name for m in database().messages}
 
 
+@lru_cache(maxsize=1)
+def frame_transmitters() -> dict[int, str]:
+    """Frame id -> the node that sends it (the DBC's transmitter: FSW, PLANT)."""
+    return {m.frame_id: m.senders[0] for m in database().messages if m.senders}
+
+
 def signal_resolution(frame: str, signal: str) -> float:
     """Scale (one LSB, in the signal's unit) of a signal of the DBC."""
     return float(database().get_message_by_name(frame).get_signal_by_name(signal).scale)

@@ -44,7 +44,13 @@ How it works:
   promise to queue nothing earlier), and a frame is handed over only once every other
   member has promised past its start, so the schedule is the same on every member and in
   every rerun (the conservative rule of parallel discrete-event simulation). The tap runs
-  the model too and stamps each frame with the instant its last bit left the bus.
+  the model too and stamps each frame with the instant its last bit left the bus;
+- errors as CAN has them (link.wire.bus_errors): the channel's ``bus-errors`` file (written
+  by `hmw run` from ``--inject bus:ber=...`` / ``bus.<node>:busoff=...``, or the
+  ``bus_errors`` argument) configures every member's model the same way, so every member
+  destroys the same attempts, retransmits them and takes the same nodes bus-off; a member
+  whose own node (the DBC's transmitter of the frames it sends) is bus-off receives
+  nothing, and the frames it queues then are discarded.
 
 Everything is local: Unix sockets only, nothing on any network address.
 """
@@ -65,6 +71,7 @@ from pathlib import Path
 
 import can
 
+from link.wire.bus_errors import BusErrors
 from link.wire.bus_model import BusModel, count_latency, latency_report
 
 NEVER = -(1 << 62)
@@ -86,6 +93,28 @@ TAP_SNDBUF = 1 << 20  # asked for a member's socket to the taps (the kernel caps
 TAP_WAIT_S = 0.25  # require_tap: how long opening waits for the taps to connect
 TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
+ERRORS_FILE = "bus-errors"  # in the channel's directory: link.wire.bus_errors.BusErrors.parse's text
+
+
+def bus_model(directory: Path, bitrate, data_bitrate=None, errors: str | None = None) -> BusModel | None:
+    """A member's copy of the bus (None without a bitrate), with the channel's errors
+    (``errors``, else the directory's ``bus-errors`` file) when there are any."""
+    if not bitrate:
+        return None
+    if errors is None:
+        try:
+            errors = (directory / ERRORS_FILE).read_text().strip()
+        except FileNotFoundError:
+            errors = ""
+    if not errors:
+        return BusModel(float(bitrate), data_bitrate)
+    from link.wire.can_db import frame_transmitters
+
+    try:
+        model_errors = BusErrors.parse(errors, frame_transmitters())
+    except ValueError as exc:
+        raise can.CanInitializationError(f"hmw_ipc: {directory / ERRORS_FILE}: {exc}") from None
+    return BusModel(float(bitrate), data_bitrate, model_errors)
 
 
 def channel_dir(channel: str | os.PathLike) -> Path:
@@ -160,6 +189,7 @@ class IpcBus(can.BusABC):
         bitrate: float | None = None,
         data_bitrate: float | None = None,
         bus_clock: str = "monotonic",
+        bus_errors: str | None = None,
         **kwargs,
     ):
         self.directory = channel_dir(channel)
@@ -198,7 +228,9 @@ class IpcBus(can.BusABC):
         self._require_tap = bool(require_tap)
         if bus_clock not in ("monotonic", "sim"):
             raise ValueError(f"hmw_ipc: bus_clock {bus_clock!r}: expected 'monotonic' or 'sim'")
-        self._model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self._model = bus_model(self.directory, bitrate, data_bitrate, bus_errors)
+        self._errors = self._model.errors if self._model is not None else None
+        self._node: str | None = None  # errors: our node, the DBC's transmitter of our frames
         self._sim = bus_clock == "sim"
         self.time_ns = 0  # the simulated clock (bus_clock "sim"), set by the node
         self.promised_ns = NEVER  # sim: how far we promised
@@ -363,6 +395,8 @@ class IpcBus(can.BusABC):
         bus_ns = self.time_ns if self._sim else mono
         self._tx[HEADER.size : HEADER.size + n] = data
         dur = 0
+        if self._errors is not None and self._node is None:
+            self._node = self._errors.transmitter(msg.arbitration_id)
         if self._model is not None:  # our own frame occupies our copy of the bus too
             own = (
                 (_message(self._tx, flags, msg.dlc, n, msg.arbitration_id, time.time(), self._name), bus_ns)
@@ -535,7 +569,7 @@ class IpcBus(can.BusABC):
             got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
             while got is not None:
                 queued, end, arb, payload = got
-                if payload is not None:
+                if payload is not None and not (self._errors is not None and self._errors.is_off(self._node)):
                     msg, _ = payload
                     if self._filters is None or self._matches_filters(msg):
                         self._took(arb, queued, end)
@@ -677,7 +711,7 @@ class IpcTap:
         self._dir_mtime = -1
         self._buf = bytearray(HEADER.size + MAX_DATA + 1)
         self.frames = self.dropped = self.late = self.invalid = 0
-        self.model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self.model = bus_model(self.directory, bitrate, data_bitrate)
         self._sim = bool(sim)
         self._sender_ns: dict[int, int] = {}  # each sender's latest queue instant
         (self.directory / (self._stem + SUFFIX)).touch()

@@ -160,6 +160,7 @@ class Flight:
         self.settings = {
             n: node_settings(n, spec) for n in ("plant", "fsw")
         }  # checked before anything starts
+        self.bus_errors = bus_errors_text(spec)  # likewise (HmwError)
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -292,6 +293,7 @@ class Flight:
                 hub_args += ["--transport", "ipc", "--channel", str(self.out / "hmw")]
                 if s.bitrate:
                     hub_args += ["--bitrate", repr(s.bitrate)]
+            write_bus_errors(self.bus_errors, self.out / "hmw")
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
@@ -657,6 +659,30 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
     return Flight(spec).collect(wall_s, standalone=node)
 
 
+def bus_errors_text(spec: FlightSpec) -> str:
+    """The bus's share of --inject (bus:ber, bus.<node>:busoff) as link.wire.bus_errors
+    reads it ("" for none); HmwError when asked for without CAN's timing on hmw_ipc."""
+    from link.wire.bus_errors import spec_text
+
+    text = spec_text(for_node(spec.inject, "bus"), spec.seed)
+    if text and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
+        raise HmwError("--inject bus:ber / busoff: bus errors need CAN's timing (--bitrate, hmw_ipc)")
+    return text
+
+
+def write_bus_errors(text: str, channel: Path) -> None:
+    """The channel's ``bus-errors`` file, which every member's bus model reads
+    (link.wire.ipc_bus.bus_model); no errors: no file."""
+    from link.wire.ipc_bus import ERRORS_FILE
+
+    path = channel / ERRORS_FILE
+    if not text:
+        path.unlink(missing_ok=True)
+        return
+    channel.mkdir(parents=True, exist_ok=True, mode=0o700)
+    path.write_text(text + "\n")
+
+
 def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict) -> dict | None:
     """summary.json bus_timing (with --bitrate): the bus model's schedule as the log tap
     computed it (per frame: latency from queued to its last bit, us), beside each frame's
@@ -703,6 +729,7 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
             "hub": model.get("late_knowledge"),
             **{n: t.get("late_knowledge") for n, t in took.items()},
         },
+        **({"errors": model["errors"]} if "errors" in model else {}),
     }
 
 

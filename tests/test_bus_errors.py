@@ -1,0 +1,195 @@
+"""Errors as CAN has them on the virtual bus (link/wire/bus_errors.py, issue 25): an error's
+cost worked out here from first principles (the errored bit, the error frame's 17 bits, the
+retransmission re-arbitrating), the fault-confinement counters' rules (error-passive at 128,
+bus-off past 255, recovery after 128 x 11 recessive bits), a forced bus-off, the same errors
+on every member of a lockstep bus, and the ``--inject`` specs."""
+
+import time
+
+import can
+import pytest
+
+from link.errors import HmwError
+from link.runtime.faults import for_node, parse_fault
+from link.wire.bus_errors import BusErrors, spec_text, uniform
+from link.wire.bus_model import BusModel
+from link.wire.can_db import frame_transmitters
+from link.wire.can_timing import frame_bits
+
+US = 1000  # ns at 1 Mbit/s: one bit
+NODES = frame_transmitters()
+AIR = (0x100, b"\x84\x13\x84\xbb\x47\x1b\xc6")  # PLANT_AIR_DATA (PLANT)
+CMD = (0x010, b"\xce\x19\x01\x00\x07")  # FSW_ELEVATOR_CMD (FSW)
+
+
+def _first_bad_bit(ber, seed, can_id, queue_ns, attempt, nbits):
+    """First principles: bits in error independently with probability ber; the first errored
+    bit is the smallest k with P(the first k bits good) = (1 - ber)^k below u, i.e. k good bits
+    then a bad one (inverse transform of the geometric law)."""
+    u = uniform(seed, can_id, queue_ns, attempt)
+    k = 0
+    while (1 - ber) ** (k + 1) >= u and k < nbits:
+        k += 1
+    return k if k < nbits else None
+
+
+def _seed_where(ber, *frames):
+    """A seed whose attempts fail (True) or cross (False) as each frame's pattern says:
+    frames = (can_id, queue_ns, nbits, pattern), ..."""
+    for seed in range(100_000):
+        if all(
+            [_first_bad_bit(ber, seed, i, q, a, n) is not None for a in range(len(pattern))] == list(pattern)
+            for i, q, n, pattern in frames
+        ):
+            return seed
+    raise AssertionError("no seed")
+
+
+def test_an_error_costs_its_bits_an_error_frame_and_a_retransmission_that_re_arbitrates():
+    """The plant's air data queued at 0 is destroyed at its k-th bit: the bus carries k + 1 of
+    its bits, 6 + 8 bits of error flag and delimiter, 3 of intermission; the FSW's command,
+    queued meanwhile with a lower identifier, wins the bus then, and the air data crosses
+    after it, at the instant worked out here. TEC +8 then -1; the FSW's REC +1 then -1."""
+    ber = 0.01
+    nbits = frame_bits(*AIR) - 3  # SOF to the last EOF bit (the interframe space is not a frame bit)
+    cmd_bits = frame_bits(*CMD) - 3
+    seed = _seed_where(ber, (AIR[0], 0, nbits, (True, False)), (CMD[0], 10 * US, cmd_bits, (False,)))
+    k = _first_bad_bit(ber, seed, AIR[0], 0, 0, nbits)
+    err = BusErrors(ber, seed, [], NODES)
+    m = BusModel(1e6, errors=err)
+    m.add(0, *AIR, sender=1, seq=0, payload="air")
+    m.add(10 * US, *CMD, sender=2, seq=0, payload="cmd")  # during the first attempt
+    error_end = (k + 1 + 6 + 8 + 3) * US
+    cmd_end = error_end + frame_bits(*CMD) * US
+    air_end = cmd_end + frame_bits(*AIR) * US
+    assert m.next_end_ns() == error_end  # the next attempt's end: the error frame's
+    assert m.pop(error_end - 1) is None
+    assert m.pop(cmd_end)[1:] == (cmd_end, CMD[0], "cmd")
+    assert err.nodes["PLANT"].tec == 8 and err.nodes["FSW"].rec == 1  # its own command: no -1
+    assert m.pop(air_end)[1:] == (air_end, AIR[0], "air")
+    r = m.report()["errors"]
+    assert r["error_frames"] == 1 and r["retransmissions"] == 1
+    assert r["nodes"]["PLANT"] == {"tec_max": 8, "rec_max": 0, "state": "error-active", "bus_off_s": 0.0}
+    assert err.nodes["PLANT"].tec == 7 and r["nodes"]["FSW"]["rec_max"] == 1
+    assert m.report()["latency_us"]["0x100"]["max"] == air_end / US
+
+
+def test_a_node_that_keeps_failing_goes_error_passive_then_bus_off_then_recovers():
+    """Every bit in error: each attempt of the plant's frame is 1 bit + 17 (the error at its
+    SOF). TEC 8 per attempt: error-passive at the 16th (128), bus-off at the 32nd (256 > 255),
+    the frame discarded; on the idle bus it recovers after 128 occurrences of 11 recessive
+    bits, the first the error frame's own delimiter and intermission: 127 x 11 bits later."""
+    err = BusErrors(1.0, 0, [], NODES)
+    m = BusModel(1e6, errors=err)
+    m.add(0, *AIR, sender=1, seq=0, payload="air")
+    attempt = 18 * US
+    assert m.pop(32 * attempt) is None
+    changes = [(c["node"], c["state"], round(c["t_s"] * 1e9)) for c in err.changes]
+    off_at = 32 * attempt
+    assert changes[:2] == [("PLANT", "error-passive", 16 * attempt), ("PLANT", "bus-off", off_at)]
+    assert ("FSW", "error-passive", 128 * attempt) not in changes  # REC reached 32 only
+    assert err.nodes["FSW"].rec == 32
+    recovered = off_at + 127 * 11 * US
+    assert m.pop(recovered - 1) is None and err.is_off("PLANT") and not err.discarded
+    assert m.pop(recovered) is None and not err.is_off("PLANT") and err.discarded == {"PLANT": 1}
+    assert changes[2:] == [] and err.changes[-1] == {
+        "node": "PLANT", "state": "error-active", "t_s": recovered * 1e-9, "tec": 0, "rec": 0
+    }
+    assert m.report()["errors"]["nodes"]["PLANT"]["bus_off_s"] == pytest.approx(127 * 11e-6)
+
+
+def test_a_forced_bus_off_discards_the_node_s_frames_and_counts_the_others_as_recessive_runs():
+    """The plant forced bus-off at 1 ms, its recovery counted from 0.5 ms later; both nodes
+    queue a frame every 500 us. While it is off, the plant's frames are discarded and the
+    FSW's go on; each FSW frame ends an 11-bit recessive run that the idle bus lengthens,
+    one occurrence every 11 bit times: the 128th, worked out here bit by bit, is the
+    recovery; the plant's next frame crosses."""
+    t_off, hold, period = 1_000 * US, 500 * US, 500 * US
+    err = BusErrors(0.0, 0, [("PLANT", t_off, hold)], NODES)
+    m = BusModel(1e6, errors=err)
+    for j in range(20):
+        m.add(j * period, *CMD, sender=2, seq=j, payload=("cmd", j))
+        m.add(j * period, *AIR, sender=1, seq=j, payload=("air", j))
+    got = []
+    while (x := m.pop(20 * period)) is not None:
+        got.append((x[3], x[1]))
+    cmd = frame_bits(*CMD) * US
+    count, t_rec, j = 0, None, 2  # FSW frame j starts at j * period alone on the bus, ends cmd later
+    while t_rec is None:
+        run_start, next_start = j * period + cmd - 11 * US, (j + 1) * period
+        i = 1
+        while t_rec is None and run_start + i * 11 * US <= next_start:
+            if run_start + i * 11 * US >= t_off + hold:
+                count += 1
+                t_rec = run_start + i * 11 * US if count == 128 else None
+            i += 1
+        j += 1
+    changes = [(c["node"], c["state"], round(c["t_s"] * 1e9)) for c in err.changes]
+    assert changes == [("PLANT", "bus-off", t_off), ("PLANT", "error-active", t_rec)]
+    air = [p[1] for p, _ in got if p[0] == "air"]
+    off_queued = [j for j in range(20) if t_off <= j * period < t_rec]
+    assert air == [j for j in range(20) if j not in off_queued] and len(off_queued) >= 3
+    assert [p[1] for p, _ in got if p[0] == "cmd"] == list(range(20))
+    assert err.discarded == {"PLANT": len(off_queued)}
+    assert m.report()["errors"]["nodes"]["PLANT"]["bus_off_s"] == pytest.approx((t_rec - t_off) * 1e-9)
+
+
+def test_two_lockstep_members_see_the_same_errors_and_the_receiver_gets_the_retransmission(tmp_path):
+    """On hmw_ipc with the simulated clock and the channel's bus-errors file: the FSW takes the
+    plant's air data at its retransmission's last bit, as worked out above; both members'
+    error reports are the same."""
+    ber = 0.01
+    nbits = frame_bits(*AIR) - 3
+    tick = 1_000_000
+    seed = _seed_where(ber, (AIR[0], tick, nbits, (True, False)))
+    k = _first_bad_bit(ber, seed, AIR[0], tick, 0, nbits)
+    chan = tmp_path / "bus"
+    chan.mkdir()
+    (chan / "bus-errors").write_text(f"ber={ber};seed={seed};busoff=\n")
+    plant = can.Bus(interface="hmw_ipc", channel=str(chan), bitrate=1e6, bus_clock="sim")
+    fsw = can.Bus(interface="hmw_ipc", channel=str(chan), bitrate=1e6, bus_clock="sim")
+    try:
+        time.sleep(0.06)
+        plant.set_time_ns(tick)
+        plant.send(can.Message(arbitration_id=AIR[0], data=AIR[1], is_extended_id=False))
+        plant.promise(2 * tick)
+        want = tick + (k + 1 + 17) * US + frame_bits(*AIR) * US
+        fsw.advance(2 * tick)
+        t_end = time.monotonic() + 5
+        while not fsw.reached(2 * tick):
+            assert time.monotonic() < t_end
+            fsw.recv(0.01)
+        got = fsw.recv(0)
+        assert got.arbitration_id == AIR[0] and round(got.timestamp * 1e9) == want
+        plant.advance(2 * tick)
+        fsw.promise(3 * tick)
+        while plant.recv(0.01) is not None or not plant.reached(2 * tick):
+            pass
+        a, b = plant.counts()["timing"]["errors"], fsw.counts()["timing"]["errors"]
+        assert a == b and a["error_frames"] == 1 and a["retransmissions"] == 1
+    finally:
+        plant.shutdown()
+        fsw.shutdown()
+
+
+def test_the_bus_fault_specs_are_parsed_and_bad_ones_refused():
+    ber = parse_fault("bus:ber=1e-4")
+    off = parse_fault("bus.plant:busoff=50ms@1.5s")
+    assert (ber.node, ber.value) == ("bus", 1e-4) and (off.node, off.value, off.t_s) == ("bus", 0.05, 1.5)
+    assert spec_text(for_node(["bus:ber=1e-4", "bus.plant:busoff=50ms@1.5s", "fsw:kill@2s"], "bus"), 7) == (
+        "ber=0.0001;seed=7;busoff=PLANT@1500000000+50000000"
+    )
+    assert spec_text([], 7) == ""
+    parsed = BusErrors.parse("ber=0.0001;seed=7;busoff=PLANT@1500000000+50000000", NODES)
+    assert (parsed.ber, parsed.seed, parsed.busoff) == (1e-4, 7, [("PLANT", 1_500_000_000, 50_000_000)])
+    for bad, why in (
+        ("bus:ber=2", "bit-error probability"),
+        ("bus:ber=1%", "bit-error probability"),
+        ("bus:ber", "needs =VALUE"),
+        ("bus.plant:busoff=50@1s", "hold"),
+        ("bus.hub:busoff=50ms@1s", "no fault"),
+    ):
+        with pytest.raises(HmwError, match=why):
+            parse_fault(bad)
+    with pytest.raises(ValueError, match="node"):
+        BusErrors(0.0, 0, [("HUB", 0, 0)], NODES)
