@@ -50,6 +50,7 @@ MAX_DT_PERIODS = 4  # a longer gap between samples is flown as this many periods
 
 class FswNode(rn.Node):
     name = "fsw"
+    reports_bus_errors = True  # every node's bus-off and error-passive, to the ground station
 
     def __init__(self, s: FswSettings, bus=None):
         _, case = resolve_case(s.scenario, s.case)

@@ -135,6 +135,7 @@ _SEVERITY = {
     "failsafe": mavlink.MAV_SEVERITY_CRITICAL,
     "sensor-stuck": mavlink.MAV_SEVERITY_CRITICAL,
     "law-fault": mavlink.MAV_SEVERITY_ERROR,
+    "bus-state": mavlink.MAV_SEVERITY_WARNING,
 }
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)

@@ -4,17 +4,25 @@ retransmission re-arbitrating), the fault-confinement counters' rules (error-pas
 bus-off past 255, recovery after 128 x 11 recessive bits), a forced bus-off, the same errors
 on every member of a lockstep bus, and the ``--inject`` specs."""
 
+import json
+import os
+import subprocess
+import sys
 import time
 
 import can
 import pytest
 
-from link.errors import HmwError
-from link.runtime.faults import for_node, parse_fault
-from link.wire.bus_errors import BusErrors, spec_text, uniform
-from link.wire.bus_model import BusModel
-from link.wire.can_db import frame_transmitters
-from link.wire.can_timing import frame_bits
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from link.errors import HmwError  # noqa: E402
+from link.runtime.faults import for_node, parse_fault  # noqa: E402
+from link.runtime.logstream import read_table  # noqa: E402
+from link.wire.bus_errors import BusErrors, spec_text, uniform  # noqa: E402
+from link.wire.bus_model import BusModel  # noqa: E402
+from link.wire.can_db import frame_names, frame_transmitters  # noqa: E402
+from link.wire.can_timing import frame_bits  # noqa: E402
 
 US = 1000  # ns at 1 Mbit/s: one bit
 NODES = frame_transmitters()
@@ -193,3 +201,76 @@ def test_the_bus_fault_specs_are_parsed_and_bad_ones_refused():
             parse_fault(bad)
     with pytest.raises(ValueError, match="node"):
         BusErrors(0.0, 0, [("HUB", 0, 0)], NODES)
+
+
+def _fly(out, *extra):
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", "--quiet", "--rerun", "off", "--bitrate", "1e6",
+         "--out", str(out), *extra],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    return r, (json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None)
+
+
+def test_a_forced_bus_off_in_flight_degrades_the_fsw_recovers_and_loses_nothing_from_the_logs(tmp_path):
+    """Lockstep, the plant bus-off at 0.1 s for 50 ms: it recovers by the standard rule (128 x
+    11 recessive bits after the hold: at least 1.408 ms later), the FSW's watchdog sees its
+    inputs stale and degrades, then recovers; the ground station gets the bus states as
+    STATUSTEXT. Nothing lost: every frame a node sent is in can.log once, or was discarded
+    while its node was bus-off (counted); both logs have every tick."""
+    out = tmp_path / "f"
+    r, s = _fly(out, "--duration", "0.4", "--inject", "bus.plant:busoff=50ms@0.1s",
+                "--mavlink", "udpout:127.0.0.1:14593")
+    assert r.returncode == 0 and s["completed"], r.stdout + r.stderr
+    e = s["bus_timing"]["errors"]
+    ch = [(c["node"], c["state"], c["t_s"]) for c in e["changes"]]
+    assert [c[:2] for c in ch] == [("PLANT", "bus-off"), ("PLANT", "error-active")]
+    t_off, t_on = ch[0][2], ch[1][2]
+    assert 0.1 <= t_off < 0.1011 and 0.15 + 128 * 11e-6 <= t_on < 0.151 + 0.01
+    assert e["nodes"]["PLANT"]["bus_off_s"] == pytest.approx(t_on - t_off, abs=1e-9)
+    fsw = [(x["t_s"], x["kind"]) for x in s["events"] if x["node"] == "fsw"]
+    stale = [t for t, k in fsw if k == "stale-input"]
+    assert stale and t_off < stale[0] < t_off + 0.005  # its watchdog: as for any outage
+    assert any(k == "recovered" and t > t_on for t, k in fsw)
+    assert [k for t, k in fsw if k == "bus-state"] == ["bus-state", "bus-state"]
+    log = list(can.LogReader(str(out / "can.log")))
+    ids = {}
+    for m in log:
+        ids[m.arbitration_id] = ids.get(m.arbitration_id, 0) + 1
+    crossed = {name: v["model_us"]["n"] for name, v in s["bus_timing"]["frames"].items()}
+    names = frame_names()
+    assert {names[i]: n for i, n in ids.items()} == crossed  # each frame that crossed, logged once
+    plant_ids = {i for i, n in NODES.items() if n == "PLANT"}
+    node = {n: json.loads((out / f"{n}.json").read_text())["bus"]["bus"]["tx"] for n in ("plant", "fsw")}
+    in_log = {n: sum(c for i, c in ids.items() if (i in plant_ids) == (n == "plant")) for n in node}
+    assert node["plant"] == in_log["plant"] + e["discarded"]["PLANT"] and e["discarded"]["PLANT"] > 40
+    assert node["fsw"] == in_log["fsw"] and "FSW" not in e["discarded"]
+    for n in ("fsw", "plant"):
+        assert read_table(str(out / f"{n}.arrows")).num_rows == 401
+    tlog = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
+    seen = []
+    while (m := tlog.recv_match(type="STATUSTEXT", blocking=False)) is not None:
+        seen.append(m.text)
+    assert any("bus-state" in t and "PLANT bus-off" in t for t in seen), seen
+
+
+def test_ber_1e4_flies_with_its_retransmissions_counted_and_reruns_byte_identical(tmp_path):
+    """Lockstep at 1 Mbit/s with one bit in 10^4 in error: error frames and retransmissions
+    counted, the flight completes, and a rerun's can.log is byte-identical."""
+    runs = []
+    for i in range(2):
+        r, s = _fly(tmp_path / f"r{i}", "--duration", "0.5", "--mavlink", "off", "--inject", "bus:ber=1e-4")
+        assert r.returncode == 0 and s["completed"], r.stdout + r.stderr
+        runs.append(s)
+    e = runs[0]["bus_timing"]["errors"]
+    assert e["error_frames"] == e["retransmissions"] > 0 and e["discarded"] == {}
+    assert e == runs[1]["bus_timing"]["errors"]
+    assert (tmp_path / "r0" / "can.log").read_bytes() == (tmp_path / "r1" / "can.log").read_bytes()
+    bad = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", "--duration", "1", "--inject", "bus:ber=1e-4"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "--bitrate" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

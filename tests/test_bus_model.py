@@ -13,9 +13,9 @@ import can
 import pytest
 
 from link.errors import HmwError
-from link.wire.bus_model import BusModel
+from link.wire.bus_model import BusModel, transmission_ns
 from link.wire.can_db import database
-from link.wire.can_timing import frame_bits, frame_bits_fast
+from link.wire.can_timing import fd_frame_bits, fd_payload, fd_worst_case_bits, frame_bits, frame_bits_fast
 from link.wire.ipc_bus import IpcBus
 from link.wire.transport import bus_config
 
@@ -241,3 +241,25 @@ def test_a_frame_that_never_wins_keeps_one_mailbox_not_a_queue():
         ids = [e[0][0] for e in m.pending]
         assert all(ids.count(i) <= 2 for i in ids), ids  # the newest, and one still undecided at most
     assert m.report()["overwritten"]["0x700"] >= 190
+
+
+def test_a_can_fd_frame_s_exact_length_is_worked_out_bit_by_bit_and_within_the_worst_case():
+    """CAN FD (ISO 11898-1:2015) from first principles for one frame, then random frames: never
+    longer than the worst case the schedule analysis uses, the data phase at the data rate."""
+    # id 0x7FF, 12 bytes of 0x55: SOF 0 then eleven 1s (stuff after the 5th and the 10th 1),
+    # RRS 0, IDE 0, FDF 1, res 0, BRS 1: 17 bits, 2 stuff bits in the arbitration phase
+    nominal, data_bits = fd_frame_bits(0x7FF, b"\x55" * 12)
+    assert nominal == 17 + 2 + 13
+    # ESI 0, DLC 1001 (12 bytes), 96 alternating data bits: no run of five, so no stuff bit;
+    # stuff count 4, CRC-17, fixed stuff bits 1 + 21 // 4 = 6
+    assert data_bits == 1 + 4 + 96 + 4 + 17 + 6
+    at = transmission_ns(0x7FF, b"\x55" * 12, 1e6, 5e6, fd=True, brs=True)
+    assert at == round(nominal * 1000 + data_bits * 200)
+    assert transmission_ns(0x7FF, b"\x55" * 12, 1e6, 5e6, fd=True, brs=False) == (nominal + data_bits) * 1000
+    rng = random.Random(26)
+    for _ in range(2000):
+        fid, n = rng.randrange(2048), rng.choice((0, 3, 8, 12, 20, 33, 64))
+        data = bytes(rng.choice((0x00, 0xFF, rng.randrange(256))) for _ in range(n))
+        nom, dat = fd_frame_bits(fid, data)
+        wn, wd = fd_worst_case_bits(n)
+        assert nom + dat <= wn + wd and dat >= 5 + 8 * fd_payload(n) + 4 + 17 + 6, (fid, data)

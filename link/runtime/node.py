@@ -112,6 +112,7 @@ class Node:
             "group-error", f"{g.name}: {type(exc).__name__}: {exc}"
         )
         self.kill_tick: int | None = None
+        self._bus_errors_seen: list = [None, 0]  # the bus's errors model, state changes reported
         self._slow_tick_spec = ""
         self._lapse_tick: int | None = None  # lockstep: the tick awaited when the other node went
         for f in for_node(s.inject, self.name):
@@ -125,6 +126,7 @@ class Node:
                 self._slow_tick_spec = f.spec
 
     # --- what a node provides -------------------------------------------------------------
+    reports_bus_errors = False  # bus-state events (_bus_states): one node says them for all
     def wire(self) -> list[RateGroup]:
         raise NotImplementedError
 
@@ -146,6 +148,22 @@ class Node:
             if g.last_tick == k:
                 row[c] = g.last_ns * 1e-3
         self.tick_done(row, k, late_ns, compute_ns)
+        if self.reports_bus_errors:
+            self._bus_states()
+
+    def _bus_states(self) -> None:
+        """The bus's error states that changed (link.wire.bus_errors, this node's copy of the
+        bus), as ``bus-state`` events: the ground station's STATUSTEXT, summary.json's events."""
+        errors = getattr(getattr(self.bus, "bus", None), "bus_errors", None)
+        if errors is None:
+            return
+        changes = errors.changes
+        if errors is not self._bus_errors_seen[0]:  # a bus (re)opened: a model of its own
+            self._bus_errors_seen = [errors, 0]
+        while self._bus_errors_seen[1] < len(changes):
+            c = changes[self._bus_errors_seen[1]]
+            self._bus_errors_seen[1] += 1
+            self.event("bus-state", f"{c['node']} {c['state']} (TEC {c['tec']}, REC {c['rec']})", c["t_s"])
 
     # --- events and mode ------------------------------------------------------------------
     @property

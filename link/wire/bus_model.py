@@ -24,7 +24,10 @@ before, still in its socket, may then arbitrate a little late: counted in
 
 Frame lengths: classic frames with an 11-bit identifier from their own bits
 (``can_timing.frame_bits_fast``: CRC-15 and stuff bits computed, interframe space
-included); CAN FD frames and 29-bit identifiers at their worst-case length.
+included); CAN FD frames with an 11-bit identifier from theirs too
+(``can_timing.fd_frame_bits``: dynamic stuff bits in each phase, the stuff count, CRC-17
+or CRC-21 with their fixed stuff bits, the data phase at the data bitrate with BRS); 29-bit
+identifiers at their worst-case length.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import math
 from bisect import insort
 
 from link.wire.bus_errors import ERROR_FRAME_BITS, IFS_BITS, RECESSIVE_RUN_BITS, BusErrors
-from link.wire.can_timing import fd_worst_case_bits, frame_bits_fast, worst_case_bits
+from link.wire.can_timing import fd_frame_bits, fd_worst_case_bits, frame_bits_fast, worst_case_bits
 
 EXT_EXTRA_BITS = 20  # a 29-bit identifier: SRR, IDE and 18 more identifier bits
 
@@ -53,7 +56,8 @@ def transmission_ns(
     if error:
         return round(ERROR_FRAME_BITS * bit_ns)
     if fd:
-        nominal, data_bits = fd_worst_case_bits(len(data))
+        exact = not extended and can_id < 2048 and len(data) <= 64
+        nominal, data_bits = fd_frame_bits(can_id, data, brs) if exact else fd_worst_case_bits(len(data))
         rate = data_bitrate if (brs and data_bitrate) else bitrate
         return round(nominal * bit_ns + data_bits * 1e9 / rate + (EXT_EXTRA_BITS * bit_ns if extended else 0))
     if extended or can_id >= 2048 or len(data) > 8:

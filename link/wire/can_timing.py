@@ -105,6 +105,30 @@ def fd_worst_case_bits(data_bytes: int) -> tuple[int, int]:
     return arb + arb_stuff + TAIL_BITS, dat + (dynamic - arb_stuff) + 4 + crc + fixed
 
 
+def fd_frame_bits(can_id: int, data: bytes, brs: bool = True) -> tuple[int, int]:
+    """Exact (nominal-rate bits, data-rate bits) of a CAN FD data frame with an 11-bit
+    identifier (ISO 11898-1:2015), IFS included: SOF, 11 ID, RRS, IDE, FDF, res, BRS at the
+    nominal rate; ESI, 4 DLC, the data (padded with zero bytes to the next FD length) at the
+    data rate when ``brs``; dynamic stuff bits from the frame's own bits over SOF..data, each
+    in the phase where it falls; then the stuff count (4 bits), CRC-17 (up to 16 bytes) or
+    CRC-21 and their fixed stuff bits (one before the stuff count, one after every fourth
+    bit), whose length does not depend on the CRC's value; CRC delimiter, ACK, EOF and IFS
+    at the nominal rate. Without BRS every bit is at the nominal rate (the data-rate bits
+    are then sent at it too)."""
+    n = fd_payload(len(data))
+    if not 0 <= can_id < 2048:
+        raise ValueError(f"CAN FD frame: id {can_id} (11 bits)")
+    bits = [0] + _bits_of(can_id, 11) + [0, 0, 1, 0, int(bool(brs))]  # SOF..BRS: 17 bits
+    bits += [0] + _bits_of(FD_LENGTHS.index(n), 4)  # ESI, DLC
+    for byte in bytes(data) + bytes(n - len(data)):
+        bits += _bits_of(byte, 8)
+    arb_stuff = stuff_count(bits[:17])
+    all_stuff = stuff_count(bits)
+    crc = 17 if n <= 16 else 21
+    fixed = 1 + (4 + crc) // 4
+    return 17 + arb_stuff + TAIL_BITS, len(bits) - 17 + (all_stuff - arb_stuff) + 4 + crc + fixed
+
+
 @dataclass(frozen=True)
 class Frame:
     name: str

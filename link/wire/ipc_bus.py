@@ -474,6 +474,11 @@ class IpcBus(can.BusABC):
     def timed(self) -> bool:
         return self._model is not None
 
+    @property
+    def bus_errors(self) -> BusErrors | None:
+        """The model's errors (link.wire.bus_errors; None: an error-free bus or no timing)."""
+        return self._errors
+
     def set_time_ns(self, t_ns: int) -> None:
         """The simulated clock: frames sent from now on are queued at ``t_ns``."""
         self.time_ns = t_ns

@@ -661,13 +661,16 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
 
 def bus_errors_text(spec: FlightSpec) -> str:
     """The bus's share of --inject (bus:ber, bus.<node>:busoff) as link.wire.bus_errors
-    reads it ("" for none); HmwError when asked for without CAN's timing on hmw_ipc."""
+    reads it ("" for none); HmwError when asked for without CAN's timing on hmw_ipc, or a
+    forced bus-off outside lockstep (its instant is the bus's simulated time)."""
     from link.wire.bus_errors import spec_text
 
-    text = spec_text(for_node(spec.inject, "bus"), spec.seed)
-    if text and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
+    faults = for_node(spec.inject, "bus")
+    if faults and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
         raise HmwError("--inject bus:ber / busoff: bus errors need CAN's timing (--bitrate, hmw_ipc)")
-    return text
+    if any(f.kind == "busoff" for f in faults) and spec.mode != "lockstep":
+        raise HmwError("--inject bus.<node>:busoff: lockstep only (its instant is the bus's simulated time)")
+    return spec_text(faults, spec.seed)
 
 
 def write_bus_errors(text: str, channel: Path) -> None:
