@@ -335,6 +335,19 @@ def _flight_common_args(p: argparse.ArgumentParser) -> None:
         f"{TOPOLOGY_BITRATE():g})",
     )
     p.add_argument(
+        "--fd",
+        action="store_true",
+        help="with --bitrate: CAN FD, every frame sent as an FD frame with bit-rate switch "
+        "(its data phase at --data-bitrate; link.wire.can_timing.fd_frame_bits)",
+    )
+    p.add_argument(
+        "--data-bitrate",
+        type=_bitrate,
+        default=5e6,
+        metavar="BIT_S",
+        help="with --fd: the data phase's bitrate (default: 5e6)",
+    )
+    p.add_argument(
         "--no-rt",
         action="store_true",
         help="realtime mode: skip SCHED_FIFO, CPU pinning and mlockall (lockstep never uses them)",
@@ -776,6 +789,7 @@ def flight_spec(args, out: Path, **kw):
         inject=list(args.inject),
         fsw=fsw,
         bitrate=args.bitrate,
+        fd_data_bitrate=args.data_bitrate if getattr(args, "fd", False) else 0.0,
         **kw,
     )
 

@@ -121,6 +121,8 @@ class BusErrors:
         self.changes: list[dict] = []  # state changes: node, state, t_s, tec, rec (bounded below)
         self.changes_dropped = 0
         self.attempts: dict[tuple, int] = {}  # a pending frame's key -> its failed attempts
+        self._n_off = 0  # nodes bus-off now
+        self._memo: tuple = (None, None)  # the last attempt drawn: ((key, attempt), errored bit)
 
     # --- configuration as text (a settings field; the same on every member) ----------------
     @staticmethod
@@ -149,6 +151,9 @@ class BusErrors:
     def is_off(self, node: str | None) -> bool:
         c = self.nodes.get(node)
         return c is not None and c.state == OFF_S
+
+    def any_off(self) -> bool:
+        return self._n_off > 0
 
     def off_nodes(self) -> list[str]:
         return [n for n, c in self.nodes.items() if c.state == OFF_S]
@@ -192,7 +197,12 @@ class BusErrors:
         self._state(node, ACTIVE_S, t_ns)
 
     def error_bit(self, can_id: int, queue_ns: int, key: tuple, nbits: int) -> int | None:
-        return first_error_bit(self.ber, self.seed, can_id, queue_ns, self.attempts.get(key, 0), nbits)
+        """The errored bit of ``key``'s next attempt (None: it crosses); the model asks twice
+        (``next_end_ns``, then ``pop``): the last answer is kept."""
+        memo = (key, self.attempts.get(key, 0))
+        if self._memo[0] != memo:
+            self._memo = (memo, first_error_bit(self.ber, self.seed, can_id, queue_ns, memo[1], nbits))
+        return self._memo[1]
 
     def on_error(self, key: tuple, can_id: int, t_ns: int) -> None:
         """An attempt destroyed, its error frame ending at ``t_ns``."""
@@ -248,6 +258,7 @@ class BusErrors:
 
     def _state(self, node: str, state: str, t_ns: int) -> None:
         c = self.nodes[node]
+        self._n_off += (state == OFF_S) - (c.state == OFF_S)
         c.state = state
         if len(self.changes) < MAX_CHANGES:
             self.changes.append(

@@ -220,14 +220,16 @@ class BusModel:
             if forced is not None and forced <= min(start, known_ns):
                 err.apply_forced(self.free_ns)
                 continue
-            if self._recover_idle(start if nxt is not None else None, known_ns):
+            off = err.any_off()
+            if off and self._recover_idle(start if nxt is not None else None, known_ns):
                 continue
             if nxt is None or start > known_ns:
                 return None
-            self._discard_off(start)
-            nxt = self.peek()
-            if nxt is None:
-                continue
+            if off:
+                self._discard_off(start)
+                nxt = self.peek()
+                if nxt is None:
+                    continue
             start, end, e = nxt
             if self._overwritten(e, start):
                 continue
@@ -235,7 +237,8 @@ class BusModel:
             can_id = e[0][0]
             if end > until_ns:
                 return None
-            err.count_run(self.free_ns - RECESSIVE_RUN_BITS * bit, start, bit)
+            if off:
+                err.count_run(self.free_ns - RECESSIVE_RUN_BITS * bit, start, bit)
             if k is None:
                 err.on_success(e[0], can_id, end)
                 return self._cross(e, start, end)
@@ -246,9 +249,9 @@ class BusModel:
     def _peek_alive(self) -> tuple[int, int, tuple] | None:
         """``peek`` among the frames of nodes not bus-off (theirs will be discarded)."""
         err = self.errors
-        off = err.off_nodes()
-        if not off:
+        if not err.any_off():
             return self.peek()
+        off = err.off_nodes()
         live = [e for e in self.pending if err.transmitter(e[0][0]) not in off]
         saved, self.pending = self.pending, live
         try:

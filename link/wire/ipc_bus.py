@@ -94,6 +94,24 @@ TAP_WAIT_S = 0.25  # require_tap: how long opening waits for the taps to connect
 TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
 ERRORS_FILE = "bus-errors"  # in the channel's directory: link.wire.bus_errors.BusErrors.parse's text
+FD_FILE = "bus-fd"  # in the channel's directory: CAN FD, its data phase's bitrate (bit/s)
+
+
+def channel_fd(directory: Path) -> float | None:
+    """CAN FD's data bitrate from the channel's ``bus-fd`` file (None: classic CAN)."""
+    try:
+        text = (directory / FD_FILE).read_text().strip()
+    except FileNotFoundError:
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = -1.0
+    if not 1e4 <= rate <= 1e7:
+        raise can.CanInitializationError(
+            f"hmw_ipc: {directory / FD_FILE}: expected 1e4-1e7 bit/s, got {text!r}"
+        )
+    return rate
 
 
 def bus_model(directory: Path, bitrate, data_bitrate=None, errors: str | None = None) -> BusModel | None:
@@ -101,6 +119,7 @@ def bus_model(directory: Path, bitrate, data_bitrate=None, errors: str | None = 
     (``errors``, else the directory's ``bus-errors`` file) when there are any."""
     if not bitrate:
         return None
+    data_bitrate = channel_fd(directory) or data_bitrate
     if errors is None:
         try:
             errors = (directory / ERRORS_FILE).read_text().strip()
@@ -231,6 +250,7 @@ class IpcBus(can.BusABC):
         self._model = bus_model(self.directory, bitrate, data_bitrate, bus_errors)
         self._errors = self._model.errors if self._model is not None else None
         self._node: str | None = None  # errors: our node, the DBC's transmitter of our frames
+        self._fd = bool(self._model is not None and channel_fd(self.directory))  # every frame FD + BRS
         self._sim = bus_clock == "sim"
         self.time_ns = 0  # the simulated clock (bus_clock "sim"), set by the node
         self.promised_ns = NEVER  # sim: how far we promised
@@ -383,12 +403,14 @@ class IpcBus(can.BusABC):
         n = len(data)
         if n > MAX_DATA:
             raise can.CanOperationError(f"hmw_ipc: {n} data bytes, at most {MAX_DATA}")
+        fd = msg.is_fd or self._fd
+        brs = msg.bitrate_switch or self._fd
         flags = (
             F_EXTENDED * msg.is_extended_id
             | F_REMOTE * msg.is_remote_frame
             | F_ERROR * msg.is_error_frame
-            | F_FD * msg.is_fd
-            | F_BRS * msg.bitrate_switch
+            | F_FD * fd
+            | F_BRS * brs
             | F_ESI * msg.error_state_indicator
         )
         mono = time.monotonic_ns()
@@ -410,8 +432,8 @@ class IpcBus(can.BusABC):
                 self._id,
                 self._seq,
                 own,
-                msg.is_fd,
-                msg.bitrate_switch,
+                fd,
+                brs,
                 msg.is_extended_id,
                 msg.is_error_frame,
             )

@@ -70,6 +70,7 @@ class FlightSpec(FlightCase):
     plant: dict = field(default_factory=dict)  # PlantSettings fields
     inject: list[str] = field(default_factory=list)  # link.runtime.faults specs, to both nodes
     bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
+    fd_data_bitrate: float = 0.0  # CAN FD's data phase, bit/s (0: classic CAN; with bitrate only)
 
     @classmethod
     def of(cls, case: FlightCase, **process) -> FlightSpec:
@@ -161,6 +162,8 @@ class Flight:
             n: node_settings(n, spec) for n in ("plant", "fsw")
         }  # checked before anything starts
         self.bus_errors = bus_errors_text(spec)  # likewise (HmwError)
+        if spec.fd_data_bitrate and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
+            raise HmwError("--fd: CAN FD needs CAN's timing on the bus (--bitrate, hmw_ipc)")
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -294,6 +297,7 @@ class Flight:
                 if s.bitrate:
                     hub_args += ["--bitrate", repr(s.bitrate)]
             write_bus_errors(self.bus_errors, self.out / "hmw")
+            write_bus_fd(self.spec.fd_data_bitrate, self.out / "hmw")
             if s.mode == "lockstep":
                 hub_args += ["--sim-rate", repr(s.rate_hz)]
             elif s.rt:
@@ -686,6 +690,19 @@ def write_bus_errors(text: str, channel: Path) -> None:
     path.write_text(text + "\n")
 
 
+def write_bus_fd(data_bitrate: float, channel: Path) -> None:
+    """The channel's ``bus-fd`` file (CAN FD: its data phase's bitrate), which every member
+    reads (link.wire.ipc_bus.channel_fd); classic CAN: no file."""
+    from link.wire.ipc_bus import FD_FILE
+
+    path = channel / FD_FILE
+    if not data_bitrate:
+        path.unlink(missing_ok=True)
+        return
+    channel.mkdir(parents=True, exist_ok=True, mode=0o700)
+    path.write_text(f"{data_bitrate!r}\n")
+
+
 def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict) -> dict | None:
     """summary.json bus_timing (with --bitrate): the bus model's schedule as the log tap
     computed it (per frame: latency from queued to its last bit, us), beside each frame's
@@ -696,11 +713,21 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
         return None
     from link.wire.can_db import database, schedule
 
-    sch = schedule(spec.bitrate, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz)
+    fd = spec.fd_data_bitrate
+    sch = schedule(
+        spec.bitrate, bool(fd), fd or 5e6, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz
+    )
     dlc = {m.name: m.length for m in database().messages}
+
+    def best_s(n: int) -> float:  # its bits with no dynamic stuff bit, alone on the bus
+        if not fd:
+            return (47 + 8 * n) / spec.bitrate
+        crc = 17 if n <= 16 else 21
+        return (17 + 13) / spec.bitrate + (5 + 8 * n + 4 + crc + 1 + (4 + crc) // 4) / fd
+
     bounds = {
         r["name"]: {
-            "best_us": round((47 + 8 * dlc[r["name"]]) / spec.bitrate * 1e6, 3),
+            "best_us": round(best_s(dlc[r["name"]]) * 1e6, 3),
             "worst_us": round(r["response_s"] * 1e6, 3) if math.isfinite(r["response_s"]) else None,
             "deadline_us": round(r["deadline_s"] * 1e6, 3),
         }
@@ -724,6 +751,7 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
         }
     return {
         "bitrate": spec.bitrate,
+        "fd_data_bitrate": fd or None,
         "utilisation": model.get("utilisation"),
         "analysis_utilisation": round(sch["utilisation"], 4),
         "analysis_missing": sch["missing"],
