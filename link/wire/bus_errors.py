@@ -60,22 +60,33 @@ def _mix(x: int) -> int:
 
 
 def uniform(seed: int, can_id: int, queue_ns: int, attempt: int) -> float:
-    """A number in (0, 1], the same for the same key on every member and in every rerun."""
-    x = _mix(seed & _MASK)
-    for part in (can_id, queue_ns & _MASK, attempt):
-        x = _mix(x ^ part)
+    """A number in (0, 1], the same for the same key on every member and in every rerun (a
+    tuple of ints hashes the same in every process of one Python: no hash randomisation for
+    ints; then splitmix64's finaliser)."""
+    x = _mix(hash((seed, can_id, queue_ns, attempt)) & _MASK)
     return ((x >> 11) + 1) / float(1 << 53)
+
+
+_CROSS: dict[tuple[float, int], float] = {}  # (ber, nbits) -> (1 - ber)^nbits: P(no bit in error)
 
 
 def first_error_bit(
     ber: float, seed: int, can_id: int, queue_ns: int, attempt: int, nbits: int
 ) -> int | None:
-    """The index of the first errored bit of an attempt of ``nbits`` bits, or None."""
+    """The index of the first errored bit of an attempt of ``nbits`` bits, or None. (The
+    attempt crosses, k >= nbits, exactly when u <= (1 - ber)^nbits: the logarithm only for
+    the attempts destroyed.)"""
     if ber <= 0.0:
         return None
     if ber >= 1.0:
         return 0
-    k = math.floor(math.log(uniform(seed, can_id, queue_ns, attempt)) / math.log1p(-ber))
+    u = uniform(seed, can_id, queue_ns, attempt)
+    p_cross = _CROSS.get((ber, nbits))
+    if p_cross is None:
+        p_cross = _CROSS[(ber, nbits)] = (1.0 - ber) ** nbits if len(_CROSS) < 4096 else -1.0
+    if u < p_cross:
+        return None
+    k = math.floor(math.log(u) / math.log1p(-ber))
     return k if k < nbits else None
 
 
