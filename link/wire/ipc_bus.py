@@ -44,7 +44,13 @@ How it works:
   promise to queue nothing earlier), and a frame is handed over only once every other
   member has promised past its start, so the schedule is the same on every member and in
   every rerun (the conservative rule of parallel discrete-event simulation). The tap runs
-  the model too and stamps each frame with the instant its last bit left the bus.
+  the model too and stamps each frame with the instant its last bit left the bus;
+- errors as CAN has them (link.wire.bus_errors): the channel's ``bus-errors`` file (written
+  by `hmw run` from ``--inject bus:ber=...`` / ``bus.<node>:busoff=...``, or the
+  ``bus_errors`` argument) configures every member's model the same way, so every member
+  destroys the same attempts, retransmits them and takes the same nodes bus-off; a member
+  whose own node (the DBC's transmitter of the frames it sends) is bus-off receives
+  nothing, and the frames it queues then are discarded.
 
 Everything is local: Unix sockets only, nothing on any network address.
 """
@@ -65,6 +71,7 @@ from pathlib import Path
 
 import can
 
+from link.wire.bus_errors import BusErrors
 from link.wire.bus_model import BusModel, count_latency, latency_report
 
 NEVER = -(1 << 62)
@@ -86,6 +93,47 @@ TAP_SNDBUF = 1 << 20  # asked for a member's socket to the taps (the kernel caps
 TAP_WAIT_S = 0.25  # require_tap: how long opening waits for the taps to connect
 TAP_BLOCK_S = 5.0  # require_tap: how long a copy waits for room at a tap (lockstep's bus timeout)
 SUFFIX = ".member"
+ERRORS_FILE = "bus-errors"  # in the channel's directory: link.wire.bus_errors.BusErrors.parse's text
+FD_FILE = "bus-fd"  # in the channel's directory: CAN FD, its data phase's bitrate (bit/s)
+
+
+def channel_fd(directory: Path) -> float | None:
+    """CAN FD's data bitrate from the channel's ``bus-fd`` file (None: classic CAN)."""
+    try:
+        text = (directory / FD_FILE).read_text().strip()
+    except FileNotFoundError:
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = -1.0
+    if not 1e4 <= rate <= 1e7:
+        raise can.CanInitializationError(
+            f"hmw_ipc: {directory / FD_FILE}: expected 1e4-1e7 bit/s, got {text!r}"
+        )
+    return rate
+
+
+def bus_model(directory: Path, bitrate, data_bitrate=None, errors: str | None = None) -> BusModel | None:
+    """A member's copy of the bus (None without a bitrate), with the channel's errors
+    (``errors``, else the directory's ``bus-errors`` file) when there are any."""
+    if not bitrate:
+        return None
+    data_bitrate = channel_fd(directory) or data_bitrate
+    if errors is None:
+        try:
+            errors = (directory / ERRORS_FILE).read_text().strip()
+        except FileNotFoundError:
+            errors = ""
+    if not errors:
+        return BusModel(float(bitrate), data_bitrate)
+    from link.wire.can_db import frame_transmitters
+
+    try:
+        model_errors = BusErrors.parse(errors, frame_transmitters())
+    except ValueError as exc:
+        raise can.CanInitializationError(f"hmw_ipc: {directory / ERRORS_FILE}: {exc}") from None
+    return BusModel(float(bitrate), data_bitrate, model_errors)
 
 
 def channel_dir(channel: str | os.PathLike) -> Path:
@@ -160,6 +208,7 @@ class IpcBus(can.BusABC):
         bitrate: float | None = None,
         data_bitrate: float | None = None,
         bus_clock: str = "monotonic",
+        bus_errors: str | None = None,
         **kwargs,
     ):
         self.directory = channel_dir(channel)
@@ -198,7 +247,10 @@ class IpcBus(can.BusABC):
         self._require_tap = bool(require_tap)
         if bus_clock not in ("monotonic", "sim"):
             raise ValueError(f"hmw_ipc: bus_clock {bus_clock!r}: expected 'monotonic' or 'sim'")
-        self._model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self._model = bus_model(self.directory, bitrate, data_bitrate, bus_errors)
+        self._errors = self._model.errors if self._model is not None else None
+        self._node: str | None = None  # errors: our node, the DBC's transmitter of our frames
+        self._fd = bool(self._model is not None and channel_fd(self.directory))  # every frame FD + BRS
         self._sim = bus_clock == "sim"
         self.time_ns = 0  # the simulated clock (bus_clock "sim"), set by the node
         self.promised_ns = NEVER  # sim: how far we promised
@@ -351,18 +403,22 @@ class IpcBus(can.BusABC):
         n = len(data)
         if n > MAX_DATA:
             raise can.CanOperationError(f"hmw_ipc: {n} data bytes, at most {MAX_DATA}")
+        fd = msg.is_fd or self._fd
+        brs = msg.bitrate_switch or self._fd
         flags = (
             F_EXTENDED * msg.is_extended_id
             | F_REMOTE * msg.is_remote_frame
             | F_ERROR * msg.is_error_frame
-            | F_FD * msg.is_fd
-            | F_BRS * msg.bitrate_switch
+            | F_FD * fd
+            | F_BRS * brs
             | F_ESI * msg.error_state_indicator
         )
         mono = time.monotonic_ns()
         bus_ns = self.time_ns if self._sim else mono
         self._tx[HEADER.size : HEADER.size + n] = data
         dur = 0
+        if self._errors is not None and self._node is None:
+            self._node = self._errors.transmitter(msg.arbitration_id)
         if self._model is not None:  # our own frame occupies our copy of the bus too
             own = (
                 (_message(self._tx, flags, msg.dlc, n, msg.arbitration_id, time.time(), self._name), bus_ns)
@@ -376,8 +432,8 @@ class IpcBus(can.BusABC):
                 self._id,
                 self._seq,
                 own,
-                msg.is_fd,
-                msg.bitrate_switch,
+                fd,
+                brs,
                 msg.is_extended_id,
                 msg.is_error_frame,
             )
@@ -439,6 +495,11 @@ class IpcBus(can.BusABC):
     @property
     def timed(self) -> bool:
         return self._model is not None
+
+    @property
+    def bus_errors(self) -> BusErrors | None:
+        """The model's errors (link.wire.bus_errors; None: an error-free bus or no timing)."""
+        return self._errors
 
     def set_time_ns(self, t_ns: int) -> None:
         """The simulated clock: frames sent from now on are queued at ``t_ns``."""
@@ -535,7 +596,7 @@ class IpcBus(can.BusABC):
             got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
             while got is not None:
                 queued, end, arb, payload = got
-                if payload is not None:
+                if payload is not None and not (self._errors is not None and self._errors.is_off(self._node)):
                     msg, _ = payload
                     if self._filters is None or self._matches_filters(msg):
                         self._took(arb, queued, end)
@@ -677,7 +738,7 @@ class IpcTap:
         self._dir_mtime = -1
         self._buf = bytearray(HEADER.size + MAX_DATA + 1)
         self.frames = self.dropped = self.late = self.invalid = 0
-        self.model = BusModel(float(bitrate), data_bitrate) if bitrate else None
+        self.model = bus_model(self.directory, bitrate, data_bitrate)
         self._sim = bool(sim)
         self._sender_ns: dict[int, int] = {}  # each sender's latest queue instant
         (self.directory / (self._stem + SUFFIX)).touch()

@@ -69,6 +69,7 @@ class FlightSpec(FlightCase):
     plant: dict = field(default_factory=dict)  # PlantSettings fields
     inject: list[str] = field(default_factory=list)  # link.runtime.faults specs, to both nodes
     bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
+    fd_data_bitrate: float = 0.0  # CAN FD's data phase, bit/s (0: classic CAN; with bitrate only)
 
     def hub_settings(self, out: Path, interface: str, bus_log: str) -> HubSettings:
         """The hub of this flight: its CAN log and counts in ``out``; on hmw_ipc the log tap of
@@ -105,6 +106,9 @@ class Flight:
         self.settings = {
             n: spec.node_settings(n) for n in ("plant", "fsw")
         }  # checked before anything starts
+        self.bus_errors = bus_errors_text(spec)  # likewise (HmwError)
+        if spec.fd_data_bitrate and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
+            raise HmwError("--fd: CAN FD needs CAN's timing on the bus (--bitrate, hmw_ipc)")
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -225,6 +229,8 @@ class Flight:
         t0 = time.monotonic()
         self.stages = {"launch": process_start_monotonic(), "imports": t0}
         try:
+            write_bus_errors(self.bus_errors, self.out / "hmw")  # before the tap reads them
+            write_bus_fd(self.spec.fd_data_bitrate, self.out / "hmw")
             self._hub = s.hub_settings(self.out, TOPOLOGY.interface, TOPOLOGY.bus_log)
             self._spawn_hub(self._hub)
             self._wait_files(["hub"], HUB_READY_TIMEOUT_S)
@@ -580,6 +586,46 @@ def standalone_summary(node: str, settings, wall_s: float) -> dict:
     return Flight(spec).collect(wall_s, standalone=node)
 
 
+def bus_errors_text(spec: FlightSpec) -> str:
+    """The bus's share of --inject (bus:ber, bus.<node>:busoff) as link.wire.bus_errors
+    reads it ("" for none); HmwError when asked for without CAN's timing on hmw_ipc, or a
+    forced bus-off outside lockstep (its instant is the bus's simulated time)."""
+    from link.wire.bus_errors import spec_text
+
+    faults = for_node(spec.inject, "bus")
+    if faults and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
+        raise HmwError("--inject bus:ber / busoff: bus errors need CAN's timing (--bitrate, hmw_ipc)")
+    if any(f.kind == "busoff" for f in faults) and spec.mode != "lockstep":
+        raise HmwError("--inject bus.<node>:busoff: lockstep only (its instant is the bus's simulated time)")
+    return spec_text(faults, spec.seed)
+
+
+def write_bus_errors(text: str, channel: Path) -> None:
+    """The channel's ``bus-errors`` file, which every member's bus model reads
+    (link.wire.ipc_bus.bus_model); no errors: no file."""
+    from link.wire.ipc_bus import ERRORS_FILE
+
+    path = channel / ERRORS_FILE
+    if not text:
+        path.unlink(missing_ok=True)
+        return
+    channel.mkdir(parents=True, exist_ok=True, mode=0o700)
+    path.write_text(text + "\n")
+
+
+def write_bus_fd(data_bitrate: float, channel: Path) -> None:
+    """The channel's ``bus-fd`` file (CAN FD: its data phase's bitrate), which every member
+    reads (link.wire.ipc_bus.channel_fd); classic CAN: no file."""
+    from link.wire.ipc_bus import FD_FILE
+
+    path = channel / FD_FILE
+    if not data_bitrate:
+        path.unlink(missing_ok=True)
+        return
+    channel.mkdir(parents=True, exist_ok=True, mode=0o700)
+    path.write_text(f"{data_bitrate!r}\n")
+
+
 def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict) -> dict | None:
     """summary.json bus_timing (with --bitrate): the bus model's schedule as the log tap
     computed it (per frame: latency from queued to its last bit, us), beside each frame's
@@ -590,11 +636,21 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
         return None
     from link.wire.can_db import database, schedule
 
-    sch = schedule(spec.bitrate, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz)
+    fd = spec.fd_data_bitrate
+    sch = schedule(
+        spec.bitrate, bool(fd), fd or 5e6, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz
+    )
     dlc = {m.name: m.length for m in database().messages}
+
+    def best_s(n: int) -> float:  # its bits with no dynamic stuff bit, alone on the bus
+        if not fd:
+            return (47 + 8 * n) / spec.bitrate
+        crc = 17 if n <= 16 else 21
+        return (17 + 13) / spec.bitrate + (5 + 8 * n + 4 + crc + 1 + (4 + crc) // 4) / fd
+
     bounds = {
         r["name"]: {
-            "best_us": round((47 + 8 * dlc[r["name"]]) / spec.bitrate * 1e6, 3),
+            "best_us": round(best_s(dlc[r["name"]]) * 1e6, 3),
             "worst_us": round(r["response_s"] * 1e6, 3) if math.isfinite(r["response_s"]) else None,
             "deadline_us": round(r["deadline_s"] * 1e6, 3),
         }
@@ -618,6 +674,7 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
         }
     return {
         "bitrate": spec.bitrate,
+        "fd_data_bitrate": fd or None,
         "utilisation": model.get("utilisation"),
         "analysis_utilisation": round(sch["utilisation"], 4),
         "analysis_missing": sch["missing"],
@@ -626,6 +683,7 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
             "hub": model.get("late_knowledge"),
             **{n: t.get("late_knowledge") for n, t in took.items()},
         },
+        **({"errors": model["errors"]} if "errors" in model else {}),
     }
 
 
