@@ -56,6 +56,8 @@ class Monitor:
         self._model_last = math.nan  # the model's deflection at the last one, and its tick
         self._model_tick = 0
         self._act_over = 0  # in a row beyond the limit
+        self._act_armed_from = 0  # the tick from which residuals count (re-armed after a law reset)
+        self._rearm_ticks = round(s.actuator_rearm_s * s.rate_hz)
         self.elevator_failed = False  # latched for the flight
         self.residual_max_rad = 0.0  # the largest |measured - model| compared (fsw.json)
         self.residual_over = 0  # comparisons beyond the limit (fsw.json)
@@ -120,6 +122,9 @@ class Monitor:
             else 0.0
         )
         self._model_last, self._model_tick = delta_model_rad, k
+        if k < self._act_armed_from:  # the model restarted at rest, the servo still moving
+            self._act_over = 0
+            return delta_model_rad
         measured = act.values[ACT.delta] * RAD
         r = abs(measured - delta_model_rad)
         if abs(measured) >= s.actuator_stop_deg * RAD and measured * delta_model_rad > 0 and (
@@ -196,6 +201,7 @@ class Monitor:
                 node.event("recovered", "inputs fresh again before failsafe")
             elif node.mode == pr.NODE_FAILSAFE and self._fresh_ticks >= node.s.recover_ticks:
                 node.ctl.reset()
+                self._act_armed_from = k + self._rearm_ticks
                 node.mode = pr.NODE_RUN
                 node.event("recovered", f"inputs fresh for {self._fresh_ticks} ticks: law re-initialised")
         if node.mode != pr.NODE_FAILSAFE:

@@ -50,6 +50,10 @@ class FswSettings(NodeSettings):
     # deflection at or beyond it, short of the model on the model's side, is at its stop, not
     # jammed (the model saturates at the vehicle file's travel, which a vehicle may not reach).
     actuator_stop_deg: float = 15.0
+    # After the law is re-initialised (back to RUN from FAILSAFE) the servo is still on its way
+    # to the failsafe's trim while the model restarts at rest at the measured deflection: the
+    # monitor re-arms this long after (some 4 of the servo's time constants at 80 rad/s).
+    actuator_rearm_s: float = 0.1
 
     def check(self) -> "FswSettings":
         super().check()
@@ -80,6 +84,8 @@ class FswSettings(NodeSettings):
             )
         if not (0 < self.actuator_stop_deg <= 90):
             raise SettingsError(f"actuator_stop_deg: expected 0 to 90 deg, got {self.actuator_stop_deg!r}")
+        if not (0 <= self.actuator_rearm_s <= 10):
+            raise SettingsError(f"actuator_rearm_s: expected 0 to 10 s, got {self.actuator_rearm_s!r}")
         if not (0 <= self.actuator_lag_s <= 1):
             raise SettingsError(f"actuator_lag_s: expected 0 to 1 s, got {self.actuator_lag_s!r}")
         if not self.failsafe_s > 0:

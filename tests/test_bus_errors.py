@@ -234,6 +234,9 @@ def test_a_forced_bus_off_in_flight_degrades_the_fsw_recovers_and_loses_nothing_
     stale = [t for t, k in fsw if k == "stale-input"]
     assert stale and t_off < stale[0] < t_off + 0.005  # its watchdog: as for any outage
     assert any(k == "recovered" and t > t_on for t, k in fsw)
+    # and stays recovered: the actuator monitor re-arms after the law's reset (actuator_rearm_s),
+    # so the servo still on its way to the failsafe's trim is not taken for a jam
+    assert "actuator-mismatch" not in {k for _, k in fsw} and s["failsafe"]["recovered_t_s"] > t_on
     assert [k for t, k in fsw if k == "bus-state"] == ["bus-state", "bus-state"]
     log = list(can.LogReader(str(out / "can.log")))
     ids = {}

@@ -104,7 +104,7 @@ def test_plant_death_in_lockstep_is_seen_on_the_wall_clock(tmp_path, capsys):
         ("fsw", "plant-silent"),
         ("fsw", "failsafe"),
     ]   # then the launcher's
-    assert s["failsafe"] == {"t_s": 1.0, "text": "lockstep: plant-silent"}
+    assert s["failsafe"] == {"t_s": 1.0, "text": "lockstep: plant-silent", "recovered_t_s": None}
     from tools.system.flight import print_summary
     print_summary(s, tmp_path)
     rows = capsys.readouterr().out.splitlines()

@@ -794,15 +794,20 @@ def merge_events(by_node: dict[str, list[dict]]) -> list[dict]:
 
 
 def failsafe_of(events: list[dict]) -> dict | None:
-    """The first time the FSW entered FAILSAFE, and why; None if it never did."""
-    return next(
-        (
-            {"t_s": e["t_s"], "text": e["text"]}
-            for e in events
-            if e["node"] == "fsw" and e["kind"] == "failsafe"
-        ),
-        None,
-    )
+    """The first time the FSW entered FAILSAFE, why, and when it recovered from it (None: it
+    did not); None if it never entered it."""
+    fsw = [e for e in events if e["node"] == "fsw"]
+    i = next((i for i, e in enumerate(fsw) if e["kind"] == "failsafe"), None)
+    if i is None:
+        return None
+    back = next((e["t_s"] for e in fsw[i + 1:] if e["kind"] == "recovered"), None)
+    return {"t_s": fsw[i]["t_s"], "text": fsw[i]["text"], "recovered_t_s": back}
+
+
+def _failsafe_text(fs: dict) -> str:
+    back = fs.get("recovered_t_s")
+    span = f"{fs['t_s']:g}-{back:g} s (recovered)" if back is not None else f"from {fs['t_s']:g} s"
+    return f"; FAILSAFE {span}: {fs['text']}"
 
 
 def collapse_events(events: list[dict]) -> list[str]:
@@ -886,7 +891,7 @@ def _outcome_rows(summary: dict) -> list[tuple[str, str]]:
                 if summary["completed"]
                 else f"NOT COMPLETED: {summary.get('reason')}"
             )
-            + (f"; FAILSAFE from {fs['t_s']:g} s: {fs['text']}" if (fs := summary.get("failsafe")) else ""),
+            + (_failsafe_text(fs) if (fs := summary.get("failsafe")) else ""),
         ),
         *(
             [("went wrong", "; ".join(_problem(e) for e in problems[:SUMMARY_EVENTS]) + _more(len(problems)))]
