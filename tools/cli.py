@@ -702,6 +702,11 @@ def cmd_bound(args) -> int:
             progress=not args.quiet,
             time_limit_s=args.time_limit or TIME_LIMIT_S,
         )
+    if args.causal:  # beside the oracle's rows (solved now or reused), the causal bound of each run
+        from tools.analysis.causal_bound import causal_campaign
+
+        rows = causal_campaign(rows, args.seed, table, workers=args.workers, progress=not args.quiet,
+                               time_limit_s=args.time_limit or TIME_LIMIT_S, learn_s=args.learn_s)
     command = " ".join(["hmw bound", *sys.argv[2:]])
     s = write_report(rows, out, command, args.tolerance, args.campaign, seed=args.seed)
     p = s["percentiles_deg"]
@@ -722,6 +727,15 @@ def cmd_bound(args) -> int:
             "flown "
             f"below 0.75 deg; {len(g['runs_over_gap'])} runs with a gap over {g['gap_tolerance_deg']:g} deg "
             "(report.md)"
+        )
+    c = s["causal"]
+    if c:
+        print(
+            f"causal bound (sensor-limited, {len(c['unsolved_runs'])} unsolved): "
+            f"p95 {c['causal_p95_deg']:.3g} "
+            f"against the oracle's {c['oracle_p95_deg']:.3g} deg; regret p50 {c['regret_p50_deg']:.3g}, p95 "
+            f"{c['regret_p95_deg']:.3g} deg; out of reach for any causal law: "
+            + (", ".join(k for k, v in c["out_of_reach"].items() if v) or "none of the three targets")
         )
     print(f"-> {out}")
     return 0
@@ -1096,6 +1110,21 @@ def _parser_bound(sub) -> None:
         metavar="DIR",
         help="reuse the bounds of an earlier `hmw bound` of the same --runs and --seed (DIR/bound.json) "
         "instead of solving them again: a candidate law's campaign against them in seconds",
+    )
+    bd.add_argument(
+        "--causal",
+        action="store_true",
+        help="also the causal bound: the elevator held until the disturbance shows above the sensor noise "
+        "and shared with two twins of another pitching moment until the gyro tells them apart "
+        "(tools/analysis/causal_bound.py); with --bounds the oracle's rows are reused",
+    )
+    bd.add_argument(
+        "--learn-s",
+        type=_non_negative_float,
+        default=None,
+        metavar="S",
+        help="with --causal: the time to tell the twins apart after detection, fixed (default: derived "
+        "per run from the gyro's noise and the elevator's rate)",
     )
     bd.add_argument(
         "--out", metavar="DIR", default=None, help="output folder (default: runs/bound-<timestamp>/)"

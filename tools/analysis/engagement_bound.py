@@ -44,12 +44,13 @@ TIME_LIMIT_S = 60.0   # HiGHS' time limit per run: an LP not solved by then is r
 GAP_TOLERANCE_DEG = 0.3   # issue 22: flown - bound at most this in 95 % of the runs
 
 
-def _discrete_model(vehicle: VehicleData, spec, h: float):
+def _discrete_model(vehicle: VehicleData, spec, h: float, scales: tuple | None = None):
     """(Ad, Bd, x0, u0) of the linearised truth at trim (alpha 5 deg, chi 0); Bd's columns:
-    elevator command, d_alpha, d_omega, the constant drift f(x0, u0)."""
+    elevator command, d_alpha, d_omega, the constant drift f(x0, u0). ``scales`` (lift, drag,
+    moment) replaces the run's aerodynamic factors (the causal bound's twins)."""
     from scipy.linalg import expm
 
-    vt = vehicle_record(vehicle, aero_scale=spec.aero_scales or 1.0 + spec.uncertainty)
+    vt = vehicle_record(vehicle, aero_scale=scales or spec.aero_scales or 1.0 + spec.uncertainty)
     cfg = setup.plant_config(vehicle, realistic=True, disturbance=False, chi1=1.0,
                              servo_wn_rad_s=spec.servo_wn_rad_s, servo_rate_deg_s=spec.servo_rate_deg_s)
     a5 = math.radians(5.0)
@@ -132,6 +133,9 @@ def bound_of(spec, vehicle: VehicleData | None = None, h: float = STEP_S, horizo
             "solve_s": round(time.perf_counter() - t0, 3)}
 
 
+CAUSAL_KEYS = ("causal_deg", "regret_deg", "twin_oracles_deg", "t_detect_s", "t_share_s", "causal_status")
+
+
 def _bound_row(item) -> dict:
     i, spec, time_limit_s = item
     return {"run": i, **bound_of(spec, time_limit_s=time_limit_s)}
@@ -186,6 +190,41 @@ def gap_summary(rows: list[dict], flown: dict, easy_deg: float = 0.5, easy_flown
     }
 
 
+def causal_summary(rows: list[dict], flown: dict, easy_deg: float = 0.5, easy_flown_deg: float = 0.75,
+                   tolerance_deg: float = GAP_TOLERANCE_DEG) -> dict:
+    """The causal bound against the oracle's on the same runs (``tools.analysis.causal_bound``):
+    their p95, the regret's, and what follows for issue 22's three targets: whatever a causal
+    law flies, its gap p95 is at least the regret's p95 and its flown p95 at least the causal
+    bound's; a run the oracle allows below easy_deg whose causal bound is above easy_flown_deg
+    is one no causal law flies below it. With a campaign's flown errors, the gap to each."""
+    both = [r for r in rows if r.get("causal_deg") is not None and r["bound_deg"] is not None]
+    if not both:
+        return {}
+    oracle = np.array([r["bound_deg"] for r in both])
+    causal = np.array([r["causal_deg"] for r in both])
+    regret = np.array([r["regret_deg"] for r in both])
+    easy = [r for r in both if r["bound_deg"] < easy_deg]
+    stuck = [r["run"] for r in easy if r["causal_deg"] >= easy_flown_deg]
+    p95 = lambda a: float(np.percentile(a, 95))  # noqa: E731
+    out = {
+        "runs": len(both),
+        "unsolved_runs": [r["run"] for r in rows if r.get("causal_status", 0) != 0],
+        "oracle_p95_deg": p95(oracle), "causal_p95_deg": p95(causal),
+        "causal_minus_oracle_p95_deg": p95(causal) - p95(oracle),
+        "regret_p50_deg": float(np.percentile(regret, 50)), "regret_p95_deg": p95(regret),
+        "easy_runs": len(easy), "easy_runs_causal_above": stuck,
+        "easy_share_ceiling": (1.0 - len(stuck) / len(easy)) if easy else None,
+        "out_of_reach": {"gap_p95": p95(regret) > tolerance_deg,
+                         "flown_p95": p95(causal) - p95(oracle) > tolerance_deg,
+                         "easy_share": bool(easy) and 1.0 - len(stuck) / len(easy) < 0.95},
+    }
+    pairs = [(flown[r["run"]], r["causal_deg"]) for r in both if flown.get(r["run"]) is not None]
+    if pairs:
+        g = np.array([f - c for f, c in pairs])
+        out.update(gap_to_causal_p50_deg=float(np.percentile(g, 50)), gap_to_causal_p95_deg=p95(g))
+    return out
+
+
 def _why(run: dict) -> str:
     """What a campaign run meets at engagement: the drivers of the tail (docs/results.md)."""
     from tools.analysis.campaign import d_alpha_at_start
@@ -201,6 +240,8 @@ def reused_bounds(bound_dir: Path, n_runs: int, seed: int) -> list[dict]:
     try:
         d = json.loads(f.read_text())
         rows = [{k: r[k] for k in ("run", "bound_deg", "status", "solve_s")} for r in d["rows"]]
+        for r, theirs_row in zip(rows, d["rows"]):    # an earlier --causal's columns, when it had them
+            r.update({k: theirs_row[k] for k in CAUSAL_KEYS if k in theirs_row})
         m = re.search(r"--seed[ =](-?\d+)", d.get("command", ""))
         theirs = d.get("seed")
         if theirs is None:
@@ -247,6 +288,7 @@ def write_report(rows: list[dict], out: Path, command: str, tolerance_deg: float
         if solved.size
         else {},
         "gap": gaps,
+        "causal": causal_summary(rows, flown),
         "rows": [{**r, "flown_max_abs_err_deg": flown.get(r["run"]), "gap_deg": gap_of(r)} for r in rows],
     }
     (out / "bound.json").write_text(json.dumps(summary, indent=1))
@@ -300,6 +342,7 @@ def _report_lines(rows, summary, command, tolerance_deg, above, gaps, flown, run
         lines += [f"| {i} | {fmt(by_run[i]['bound_deg'])} | {fmt(flown[i])} | {fmt(gap_of(by_run[i]))} | "
                   f"{_why(runs[i])} |" for i in gaps["runs_over_gap"]]
         lines += [""]
+    lines += _causal_lines(rows, summary["causal"], flown)
     lines += ["Runs above the tolerance (and what the flight law flew, if a campaign was given):", "",
               "| run | bound (deg) | flown (deg) |", "|---|---|---|"]
     lines += [f"| {r['run']} | {fmt(r['bound_deg'])} | {fmt(flown.get(r['run']))} |"
@@ -312,3 +355,42 @@ def _report_lines(rows, summary, command, tolerance_deg, above, gaps, flown, run
             f"- run {r['run']}: bound {fmt(r['bound_deg'])}, flown {fmt(flown[r['run']])} deg" for r in below
         ]
     return lines
+
+
+def _causal_lines(rows, c: dict, flown: dict) -> list[str]:
+    """report.md's causal section: the figures against the oracle's, then every run."""
+    if not c:
+        return []
+    fmt = lambda v: "-" if v is None else f"{v:.3g}"  # noqa: E731
+    reach = lambda k: "**out of reach for any causal law**" if c["out_of_reach"][k] else "not excluded"  # noqa: E731
+    share = c["easy_share_ceiling"]
+    lines = [
+        "## Causal bound (what the sensors allow; tools/analysis/causal_bound.py)",
+        "",
+        "| figure | oracle | causal | issue 22's target |",
+        "|---|---|---|---|",
+        f"| p95 of the bound (deg) | {c['oracle_p95_deg']:.3g} | {c['causal_p95_deg']:.3g} | "
+        f"flown p95 <= oracle p95 + {GAP_TOLERANCE_DEG:g}: {reach('flown_p95')} |",
+        f"| regret = causal - oracle, p50 / p95 (deg) | | {c['regret_p50_deg']:.3g} / "
+        f"{c['regret_p95_deg']:.3g} | "
+        f"gap p95 <= {GAP_TOLERANCE_DEG:g}: {reach('gap_p95')} |",
+        f"| runs the oracle allows below 0.5 deg whose causal bound is >= 0.75 deg | | "
+        f"{len(c['easy_runs_causal_above'])} of {c['easy_runs']} (share ceiling "
+        f"{fmt(None if share is None else 100 * share)} %) | >= 95 %: {reach('easy_share')} |",
+    ]
+    if "gap_to_causal_p95_deg" in c:
+        lines.append(f"| flown - causal, p50 / p95 (deg) | | {c['gap_to_causal_p50_deg']:.3g} / "
+                     f"{c['gap_to_causal_p95_deg']:.3g} | |")
+    lines += ["", f"Causal LPs not solved: {len(c['unsolved_runs'])}"
+              + (f" (runs {', '.join(map(str, c['unsolved_runs']))})" if c["unsolved_runs"] else ""), "",
+              "| run | oracle (deg) | causal (deg) | held / shared to (s) | flown (deg) | gap to oracle "
+              "| gap to causal |",
+              "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        f = flown.get(r["run"])
+        go = None if f is None or r["bound_deg"] is None else f - r["bound_deg"]
+        gc = None if f is None or r.get("causal_deg") is None else f - r["causal_deg"]
+        share_s = "/".join(f"{x:g}" for x in r.get("t_share_s") or [])
+        lines.append(f"| {r['run']} | {fmt(r['bound_deg'])} | {fmt(r.get('causal_deg'))} | "
+                     f"{fmt(r.get('t_detect_s'))} / {share_s} | {fmt(f)} | {fmt(go)} | {fmt(gc)} |")
+    return lines + [""]
