@@ -68,3 +68,16 @@ def test_the_causal_summary_says_which_targets_no_causal_law_reaches(tmp_path):
     again = reused_bounds(tmp_path / "b", 24, 7)
     assert again[1]["causal_deg"] == 0.8 and again[1]["t_share_s"] == [0.04, 0.05]
     assert json.loads((tmp_path / "b" / "bound.json").read_text())["causal"]["easy_runs_causal_above"] == [1]
+
+
+def test_a_causal_campaign_solves_its_own_oracle_or_keeps_the_one_it_is_given():
+    """causal_campaign: without an earlier bound.json the sparse LP's oracle is the row's
+    bound; with one, that bound is kept and the causal columns join it."""
+    from tools.analysis.causal_bound import causal_campaign
+
+    table = {k: dict(v) for k, v in DISPERSIONS.items()}
+    (own,) = causal_campaign(None, 1, 7, table, workers=1, progress=False)
+    assert own["run"] == 0 and own["status"] == 0 and own["bound_deg"] == own["causal_deg"] == 0.0
+    given = {"run": 0, "bound_deg": 0.5, "status": 0, "solve_s": 1.0}
+    (kept,) = causal_campaign([given], 1, 7, table, workers=1, progress=False)
+    assert kept["bound_deg"] == 0.5 and kept["causal_status"] == 0 and kept["regret_deg"] == 0.0

@@ -693,7 +693,7 @@ def cmd_bound(args) -> int:
     if args.bounds is not None:  # a bound solved before for the same draws, beside another campaign
         rows = reused_bounds(args.bounds, args.runs, args.seed)
     out = out_dir(args.out if args.out else _timestamp_dir("bound-"))
-    if args.bounds is None:
+    if args.bounds is None and not args.causal:
         rows = bound_campaign(
             args.runs,
             args.seed,
@@ -705,7 +705,8 @@ def cmd_bound(args) -> int:
     if args.causal:  # beside the oracle's rows (solved now or reused), the causal bound of each run
         from tools.analysis.causal_bound import causal_campaign
 
-        rows = causal_campaign(rows, args.seed, table, workers=args.workers, progress=not args.quiet,
+        rows = causal_campaign(rows if args.bounds is not None else None, args.runs, args.seed, table,
+                               workers=args.workers, progress=not args.quiet,
                                time_limit_s=args.time_limit or TIME_LIMIT_S, learn_s=args.learn_s)
     command = " ".join(["hmw bound", *sys.argv[2:]])
     s = write_report(rows, out, command, args.tolerance, args.campaign, seed=args.seed)

@@ -321,22 +321,42 @@ def causal_bound_of(
 
 
 def _causal_row(item) -> dict:
-    oracle_row, spec, time_limit_s, learn_s = item
+    i, oracle_row, spec, time_limit_s, learn_s = item
     c = causal_bound_of(spec, time_limit_s=time_limit_s, learn_s=learn_s)
+    if oracle_row is None:  # the sparse LP's oracle (the dense one's to 1e-5 deg, tests)
+        oracle_row = {"run": i, "bound_deg": c["oracle_deg"], "status": c["status"], "solve_s": c["solve_s"]}
     return {**oracle_row, **{k: c[k] for k in CAUSAL_KEYS[:-1]}, "causal_status": c["status"]}
 
 
-def causal_campaign(oracle_rows: list[dict], seed: int, table: dict, workers: int = 2, progress: bool = True,
-                    time_limit_s: float | None = None, learn_s: float | None = None) -> list[dict]:
-    """The oracle's rows of `hmw bound` (``engagement_bound.bound_campaign`` or a reused
-    bound.json) with each run's causal bound beside its oracle, in run order; each LP has
-    HiGHS' time limit and results are taken as they finish (a slow run holds up no other)."""
+def causal_campaign(
+    oracle_rows: list[dict] | None,
+    n_runs: int,
+    seed: int,
+    table: dict,
+    workers: int = 2,
+    progress: bool = True,
+    time_limit_s: float | None = None,
+    learn_s: float | None = None,
+) -> list[dict]:
+    """Each run's causal bound beside its oracle, in run order: the oracle's rows of an
+    earlier `hmw bound` (a reused bound.json) or, without them, the sparse LP's own oracle
+    (one LP fewer per run than ``engagement_bound.bound_campaign``). Each LP has HiGHS' time
+    limit and results are taken as they finish (a slow run holds up no other)."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tools.analysis.campaign import draw
     from tools.progress import progress_bar
 
-    items = [(r, draw(table, seed, r["run"], "fixed-time", 10.0), time_limit_s, learn_s) for r in oracle_rows]
+    items = [
+        (
+            i,
+            oracle_rows[i] if oracle_rows else None,
+            draw(table, seed, i, "fixed-time", 10.0),
+            time_limit_s,
+            learn_s,
+        )
+        for i in range(n_runs)
+    ]
     rows = []
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = [pool.submit(_causal_row, it) for it in items]
