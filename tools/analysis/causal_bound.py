@@ -15,14 +15,15 @@ This module solves, per run, an information-constrained LP beside the oracle's:
   of noise sigma has standard deviation sigma sqrt(12 / (f T^3)); detection at ``D_PRIME``
   standard deviations gives T = (d' sigma sqrt(12 / f) / |D|)^(2/3) (alpha and gyro
   channels, the earlier of the two; sigma the run's noise with the CAN quantisation,
-  sqrt(noise^2 + lsb^2 / 12); f the channel's sample rate, min(control rate, 1 kHz)).
+  sqrt(noise^2 + lsb^2 / 12); f the channel's sample rate, min(control rate, 1 kHz)). A t_d
+  inside a sample of h is split exactly: its held part a known input, B(h) - B(h - tau).
 - **Shared until identification** (t_d <= t < t_d + lag + t_id,j): the three commands
   are one. Twin j's pitch acceleration differs from run i's by dg1 (delta - delta0) once
   the elevator moves (dg1 = the difference of d omega'/d delta); with the elevator
   ramping at its rate limit r after the servo's lag 2 zeta / wn (the fastest any law can
   make the difference grow), the pitch-rate difference is dg1 r t^2 / 2 and the two
   hypotheses separate (a likelihood ratio of d'^2 over the gyro's white noise) at
-  t_id = (20 d'^2 sigma_w^2 / (f dg1^2 r^2))^(1/5).
+  t_id = (20 d'^2 sigma_w^2 / (f dg1^2 r^2))^(1/5). A partly shared sample is left free.
   ``--learn-s S`` replaces lag + t_id by a fixed S for every twin (a sensitivity study:
   how long may identification take before the target is out of reach).
 - **Free after it**, each its own command (the oracle from there on).
