@@ -27,6 +27,7 @@ class CommandGate:
         "max_age_ns",
         "epoch_ns",
         "s2a_ns",
+        "max_s2a_ns",
         "n",
         "stale",
         "late",
@@ -39,6 +40,7 @@ class CommandGate:
         self.max_age_ns = round(max_age_periods * self.period_ns)
         self.epoch_ns = 0  # tick 0's sample instant, set when the flight starts
         self.s2a_ns = np.zeros(window, dtype=np.int64)
+        self.max_s2a_ns = 0  # over the whole flight (s2a_ns: the last `window` commands)
         self.n = 0
         self.stale = 0  # commands refused: older than max_age
         self.late = 0  # ticks that did not start with the previous tick's command
@@ -55,6 +57,8 @@ class CommandGate:
             self.stale += 1
             return False
         self.s2a_ns[self.n % self.s2a_ns.size] = s2a
+        if s2a > self.max_s2a_ns:
+            self.max_s2a_ns = s2a
         self.n += 1
         self.last_s2a_us, self.last_age = s2a * 1e-3, float(age)
         return True
@@ -76,4 +80,5 @@ class CommandGate:
             "commands_stale": self.stale,
             "command_max_age_us": self.max_age_ns * 1e-3,
             "sensor_to_actuator_us": percentiles_us(self.s2a_ns[: min(self.n, self.s2a_ns.size)]),
+            "sensor_to_actuator_max_us": self.max_s2a_ns * 1e-3 if self.n else None,   # whole flight
         }

@@ -38,6 +38,40 @@ def test_soak_growth_is_the_slope_after_the_first_minute():
     assert growth_per_hour(t[:10], mb[:10]) is None                      # nothing after the first minute
 
 
+def test_realtime_soak_reports_each_nodes_lateness_over_the_whole_flight(tmp_path):
+    """A realtime soak's soak.json ``realtime``: per node its misses and lateness (the
+    window's percentiles, the whole flight's from the histogram as the upper edge of the
+    percentile's bin), the sensor-to-actuator max over the flight and the frames lost."""
+    import json
+
+    from link.runtime.executive import HIST_EDGES_US
+    from tools.studies.soak import hist_percentile, report
+
+    edges = [float(e) for e in HIST_EDGES_US[:-1]]        # 1 us bins to 100 us, then 100 us
+    counts = [0] * len(edges)
+    counts[3], counts[150], counts[-1] = 998, 1, 1          # 998 ticks 3-4 us late, one 5 ms, one > 9.9 ms
+    assert hist_percentile(edges, counts, 50) == 4.0
+    assert hist_percentile(edges, counts, 99.9) == edges[151]
+    assert hist_percentile(edges, counts, 100) == edges[-1]  # the open bin: its lower edge
+    assert hist_percentile(edges, [0] * len(edges), 50) is None
+
+    lat = {"p50": 3.2, "p99": 3.9, "p999": 5000.0, "max": 12000.0}
+    rec = {"ticks": 1000, "deadline_misses": 2, "overruns": 1, "wake_lateness_us": lat,
+           "percentile_window_ticks": 1000, "wake_lateness_hist": {"edges_us": edges, "counts": counts}}
+    (tmp_path / "fsw.json").write_text(json.dumps(rec))
+    (tmp_path / "plant.json").write_text(json.dumps({**rec, "sensor_to_actuator_max_us": 1500.0}))
+    summary = {"frames": {"dropped": 0, "invalid": 1, "reasons": {"fsw": {"lost": 2}, "plant": {"lost": 0}}},
+               "commands_stale": 0, "commands_late": 4}
+    r = report([], summary, tmp_path, 1.5, 0, "realtime")
+    assert r["command"] == "hmw bench --soak 1.5 --soak-mode realtime" and r["mode"] == "realtime"
+    fsw = r["realtime"]["fsw"]
+    assert fsw["deadline_misses"] == 2 and fsw["lateness_us"] == lat
+    assert fsw["flight_lateness_us"] == {"p50_at_most": 4.0, "p99_at_most": 4.0, "p999_at_most": edges[151]}
+    assert r["realtime"]["sensor_to_actuator_max_us"] == 1500.0
+    assert r["realtime"]["frames_lost"] == {"dropped": 0, "invalid": 1, "sequence_gaps": 2}
+    assert "realtime" not in report([], summary, tmp_path, 1.5, 0)   # lockstep: no such part
+
+
 def test_lockstep_rtf_is_put_against_the_limit_its_parts_imply():
     """lockstep_rtf_vs_limit: the flight's RTF over period / (raw Unix-socket round trip on
     lockstep's CPU + the offline loop's compute per tick), both measured in the call."""

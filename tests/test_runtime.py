@@ -134,6 +134,14 @@ def test_the_command_gate_refuses_a_late_command_and_counts_it():
     r = gate.report()
     assert r["commands_stale"] == 1 and r["command_max_age_us"] == 3000.0
     assert r["sensor_to_actuator_us"]["max"] <= 3000.0
+    # the window keeps the last commands; the max is the whole flight's (bounds loose: a busy machine)
+    gate = CommandGate(1000.0, 100.0, window=2)
+    gate.epoch_ns = time.monotonic_ns() - 59_000_000         # tick 9's sample 50 ms ago
+    assert gate.take(10, 9) and gate.last_s2a_us >= 50e3
+    gate.epoch_ns = time.monotonic_ns() - 9_100_000          # then two 0.1 ms after it: the window's
+    assert gate.take(10, 9) and gate.take(10, 9)
+    r = gate.report()
+    assert r["sensor_to_actuator_us"]["max"] < 50e3 <= r["sensor_to_actuator_max_us"] < 100e3
 
 
 def test_a_realtime_flight_reports_the_plants_loop_like_the_fsws(tmp_path):

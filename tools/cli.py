@@ -618,7 +618,10 @@ def cmd_bench(args) -> int:
     if args.soak is not None:
         from tools.studies.soak import main as soak_main
 
-        return soak_main(args.soak, Path(args.json).parent if args.json else _timestamp_dir("soak-"))
+        out = Path(args.json).parent if args.json else _timestamp_dir("soak-")
+        return soak_main(args.soak, out, args.soak_mode or "lockstep")
+    if args.soak_mode is not None:
+        raise HmwError("--soak-mode: only with --soak MINUTES")
     try:
         import control  # noqa: F401
         import scipy  # noqa: F401
@@ -1210,6 +1213,13 @@ def _parser_bench(sub) -> None:
         metavar="MINUTES",
         help="instead: a lockstep flight of MINUTES wall minutes, every process's memory sampled "
         "every 5 s; writes soak.csv, soak.png, soak.json (growth per hour per process)",
+    )
+    b.add_argument(
+        "--soak-mode",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="with --soak: the flight's mode (default lockstep); realtime adds each node's misses "
+        "and lateness, sensor-to-actuator max and frames lost to soak.json",
     )
     b.set_defaults(func=cmd_bench)
 

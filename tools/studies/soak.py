@@ -1,8 +1,9 @@
-"""`hmw bench --soak MINUTES`: a long lockstep flight with every process's memory sampled.
+"""`hmw bench --soak MINUTES [--soak-mode lockstep|realtime]`: a long flight with every
+process's memory sampled.
 
-Flies `hmw run --duration 0` (until stopped) for MINUTES of wall time, samples the
-resident memory of every process of the flight (launcher, hub, plant, FSW, telemetry,
-recorder, both log writers, the resource trackers) every SAMPLE_S seconds from
+Flies `hmw run --duration 0 --mode MODE` (until stopped; lockstep unless told) for MINUTES
+of wall time, samples the resident memory of every process of the flight (launcher, hub,
+plant, FSW, telemetry, recorder, both log writers, the resource trackers) every SAMPLE_S seconds from
 /proc/PID/status (VmRSS, and its anonymous / shared-memory / file parts), then stops the
 flight with SIGTERM as a user would. Writes, in DIR (default runs/soak-<timestamp>/):
 ``soak.csv`` (one row per sample and process), ``soak.png`` (resident memory against wall
@@ -10,12 +11,21 @@ time), ``soak.json`` (per process: memory at 1 min and at the end, growth per ho
 least-squares line through the samples after the first minute; the flight's deadline
 misses, dropped frames, log rows lost, recording and log sizes per simulated minute) and
 ``flight/`` (the flight itself). Prints the table.
+
+A realtime soak's soak.json also has ``realtime``: per node (fsw, plant) its ticks, deadline
+misses, overruns and wake-up lateness p50/p99/p99.9/max, both over the percentile window
+the node keeps (the flight's last link.runtime.node.STATS_WINDOW_S; the max over the whole
+flight) and over the whole flight from the node's lateness histogram (``flight_*``: the
+upper edge of the bin the percentile falls in, 1 us bins below 100 us, 100 us bins above,
+so a bound within one bin); the sensor-to-actuator max over the whole flight, commands
+refused as stale and late, and frames lost (dropped, invalid, sequence gaps).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -94,12 +104,13 @@ def growth_per_hour(t_s: np.ndarray, mb: np.ndarray) -> float | None:
     return float(np.polyfit(t_s[late] / 3600.0, mb[late], 1)[0])
 
 
-def soak(minutes: float, out: Path, progress: bool = True) -> dict:
+def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep") -> dict:
     from tools.system.flight import _lockstep_progress
 
     out.mkdir(parents=True, exist_ok=True)
     flight = out / "flight"
-    cmd = [sys.executable, "-m", "tools.cli", "run", "--duration", "0", "--out", str(flight), "--quiet"]
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--duration", "0", "--mode", mode]
+    cmd += ["--out", str(flight), "--quiet"]
     log = open(out / "run.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     rows: list[dict] = []
@@ -119,7 +130,7 @@ def soak(minutes: float, out: Path, progress: bool = True) -> dict:
             if now >= t_end:
                 break
             t = now - t_start
-            t_sim = _lockstep_progress(flight / "can.log", 1000.0)
+            t_sim = _lockstep_progress(flight / "can.log", 1000.0) if mode == "lockstep" else t
             for name, pid in sorted(processes(proc.pid).items()):
                 m = memory_mb(pid)
                 if m is not None:
@@ -147,12 +158,71 @@ def soak(minutes: float, out: Path, progress: bool = True) -> dict:
             proc.wait()
         log.close()
     summary = json.loads((flight / "summary.json").read_text()) if (flight / "summary.json").exists() else {}
-    result = report(rows, summary, flight, minutes, proc.returncode)
+    result = report(rows, summary, flight, minutes, proc.returncode, mode)
     _write(out, rows, result)
     return result
 
 
-def report(rows: list[dict], summary: dict, flight: Path, minutes: float, code: int) -> dict:
+def hist_percentile(edges_us: list[float], counts: list[int], q: float) -> float | None:
+    """The q-th percentile (0-100) of a histogram, as the upper edge of the bin it falls
+    in (``edges_us``: each bin's lower edge; the last bin is open: its lower edge is
+    returned). None when the histogram is empty."""
+    c = np.cumsum(np.asarray(counts, dtype=np.int64))
+    if c.size == 0 or c[-1] == 0:
+        return None
+    rank = max(1, math.ceil(q / 100.0 * c[-1] - 1e-9))   # the rank-th tick, rounding aside
+    i = int(np.searchsorted(c, rank))
+    return float(edges_us[i + 1] if i + 1 < len(edges_us) else edges_us[i])
+
+
+def node_timing(record: dict) -> dict:
+    """One node's punctuality from its record (fsw.json, plant.json)."""
+    lat = record.get("wake_lateness_us") or {}
+    hist = record.get("wake_lateness_hist") or {}
+    edges, counts = hist.get("edges_us", []), hist.get("counts", [])
+    return {
+        "ticks": record.get("ticks"),
+        "deadline_misses": record.get("deadline_misses"),
+        "overruns": record.get("overruns"),
+        "lateness_us": {k: lat.get(k) for k in ("p50", "p99", "p999", "max")},
+        "window_ticks": record.get("percentile_window_ticks"),
+        "flight_lateness_us": {
+            f"{k}_at_most": hist_percentile(edges, counts, q)
+            for k, q in (("p50", 50), ("p99", 99), ("p999", 99.9))
+        },
+    }
+
+
+def realtime_report(flight: Path, summary: dict) -> dict:
+    """soak.json ``realtime``: each node's misses and lateness, sensor-to-actuator max over
+    the whole flight, commands refused and late, frames lost."""
+    def read(name: str) -> dict:
+        try:
+            return json.loads((flight / name).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    fsw, plant = read("fsw.json"), read("plant.json")
+    frames = summary.get("frames") or {}
+    gaps = sum((r or {}).get("lost", 0) for r in (frames.get("reasons") or {}).values())
+    return {
+        "fsw": node_timing(fsw),
+        "plant": node_timing(plant),
+        "sensor_to_actuator_max_us": plant.get("sensor_to_actuator_max_us"),
+        "sensor_to_actuator_window_us": plant.get("sensor_to_actuator_us"),
+        "commands_stale": summary.get("commands_stale"),
+        "commands_late": summary.get("commands_late"),
+        "frames_lost": {
+            "dropped": frames.get("dropped"),
+            "invalid": frames.get("invalid"),
+            "sequence_gaps": gaps,
+        },
+    }
+
+
+def report(
+    rows: list[dict], summary: dict, flight: Path, minutes: float, code: int, mode: str = "lockstep"
+) -> dict:
     per: dict[str, dict] = {}
     for name in sorted({r["process"] for r in rows}):
         mine = [r for r in rows if r["process"] == name]
@@ -174,7 +244,8 @@ def report(rows: list[dict], summary: dict, flight: Path, minutes: float, code: 
     logs = summary.get("logs") or {}
     telemetry = summary.get("telemetry") or {}
     return {
-        "command": f"hmw bench --soak {minutes:g}",
+        "command": f"hmw bench --soak {minutes:g}" + (" --soak-mode realtime" if mode == "realtime" else ""),
+        "mode": mode,
         "minutes": minutes,
         "exit_code": code,
         "reason": summary.get("reason"),
@@ -194,6 +265,7 @@ def report(rows: list[dict], summary: dict, flight: Path, minutes: float, code: 
             for n in ("flight.rrd", "fsw.arrows", "plant.arrows", "can.log", "telemetry.tlog")
         },
         "processes": per,
+        **({"realtime": realtime_report(flight, summary)} if mode == "realtime" else {}),
     }
 
 
@@ -244,10 +316,29 @@ def print_report(result: dict, out: Path) -> None:
         "MB per simulated minute: "
         + ", ".join(f"{n} {fmt(v, '.2f')}" for n, v in result["mb_per_sim_min"].items())
     )
+    if "realtime" in result:
+        print_realtime(result["realtime"])
     print(f"-> {out}/soak.json, soak.csv, soak.png")
 
 
-def main(minutes: float, out: Path) -> int:
-    result = soak(minutes, out)
+def print_realtime(rt: dict) -> None:
+    fmt = lambda v, spec=".1f": "-" if v is None else format(v, spec)  # noqa: E731
+    for name in ("fsw", "plant"):
+        n, lat, whole = rt[name], rt[name]["lateness_us"], rt[name]["flight_lateness_us"]
+        print(
+            f"{name}: ticks {n['ticks']}, deadline misses {n['deadline_misses']}, overruns {n['overruns']}; "
+            f"lateness p50 {fmt(lat['p50'])}, p99 {fmt(lat['p99'])}, p99.9 {fmt(lat['p999'])} us "
+            f"(last {n['window_ticks']} ticks), max {fmt(lat['max'])} us (whole flight); whole flight "
+            f"p50/p99/p99.9 <= {fmt(whole['p50_at_most'], '.0f')}/{fmt(whole['p99_at_most'], '.0f')}/"
+            f"{fmt(whole['p999_at_most'], '.0f')} us"
+        )
+    print(
+        f"sensor->actuator max {fmt(rt['sensor_to_actuator_max_us'])} us (whole flight), commands stale "
+        f"{rt['commands_stale']}, late {rt['commands_late']}; frames lost {rt['frames_lost']}"
+    )
+
+
+def main(minutes: float, out: Path, mode: str = "lockstep") -> int:
+    result = soak(minutes, out, mode=mode)
     print_report(result, out)
     return 0 if result["completed"] else 1
