@@ -72,6 +72,42 @@ def test_realtime_soak_reports_each_nodes_lateness_over_the_whole_flight(tmp_pat
     assert "realtime" not in report([], summary, tmp_path, 1.5, 0)   # lockstep: no such part
 
 
+def test_the_tick_floor_is_python_cans_calls_through_a_do_nothing_bus():
+    """tools.studies.tick_floor: a can.BusABC over a datagram socket pair carries a frame
+    (a new message or one reused), says None when nothing waits, and the floor rows put
+    the frames' calls a tick makes against the tick's limit."""
+    import socket
+
+    import can
+
+    from tools.studies.bench import _floor_row, bench_lockstep_ceiling
+    from tools.studies.tick_floor import FloorBus, api_costs_us, tick_floor_us
+
+    for reuse in (False, True):
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        tx, rx = FloorBus(a), FloorBus(b, reuse=reuse)
+        assert isinstance(tx, can.BusABC) and rx.recv(0.0) is None
+        tx.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02\x03"))
+        got = rx.recv(0.0)
+        assert got.arbitration_id == 0x123 and bytes(got.data[: got.dlc]) == b"\x01\x02\x03"
+        assert (got is rx._msg) == reuse
+        tx.shutdown()
+        rx.shutdown()
+    api = api_costs_us(300)
+    assert all(api[k] > 0 for k in ("send", "recv", "recv_reused", "empty")) and api["dispatch"] >= 0
+    costs = {"send": 2.0, "recv": 4.0, "recv_reused": 3.0, "empty": 2.5, "dispatch": 0.1}
+    # per tick: 1 frame out to 2 receivers (one more sendto), 3.5 in at the reused message's cost
+    assert math.isclose(tick_floor_us(costs, 1.2, 1.0, 3.5, 2), 2.0 + 1.2 + 3.5 * 3.0 + 2.5 + 0.1)
+    r = _floor_row("fsw", 14.0, 7.0, costs)
+    assert r["name"] == "fsw_tick_floor_vs_limit" and math.isclose(r["ratio"], 2.0)
+    limit = {"reference_name": "limit RTF", "reference": 40.0,
+             "parts_us": {"raw_round_trip": 15.0, "offline_compute": 10.0}}
+    c = bench_lockstep_ceiling({"ticks": 1000, "frames": {"tx": 4000, "rx": 4000}}, limit, 300)
+    assert REQUIRED <= set(c) and c["name"] == "lockstep_rtf_ceiling_vs_limit"
+    assert c["project"] < 1e3 / 25.0  # below period / (round trip + compute): the calls add
+    assert math.isclose(c["ratio"], c["project"] / 40.0)
+
+
 def test_lockstep_rtf_is_put_against_the_limit_its_parts_imply():
     """lockstep_rtf_vs_limit: the flight's RTF over period / (raw Unix-socket round trip on
     lockstep's CPU + the offline loop's compute per tick), both measured in the call."""

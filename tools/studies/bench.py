@@ -253,9 +253,10 @@ def bench_tick_limits(flight: Path, n: int) -> list[dict]:
     """Each node's tick compute in a realtime flight against its limit (tools.studies.tick_limit):
     the same tick's numeric work compiled in a loop plus the raw datagram cost of the
     frames it moved per tick (from the flight's counts), measured now."""
+    from tools.studies.tick_floor import api_costs_us, tick_floor_us
     from tools.studies.tick_limit import datagram_costs_us, fsw_compute_us, plant_compute_us, tick_limit_us
 
-    costs = datagram_costs_us(n)
+    costs, api = datagram_costs_us(n), api_costs_us(n)
     rows = []
     for node, compute in (("fsw", fsw_compute_us(n)), ("plant", plant_compute_us(max(n // 10, 500)))):
         s = json.loads((flight / f"{node}.json").read_text())
@@ -290,7 +291,24 @@ def bench_tick_limits(flight: Path, n: int) -> list[dict]:
                 "p99; target ratio <= 5",
             )
         )
+        rows.append(_floor_row(node, tick_floor_us(api, costs["sendto"], tx, rx, receivers), limit, api))
     return rows
+
+
+def _floor_row(node: str, floor: float, limit: float, api: dict) -> dict:
+    """A tick's floor with python-can as the bus API (tools.studies.tick_floor) against its
+    limit: above 3, the p50 target is out of reach while the bus API is python-can's."""
+    return _row(
+        f"{node}_tick_floor_vs_limit",
+        "us",
+        floor,
+        "tick limit (compiled work + raw datagrams)",
+        limit,
+        f"floor = the tick's frames through a do-nothing can.BusABC: send {api['send']:.2f} us, "
+        f"recv {min(api['recv'], api['recv_reused']):.2f} us (reused message; new {api['recv']:.2f}), "
+        f"one empty recv {api['empty']:.2f} us, dispatch {api['dispatch']:.2f} us; "
+        "ratio > 3: fsw/plant_tick_vs_limit <= 3 out of reach through python-can",
+    )
 
 
 # --- 5-8: flights --------------------------------------------------------------------------
@@ -335,11 +353,9 @@ def _bench_lockstep(quick: bool, work: Path) -> list[dict]:
                 f"{d_ls:g} s flight, completed={s['completed']}",
             )
         )
-    rows.append(
-        bench_lockstep_limit(
-            json.loads((work / "lockstep-1000" / "summary.json").read_text()), 500 if quick else 2000, d_ls
-        )
-    )
+    ls = json.loads((work / "lockstep-1000" / "summary.json").read_text())
+    rows.append(bench_lockstep_limit(ls, 500 if quick else 2000, d_ls))
+    rows.append(bench_lockstep_ceiling(ls, rows[-1], 5000 if quick else 20000))
     rows += _sizes(work / "lockstep-1000")
     return rows
 
@@ -479,7 +495,7 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
     compute_us = min(run(spec).wall_s for _ in range(3)) / ticks * 1e6
     period_us = 1e6 / spec.control_rate_hz
     limit = period_us / (raw["p50"] + compute_us)
-    return _row(
+    row = _row(
         "lockstep_rtf_vs_limit",
         "sim s / wall s",
         flight["real_time_factor"],
@@ -488,6 +504,38 @@ def bench_lockstep_limit(flight: dict, n: int, duration_s: float) -> dict:
         f"1 kHz, {duration_s:g} s flight; raw round trip p50 {raw['p50']:.1f} us on CPU "
         f"{res['cpus']['one-cpu']['ping']} "
         f"(hmw_ipc {ipc['p50']:.1f} us), offline compute {compute_us:.1f} us per tick; target ratio >= 1/3",
+    )
+    row["parts_us"] = {"raw_round_trip": raw["p50"], "offline_compute": compute_us}
+    return row
+
+
+def bench_lockstep_ceiling(flight: dict, limit_row: dict, n: int) -> dict:
+    """Lockstep's real-time factor ceiling through python-can (tools.studies.tick_floor)
+    against the limit: a lockstep tick cannot take less than the limit's round trip and
+    compute plus both nodes' frames through a do-nothing can.BusABC (the frames per tick
+    the flight moved, both nodes; the round trip's own two sends and receives not counted
+    twice), one empty recv and one dispatch per node. Below 0.15 the
+    ``lockstep_rtf_vs_limit`` target is out of reach while the bus API is python-can's."""
+    from tools.studies.tick_floor import api_costs_us
+    from tools.studies.tick_limit import datagram_costs_us
+
+    api, raw = api_costs_us(n), datagram_costs_us(n)
+    ticks = max(1, flight.get("ticks") or 1)
+    tx, rx = flight["frames"]["tx"] / ticks, flight["frames"]["rx"] / ticks
+    recv = min(api["recv"], api["recv_reused"])
+    api_us = tx * api["send"] + rx * recv + 2 * (api["empty"] + api["dispatch"])
+    api_us -= 2 * (raw["sendto"] + raw["recv_into"])
+    parts = limit_row["parts_us"]
+    tick_us = parts["raw_round_trip"] + parts["offline_compute"] + max(0.0, api_us)
+    return _row(
+        "lockstep_rtf_ceiling_vs_limit",
+        "sim s / wall s",
+        1e6 / 1000.0 / tick_us,
+        limit_row["reference_name"],
+        limit_row["reference"],
+        f"ceiling = period / (round trip {parts['raw_round_trip']:.1f} + offline compute "
+        f"{parts['offline_compute']:.1f} + python-can calls {api_us:.1f} us: {tx:.2f} sends, {rx:.2f} recvs "
+        "a tick, both nodes); ratio < 0.15: lockstep_rtf_vs_limit >= 0.15 out of reach through python-can",
     )
 
 
