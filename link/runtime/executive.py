@@ -19,6 +19,10 @@ Time source:
   it; the plant, the lockstep clock: the command of the last one came); the tick is the
   clock, there are no deadlines to miss, and compute time is still measured.
 
+The groups due at each tick come from a schedule precomputed over the hyperperiod (the
+dividers' least common multiple: ``rate_schedule``), in wiring order: a tick looks its
+tuple up instead of testing every group's divider.
+
 Tick compute is the time the groups of a tick took, less the time a group declared it
 waited for input (``io_wait_ns``: the control group's wait for its sensor sample).
 
@@ -34,6 +38,7 @@ shares of that period: the group's CPU budget.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -87,6 +92,22 @@ def group_budget(g: RateGroup, period_ns: int) -> dict:
             "share": {k: (round(v / period_us, 9) if v is not None else None) for k, v in comp.items()}}
 
 
+def rate_schedule(groups: list[RateGroup]) -> tuple[int, tuple | None]:
+    """The rate groups' dispatch, precomputed: over the hyperperiod (the dividers' least
+    common multiple, in ticks), the tuple of the groups due at each tick in wiring order
+    (one tuple per distinct set, shared). None past MAX_SCHEDULE_TICKS (dividers with a
+    huge common multiple): the executive then tests each group's divider every tick."""
+    hyper = math.lcm(*(g.divider for g in groups)) if groups else 1
+    if hyper > MAX_SCHEDULE_TICKS:
+        return hyper, None
+    shared: dict[tuple, tuple] = {}
+    due = [tuple(g for g in groups if k % g.divider == 0) for k in range(hyper)]
+    return hyper, tuple(shared.setdefault(tuple(id(g) for g in d), d) for d in due)
+
+
+MAX_SCHEDULE_TICKS = 100_000   # a precomputed dispatch up to this hyperperiod (0.8 MB of references)
+
+
 class Executive:
     def __init__(self, rate_hz: float, groups: list[RateGroup], capacity: int,
                  phase_ns: int = 0, spin_ns: int = DEFAULT_SPIN_NS, catch_up: bool = False):
@@ -121,13 +142,15 @@ class Executive:
         self.on_slip: Callable[[int, int], None] | None = None             # (tick, deadlines skipped)
         self.slow_tick_ns = 0            # test hook: extra busy time injected in one tick
         self.slow_tick_at = -1
+        self.hyperperiod, self.schedule = rate_schedule(self.groups)
 
     # --- one tick ---------------------------------------------------------------------
     def _run_groups(self, k: int) -> None:
         clock = time.monotonic_ns
         t = clock()
-        for g in self.groups:
-            if k % g.divider == 0:
+        sched = self.schedule
+        for g in sched[k % self.hyperperiod] if sched is not None else self.groups:
+            if sched is not None or k % g.divider == 0:
                 waited = self.io_wait_ns
                 try:
                     g.run(k)

@@ -42,6 +42,28 @@ def test_rate_groups_run_divided_and_in_order():
     assert ex.stats()["groups"]["g10"]["calls"] == 100
 
 
+def test_the_dispatch_is_a_schedule_precomputed_over_the_hyperperiod(monkeypatch):
+    """The groups due at each tick come from a schedule over the dividers' least common
+    multiple (one shared tuple per distinct set of groups), the same groups in the same
+    order as the divider rule; past MAX_SCHEDULE_TICKS the executive tests the dividers."""
+    from link.runtime import executive as ex_mod
+
+    groups = [RateGroup(f"g{d}", d, lambda k: None) for d in (1, 4, 6, 10)]
+    hyper, sched = ex_mod.rate_schedule(groups)
+    assert hyper == 60 and len(sched) == 60
+    for k in range(60):
+        assert sched[k] == tuple(g for g in groups if k % g.divider == 0)
+    assert len({id(t) for t in sched}) == len({tuple(g.name for g in t) for t in sched})   # shared
+    for limit, scheduled in ((10**6, True), (59, False)):                # the fallback, same calls
+        monkeypatch.setattr(ex_mod, "MAX_SCHEDULE_TICKS", limit)
+        calls = []
+        ex = _executive(calls, dividers=(1, 4, 6, 10))
+        assert (ex.schedule is not None) == scheduled
+        ticks = iter(range(120))
+        assert ex.run_lockstep(lambda t=ticks: next(t, None), 120)
+        assert calls == [(k, d) for k in range(120) for d in (1, 4, 6, 10) if k % d == 0]
+
+
 def _slow_from(first: int, work_ns: int, calls: list, slow: list):
     """A rate group whose first call from tick `first` on busy-waits work_ns."""
     def work(k):
