@@ -32,8 +32,10 @@ from link.model.scenarios import resolve_case
 from link.model.vehicle import load_vehicle
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup, percentiles_us
+from link.runtime.frames import tx_frames
+from link.runtime.frames import warm_up as warm_up_frames
 from link.wire import protocol as pr
-from link.wire.frames import RxTable, TxFrame
+from link.wire.frames import RxTable
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import FSW_STATUS as STATUS
@@ -67,9 +69,9 @@ class FswNode(rn.Node):
         self.air, self.imu, self.act, self._sim = (
             self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
         )
-        self.tx_elev, self.tx_morph, self.tx_status = (
-            TxFrame(n) for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
-        )
+        self.tx_elev, self.tx_morph, self.tx_status = tx_frames(
+            ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
+        )  # encoded in place by one compiled call each (link.runtime.frames)
         self.telemetry_counts = None
         self.telemetry = (
             TelemetryLink(self, s.mavlink, s.out, s.rate_hz, s.sysid) if s.mavlink != "off" else None
@@ -332,6 +334,7 @@ class FswNode(rn.Node):
 
     def warm_up(self) -> None:
         warm_up_loop(self.ctl, self.vehicle.velocity0_m_s, self.period_s)
+        warm_up_frames()
 
     def fly(self, epoch_ns: int) -> None:
         n = self.n_ticks + 1  # ticks 0..N: the plant's last sample included

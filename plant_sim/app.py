@@ -26,8 +26,10 @@ from link.model.scenarios import resolve_case
 from link.model.vehicle import load_vehicle, vehicle_record
 from link.runtime import node as rn
 from link.runtime.executive import RateGroup
+from link.runtime.frames import TableTxFrame, tx_frames
+from link.runtime.frames import warm_up as warm_up_frames
 from link.wire import protocol as pr
-from link.wire.frames import RxTable, TxFrame
+from link.wire.frames import RxTable
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import PLANT_ACTUATORS as ACT
@@ -86,10 +88,8 @@ class PlantNode(rn.Node):
         ]  # lockstep: the command that acts from the next tick
         self._last_command_tick = 0
         self._fsw_silent = 0
-        self.tx = {
-            n: TxFrame(n)
-            for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
-        }
+        names = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
+        self.tx = dict(zip(names, tx_frames(names)))  # encoded in place, compiled (link.runtime.frames)
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
         self._elev, self._morph, self._fsw_status = (
             self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
@@ -178,7 +178,7 @@ class PlantNode(rn.Node):
             v[STATUS.mode], v[STATUS.faults], v[STATUS.uptime] = self.mode, 0, k / self.s.rate_hz
             f.send(self.bus)
 
-    def _saturated(self, f: TxFrame) -> None:
+    def _saturated(self, f: TableTxFrame) -> None:
         """A measurement beyond its DBC range went out as the range end: counted per frame
         (plant.json saturated), an event the first time per frame."""
         if f.saturated == 1:
@@ -320,6 +320,7 @@ class PlantNode(rn.Node):
         self.plant.advance(pr.PLANT_STEP_S, 0)
         self.plant.measure(0)
         sampled(self._sens, M_ALPHA, 0)
+        warm_up_frames()
         seed_noise(self.s.seed)
 
     def fly(self, epoch_ns: int) -> None:

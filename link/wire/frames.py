@@ -39,12 +39,18 @@ class TxFrame:
         if corrupt:
             self.msg.data[0] ^= 0xFF
         self.counter = (self.counter + 1) & 15
-        try:
-            ok = bus.send(self.msg)
-        except BUS_ERRORS as exc:
-            raise BusDown(f"sending {self.codec.name}: {exc}") from None
-        if ok is not False:  # a NodeBus says False when the bus is down (counted there)
+        if put_on_bus(bus, self.msg, self.codec.name):
             self.sent += 1
+
+
+def put_on_bus(bus: can.BusABC, msg: can.Message, name: str) -> bool:
+    """One frame sent: BusDown on a bus error; False when a NodeBus says the bus is down
+    (counted there), True otherwise."""
+    try:
+        ok = bus.send(msg)
+    except BUS_ERRORS as exc:
+        raise BusDown(f"sending {name}: {exc}") from None
+    return ok is not False
 
 
 class RxFrame:
