@@ -38,6 +38,76 @@ def test_soak_growth_is_the_slope_after_the_first_minute():
     assert growth_per_hour(t[:10], mb[:10]) is None                      # nothing after the first minute
 
 
+def test_realtime_soak_reports_each_nodes_lateness_over_the_whole_flight(tmp_path):
+    """A realtime soak's soak.json ``realtime``: per node its misses and lateness (the
+    window's percentiles, the whole flight's from the histogram as the upper edge of the
+    percentile's bin), the sensor-to-actuator max over the flight and the frames lost."""
+    import json
+
+    from link.runtime.executive import HIST_EDGES_US
+    from tools.studies.soak import hist_percentile, report
+
+    edges = [float(e) for e in HIST_EDGES_US[:-1]]        # 1 us bins to 100 us, then 100 us
+    counts = [0] * len(edges)
+    counts[3], counts[150], counts[-1] = 998, 1, 1          # 998 ticks 3-4 us late, one 5 ms, one > 9.9 ms
+    assert hist_percentile(edges, counts, 50) == 4.0
+    assert hist_percentile(edges, counts, 99.9) == edges[151]
+    assert hist_percentile(edges, counts, 100) == edges[-1]  # the open bin: its lower edge
+    assert hist_percentile(edges, [0] * len(edges), 50) is None
+
+    lat = {"p50": 3.2, "p99": 3.9, "p999": 5000.0, "max": 12000.0}
+    rec = {"ticks": 1000, "deadline_misses": 2, "overruns": 1, "wake_lateness_us": lat,
+           "percentile_window_ticks": 1000, "wake_lateness_hist": {"edges_us": edges, "counts": counts}}
+    (tmp_path / "fsw.json").write_text(json.dumps(rec))
+    (tmp_path / "plant.json").write_text(json.dumps({**rec, "sensor_to_actuator_max_us": 1500.0}))
+    summary = {"frames": {"dropped": 0, "invalid": 1, "reasons": {"fsw": {"lost": 2}, "plant": {"lost": 0}}},
+               "commands_stale": 0, "commands_late": 4}
+    r = report([], summary, tmp_path, 1.5, 0, "realtime")
+    assert r["command"] == "hmw bench --soak 1.5 --soak-mode realtime" and r["mode"] == "realtime"
+    fsw = r["realtime"]["fsw"]
+    assert fsw["deadline_misses"] == 2 and fsw["lateness_us"] == lat
+    assert fsw["flight_lateness_us"] == {"p50_at_most": 4.0, "p99_at_most": 4.0, "p999_at_most": edges[151]}
+    assert r["realtime"]["sensor_to_actuator_max_us"] == 1500.0
+    assert r["realtime"]["frames_lost"] == {"dropped": 0, "invalid": 1, "sequence_gaps": 2}
+    assert "realtime" not in report([], summary, tmp_path, 1.5, 0)   # lockstep: no such part
+
+
+def test_the_tick_floor_is_python_cans_calls_through_a_do_nothing_bus():
+    """tools.studies.tick_floor: a can.BusABC over a datagram socket pair carries a frame
+    (a new message or one reused), says None when nothing waits, and the floor rows put
+    the frames' calls a tick makes against the tick's limit."""
+    import socket
+
+    import can
+
+    from tools.studies.bench import _floor_row, bench_lockstep_ceiling
+    from tools.studies.tick_floor import FloorBus, api_costs_us, tick_floor_us
+
+    for reuse in (False, True):
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        tx, rx = FloorBus(a), FloorBus(b, reuse=reuse)
+        assert isinstance(tx, can.BusABC) and rx.recv(0.0) is None
+        tx.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02\x03"))
+        got = rx.recv(0.0)
+        assert got.arbitration_id == 0x123 and bytes(got.data[: got.dlc]) == b"\x01\x02\x03"
+        assert (got is rx._msg) == reuse
+        tx.shutdown()
+        rx.shutdown()
+    api = api_costs_us(300)
+    assert all(api[k] > 0 for k in ("send", "recv", "recv_reused", "empty")) and api["dispatch"] >= 0
+    costs = {"send": 2.0, "recv": 4.0, "recv_reused": 3.0, "empty": 2.5, "dispatch": 0.1}
+    # per tick: 1 frame out to 2 receivers (one more sendto), 3.5 in at the reused message's cost
+    assert math.isclose(tick_floor_us(costs, 1.2, 1.0, 3.5, 2), 2.0 + 1.2 + 3.5 * 3.0 + 2.5 + 0.1)
+    r = _floor_row("fsw", 14.0, 7.0, costs)
+    assert r["name"] == "fsw_tick_floor_vs_limit" and math.isclose(r["ratio"], 2.0)
+    limit = {"reference_name": "limit RTF", "reference": 40.0,
+             "parts_us": {"raw_round_trip": 15.0, "offline_compute": 10.0}}
+    c = bench_lockstep_ceiling({"ticks": 1000, "frames": {"tx": 4000, "rx": 4000}}, limit, 300)
+    assert REQUIRED <= set(c) and c["name"] == "lockstep_rtf_ceiling_vs_limit"
+    assert c["project"] < 1e3 / 25.0  # below period / (round trip + compute): the calls add
+    assert math.isclose(c["ratio"], c["project"] / 40.0)
+
+
 def test_lockstep_rtf_is_put_against_the_limit_its_parts_imply():
     """lockstep_rtf_vs_limit: the flight's RTF over period / (raw Unix-socket round trip on
     lockstep's CPU + the offline loop's compute per tick), both measured in the call."""
