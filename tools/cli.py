@@ -566,7 +566,8 @@ def cmd_hub(args) -> int:
 
 
 def _fly_node(node: str, args) -> int:
-    """`hmw plant` / `hmw fsw`: fly the node, then the summary table `hmw run` prints."""
+    """`hmw plant` / `hmw fsw`: fly the node, then (on its own, not under `hmw run`, which
+    writes the flight's summary itself) the summary table `hmw run` prints."""
     import time as _time
 
     from tools.system.flight import print_summary, standalone_summary
@@ -578,7 +579,8 @@ def _fly_node(node: str, args) -> int:
         from flightsw.app import main as node_main
     t0 = _time.monotonic()
     code = node_main(settings)
-    print_summary(standalone_summary(node, settings, _time.monotonic() - t0), settings.out)
+    if settings.start_file is None:  # on its own; under hmw run's start gate the launcher sums up
+        print_summary(standalone_summary(node, settings, _time.monotonic() - t0), settings.out)
     return code
 
 

@@ -37,6 +37,7 @@ import numpy as np
 
 SAMPLE_S = 5.0
 WARM_UP_S = 60.0         # growth is measured after the first minute
+STALLED_SAMPLES = 3      # lockstep: simulated time still for this many samples -> the flight stopped
 
 
 def _children() -> dict[int, list[int]]:
@@ -118,6 +119,7 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
     t_end = None
     next_print = 0.0
     samples = 0
+    stalled = 0
     try:
         while proc.poll() is None:
             now = time.monotonic()
@@ -131,7 +133,11 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
                 break
             t = now - t_start
             t_sim = _lockstep_progress(flight / "can.log", 1000.0) if mode == "lockstep" else t
-            for name, pid in sorted(processes(proc.pid).items()):
+            procs = processes(proc.pid)
+            stalled = stalled + 1 if mode == "lockstep" and rows and t_sim <= rows[-1]["t_sim_s"] else 0
+            if not {"plant", "fsw"} <= set(procs) or stalled >= STALLED_SAMPLES:
+                break  # the flight stopped by itself: what follows is its collection, not a soak
+            for name, pid in sorted(procs.items()):
                 m = memory_mb(pid)
                 if m is not None:
                     rows.append(
