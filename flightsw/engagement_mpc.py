@@ -248,17 +248,14 @@ def _predict(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, 
 
 
 @njit(cache=True, error_model="numpy")
-def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
-    """Solve the planner's QP at the present measurement; the plan (its commands, pitch
-    rate and alpha error at the samples) into the state. Returns True if it converged.
-    With ``spread`` > 0 the tracking cost is the mean over three models, the pitching
-    moment's slopes times 1 - spread, 1 + spread and 1 (a scenario QP: one plan for all
-    three; the deflection's rows do not depend on the aerodynamics)."""
+def qp_cost(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread):
+    """The QP's Hessian P and gradient q (``st.mpc_P``, ``st.mpc_q``) over the commands'
+    deviations from the measured deflection: the tracking cost, the mean over the models
+    (one, or three with ``spread`` > 0), plus rho sum (v_k - v_{k-1})^2. The onboard model
+    is predicted last: its free and pulse responses stay in the workspace for the plan."""
     n, h = MPC_N, p.mpc_h
     delta0 = inp.delta
-    A, K, q, lo, hi, rs = st.mpc_A, st.mpc_K, st.mpc_q, st.mpc_lo, st.mpc_hi, st.mpc_rs
-    lim, rate = p.mpc_auth * p.srv_limit, p.mpc_auth * p.srv_rate
-    P = st.mpc_P
+    q, P = st.mpc_q, st.mpc_P
     rho = p.mpc_rho
     for i in range(n):
         q[i] = 0.0
@@ -288,7 +285,15 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
             P[i, i - 1] -= 2.0 * rho
             P[i - 1, i] -= 2.0 * rho
     q[0] -= 2.0 * rho * (u_prev - delta0)
-    # Constraint rows: the command, the deflection, its rate (l <= A v <= u).
+
+
+@njit(cache=True, error_model="numpy")
+def qp_constraints(p, st, delta0):
+    """The QP's constraint rows l <= A v <= u (``st.mpc_A``, ``mpc_lo``, ``mpc_hi``): the
+    command, the deflection, its rate, from the predicted free and pulse responses."""
+    n = MPC_N
+    A, lo, hi = st.mpc_A, st.mpc_lo, st.mpc_hi
+    lim, rate = p.mpc_auth * p.srv_limit, p.mpc_auth * p.srv_rate
     for r in range(MPC_NC):
         for j in range(n):
             A[r, j] = 0.0
@@ -310,35 +315,52 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
         if lo[r] > hi[r]:       # the free motion already past a limit: the row asks the nearest
             mid = 0.5 * (lo[r] + hi[r])
             lo[r], hi[r] = mid, mid
-    # Ruiz equilibration (OSQP's scaling): D P D, E A D, cost scaled by c.
+
+
+@njit(cache=True, error_model="numpy")
+def ruiz_pass(st):
+    """One pass of Ruiz equilibration: D P D, E A D, scaled in place (D in ``st.mpc_D``, E
+    in ``st.mpc_Er``, the pass's column scale in ``st.mpc_rs``)."""
+    n = MPC_N
+    P, A, q, lo, hi, rs = st.mpc_P, st.mpc_A, st.mpc_q, st.mpc_lo, st.mpc_hi, st.mpc_rs
+    D, Er = st.mpc_D, st.mpc_Er
+    for j in range(n):
+        c = 0.0
+        for i in range(n):
+            c = max(c, abs(P[i, j]))
+        for r in range(MPC_NC):
+            c = max(c, abs(A[r, j]))
+        rs[j] = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
+    for r in range(MPC_NC):
+        c = 0.0
+        for j in range(n):
+            c = max(c, abs(A[r, j]))
+        er = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
+        Er[r] *= er
+        lo[r] *= er
+        hi[r] *= er
+        for j in range(n):
+            A[r, j] *= er * rs[j]
+    for i in range(n):
+        D[i] *= rs[i]
+        q[i] *= rs[i]
+        for j in range(n):
+            P[i, j] *= rs[i] * rs[j]
+
+
+@njit(cache=True, error_model="numpy")
+def qp_equilibrate(st):
+    """Ruiz equilibration (OSQP's scaling): D P D, E A D, the cost scaled by c; then A'A
+    (``st.mpc_AtA``) of the scaled rows."""
+    n = MPC_N
+    P, A, q = st.mpc_P, st.mpc_A, st.mpc_q
     D, Er = st.mpc_D, st.mpc_Er
     for j in range(n):
         D[j] = 1.0
     for r in range(MPC_NC):
         Er[r] = 1.0
     for _ in range(RUIZ_PASSES):
-        for j in range(n):
-            c = 0.0
-            for i in range(n):
-                c = max(c, abs(P[i, j]))
-            for r in range(MPC_NC):
-                c = max(c, abs(A[r, j]))
-            rs[j] = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
-        for r in range(MPC_NC):
-            c = 0.0
-            for j in range(n):
-                c = max(c, abs(A[r, j]))
-            er = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
-            Er[r] *= er
-            lo[r] *= er
-            hi[r] *= er
-            for j in range(n):
-                A[r, j] *= er * rs[j]
-        for i in range(n):
-            D[i] *= rs[i]
-            q[i] *= rs[i]
-            for j in range(n):
-                P[i, j] *= rs[i] * rs[j]
+        ruiz_pass(st)
     c = 0.0
     for j in range(n):
         cj = 0.0
@@ -361,8 +383,15 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
                 s += A[r, i] * A[r, j]
             AtA[i, j] = s
             AtA[j, i] = s
-    # Warm start: the last plan's commands (scaled), duals from zero.
-    x, z, y, rhs, ax = st.mpc_x, st.mpc_z, st.mpc_y, st.mpc_r, st.mpc_Ax
+
+
+@njit(cache=True, error_model="numpy")
+def admm_warm_start(st, delta0):
+    """Warm start: the last plan's commands (scaled, as deviations from the measured
+    deflection), z their rows clipped to the bounds, duals from zero."""
+    n = MPC_N
+    A, lo, hi, D = st.mpc_A, st.mpc_lo, st.mpc_hi, st.mpc_D
+    x, z, y = st.mpc_x, st.mpc_z, st.mpc_y
     for j in range(n):        # the last plan's commands, as deviations from the measured deflection
         xj = st.mpc_u[j] - delta0 if st.mpc_valid == 1 else 0.0
         x[j] = xj / D[j] if math.isfinite(xj) else 0.0
@@ -372,54 +401,91 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
             s += A[r, j] * x[j]
         z[r] = min(max(s, lo[r]), hi[r])
         y[r] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def admm_factor(st, rho_a):
+    """K = P + sigma I + rho_a A'A, factored in place (``st.mpc_K``). False if not positive
+    definite."""
+    n = MPC_N
+    P, AtA, K = st.mpc_P, st.mpc_AtA, st.mpc_K
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = P[i, j] + rho_a * AtA[i, j]
+        K[i, i] += ADMM_SIGMA
+    return cholesky_in_place(K)
+
+
+@njit(cache=True, error_model="numpy")
+def admm_iteration(st, rho_a):
+    """One ADMM iteration in the OSQP form (over-relaxed): x, z, y updated in place, A x in
+    ``st.mpc_Ax``. Returns the primal residual, unscaled (rad, rad/s)."""
+    n = MPC_N
+    A, K, q, lo, hi, Er = st.mpc_A, st.mpc_K, st.mpc_q, st.mpc_lo, st.mpc_hi, st.mpc_Er
+    x, z, y, rhs, ax = st.mpc_x, st.mpc_z, st.mpc_y, st.mpc_r, st.mpc_Ax
+    for j in range(n):
+        s = ADMM_SIGMA * x[j] - q[j]
+        for r in range(MPC_NC):
+            s += A[r, j] * (rho_a * z[r] - y[r])
+        rhs[j] = s
+    cholesky_solve(K, rhs)
+    resid = 0.0
+    for r in range(MPC_NC):
+        s = 0.0
+        for j in range(n):
+            s += A[r, j] * rhs[j]
+        ax[r] = s
+        zr = ADMM_ALPHA * s + (1.0 - ADMM_ALPHA) * z[r]
+        zn = min(max(zr + y[r] / rho_a, lo[r]), hi[r])
+        y[r] += rho_a * (zr - zn)
+        z[r] = zn
+        resid = max(resid, abs(s - zn) / Er[r])
+    for j in range(n):
+        x[j] = ADMM_ALPHA * rhs[j] + (1.0 - ADMM_ALPHA) * x[j]
+    return resid
+
+
+@njit(cache=True, error_model="numpy")
+def admm_step_ratio(st):
+    """OSQP's step update: the ratio of the scaled primal and dual residuals."""
+    n = MPC_N
+    P, A, q = st.mpc_P, st.mpc_A, st.mpc_q
+    x, z, y, ax = st.mpc_x, st.mpc_z, st.mpc_y, st.mpc_Ax
+    rp, rp_n, rd, rd_n = 0.0, 1e-12, 0.0, 1e-12
+    for r in range(MPC_NC):
+        rp = max(rp, abs(ax[r] - z[r]))
+        rp_n = max(rp_n, abs(ax[r]), abs(z[r]))
+    for i in range(n):
+        px, aty = 0.0, 0.0
+        for j in range(n):
+            px += P[i, j] * x[j]
+        for r in range(MPC_NC):
+            aty += A[r, i] * y[r]
+        rd = max(rd, abs(px + q[i] + aty))
+        rd_n = max(rd_n, abs(px), abs(aty), abs(q[i]))
+    return math.sqrt((rp / rp_n) / max(rd / rd_n, 1e-12))
+
+
+@njit(cache=True, error_model="numpy")
+def admm_solve(p, st):
+    """FLT_MPC_ITER ADMM iterations from the warm start, K refactored when the step
+    changes; the solution x back in deflections (rad) and the solve's status into the
+    state. True if it converged (primal residual below MPC_TOL, every command finite)."""
+    n = MPC_N
+    x, D = st.mpc_x, st.mpc_D
     rho_a = p.mpc_admm_rho
     resid = 0.0
     iters = 0
     refactor = True
     for it in range(p.mpc_iter):
         if refactor:
-            for i in range(n):
-                for j in range(n):
-                    K[i, j] = P[i, j] + rho_a * AtA[i, j]
-                K[i, i] += ADMM_SIGMA
-            if not cholesky_in_place(K):
+            if not admm_factor(st, rho_a):
                 return False
             refactor = False
         iters = it + 1
-        for j in range(n):
-            s = ADMM_SIGMA * x[j] - q[j]
-            for r in range(MPC_NC):
-                s += A[r, j] * (rho_a * z[r] - y[r])
-            rhs[j] = s
-        cholesky_solve(K, rhs)
-        resid = 0.0
-        for r in range(MPC_NC):
-            s = 0.0
-            for j in range(n):
-                s += A[r, j] * rhs[j]
-            ax[r] = s
-            zr = ADMM_ALPHA * s + (1.0 - ADMM_ALPHA) * z[r]
-            zn = min(max(zr + y[r] / rho_a, lo[r]), hi[r])
-            y[r] += rho_a * (zr - zn)
-            z[r] = zn
-            resid = max(resid, abs(s - zn) / Er[r])
-        for j in range(n):
-            x[j] = ADMM_ALPHA * rhs[j] + (1.0 - ADMM_ALPHA) * x[j]
+        resid = admm_iteration(st, rho_a)
         if (it + 1) % RHO_UPDATE_EVERY == 0 and it + 1 < p.mpc_iter:
-            # OSQP's step update: the ratio of the scaled primal and dual residuals.
-            rp, rp_n, rd, rd_n = 0.0, 1e-12, 0.0, 1e-12
-            for r in range(MPC_NC):
-                rp = max(rp, abs(ax[r] - z[r]))
-                rp_n = max(rp_n, abs(ax[r]), abs(z[r]))
-            for i in range(n):
-                px, aty = 0.0, 0.0
-                for j in range(n):
-                    px += P[i, j] * x[j]
-                for r in range(MPC_NC):
-                    aty += A[r, i] * y[r]
-                rd = max(rd, abs(px + q[i] + aty))
-                rd_n = max(rd_n, abs(px), abs(aty), abs(q[i]))
-            ratio = math.sqrt((rp / rp_n) / max(rd / rd_n, 1e-12))
+            ratio = admm_step_ratio(st)
             if ratio > 5.0 or ratio < 0.2:
                 rho_a = min(max(rho_a * ratio, 1e-6), 1e6)
                 refactor = True
@@ -431,9 +497,14 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
     ok = math.isfinite(resid) and resid < MPC_TOL
     for j in range(n):
         ok = ok and math.isfinite(x[j])
-    if not ok:
-        return False
-    # The plan: its commands, pitch rate and alpha error at the samples.
+    return ok
+
+
+@njit(cache=True, error_model="numpy")
+def store_plan(st, inp, delta0):
+    """The plan: its commands, pitch rate and alpha error at the samples."""
+    n = MPC_N
+    x = st.mpc_x
     for j in range(n):
         st.mpc_u[j] = delta0 + x[j]
     st.mpc_w[0] = inp.omega
@@ -445,6 +516,23 @@ def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_pr
             se += st.mpc_pa[k - j] * x[j]
         st.mpc_w[k + 1] = inp.omega + sw
         st.mpc_e[k + 1] = se
+
+
+@njit(cache=True, error_model="numpy")
+def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
+    """Solve the planner's QP at the present measurement; the plan (its commands, pitch
+    rate and alpha error at the samples) into the state. Returns True if it converged.
+    With ``spread`` > 0 the tracking cost is the mean over three models, the pitching
+    moment's slopes times 1 - spread, 1 + spread and 1 (a scenario QP: one plan for all
+    three; the deflection's rows do not depend on the aerodynamics)."""
+    delta0 = inp.delta
+    qp_cost(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread)
+    qp_constraints(p, st, delta0)
+    qp_equilibrate(st)
+    admm_warm_start(st, delta0)
+    if not admm_solve(p, st):
+        return False
+    store_plan(st, inp, delta0)
     return True
 
 

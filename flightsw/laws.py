@@ -445,11 +445,11 @@ def predicted_excursion(s1, rate_deficit, qd_max):
     return abs(e_pred) - abs(s1)
 
 
-@njit(cache=True, error_model="numpy")
-def flight_step(p, veh, state, inp, out):
-    """One step of the flight law (docs/control.md, "Flight law", Eqs. F0-F8)."""
-    dt = inp.dt
-    first = state.initialized == 0
+@njit(cache=True, error_model="numpy", inline="always")
+def flight_model_terms(p, veh, state, inp, first):
+    """The onboard model's terms with the estimated elevator effectiveness (F0, F9); on the
+    first step after a (re)start, the law restarted at them (bumpless, F9's filters at rest).
+    Returns (f_alpha, f_omega, g1_model, theta_hat, g1_hat_model, g1)."""
     if first:
         flight_reset(p, state, inp)
     f_alpha, f_omega, g1_model = onboard_terms(veh, inp.v, inp.alpha, inp.theta, inp.omega,
@@ -473,23 +473,15 @@ def flight_step(p, veh, state, inp, out):
         state.est_y_lp = state.d_omega_hat + state.theta_hat * state.est_d
         state.est_y_lpd = 0.0
         state.initialized = 1
-    d_alpha_hat = state.d_alpha_hat
-    d_omega_hat = state.d_omega_hat
-    w1 = p.a1 / (p.a1 + p.c1) if p.a1 + p.c1 > 0.0 else 0.5
-    w2 = p.a2 / (p.a2 + p.c2) if p.a2 + p.c2 > 0.0 else 0.5
-    xi1s_now, xi2s_now = state.xi1s, state.xi2s
-    xi1, xi2 = state.xi1 + xi1s_now, state.xi2 + xi2s_now
+    return f_alpha, f_omega, g1_model, theta_hat, g1_hat_model, g1
 
-    # F1-F2: alpha loop on the compensated error v1 = s1 - xi1.
-    s1 = inp.alpha - inp.alpha_c
-    v1 = s1 - xi1
-    omega_zc = -(f_alpha - inp.alpha_c_dot + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
-                 + p.k1f * state.xi1 + p.lam1 * state.xi1s + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
-    # F3: the pitch-rate command filter's present output (limited), and its unlimited twin.
-    omega_zd = state.omega_zd
-    omega_zd_dot = state.omega_zd_dot
-    # F10: the engagement planner (a 100 Hz rate group of this step): while engaged, a
-    # solution every FLT_MPC_DT; the plan's pitch rate replaces the command filter's.
+
+@njit(cache=True, error_model="numpy", inline="always")
+def engagement_step(p, veh, state, inp, first, s1, f_alpha, g1_hat_model, d_alpha_hat, d_omega_hat, dt):
+    """F10: the engagement planner, a 100 Hz rate group of the flight law's step: its clocks,
+    the engagement (the gate or FLT_MPC_EON), while engaged a solution every FLT_MPC_DT, and
+    the fallback to the 1 kHz law when no plan can fly. Returns (active, w_plan, w_plan_dot):
+    while active, the plan's pitch rate and its slope replace the command filter's."""
     if p.mpc_enable == 1:         # the reference's second derivative and the rest after a refusal
         if not first:
             state.mpc_acdd = (inp.alpha_c_dot - state.mpc_acd_prev) / dt if dt > 0.0 else 0.0
@@ -505,8 +497,6 @@ def flight_step(p, veh, state, inp, out):
         state.mpc_on = 1
         state.mpc_valid = 0
         state.mpc_age = 0.0
-    mpc_active = False
-    w_plan = 0.0
     if state.mpc_on == 1:
         if state.mpc_valid == 0 or state.mpc_clock >= p.mpc_dt - 1e-9:
             state.mpc_solves += 1
@@ -527,9 +517,18 @@ def flight_step(p, veh, state, inp, out):
                 state.mpc_on = 0
                 state.mpc_rest = MPC_REST_S
         if state.mpc_valid == 1:
-            mpc_active = True
             w_plan, w_plan_dot = plan_pitch_rate(p, state)
-            omega_zd, omega_zd_dot = w_plan, w_plan_dot
+            return True, w_plan, w_plan_dot
+    return False, 0.0, 0.0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def elevator_command(p, state, inp, f_omega, omega_zd, omega_zd_dot, v1, xi2, w2, d_omega_hat, g1,
+                     mpc_active, w_plan, dt):
+    """F4-F6 and F9's probe: the pitch-rate loop's demand, the elevator command filter with its
+    lead (limited, and unlimited), the probe on both commands; while the planner flies (F10),
+    the plan's command. Returns (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot,
+    probe_phase_next, delta_cmd, cmd_unlimited)."""
     # F4-F5: pitch-rate loop on v2 = s2 - xi2, cross term v1 (Farrell et al. 2009).
     s2 = inp.omega - omega_zd
     v2 = s2 - xi2
@@ -556,10 +555,15 @@ def flight_step(p, veh, state, inp, out):
         delta_cmd = clip(delta_demand + probe, p.srv_limit)
         cmd_unlimited = delta_cmd
         delta_f, delta_f_dot, dfu, dfu_dot = delta_cmd - probe, 0.0, delta_cmd - probe, 0.0
-    # F6: the onboard servo model, driven by each command as the servo receives it (after
-    # the transport delay): what the elevator will do, and what it would do unlimited.
-    delta_model = state.srv_delta
-    delta_model_unl = state.sru
+    return (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot, probe_phase_next, delta_cmd,
+            cmd_unlimited)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def servo_models(p, state, delta_cmd, cmd_unlimited, dt):
+    """F6: the onboard servo model, driven by each command as the servo receives it (after
+    the transport delay): what the elevator will do, and what it would do unlimited.
+    Returns (srv_delta, srv_rate, sru, sru_rate)."""
     nd = p.delay_ticks
     arriving = delta_cmd if nd <= 0 else state.cmd_hist[nd - 1]
     arriving_unl = cmd_unlimited if nd <= 0 else state.cmu_hist[nd - 1]
@@ -568,6 +572,16 @@ def flight_step(p, veh, state, inp, out):
     srv_delta = clip(srv_delta, p.srv_limit)
     sru, sru_rate = second_order_limited(state.sru, state.sru_rate, arriving_unl, p.srv_wn,
                                          p.srv_zeta, UNLIMITED, dt)
+    return srv_delta, srv_rate, sru, sru_rate
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def command_filters_and_compensation(p, state, s1, omega_zc, omega_zd, omega_zd_dot, g1, delta_model,
+                                     delta_model_unl, delta_demand, mpc_active, dt):
+    """F3 and F7: both pitch-rate command filters advanced, the compensating signals; while
+    the planner flies (F10), the filters on the plan, nothing to compensate, and the
+    hand-over to the backstepping law when the plan is done. Returns (wzd_next,
+    wzd_dot_next, wzu_next, wzu_dot_next, xi1l, xi1s, xi2l, xi2s)."""
     # F3: both pitch-rate command filters advanced towards the new virtual command.
     wzd_next, wzd_dot_next = tracking_filter(omega_zd, omega_zd_dot, omega_zc, p.wf, p.q_max,
                                              p.qd_max, dt)
@@ -590,8 +604,14 @@ def flight_step(p, veh, state, inp, out):
             state.mpc_on = 0          # hand over to the backstepping law, bumpless
             state.mpc_valid = 0
             state.mpc_handovers += 1
-    # F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
-    # layer), driven by the measured (achieved) deflection.
+    return wzd_next, wzd_dot_next, wzu_next, wzu_dot_next, xi1l, xi1s, xi2l, xi2s
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def flight_observers(p, state, inp, d_alpha_hat, d_omega_hat, f_alpha, f_omega, g1, dt):
+    """F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
+    layer), driven by the measured (achieved) deflection. Returns (alpha_hat, d_alpha_hat,
+    r_alpha_hat, omega_hat, d_omega_hat, r_omega_hat), advanced by dt."""
     ia, ida, ira = observer3_rates((inp.alpha - state.alpha_hat) / p.eps_a, p.obs_w, p.eps_a, p.a1o, p.b1o)
     iw, idw, irw = observer3_rates((inp.omega - state.omega_hat) / p.eps_w, p.obs_w, p.eps_w, p.a2o, p.b2o)
     alpha_hat = state.alpha_hat + dt * (ia + d_alpha_hat + f_alpha + inp.omega)
@@ -600,13 +620,19 @@ def flight_step(p, veh, state, inp, out):
     omega_hat = state.omega_hat + dt * (iw + d_omega_hat + f_omega + g1 * inp.delta)
     d_omega_hat_next = d_omega_hat + dt * (idw + state.r_omega_hat)
     r_omega_hat = state.r_omega_hat + dt * irw
+    return alpha_hat, d_alpha_hat_next, r_alpha_hat, omega_hat, d_omega_hat_next, r_omega_hat
 
-    # F9: the effectiveness estimate, on the achieved deflection and the pitch observer's
-    # disturbance estimate; held outside the observer's linear layer.
-    in_layer = abs(inp.omega - state.omega_hat) < p.eps_w
-    theta_next = effectiveness_update(p, state, g1_model * inp.delta, d_omega_hat, in_layer, dt)
 
-    if fault == FAULT_NONE and not math.isfinite(
+@njit(cache=True, error_model="numpy", inline="always")
+def flight_state_finite(delta_cmd, theta_next, obs, filt, srv, elev):
+    """Every number the flight law's next state is made of is finite (obs, filt, srv, elev:
+    the tuples of ``flight_observers``, ``command_filters_and_compensation``,
+    ``servo_models`` and the elevator filters (dfu, dfu_dot, delta_f, delta_f_dot))."""
+    alpha_hat, d_alpha_hat_next, r_alpha_hat, omega_hat, d_omega_hat_next, r_omega_hat = obs
+    wzd_next, wzd_dot_next, wzu_next, wzu_dot_next, xi1l, xi1s, xi2l, xi2s = filt
+    srv_delta, srv_rate, sru, sru_rate = srv
+    dfu, dfu_dot, delta_f, delta_f_dot = elev
+    return math.isfinite(
         delta_cmd
         + alpha_hat
         + d_alpha_hat_next
@@ -631,40 +657,78 @@ def flight_step(p, veh, state, inp, out):
         + dfu_dot
         + delta_f
         + delta_f_dot
-    ):
+    )
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def commit_flight_state(state, delta_cmd, cmd_unlimited, theta_next, probe_phase_next, obs, filt, srv,
+                        elev):
+    """The flight law's next state into its record (the tuples of ``flight_state_finite``)."""
+    state.last_good_delta = delta_cmd
+    (state.alpha_hat, state.d_alpha_hat, state.r_alpha_hat, state.omega_hat, state.d_omega_hat,
+     state.r_omega_hat) = obs
+    state.theta_hat = theta_next
+    state.probe_phase = probe_phase_next
+    (state.omega_zd, state.omega_zd_dot, state.wzu, state.wzu_dot, state.xi1, state.xi1s, state.xi2,
+     state.xi2s) = filt
+    state.dfu, state.dfu_dot, state.delta_f, state.delta_f_dot = elev
+    state.srv_delta, state.srv_rate, state.sru, state.sru_rate = srv
+    _push(state.cmd_hist, delta_cmd)
+    _push(state.cmu_hist, cmd_unlimited)
+
+
+@njit(cache=True, error_model="numpy")
+def flight_step(p, veh, state, inp, out):
+    """One step of the flight law (docs/control.md, "Flight law", Eqs. F0-F10), by parts:
+    the model's terms, the alpha loop, the planner, the elevator command, the servo models,
+    the command filters and compensating signals, the observers, the estimator, then the
+    state committed (or, on a fault, the last good command and a restart)."""
+    dt = inp.dt
+    first = state.initialized == 0
+    f_alpha, f_omega, g1_model, theta_hat, g1_hat_model, g1 = flight_model_terms(p, veh, state, inp, first)
+    d_alpha_hat = state.d_alpha_hat
+    d_omega_hat = state.d_omega_hat
+    w1 = p.a1 / (p.a1 + p.c1) if p.a1 + p.c1 > 0.0 else 0.5
+    w2 = p.a2 / (p.a2 + p.c2) if p.a2 + p.c2 > 0.0 else 0.5
+    xi1s_now, xi2s_now = state.xi1s, state.xi2s
+    xi1, xi2 = state.xi1 + xi1s_now, state.xi2 + xi2s_now
+
+    # F1-F2: alpha loop on the compensated error v1 = s1 - xi1.
+    s1 = inp.alpha - inp.alpha_c
+    v1 = s1 - xi1
+    omega_zc = -(f_alpha - inp.alpha_c_dot + homogeneous(v1, p.k1f, p.l1f, p.r1, p.r2, w1)
+                 + p.k1f * state.xi1 + p.lam1 * state.xi1s + d_alpha_hat + p.b1 * saturate(v1 / p.l1f))
+    # F3: the pitch-rate command filter's present output (limited), or the plan's (F10).
+    omega_zd = state.omega_zd
+    omega_zd_dot = state.omega_zd_dot
+    mpc_active, w_plan, w_plan_dot = engagement_step(p, veh, state, inp, first, s1, f_alpha, g1_hat_model,
+                                                     d_alpha_hat, d_omega_hat, dt)
+    if mpc_active:
+        omega_zd, omega_zd_dot = w_plan, w_plan_dot
+    (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot, probe_phase_next, delta_cmd,
+     cmd_unlimited) = elevator_command(p, state, inp, f_omega, omega_zd, omega_zd_dot, v1, xi2, w2,
+                                       d_omega_hat, g1, mpc_active, w_plan, dt)
+    delta_model = state.srv_delta
+    delta_model_unl = state.sru
+    srv = servo_models(p, state, delta_cmd, cmd_unlimited, dt)
+    filt = command_filters_and_compensation(p, state, s1, omega_zc, omega_zd, omega_zd_dot, g1, delta_model,
+                                            delta_model_unl, delta_demand, mpc_active, dt)
+    obs = flight_observers(p, state, inp, d_alpha_hat, d_omega_hat, f_alpha, f_omega, g1, dt)
+    # F9: the effectiveness estimate, on the achieved deflection and the pitch observer's
+    # disturbance estimate; held outside the observer's linear layer.
+    in_layer = abs(inp.omega - state.omega_hat) < p.eps_w
+    theta_next = effectiveness_update(p, state, g1_model * inp.delta, d_omega_hat, in_layer, dt)
+
+    elev = (dfu, dfu_dot, delta_f, delta_f_dot)
+    if fault == FAULT_NONE and not flight_state_finite(delta_cmd, theta_next, obs, filt, srv, elev):
         fault = FAULT_NON_FINITE
     if fault != FAULT_NONE:
         out.delta_cmd = state.last_good_delta
         reset_state(state, inp)
     else:
         out.delta_cmd = delta_cmd
-        state.last_good_delta = delta_cmd
-        state.alpha_hat = alpha_hat
-        state.d_alpha_hat = d_alpha_hat_next
-        state.r_alpha_hat = r_alpha_hat
-        state.omega_hat = omega_hat
-        state.d_omega_hat = d_omega_hat_next
-        state.r_omega_hat = r_omega_hat
-        state.theta_hat = theta_next
-        state.probe_phase = probe_phase_next
-        state.omega_zd = wzd_next
-        state.omega_zd_dot = wzd_dot_next
-        state.wzu = wzu_next
-        state.wzu_dot = wzu_dot_next
-        state.delta_f = delta_f
-        state.delta_f_dot = delta_f_dot
-        state.dfu = dfu
-        state.dfu_dot = dfu_dot
-        state.srv_delta = srv_delta
-        state.srv_rate = srv_rate
-        state.sru = sru
-        state.sru_rate = sru_rate
-        state.xi1 = xi1l
-        state.xi2 = xi2l
-        state.xi1s = xi1s
-        state.xi2s = xi2s
-        _push(state.cmd_hist, delta_cmd)
-        _push(state.cmu_hist, cmd_unlimited)
+        commit_flight_state(state, delta_cmd, cmd_unlimited, theta_next, probe_phase_next, obs, filt, srv,
+                            elev)
     # The pitch disturbance reported is the lumped d_omega of Eq. 28, i.e. against the nominal
     # model's g1: the observer's estimate plus the effectiveness error it no longer carries.
     write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_hat,

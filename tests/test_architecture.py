@@ -111,6 +111,37 @@ def test_node_modules_are_wiring_sized():
         assert n < 400, f"{f}: {n} lines"
 
 
+MAX_FUNCTION_LINES = 80
+
+
+def _long_functions(paths, root: Path = ROOT) -> list[str]:
+    """Every function or method of the given files longer than MAX_FUNCTION_LINES, from its
+    ``def`` line to its last line (docstring and comments included, decorators not)."""
+    long = []
+    for f in paths:
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{f.relative_to(root)}:{node.lineno} {node.name}: {n} lines")
+    return long
+
+
+def test_no_function_is_over_80_lines():
+    """No function anywhere in the project (the packages and the tests) is over 80 lines: a
+    long one is split into named parts (the law's step and the planner's solve too)."""
+    files = [f for d in (*PACKAGES, "tests") for f in (ROOT / d).rglob("*.py")]
+    assert len(files) > 100, len(files)
+    assert _long_functions(files) == []
+
+
+def test_the_function_length_rule_finds_a_long_function(tmp_path):
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    f = tmp_path / "long.py"
+    f.write_text(f"def short():\n    return 1\n\n\ndef long():\n{body}")
+    assert _long_functions([f], tmp_path) == ["long.py:5 long: 81 lines"]
+
+
 def test_tools_has_floors():
     """tools/ keeps the command at its top and the rest in subpackages: the product composed
     (system), analyses of flights (analysis), studies and benchmarks (studies)."""
