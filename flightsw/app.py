@@ -62,7 +62,6 @@ class FswNode(rn.Node):
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)
-        self.delta_limit = self.vehicle.elevator_limit_rad
         self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
         self.air, self.imu, self.act, self._sim = (
             self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
@@ -184,7 +183,8 @@ class FswNode(rn.Node):
         trim = self.monitor.watchdog(k)
         if trim is not None:  # FAILSAFE: the command is the trim of the flight condition
             self.law_tick = -1
-            row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * self.period_s, self.command(trim, k)
+            d = self.command(self.ctl.hold(trim), k)  # the law's clamp, then the frame
+            row[sc.F_TICK], row[sc.F_T], row[sc.F_DELTA_CMD] = k, k * self.period_s, d
             row[sc.F_ALPHA] = self.air.values[AIR.alpha] * RAD
             row[sc.F_OMEGA] = self.imu.values[IMU.omega_z] * RAD
             row[sc.F_ALPHA_REF] = alpha_reference(k * self.period_s)[0]
@@ -250,14 +250,14 @@ class FswNode(rn.Node):
         row[sc.F_THETA_HAT], row[sc.F_PLANNER] = out["theta_hat"], out["mpc_on"]
 
     def command(self, delta_rad: float, sample_tick: int) -> float:
-        """The elevator command's one writer (the law's command or the failsafe's trim): clamped
-        at the vehicle's elevator limit, stamped with the sample tick it answers (DBC
-        FSW_ELEVATOR_CMD.tick), sent by the output group. Returns the command, rad."""
-        lim = self.delta_limit
-        d = lim if delta_rad > lim else (-lim if delta_rad < -lim else delta_rad)
+        """The elevator command's one writer into the frame: the control path's command (the
+        law's, or the failsafe's trim through ``ctl.hold``), already clamped by the law's
+        one clamp at the vehicle file's limit (docs/control.md, "Guards"), stamped with the
+        sample tick it answers (DBC FSW_ELEVATOR_CMD.tick), sent by the output group.
+        Returns the command, rad."""
         v = self.tx_elev.values
-        v[ELEV.delta_cmd], v[ELEV.tick] = d / RAD, pr.wire_tick(sample_tick)
-        return d
+        v[ELEV.delta_cmd], v[ELEV.tick] = delta_rad / RAD, pr.wire_tick(sample_tick)
+        return delta_rad
 
     def morph(self, k: int) -> None:
         if self.mode == pr.NODE_FAILSAFE:  # wings held where they are
@@ -363,6 +363,8 @@ class FswNode(rn.Node):
             "telemetry": self.telemetry_counts,
             "frames": {
                 "tx": self.tx_elev.sent + self.tx_morph.sent + self.tx_status.sent,
+                # frames sent with a value beyond its DBC range (as the range end): a codec event
+                "tx_saturated": self.tx_elev.saturated + self.tx_morph.saturated + self.tx_status.saturated,
                 **self.rx.counts(),
             },
         }

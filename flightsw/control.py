@@ -16,6 +16,7 @@ from flightsw.laws import (
     LAW_INPUTS_DTYPE,
     LAW_OUTPUTS_DTYPE,
     LAW_STATE_DTYPE,
+    control_hold,
     control_reset,
     control_step_context,
 )
@@ -72,6 +73,12 @@ class AttitudeController:
     def step(self) -> None:
         control_step_context(self._ctx)
 
+    def hold(self, delta_rad: float) -> float:
+        """Command ``delta_rad`` (the failsafe's trim) through the control path: the law's
+        one clamp (``flightsw.laws.limit_command``), into ``outputs["delta_cmd"]``; the
+        law's state untouched. Returns the command, rad."""
+        return control_hold(self._ctx, delta_rad)
+
     def step_on(self, alpha, v, omega, theta, delta, chi1, chi2, alpha_c, alpha_c_dot, dt) -> None:
         """Write the inputs (``flightsw.laws``' fields and units), then ``step``."""
         x = self.input_vector
@@ -100,6 +107,7 @@ def warm_up_loop(ctl: AttitudeController, v_m_s: float, period_s: float) -> None
     inp["alpha"] = inp["theta"] = inp["alpha_c"] = math.radians(5.0)
     ctl.step()
     ctl.reset()
+    ctl.hold(0.0)
     onboard_trim(ctl._veh[0], inp["v"], inp["alpha"], inp["theta"], 0.0, 0.0, 0.0)
     alpha_reference(0.0)
     morph_command(0.0, 1.0, 1)

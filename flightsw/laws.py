@@ -140,6 +140,16 @@ def write_outputs(out, fault, omega_zc, omega_zd, omega_zd_dot, s1, s2, d_alpha_
 
 
 @njit(cache=True, error_model="numpy")
+def limit_command(p, delta):
+    """The elevator command's one clamp, at ``p.delta_limit`` (the vehicle file's travel,
+    ``flightsw.params.write_law_record``): the paper law's command and the failsafe's
+    (``control_hold``) go through it; the flight law's ends in its servo model's travel, the
+    same limit (docs/control.md, "Guards")."""
+    lim = p.delta_limit
+    return lim if delta > lim else (-lim if delta < -lim else delta)
+
+
+@njit(cache=True, error_model="numpy")
 def law_step(p, veh, state, inp, out):
     """One step of observer + controller + filter (see module docstring)."""
     if state.initialized == 0:
@@ -171,11 +181,7 @@ def law_step(p, veh, state, inp, out):
     fault = FAULT_NONE
     if not (g1 > p.g1_min):   # also catches NaN
         fault = FAULT_LOW_G1
-    delta_cmd = -demand / g1 if fault == FAULT_NONE else state.last_good_delta
-    if delta_cmd > p.delta_limit:
-        delta_cmd = p.delta_limit
-    elif delta_cmd < -p.delta_limit:
-        delta_cmd = -p.delta_limit
+    delta_cmd = limit_command(p, -demand / g1 if fault == FAULT_NONE else state.last_good_delta)
 
     # Observers, Eqs. 38-41 (forward Euler over dt), driven by the achieved deflection.
     ia, ida = observer_rates((inp.alpha - state.alpha_hat) / p.eps1, p.k1, p.k2, p.eps1, p.a1o, p.b1o)
@@ -758,6 +764,16 @@ def control_step_context(ctx):
     (``flightsw.control.CONTEXT_DTYPE``): one argument to type per call from Python."""
     c = ctx[0]
     control_step(c.p, c.veh, c.state, c.inputs, c.outputs)
+
+
+@njit(cache=True, error_model="numpy")
+def control_hold(ctx, delta):
+    """A command the law did not compute (the failsafe's trim) handed back to the control
+    path: clamped by ``limit_command`` into the outputs' ``delta_cmd``, the law's state
+    untouched. Returns the command, rad."""
+    c = ctx[0]
+    c.outputs.delta_cmd = limit_command(c.p, delta)
+    return c.outputs.delta_cmd
 
 
 @njit(cache=True, error_model="numpy")

@@ -57,7 +57,6 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("DOB_B2", 1.4, "1", 1.0001, 1.4999, "pitch-rate observer exponent b2"),
     # Guards of the law.
     ParamSpec("CTL_G1_MIN", 1.0, "1/s^2", 1e-3, 1e3, "smallest pitch authority g1 the law divides by"),
-    ParamSpec("CTL_DLT_LIM", 20.0, "deg", 1.0, 1e4, "elevator command limit applied by the law"),
     # Law selection: the paper's law (Eqs. 32, 38-45 as printed) or the flight law
     # (docs/control.md, "Flight law"): same observers, backstepping and filter, made to fly
     # the vehicle's own actuator.
@@ -325,13 +324,18 @@ _RECORD_MAP = {
 LAW_MODES = {"paper": 0, "flight": 1}
 
 
-def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
+def write_law_record(
+    params: ParameterSet, rec: np.ndarray, vehicle, command_limit_rad: float | None = None
+) -> None:
     """Copy the law's parameters and the onboard actuator model (``vehicle``: the nominal
-    ``link.model.vehicle.VehicleData``) into the law's (preallocated) record, in SI units."""
+    ``link.model.vehicle.VehicleData``) into the law's (preallocated) record, in SI units.
+    The elevator's travel has one source, the vehicle file (``elevator.limit_deg``): the
+    servo model's travel (``srv_limit``) and the limit every command is clamped at
+    (``delta_limit``, ``flightsw.laws.limit_command``). ``command_limit_rad`` lifts the
+    paper law's clamp for the ideal reproduction only (no actuator there, as in the paper)."""
     r = rec[0]
     for field, name in _RECORD_MAP.items():
         r[field] = params[name]
-    r["delta_limit"] = math.radians(params["CTL_DLT_LIM"])
     r["mode"] = int(params["CTL_MODE"])
     r["delay_ticks"] = int(round(params["FLT_DELAY_TK"]))
     r["mpc_enable"] = int(params["FLT_MPC"])
@@ -340,5 +344,6 @@ def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
     r["srv_wn"] = vehicle.elevator_wn_rad_s
     r["srv_zeta"] = vehicle.elevator_zeta
     r["srv_rate"] = params["FLT_RATE_USE"] * vehicle.elevator_rate_limit_rad_s
-    r["srv_limit"] = min(vehicle.elevator_limit_rad, r["delta_limit"])
+    r["srv_limit"] = vehicle.elevator_limit_rad
+    r["delta_limit"] = vehicle.elevator_limit_rad if command_limit_rad is None else command_limit_rad
 

@@ -26,6 +26,7 @@ from flightsw.app import FswNode
 from flightsw.schema import F_DELTA_CMD, F_FAULT
 from flightsw.settings import FswSettings
 from link.runtime.logstream import log_path, read_array, read_table
+from link.wire import signals
 from link.wire.can_db import database
 from link.wire.frames import TxFrame
 from link.wire.hub import BoundedVirtualBus
@@ -395,32 +396,37 @@ def test_fsw_ticks_allocate_nothing(tmp_path):
     assert grown[0] < 64 * 1024 and grown[1] < 64 * 1024, grown
 
 
-def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
-    """Airspeed near zero makes g1 vanish: the law holds its last good command, says so
-    once (an event, not one per tick), re-initialises, and computes again when the
-    airspeed is back."""
-    bus = BoundedVirtualBus(channel="t-guard")
-    plant = BoundedVirtualBus(channel="t-guard")
-    # the stand-in's elevator never moves (a jam to the actuator monitor): the monitor off
-    node = FswNode(FswSettings(out=tmp_path, duration_s=1.0, actuator_residual_deg=0.0), bus=bus)
+def _fly_on_a_stand_in(out, channel, inputs, ticks):
+    """An FSW node flown in this process for ``ticks`` lockstep ticks against a stand-in
+    plant whose elevator never moves (a jam to the actuator monitor: the monitor off);
+    ``inputs(node, sensors, k)`` sets the sensor frames of tick k. Returns the node."""
+    bus = BoundedVirtualBus(channel=channel)
+    plant = BoundedVirtualBus(channel=channel)
+    node = FswNode(FswSettings(out=out, duration_s=1.0, actuator_residual_deg=0.0), bus=bus)
     node.warm_up()
     sensors = {n: TxFrame(n) for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")}
     sensors["PLANT_ACTUATORS"].values[:] = [6.0, 0.1, 0.1, 0]
-    state = {"k": 0, "stop": 400}
-
-    def inputs(k):
-        v = 0.2 if 100 <= k < 200 else 2400.0          # 100 ticks without pitch authority
-        sensors["PLANT_AIR_DATA"].values[:] = [5.0 + 0.05 * np.sin(k * 5e-2), v, 0.5 * 0.02 * v * v]
-        sensors["PLANT_INERTIAL"].values[:] = [0.0, 5.0, k % 4096]
-
-    wait_tick = _plant_stand_in(node, plant, sensors, state, inputs)
-
+    state = {"k": 0, "stop": ticks}
+    wait_tick = _plant_stand_in(node, plant, sensors, state, lambda k: inputs(node, sensors, k))
     try:
-        node.exec.run_lockstep(wait_tick, 400)
+        node.exec.run_lockstep(wait_tick, ticks)
     finally:
         node.release()
         bus.shutdown()
         plant.shutdown()
+    return node
+
+
+def test_law_guard_holds_the_command_and_records_an_event(tmp_path):
+    """Airspeed near zero makes g1 vanish: the law holds its last good command, says so
+    once (an event, not one per tick), re-initialises, and computes again when the
+    airspeed is back."""
+    def inputs(node, sensors, k):
+        v = 0.2 if 100 <= k < 200 else 2400.0          # 100 ticks without pitch authority
+        sensors["PLANT_AIR_DATA"].values[:] = [5.0 + 0.05 * np.sin(k * 5e-2), v, 0.5 * 0.02 * v * v]
+        sensors["PLANT_INERTIAL"].values[:] = [0.0, 5.0, k % 4096]
+
+    node = _fly_on_a_stand_in(tmp_path, "t-guard", inputs, 400)
     kinds = [(e["kind"], round(e["t_s"], 3)) for e in node.events.kept() if e["kind"].startswith("law-")]
     assert kinds == [("law-fault", 0.1), ("law-ok", 0.2)], node.events.kept()
     assert node.law_fault_ticks == 100
@@ -442,3 +448,30 @@ def test_warm_up_leaves_nothing_to_load_in_the_loop(tmp_path):
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "no compiled function first called in 300 ticks" in r.stdout
+
+
+def test_the_failsafes_trim_reaches_the_frame_through_the_laws_clamp(tmp_path, monkeypatch):
+    """FAILSAFE flies the trim of the flight condition; a trim beyond the elevator's travel
+    (here 1 rad, forced) reaches the frame and the log clamped at the vehicle file's limit
+    by the control path (the node itself clamps nothing), and the encoder never saturates."""
+    import flightsw.monitor
+
+    monkeypatch.setattr(flightsw.monitor, "onboard_trim", lambda *args: 1.0)
+    sent = []
+
+    def inputs(node, sensors, k):
+        if k == 100:
+            node.monitor.latched = "test: latched"       # FAILSAFE from tick 100 on
+        if k > 0:
+            sent.append(node.tx_elev.values[signals.FSW_ELEVATOR_CMD.delta_cmd])
+        sensors["PLANT_AIR_DATA"].values[:] = [5.0, 2400.0, 100000.0]
+        sensors["PLANT_INERTIAL"].values[:] = [0.0, 5.0, k % 4096]
+
+    node = _fly_on_a_stand_in(tmp_path, "t-trim", inputs, 200)
+    lim = node.vehicle.elevator_limit_rad
+    lim_deg = math.degrees(lim)
+    cmd = node.log[:200, F_DELTA_CMD]
+    assert np.nanmax(np.abs(cmd[:100])) <= lim                         # the law's own, clamped
+    assert np.all(cmd[100:200] == lim), cmd[95:105]
+    assert sent[-1] == pytest.approx(lim_deg, abs=1e-9) and max(abs(v) for v in sent) <= lim_deg + 1e-9
+    assert node.tx_elev.saturated == 0

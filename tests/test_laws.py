@@ -1,6 +1,7 @@
 """The control law: formulas by hand, variants, guards, observers, allocation-free step."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -225,3 +226,29 @@ def test_flight_law_commands_respect_the_servo_limits():
 def test_ctl_mode_is_a_whole_number():
     with pytest.raises(ParameterError, match="whole number"):
         ParameterSet({"CTL_MODE": 0.5})
+
+
+@pytest.mark.parametrize("law", ["paper", "flight"])
+def test_every_command_is_clamped_at_the_vehicle_files_limit(law):
+    """The elevator's limit has one source, the vehicle file: both laws' commands, on a
+    demand far beyond the travel, stay inside it (a vehicle with a narrower travel moves the
+    clamp with it), and the failsafe's trim handed back through ``hold`` is clamped by the
+    same function into the outputs."""
+    for travel_deg in (20.0, 12.0):
+        veh = replace(VEH, elevator_limit_rad=math.radians(travel_deg))
+        c = AttitudeController(veh, ParameterSet.for_variant("fixed-time", {"CTL_MODE": LAW_MODES[law]}))
+        i = c.inputs[0]
+        i["alpha"], i["omega"], i["theta"], i["v"] = math.radians(6), 0.05, math.radians(5), 2400.0
+        i["delta"], i["chi1"], i["chi2"], i["dt"] = math.radians(6), 0.3, 0.3, 1e-3
+        i["alpha_c"] = math.radians(60.0)
+        lim = veh.elevator_limit_rad
+        peak = 0.0
+        for _ in range(400):
+            c.step()
+            peak = max(peak, abs(c.outputs[0]["delta_cmd"]))
+        assert abs(c.outputs[0]["delta_demand" if law == "flight" else "delta_cmd"]) >= lim
+        assert peak == pytest.approx(lim, rel=1e-12) and peak <= lim
+        state = c.state.copy()
+        assert c.hold(1.0) == lim and c.outputs[0]["delta_cmd"] == lim
+        assert c.hold(-1.0) == -lim and c.hold(0.01) == 0.01
+        assert c.state.tobytes() == state.tobytes()       # the law's state untouched

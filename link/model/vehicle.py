@@ -41,7 +41,7 @@ _SCALARS: dict[tuple[str, str], tuple[str, float, float]] = {
     ("wing", "centroid_z_stowed_m"): ("m", 0.0, 100.0),
     ("wing", "area_gain"): ("1", 0.0, 5.0),
     ("wing", "aero_centre_x_m"): ("m", -50.0, 50.0),
-    ("elevator", "limit_deg"): ("deg", 1.0, 45.0),
+    ("elevator", "limit_deg"): ("deg", 1.0, 30.0),   # inside the DBC range of delta_cmd (32.767 deg)
     ("elevator", "rate_limit_deg_s"): ("deg/s", 1.0, 2000.0),
     ("elevator", "natural_frequency_rad_s"): ("rad/s", 1.0, 2000.0),
     ("elevator", "damping_ratio"): ("1", 0.1, 5.0),

@@ -47,7 +47,7 @@ class ReferenceLoop:
         self.veh_nom = vehicle_record(veh)[0]
         self.veh_true = vehicle_record(veh, aero_scale=1.0)[0]
         self.cfg = plant_config(veh, realistic=False, disturbance=False)[0]
-        self.p = ParameterSet.for_variant("fixed-time", {"CTL_DLT_LIM": 1e4}).as_dict()
+        self.p = ParameterSet.for_variant("fixed-time").as_dict()
         self.dx = np.zeros(N_STATE)
         self.aux = np.zeros(N_AUX)
         x0 = initial_state(veh, vehicle_record(veh), 5.0)

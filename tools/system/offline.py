@@ -3,6 +3,7 @@ compiled closed loop, and compute the metrics of the paper's claims."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -23,7 +24,7 @@ from tools.system.metrics import compute_metrics
 
 CONTROL_RATE_REALISTIC_HZ = DEFAULT_RATE_HZ
 LOG_RATE_HZ = DEFAULT_RATE_HZ
-IDEAL_DELTA_LIMIT_DEG = 1e4   # the ideal law is not limited, as in the paper
+IDEAL_DELTA_LIMIT_DEG = 1e4   # the ideal loop's paper law is not limited, as in the paper
 
 
 @dataclass(frozen=True)
@@ -100,8 +101,6 @@ def law_of(spec: RunSpec) -> str:
 
 def law_parameters(spec: RunSpec) -> ParameterSet:
     overrides = {"MRPH_TS": spec.ts_s, "CTL_MODE": LAW_MODES[law_of(spec)]}
-    if not spec.realistic:
-        overrides["CTL_DLT_LIM"] = IDEAL_DELTA_LIMIT_DEG
     overrides.update(spec.params)
     return ParameterSet.for_variant(spec.controller, overrides)
 
@@ -112,7 +111,7 @@ def run(spec: RunSpec, veh: VehicleData | None = None) -> RunResult:
     veh_true = vehicle_record(veh, aero_scale=spec.aero_scales or 1.0 + spec.uncertainty)
     params = law_parameters(spec)
     law_p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
-    write_law_record(params, law_p, veh)
+    write_law_record(params, law_p, veh, None if spec.realistic else math.radians(IDEAL_DELTA_LIMIT_DEG))
     law_s = np.zeros(1, dtype=LAW_STATE_DTYPE)
     law_in = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
     law_out = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
