@@ -51,6 +51,16 @@ def onboard_terms(veh, v_m_s, alpha, theta, omega, delta, chi1, chi2):
 
 
 @njit(cache=True, error_model="numpy")
+def lumped_disturbances(veh, v_m_s, alpha, theta, omega, delta, chi1, chi2, alpha_dot, omega_dot):
+    """The lumped disturbances of Eq. 28 as the observers see them: the true derivatives
+    (``alpha_dot``, ``omega_dot``) minus the onboard model's prediction at the true state.
+    Returns (d_alpha [rad/s], d_omega [rad/s^2]); the offline loop's log writer and the
+    recorder's both call this (tools.system.closed_loop.log_row, tools.system.recorder)."""
+    f_alpha, f_omega, g1 = onboard_terms(veh, v_m_s, alpha, theta, omega, delta, chi1, chi2)
+    return alpha_dot - omega - f_alpha, omega_dot - g1 * delta - f_omega
+
+
+@njit(cache=True, error_model="numpy")
 def onboard_trim(veh, v_m_s, alpha, theta, chi1, chi2, delta0):
     """The elevator deflection that zeroes the onboard model's pitch acceleration at this
     flight condition (omega = 0): delta = -f_omega(delta) / g1, iterated from delta0 (the

@@ -4,24 +4,11 @@ import math
 
 import numpy as np
 
-from plant_sim.dynamics import (
-    AUX_NAMES,
-    IALPHA,
-    ICHI1,
-    ICHI2,
-    IDELTA,
-    IOMEGA,
-    ITHETA,
-    IV,
-    N_AUX,
-    N_STATE,
-    PLANT_DTYPE,
-    derivatives,
-)
+from plant_sim import dynamics as dyn
 
 
 def _ideal_cfg(chi: float) -> np.ndarray:
-    cfg = np.zeros(1, dtype=PLANT_DTYPE)
+    cfg = np.zeros(1, dtype=dyn.PLANT_DTYPE)
     c = cfg[0]
     c["servo"] = 0
     c["wing_tau"], c["wing_rate_limit"] = 1.0, 1.0
@@ -38,16 +25,16 @@ def trim_point(veh_rec: np.ndarray, v_m_s: float, alpha_rad: float, chi: float,
     from balancing weight at this chi). Raises ValueError if no trim within +-45 deg.
     """
     cfg = _ideal_cfg(chi)
-    x = np.zeros(N_STATE)
-    x[IV], x[IALPHA], x[ITHETA], x[IOMEGA] = v_m_s, alpha_rad, alpha_rad + gamma_rad, 0.0
-    x[ICHI1] = x[ICHI2] = chi
-    dx = np.zeros(N_STATE)
-    aux = np.zeros(N_AUX)
+    x = np.zeros(dyn.N_STATE)
+    x[dyn.IV], x[dyn.IALPHA], x[dyn.ITHETA], x[dyn.IOMEGA] = v_m_s, alpha_rad, alpha_rad + gamma_rad, 0.0
+    x[dyn.ICHI1] = x[dyn.ICHI2] = chi
+    dx = np.zeros(dyn.N_STATE)
+    aux = np.zeros(dyn.N_AUX)
 
     def omega_dot(delta: float) -> float:
-        x[IDELTA] = delta
-        derivatives(x, 0.0, delta, chi, chi, veh_rec[0], cfg[0], dx, aux)
-        return dx[IOMEGA]
+        x[dyn.IDELTA] = delta
+        dyn.derivatives(x, 0.0, delta, chi, chi, veh_rec[0], cfg[0], dx, aux)
+        return dx[dyn.IOMEGA]
 
     lo, hi = -math.radians(45.0), math.radians(45.0)
     f_lo, f_hi = omega_dot(lo), omega_dot(hi)
@@ -64,7 +51,7 @@ def trim_point(veh_rec: np.ndarray, v_m_s: float, alpha_rad: float, chi: float,
             hi = mid
     delta = 0.5 * (lo + hi)
     omega_dot(delta)
-    out = {"delta_rad": delta, "alpha_dot_rad_s": float(dx[IALPHA]), "v_dot_m_s2": float(dx[IV]),
-           "omega_dot_rad_s2": float(dx[IOMEGA])}
-    out.update({name: float(aux[i]) for i, name in enumerate(AUX_NAMES)})
+    out = {"delta_rad": delta, "alpha_dot_rad_s": float(dx[dyn.IALPHA]), "v_dot_m_s2": float(dx[dyn.IV]),
+           "omega_dot_rad_s2": float(dx[dyn.IOMEGA])}
+    out.update({name: float(aux[i]) for i, name in enumerate(dyn.AUX_NAMES)})
     return out

@@ -16,7 +16,7 @@ import numpy as np
 
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import control_step
-from flightsw.onboard_model import onboard_terms
+from flightsw.onboard_model import lumped_disturbances
 from link.runtime.jit import njit
 from plant_sim.dynamics import (
     A_DELTA,
@@ -73,8 +73,10 @@ def log_row(log, row, veh_nom, t, x0, dx, aux, delta_cmd, tv, d_alpha_hat, d_ome
     applied, the elevator travel so far and the law's outputs: the one writer of the
     layout, for the offline loop and for a two-process flight's join."""
     delta = aux[A_DELTA]
-    f_alpha, f_omega, g1 = onboard_terms(veh_nom, x0[IV], x0[IALPHA], x0[ITHETA],
-                                         x0[IOMEGA], delta, x0[ICHI1], x0[ICHI2])
+    # Lumped disturbances as the observer sees them: the true derivative minus the
+    # onboard nominal model's prediction at the true state.
+    d_alpha, d_omega = lumped_disturbances(veh_nom, x0[IV], x0[IALPHA], x0[ITHETA], x0[IOMEGA], delta,
+                                           x0[ICHI1], x0[ICHI2], dx[IALPHA], dx[IOMEGA])
     log[row, L_T] = t
     log[row, L_ALPHA] = x0[IALPHA]
     log[row, L_ALPHA_REF] = alpha_reference(t)[0]
@@ -85,11 +87,9 @@ def log_row(log, row, veh_nom, t, x0, dx, aux, delta_cmd, tv, d_alpha_hat, d_ome
     log[row, L_V] = x0[IV]
     log[row, L_CHI1] = x0[ICHI1]
     log[row, L_CHI2] = x0[ICHI2]
-    # Lumped disturbances as the observer sees them: the true derivative minus the
-    # onboard nominal model's prediction at the true state.
-    log[row, L_DA] = dx[IALPHA] - x0[IOMEGA] - f_alpha
+    log[row, L_DA] = d_alpha
     log[row, L_DA_HAT] = d_alpha_hat
-    log[row, L_DW] = dx[IOMEGA] - g1 * delta - f_omega
+    log[row, L_DW] = d_omega
     log[row, L_DW_HAT] = d_omega_hat
     log[row, L_FSX] = aux[A_FSX]
     log[row, L_FSY] = aux[A_FSY]

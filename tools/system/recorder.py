@@ -40,26 +40,11 @@ from pathlib import Path
 import numpy as np
 
 from flightsw import schema as fsw_app
-from flightsw.onboard_model import onboard_terms
+from flightsw.onboard_model import lumped_disturbances
 from link.model.vehicle import load_vehicle, vehicle_record
 from link.runtime.ring import Ring, ring_name
+from plant_sim import dynamics as dyn
 from plant_sim import schema as plant_app
-from plant_sim.dynamics import (
-    A_DALPHA,
-    A_DELTA,
-    A_DOMEGA,
-    A_FSX,
-    A_FSY,
-    A_MSD,
-    A_MSG,
-    IALPHA,
-    ICHI1,
-    ICHI2,
-    IDELTA,
-    IOMEGA,
-    ITHETA,
-    IV,
-)
 
 APPLICATION_ID = "hmw_flight"
 FLUSH_S = 0.2  # seconds between reads of the rings (they hold 60 s: link.runtime.logstream.RING_SECONDS)
@@ -93,21 +78,21 @@ FSW_SERIES = {
 }
 _X, _AUX = plant_app.TR_X, plant_app.TR_AUX
 PLANT_SERIES = {
-    "alpha/truth_deg": lambda p: p[:, _X + IALPHA] * DEG,
+    "alpha/truth_deg": lambda p: p[:, _X + dyn.IALPHA] * DEG,
     "alpha/sensor_raw_deg": lambda p: p[:, plant_app.TR_RAW] * DEG,     # before quantization
     "alpha/sensor_sent_deg": lambda p: p[:, plant_app.TR_SENT] * DEG,   # as put on the bus
-    "truth/omega_z_deg_s": lambda p: p[:, _X + IOMEGA] * DEG,
-    "truth/theta_deg": lambda p: p[:, _X + ITHETA] * DEG,
-    "truth/v_m_s": lambda p: p[:, _X + IV],
-    "elevator/position_deg": lambda p: p[:, _X + IDELTA] * DEG,
-    "wings/chi_left": lambda p: p[:, _X + ICHI1],
-    "wings/chi_right": lambda p: p[:, _X + ICHI2],
-    "forces/F_Sx_N": lambda p: p[:, _AUX + A_FSX],
-    "forces/F_Sy_N": lambda p: p[:, _AUX + A_FSY],
-    "moments/M_SG_Nm": lambda p: p[:, _AUX + A_MSG],
-    "moments/M_SD_Nm": lambda p: p[:, _AUX + A_MSD],
-    "disturbance/d_alpha_injected_rad_s": lambda p: p[:, _AUX + A_DALPHA],
-    "disturbance/d_omega_injected_rad_s2": lambda p: p[:, _AUX + A_DOMEGA],
+    "truth/omega_z_deg_s": lambda p: p[:, _X + dyn.IOMEGA] * DEG,
+    "truth/theta_deg": lambda p: p[:, _X + dyn.ITHETA] * DEG,
+    "truth/v_m_s": lambda p: p[:, _X + dyn.IV],
+    "elevator/position_deg": lambda p: p[:, _X + dyn.IDELTA] * DEG,
+    "wings/chi_left": lambda p: p[:, _X + dyn.ICHI1],
+    "wings/chi_right": lambda p: p[:, _X + dyn.ICHI2],
+    "forces/F_Sx_N": lambda p: p[:, _AUX + dyn.A_FSX],
+    "forces/F_Sy_N": lambda p: p[:, _AUX + dyn.A_FSY],
+    "moments/M_SG_Nm": lambda p: p[:, _AUX + dyn.A_MSG],
+    "moments/M_SD_Nm": lambda p: p[:, _AUX + dyn.A_MSD],
+    "disturbance/d_alpha_injected_rad_s": lambda p: p[:, _AUX + dyn.A_DALPHA],
+    "disturbance/d_omega_injected_rad_s2": lambda p: p[:, _AUX + dyn.A_DOMEGA],
 }
 JOINED_SERIES = ("error/alpha_deg", "d_alpha/true_rad_s", "d_omega/true_rad_s2")
 
@@ -313,10 +298,10 @@ class Recorder:
                 lo_p, p = plant.read(lo, n)
                 lo = max(lo_f, lo_p)
                 f, p = f[lo - lo_f:], p[lo - lo_p:]
-                ok = np.isfinite(p[:, plant_app.TR_DX + IALPHA]) & np.isfinite(f[:, fsw_app.F_ALPHA_REF])
+                ok = np.isfinite(p[:, plant_app.TR_DX + dyn.IALPHA]) & np.isfinite(f[:, fsw_app.F_ALPHA_REF])
                 ticks = np.arange(lo, n)[ok]
                 t = p[ok, plant_app.TR_T]
-                err = (p[ok, _X + IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
+                err = (p[ok, _X + dyn.IALPHA] - f[ok, fsw_app.F_ALPHA_REF]) * DEG
                 if len(ticks):
                     self._add("error/alpha_deg", ticks, t, err)
                     dec = ticks % DECIMATE == 0          # decimated entities: the model on their rows only
@@ -329,19 +314,18 @@ class Recorder:
                 points.drain(self._send)
 
     def _true_disturbances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The lumped disturbances as the observers see them: the true derivative minus
-        the onboard model's prediction at the true state (as tools.system.flight.flight_log)."""
+        """The lumped disturbances as the observers see them
+        (flightsw.onboard_model.lumped_disturbances, as the flight log's writer has them)."""
         da = np.empty(len(p))
         dw = np.empty(len(p))
         for i, row in enumerate(p):
             x = row[_X:_X + 8]
             dx = row[plant_app.TR_DX:plant_app.TR_DX + 8]
-            delta = row[_AUX + A_DELTA]
-            f_a, f_w, g1 = onboard_terms(
-                self.veh, x[IV], x[IALPHA], x[ITHETA], x[IOMEGA], delta, x[ICHI1], x[ICHI2]
+            delta = row[_AUX + dyn.A_DELTA]
+            da[i], dw[i] = lumped_disturbances(
+                self.veh, x[dyn.IV], x[dyn.IALPHA], x[dyn.ITHETA], x[dyn.IOMEGA], delta, x[dyn.ICHI1],
+                x[dyn.ICHI2], dx[dyn.IALPHA], dx[dyn.IOMEGA],
             )
-            da[i] = dx[IALPHA] - x[IOMEGA] - f_a
-            dw[i] = dx[IOMEGA] - g1 * delta - f_w
         return da, dw
 
     def run(self) -> None:
