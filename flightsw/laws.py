@@ -149,6 +149,20 @@ def limit_command(p, delta):
     return lim if delta > lim else (-lim if delta < -lim else delta)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def command_or_restart(state, inp, out, fault, delta_cmd):
+    """Both laws' guard at the output: on a fault the last good command and a restart from
+    the measurement (a bad state is never propagated); else ``delta_cmd``, which becomes the
+    last good one. Returns True when the caller commits its next state."""
+    if fault != FAULT_NONE:
+        out.delta_cmd = state.last_good_delta
+        reset_state(state, inp)
+        return False
+    out.delta_cmd = delta_cmd
+    state.last_good_delta = delta_cmd
+    return True
+
+
 @njit(cache=True, error_model="numpy")
 def law_step(p, veh, state, inp, out):
     """One step of observer + controller + filter (see module docstring)."""
@@ -195,13 +209,7 @@ def law_step(p, veh, state, inp, out):
     if fault == FAULT_NONE and not math.isfinite(
             delta_cmd + alpha_hat + d_alpha_hat_next + omega_hat + d_omega_hat_next + omega_zd_next):
         fault = FAULT_NON_FINITE
-    if fault != FAULT_NONE:
-        # Safe output, and never propagate a bad state: start over from the measurement.
-        out.delta_cmd = state.last_good_delta
-        reset_state(state, inp)
-    else:
-        out.delta_cmd = delta_cmd
-        state.last_good_delta = delta_cmd
+    if command_or_restart(state, inp, out, fault, delta_cmd):
         state.alpha_hat = alpha_hat
         state.d_alpha_hat = d_alpha_hat_next
         state.omega_hat = omega_hat
@@ -669,8 +677,8 @@ def flight_state_finite(delta_cmd, theta_next, obs, filt, srv, elev):
 @njit(cache=True, error_model="numpy", inline="always")
 def commit_flight_state(state, delta_cmd, cmd_unlimited, theta_next, probe_phase_next, obs, filt, srv,
                         elev):
-    """The flight law's next state into its record (the tuples of ``flight_state_finite``)."""
-    state.last_good_delta = delta_cmd
+    """The flight law's next state into its record (the tuples of ``flight_state_finite``;
+    the command itself by ``command_or_restart``)."""
     (state.alpha_hat, state.d_alpha_hat, state.r_alpha_hat, state.omega_hat, state.d_omega_hat,
      state.r_omega_hat) = obs
     state.theta_hat = theta_next
@@ -728,11 +736,7 @@ def flight_step(p, veh, state, inp, out):
     elev = (dfu, dfu_dot, delta_f, delta_f_dot)
     if fault == FAULT_NONE and not flight_state_finite(delta_cmd, theta_next, obs, filt, srv, elev):
         fault = FAULT_NON_FINITE
-    if fault != FAULT_NONE:
-        out.delta_cmd = state.last_good_delta
-        reset_state(state, inp)
-    else:
-        out.delta_cmd = delta_cmd
+    if command_or_restart(state, inp, out, fault, delta_cmd):
         commit_flight_state(state, delta_cmd, cmd_unlimited, theta_next, probe_phase_next, obs, filt, srv,
                             elev)
     # The pitch disturbance reported is the lumped d_omega of Eq. 28, i.e. against the nominal
