@@ -63,6 +63,9 @@ LAW_STATE_DTYPE = np.dtype([
     ("est_phi_lp", "f8"), ("est_phi_lpd", "f8"), ("est_y_lp", "f8"), ("est_y_lpd", "f8"),
     ("probe_phase", "f8"), ("est_phi_c", "f8"), ("est_phi_s", "f8"), ("est_y_c", "f8"), ("est_y_s", "f8"),
     ("est_hold", "f8"),
+    # Flight law, F11: the confidence in the estimate (0 at start, 1 learnt) and the low-pass
+    # of the pitch disturbance estimate the command uses until then.
+    ("est_conf", "f8"), ("d_omega_lp", "f8"),
     # Flight law, F10: the engagement planner's status and preallocated workspace.
     *MPC_STATE_FIELDS,
 ])
@@ -322,7 +325,7 @@ def effectiveness_update(p, state, g1_model_delta, d_omega_hat, in_layer, dt):
     held (lock-in included) while the pitch observer is outside its linear layer (in_layer
     false) and for FLT_EST_HOLD after a (re)start, projected onto [FLT_EST_MIN,
     FLT_EST_MAX]. Writes the advanced filters to ``state``; returns theta_hat's next value."""
-    w = p.obs_w
+    w = p.obs_wq
     # Replica of the observer's linear dynamics (F8 inside the layer), input g1_model delta.
     e, d, r = state.est_e, state.est_d, state.est_r
     state.est_e = e + dt * (g1_model_delta - d - 3.0 * w * e)
@@ -365,6 +368,25 @@ def probe_signal(p, state, dt):
     if phase >= 2.0 * math.pi:
         phase -= 2.0 * math.pi
     return value, phase
+
+
+@njit(cache=True, error_model="numpy")
+def confident_disturbance(p, state, d_omega_hat, first, dt):
+    """F11: the pitch disturbance estimate the command uses, c d + (1 - c) LPF[d] with c the
+    confidence in the effectiveness estimate: c grows by dt / FLT_CONF_T while F9 learns
+    (its adaptation on, its hold after a (re)start over) and survives a restart, as theta_hat
+    does. Before F9 has learnt, the observer's inversion of the model's g1 reaches the
+    command only below FLT_CONF_W (the margins with the estimate at its start value);
+    learnt, the law is F0-F10. FLT_CONF_T = 0: off (c = 1, d itself)."""
+    if p.conf_t <= 0.0:
+        return d_omega_hat
+    lp = d_omega_hat if first else state.d_omega_lp
+    c = state.est_conf
+    if p.est_gain > 0.0 and state.est_hold <= 0.0 and c < 1.0:
+        c = min(1.0, c + dt / p.conf_t)
+    state.est_conf = c
+    state.d_omega_lp = lp + dt * p.conf_w * (d_omega_hat - lp)
+    return c * d_omega_hat + (1.0 - c) * lp
 
 
 @njit(cache=True, error_model="numpy")
@@ -533,8 +555,9 @@ def flight_step(p, veh, state, inp, out):
     # F4-F5: pitch-rate loop on v2 = s2 - xi2, cross term v1 (Farrell et al. 2009).
     s2 = inp.omega - omega_zd
     v2 = s2 - xi2
+    d_omega_cmd = confident_disturbance(p, state, d_omega_hat, first, dt)    # F11
     demand = (f_omega - omega_zd_dot + homogeneous(v2, p.k2f, p.l2f, p.r1, p.r2, w2)
-              + p.k2f * state.xi2 + p.lam2 * state.xi2s + v1 + d_omega_hat + p.b2 * saturate(v2 / p.l2f))
+              + p.k2f * state.xi2 + p.lam2 * state.xi2s + v1 + d_omega_cmd + p.b2 * saturate(v2 / p.l2f))
     fault = FAULT_NONE
     if not (g1 > p.g1_min):
         fault = FAULT_LOW_G1
@@ -593,7 +616,7 @@ def flight_step(p, veh, state, inp, out):
     # F8: observers (Eqs. 38-41 extended by the disturbance's rate, linear inside the
     # layer), driven by the measured (achieved) deflection.
     ia, ida, ira = observer3_rates((inp.alpha - state.alpha_hat) / p.eps_a, p.obs_w, p.eps_a, p.a1o, p.b1o)
-    iw, idw, irw = observer3_rates((inp.omega - state.omega_hat) / p.eps_w, p.obs_w, p.eps_w, p.a2o, p.b2o)
+    iw, idw, irw = observer3_rates((inp.omega - state.omega_hat) / p.eps_w, p.obs_wq, p.eps_w, p.a2o, p.b2o)
     alpha_hat = state.alpha_hat + dt * (ia + d_alpha_hat + f_alpha + inp.omega)
     d_alpha_hat_next = d_alpha_hat + dt * (ida + state.r_alpha_hat)
     r_alpha_hat = state.r_alpha_hat + dt * ira

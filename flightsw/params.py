@@ -76,6 +76,9 @@ PARAMS: tuple[ParamSpec, ...] = (
         "FLT_OBS_W", 120.0, "rad/s", 1.0, 1000.0, "observers: bandwidth (triple pole inside the layer)"
     ),
     ParamSpec(
+        "FLT_OBS_WQ", 0.0, "rad/s", 0.0, 1000.0, "pitch-rate observer: bandwidth (0: FLT_OBS_W)"
+    ),
+    ParamSpec(
         "FLT_G1_SCALE",
         0.92,
         "1",
@@ -140,6 +143,10 @@ PARAMS: tuple[ParamSpec, ...] = (
     ),
     ParamSpec("FLT_PRB_W", 30.0, "rad/s", 1.0, 300.0, "effectiveness estimator: probe frequency"),
     ParamSpec("FLT_EST_INIT", 1.0, "1", 0.1, 5.0, "effectiveness estimate at start (and the frozen value)"),
+    # Flight law, F11: the confidence schedule (docs/control.md): before F9 has learnt, the
+    # pitch disturbance estimate reaches the command through a low-pass.
+    ParamSpec("FLT_CONF_T", 0.0, "s", 0.0, 60.0, "confidence schedule: learning time to full (0: off)"),
+    ParamSpec("FLT_CONF_W", 10.0, "rad/s", 0.5, 1000.0, "confidence schedule: d_omega_hat low-pass at start"),
     # Flight law, F10: the engagement planner (flightsw/engagement_mpc.py, docs/control.md).
     ParamSpec(
         "FLT_MPC", 0.0, "bool", 0.0, 1.0, "engagement planner: 1 on (a QP over the elevator at engagement)"
@@ -252,13 +259,14 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("k3", "f8"), ("k4", "f8"), ("eps2", "f8"), ("a2o", "f8"), ("b2o", "f8"),
     ("g1_min", "f8"), ("delta_limit", "f8"),
     ("mode", "i8"), ("k1f", "f8"), ("k2f", "f8"), ("l1f", "f8"), ("l2f", "f8"), ("wf", "f8"),
-    ("q_max", "f8"), ("qd_max", "f8"), ("obs_w", "f8"), ("eps_a", "f8"), ("eps_w", "f8"),
+    ("q_max", "f8"), ("qd_max", "f8"), ("obs_w", "f8"), ("obs_wq", "f8"), ("eps_a", "f8"), ("eps_w", "f8"),
     ("delay_ticks", "i8"),
     # The onboard actuator model (nominal elevator servo of the vehicle file).
     ("srv_wn", "f8"), ("srv_zeta", "f8"), ("srv_rate", "f8"), ("srv_limit", "f8"),
     ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"), ("lam1", "f8"), ("lam2", "f8"),
     ("est_gain", "f8"), ("est_wh", "f8"), ("est_nu", "f8"), ("est_min", "f8"), ("est_max", "f8"),
     ("est_init", "f8"), ("prb_amp", "f8"), ("prb_w", "f8"), ("est_hold", "f8"),
+    ("conf_t", "f8"), ("conf_w", "f8"),
     ("mpc_enable", "i8"), ("mpc_dt", "f8"), ("mpc_h", "f8"), ("mpc_q", "f8"), ("mpc_rho", "f8"),
     ("mpc_admm_rho", "f8"), ("mpc_iter", "i8"), ("mpc_eon", "f8"), ("mpc_eoff", "f8"), ("mpc_tmin", "f8"),
     ("mpc_auth", "f8"), ("mpc_gate", "f8"), ("mpc_spread", "f8"), ("mpc_narrow", "f8"), ("mpc_rwmax", "f8"),
@@ -308,6 +316,8 @@ _RECORD_MAP = {
     "est_init": "FLT_EST_INIT",
     "prb_w": "FLT_PRB_W",
     "est_hold": "FLT_EST_HOLD",
+    "conf_t": "FLT_CONF_T",
+    "conf_w": "FLT_CONF_W",
     "mpc_dt": "FLT_MPC_DT",
     "mpc_h": "FLT_MPC_H",
     "mpc_q": "FLT_MPC_Q",
@@ -335,6 +345,7 @@ def write_law_record(params: ParameterSet, rec: np.ndarray, vehicle) -> None:
     r["mode"] = int(params["CTL_MODE"])
     r["delay_ticks"] = int(round(params["FLT_DELAY_TK"]))
     r["mpc_enable"] = int(params["FLT_MPC"])
+    r["obs_wq"] = params["FLT_OBS_WQ"] if params["FLT_OBS_WQ"] > 0.0 else params["FLT_OBS_W"]
     r["mpc_iter"] = int(params["FLT_MPC_ITER"])
     r["prb_amp"] = math.radians(params["FLT_PRB_AMP"])
     r["srv_wn"] = vehicle.elevator_wn_rad_s

@@ -3,6 +3,7 @@ realistic closed loop against the issue's targets."""
 
 import warnings
 
+import numpy as np
 import pytest
 
 from tools.analysis.margins import margins_table
@@ -30,6 +31,55 @@ def test_margins_at_nominal_conditions_meet_the_budget():
             assert 5.0 < m.crossover_rad_s < 40.0, m       # well below the 80 rad/s servo
         else:
             assert m.gain_margin_db < 6.0, m
+
+
+# The frozen table reached (hmw margins --estimate nominal, docs/control.md "Bandwidth budget
+# and margins"), floors a little under the measured minima: (GM dB, PM deg, DM ms) at u = 0
+# and at +-40 %. A margin that drops below them fails.
+FROZEN_FLOOR = {0.0: (18.5, 57.0, 50.0), 0.4: (3.3, 52.0, 12.5), -0.4: (2.8, 31.5, 33.0)}
+# F11, the confidence schedule (FLT_CONF_T = 2 s, FLT_CONF_W = 10 rad/s), frozen at its start
+# (theta_hat = 1, confidence 0): every target at all six conditions (measured minima 8.4 dB,
+# 47.1 deg, 33.0 ms).
+F11 = {"FLT_CONF_T": 2.0, "FLT_CONF_W": 10.0}
+
+
+def test_frozen_margins_table_holds_what_was_reached():
+    """The default law, every estimate at its start value: no margin below the floor of the
+    table reached (the gain margin at +-40 % is short of 6 dB: docs/control.md)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows, _ = margins_table("fixed-time", estimate="nominal")
+    assert len(rows) == 6
+    for m in rows:
+        gm, pm, dm = FROZEN_FLOOR[m.uncertainty]
+        assert m.gain_margin_db >= gm and m.phase_margin_deg >= pm and m.delay_margin_ms >= dm, m
+
+
+def test_confidence_schedule_meets_the_margin_targets_before_it_has_learnt():
+    """F11 frozen at its start (theta_hat = FLT_EST_INIT, confidence 0): GM >= 6 dB,
+    PM >= 45 deg, DM >= 20 ms at chi = 0 and 1, u = 0 and +-40 %."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows, _ = margins_table("fixed-time", F11, estimate="nominal")
+    for m in rows:
+        assert m.closed_loop_stable and _meets_targets(m), m
+
+
+def test_confidence_schedule_off_and_on():
+    """FLT_CONF_T = 0 (the default) and FLT_OBS_WQ = 0 leave the law as it was, to the bit;
+    with F11 on, the confidence reaches 1 after the estimator's hold and FLT_CONF_T, and
+    stays at 0 with the estimator off."""
+    spec = dict(scenario=2, case="s", controller="fixed-time", uncertainty=-0.4, realistic=True,
+                duration_s=3.0)
+    base = run(RunSpec(**spec))
+    same = run(RunSpec(**spec, params={"FLT_OBS_WQ": 120.0, "FLT_CONF_W": 3.0}))
+    assert (base.log == same.log)[~np.isnan(base.log)].all() and base.metrics == same.metrics
+    on = run(RunSpec(**spec, params=F11))
+    assert on.law_state["est_conf"] == 1.0 and on.log[-1, 3] != base.log[-1, 3]
+    part = run(RunSpec(**{**spec, "duration_s": 1.5}, params=F11))
+    assert 0.4 < part.law_state["est_conf"] < 0.6          # (1.5 - 0.5 hold) / 2
+    frozen = run(RunSpec(**spec, params={**F11, "FLT_EST_GAIN": 0.0}))
+    assert frozen.law_state["est_conf"] == 0.0
 
 
 def test_margins_at_the_converged_effectiveness_estimate_meet_the_targets_everywhere():

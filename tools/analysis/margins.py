@@ -54,9 +54,10 @@ class Margins:
 
 # Held at the operating point, not linearised: the effectiveness estimate (a parameter of
 # the loop at a given instant; its update is bilinear in the lock-in's signals, which are
-# zero at the operating point, so it does not move to first order) and the probe's phase
+# zero at the operating point, so it does not move to first order), the confidence in it
+# (F11: 0 at start, 1 learnt; it does not move with FLT_EST_GAIN = 0) and the probe's phase
 # (the probe is an exogenous input, switched off for the margins: FLT_PRB_AMP = 0).
-HELD_STATES = ("initialized", "theta_hat", "probe_phase", "est_hold")
+HELD_STATES = ("initialized", "theta_hat", "probe_phase", "est_hold", "est_conf")
 
 
 def _state_fields() -> list[tuple[str, int | None]]:
@@ -91,11 +92,13 @@ def _unpack(vec: np.ndarray, state) -> None:
 class LawModel:
     """The law as z+ = F(z, y), u = G(z, y) at fixed reference and dt."""
 
-    def __init__(self, vehicle: VehicleData, params: ParameterSet, dt_s: float, alpha_c: float):
+    def __init__(self, vehicle: VehicleData, params: ParameterSet, dt_s: float, alpha_c: float,
+                 confidence: float = 0.0):
         self.p = np.zeros(1, dtype=LAW_PARAMS_DTYPE)
         write_law_record(params, self.p, vehicle)
         self.veh = vehicle_record(vehicle)
         self.s = np.zeros(1, dtype=LAW_STATE_DTYPE)
+        self.s[0]["est_conf"] = confidence
         self.i = np.zeros(1, dtype=LAW_INPUTS_DTYPE)
         self.o = np.zeros(1, dtype=LAW_OUTPUTS_DTYPE)
         self.i[0]["alpha_c"], self.i[0]["alpha_c_dot"], self.i[0]["dt"] = alpha_c, 0.0, dt_s
@@ -136,7 +139,7 @@ def _jacobian(fn, x0: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertainty: float,
                 rate_hz: float = DEFAULT_RATE_HZ, alpha_deg: float = 5.0, servo_wn_rad_s: float | None = None,
-                servo_rate_deg_s: float | None = None, delay_ticks: int = 1):
+                servo_rate_deg_s: float | None = None, delay_ticks: int = 1, confidence: float = 0.0):
     """(L, closed-loop A) of the sampled loop at one flight condition: L is a python-control
     discrete state-space system from the applied elevator to the law's command, with the
     sign of negative feedback (L = -C P)."""
@@ -170,7 +173,7 @@ def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertai
     for _ in range(delay_ticks):
         delay = control.series(control.ss([[0.0]], [[1.0]], [[1.0]], [[0.0]], dt), delay)
 
-    law = LawModel(vehicle, params, dt, alpha)
+    law = LawModel(vehicle, params, dt, alpha, confidence)
     y0 = Cp @ x0
     z0 = law.settle(y0)
     zs = np.maximum(np.abs(z0), 1e-3)
@@ -248,9 +251,10 @@ def margins_table(controller: str = "fixed-time", overrides: dict | None = None,
         theta = params["FLT_EST_INIT"]
         if estimate == "converged":
             theta = converged_estimate(vehicle, params, chi, u, **kw)
+        conf = 1.0 if estimate == "converged" else 0.0      # F11's confidence with it
         held = ParameterSet.for_variant(controller, {**params.as_dict(), "FLT_EST_GAIN": 0.0,
                                                      "FLT_EST_INIT": theta})
-        m, L = margins_at(vehicle, held, chi, u, **kw)
+        m, L = margins_at(vehicle, held, chi, u, confidence=conf, **kw)
         m.theta_hat = theta
         rows.append(m)
         loops.append(L)
