@@ -185,7 +185,8 @@ def cmd_margins(args) -> int:
     for kind in kinds:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # python-control's notes on its numerics
-            rows, loops = margins_table(args.controller, rate_hz=args.rate, estimate=kind, **servo)
+            rows, loops = margins_table(args.controller, dict(args.param), rate_hz=args.rate, estimate=kind,
+                                        **servo)
         print(titles[kind] + ":")
         print(
             f"{'chi':>4} {'u':>5} {'theta':>6} {'GM dB':>7} {'PM deg':>7} {'DM ms':>7} {'wc rad/s':>9} "
@@ -920,6 +921,14 @@ def _parser_margins(sub) -> None:
     )
     mg.add_argument(
         "--servo-rate", type=_positive_float, default=None, metavar="DEG_S", help=argparse.SUPPRESS
+    )
+    mg.add_argument(
+        "--param",
+        action="append",
+        type=_param_override,
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a law parameter (flightsw/params.py, e.g. FLT_CONF_T=2), repeatable; checked",
     )
     mg.add_argument(
         "--estimate",
