@@ -372,7 +372,8 @@ def probe_signal(p, state, dt):
 
 @njit(cache=True, error_model="numpy")
 def confident_disturbance(p, state, d_omega_hat, first, dt):
-    """F11: the pitch disturbance estimate the command uses, c d + (1 - c) LPF[d] with c the
+    """F11: the pitch disturbance estimate the command uses, k d + (1 - k) LPF[d], k = c0 +
+    (1 - c0) c (c0 = FLT_CONF_C0), with c the
     confidence in the effectiveness estimate: c grows by dt / FLT_CONF_T while F9 learns
     (its adaptation on, its hold after a (re)start over) and survives a restart, as theta_hat
     does. Before F9 has learnt, the observer's inversion of the model's g1 reaches the
@@ -386,7 +387,8 @@ def confident_disturbance(p, state, d_omega_hat, first, dt):
         c = min(1.0, c + dt / p.conf_t)
     state.est_conf = c
     state.d_omega_lp = lp + dt * p.conf_w * (d_omega_hat - lp)
-    return c * d_omega_hat + (1.0 - c) * lp
+    k = p.conf_c0 + (1.0 - p.conf_c0) * c      # the share passed unfiltered: FLT_CONF_C0 at start
+    return k * d_omega_hat + (1.0 - k) * lp
 
 
 @njit(cache=True, error_model="numpy")

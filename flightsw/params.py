@@ -146,6 +146,7 @@ PARAMS: tuple[ParamSpec, ...] = (
     # Flight law, F11: the confidence schedule (docs/control.md): before F9 has learnt, the
     # pitch disturbance estimate reaches the command through a low-pass.
     ParamSpec("FLT_CONF_T", 0.0, "s", 0.0, 60.0, "confidence schedule: learning time to full (0: off)"),
+    ParamSpec("FLT_CONF_C0", 0.0, "1", 0.0, 1.0, "confidence schedule: share of d_omega_hat passed at start"),
     ParamSpec("FLT_CONF_W", 10.0, "rad/s", 0.5, 1000.0, "confidence schedule: d_omega_hat low-pass at start"),
     # Flight law, F10: the engagement planner (flightsw/engagement_mpc.py, docs/control.md).
     ParamSpec(
@@ -266,7 +267,7 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("wfe", "f8"), ("lead", "f8"), ("g1_scale", "f8"), ("lam1", "f8"), ("lam2", "f8"),
     ("est_gain", "f8"), ("est_wh", "f8"), ("est_nu", "f8"), ("est_min", "f8"), ("est_max", "f8"),
     ("est_init", "f8"), ("prb_amp", "f8"), ("prb_w", "f8"), ("est_hold", "f8"),
-    ("conf_t", "f8"), ("conf_w", "f8"),
+    ("conf_t", "f8"), ("conf_w", "f8"), ("conf_c0", "f8"),
     ("mpc_enable", "i8"), ("mpc_dt", "f8"), ("mpc_h", "f8"), ("mpc_q", "f8"), ("mpc_rho", "f8"),
     ("mpc_admm_rho", "f8"), ("mpc_iter", "i8"), ("mpc_eon", "f8"), ("mpc_eoff", "f8"), ("mpc_tmin", "f8"),
     ("mpc_auth", "f8"), ("mpc_gate", "f8"), ("mpc_spread", "f8"), ("mpc_narrow", "f8"), ("mpc_rwmax", "f8"),
@@ -318,6 +319,7 @@ _RECORD_MAP = {
     "est_hold": "FLT_EST_HOLD",
     "conf_t": "FLT_CONF_T",
     "conf_w": "FLT_CONF_W",
+    "conf_c0": "FLT_CONF_C0",
     "mpc_dt": "FLT_MPC_DT",
     "mpc_h": "FLT_MPC_H",
     "mpc_q": "FLT_MPC_Q",

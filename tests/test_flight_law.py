@@ -37,10 +37,10 @@ def test_margins_at_nominal_conditions_meet_the_budget():
 # and margins"), floors a little under the measured minima: (GM dB, PM deg, DM ms) at u = 0
 # and at +-40 %. A margin that drops below them fails.
 FROZEN_FLOOR = {0.0: (18.5, 57.0, 50.0), 0.4: (3.3, 52.0, 12.5), -0.4: (2.8, 31.5, 33.0)}
-# F11, the confidence schedule (FLT_CONF_T = 2 s, FLT_CONF_W = 10 rad/s), frozen at its start
-# (theta_hat = 1, confidence 0): every target at all six conditions (measured minima 8.4 dB,
-# 47.1 deg, 33.0 ms).
-F11 = {"FLT_CONF_T": 2.0, "FLT_CONF_W": 10.0}
+# F11, the confidence schedule (FLT_CONF_T = 2 s, FLT_CONF_W = 8 rad/s, FLT_CONF_C0 = 0.3),
+# frozen at its start (theta_hat = 1, confidence 0): every target at all six conditions
+# (measured minima 8.2 dB, 46.4 deg, 41.6 ms).
+F11 = {"FLT_CONF_T": 2.0, "FLT_CONF_W": 8.0, "FLT_CONF_C0": 0.3}
 
 
 def test_frozen_margins_table_holds_what_was_reached():
@@ -72,7 +72,7 @@ def test_confidence_schedule_off_and_on():
     spec = dict(scenario=2, case="s", controller="fixed-time", uncertainty=-0.4, realistic=True,
                 duration_s=3.0)
     base = run(RunSpec(**spec))
-    same = run(RunSpec(**spec, params={"FLT_OBS_WQ": 120.0, "FLT_CONF_W": 3.0}))
+    same = run(RunSpec(**spec, params={"FLT_OBS_WQ": 120.0, "FLT_CONF_W": 3.0, "FLT_CONF_C0": 0.5}))
     assert (base.log == same.log)[~np.isnan(base.log)].all() and base.metrics == same.metrics
     on = run(RunSpec(**spec, params=F11))
     assert on.law_state["est_conf"] == 1.0 and on.log[-1, 3] != base.log[-1, 3]
