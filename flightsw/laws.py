@@ -562,7 +562,7 @@ def engagement_step(p, veh, state, inp, first, s1, f_alpha, g1_hat_model, d_alph
 
 @njit(cache=True, error_model="numpy", inline="always")
 def elevator_command(p, state, inp, f_omega, omega_zd, omega_zd_dot, v1, xi2, w2, d_omega_hat, g1,
-                     mpc_active, w_plan, dt):
+                     mpc_active, w_plan, first, dt):
     """F4-F6 and F9's probe: the pitch-rate loop's demand, the elevator command filter with its
     lead (limited, and unlimited), the probe on both commands; while the planner flies (F10),
     the plan's command. Returns (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot,
@@ -746,7 +746,7 @@ def flight_step(p, veh, state, inp, out):
         omega_zd, omega_zd_dot = w_plan, w_plan_dot
     (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot, probe_phase_next, delta_cmd,
      cmd_unlimited) = elevator_command(p, state, inp, f_omega, omega_zd, omega_zd_dot, v1, xi2, w2,
-                                       d_omega_hat, g1, mpc_active, w_plan, dt)
+                                       d_omega_hat, g1, mpc_active, w_plan, first, dt)
     delta_model = state.srv_delta
     delta_model_unl = state.sru
     srv = servo_models(p, state, delta_cmd, cmd_unlimited, dt)
