@@ -37,7 +37,7 @@ import numpy as np
 
 SAMPLE_S = 5.0
 WARM_UP_S = 60.0         # growth is measured after the first minute
-STALLED_SAMPLES = 3      # lockstep: simulated time still for this many samples -> the flight stopped
+STALLED_SAMPLES = 3      # simulated time still (lockstep) or a node gone this many samples in a row
 
 
 def _children() -> dict[int, list[int]]:
@@ -63,7 +63,7 @@ def _name(pid: int, parent: str | None) -> str | None:
     if "resource_tracker" in text:
         return f"{parent} resource tracker"
     if "link.runtime.logstream" in text:
-        return "fsw log writer" if "fsw.arrows" in text else "plant log writer"
+        return "fsw log writer" if "fsw_log.settings" in text or "fsw.arrows" in text else "plant log writer"
     if "flightsw.telemetry" in text:
         return "telemetry"
     if "tools.cli" in text:
@@ -119,7 +119,7 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
     t_end = None
     next_print = 0.0
     samples = 0
-    stalled = 0
+    stalled = gone = 0
     try:
         while proc.poll() is None:
             now = time.monotonic()
@@ -135,7 +135,8 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
             t_sim = _lockstep_progress(flight / "can.log", 1000.0) if mode == "lockstep" else t
             procs = processes(proc.pid)
             stalled = stalled + 1 if mode == "lockstep" and rows and t_sim <= rows[-1]["t_sim_s"] else 0
-            if not {"plant", "fsw"} <= set(procs) or stalled >= STALLED_SAMPLES:
+            gone = 0 if {"plant", "fsw"} <= set(procs) else gone + 1
+            if stalled >= STALLED_SAMPLES or gone >= STALLED_SAMPLES:
                 break  # the flight stopped by itself: what follows is its collection, not a soak
             for name, pid in sorted(procs.items()):
                 m = memory_mb(pid)
