@@ -161,9 +161,6 @@ def _lp(
     tau = hold_s - k_hold h held, the rest free, through m["b_part"] = B(h - tau)), and model
     j > 0 shares run i's absolute command over samples [k_hold, k_share[j - 1]).
     Returns (value, status)."""
-    import scipy.sparse as sp
-    from scipy.optimize import linprog
-
     nx, per = N_STATE, n + n * N_STATE
     nv = per * len(models) + 1
     lo, hi = np.full(nv, -np.inf), np.full(nv, np.inf)
@@ -216,6 +213,18 @@ def _lp(
             ej += [ou + ks, ks]
             ev += [np.ones(ks.size), -np.ones(ks.size)]
             eb.extend(np.full(ks.size, models[0]["u0"] - m["u0"]))
+    return _solve((ei, ej, ev, eb), (ui, uj, uv, ub), lo, hi, time_limit_s)
+
+
+def _solve(eq, ub_rows, lo, hi, time_limit_s: float):
+    """min the last variable subject to the equality and inequality triplets (rows, columns,
+    values, right-hand side) and the bounds: HiGHS' interior point with its time limit.
+    Returns (value, status)."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    nv = lo.size
+    (ei, ej, ev, eb), (ui, uj, uv, ub) = eq, ub_rows
     A_eq = sp.csc_matrix((np.concatenate(ev), (np.concatenate(ei), np.concatenate(ej))), shape=(len(eb), nv))
     A_ub = sp.csc_matrix((np.concatenate(uv), (np.concatenate(ui), np.concatenate(uj))), shape=(len(ub), nv))
     cost = np.zeros(nv)
@@ -231,6 +240,35 @@ def _lp(
         options={"time_limit": float(time_limit_s)},
     )
     return (float(r.x[-1]) if r.status == 0 else None), int(r.status)
+
+
+def _run_and_twins(vehicle, spec, h, n, d_alpha, d_omega, x_init, u_init):
+    """Run i's discrete model and its twins' (pitching moment TWIN_MOMENTS), each with its
+    disturbance input over the horizon and the rates at engagement made run i's (no sensor
+    can tell them apart at first). Returns (models, run i's rate function)."""
+    lift, drag, moment = _scales(spec)
+    models, f_run = [], None
+    for scales in ((lift, drag, moment), *((lift, drag, m) for m in TWIN_MOMENTS)):
+        Ad, Bd, x0, u0, f = _model(vehicle, spec, scales, h)
+        f_run = f_run or f
+        off = f_run(x_init, u_init) - f(x_init, u_init)  # twin's rates at engagement = run i's
+        w = (
+            np.outer(d_alpha[:n] + off[IALPHA], Bd[:, 1])
+            + np.outer(d_omega[:n] + off[IOMEGA], Bd[:, 2])
+            + Bd[:, 3][None, :]
+        )
+        models.append(
+            {
+                "Ad": Ad,
+                "b": Bd[:, 0],
+                "w": w,
+                "z0": x_init - x0,
+                "u0": u0,
+                "g1": _effectiveness(f, x_init, u_init),
+                "scales": scales,
+            }
+        )
+    return models, f_run
 
 
 def causal_bound_of(
@@ -257,28 +295,7 @@ def causal_bound_of(
     d_omega = spec.d_omega_scale * D_OMEGA_AMP_RAD_S2 * np.cos(t + spec.d_phase_rad)
     x_init = setup.initial_state(vehicle, vehicle_record(vehicle), spec.alpha0_deg)
     u_init = float(x_init[IDELTA])
-    lift, drag, moment = _scales(spec)
-    models, f_run = [], None
-    for scales in ((lift, drag, moment), *((lift, drag, m) for m in TWIN_MOMENTS)):
-        Ad, Bd, x0, u0, f = _model(vehicle, spec, scales, h)
-        f_run = f_run or f
-        off = f_run(x_init, u_init) - f(x_init, u_init)  # twin's rates at engagement = run i's
-        w = (
-            np.outer(d_alpha[:n] + off[IALPHA], Bd[:, 1])
-            + np.outer(d_omega[:n] + off[IOMEGA], Bd[:, 2])
-            + Bd[:, 3][None, :]
-        )
-        models.append(
-            {
-                "Ad": Ad,
-                "b": Bd[:, 0],
-                "w": w,
-                "z0": x_init - x0,
-                "u0": u0,
-                "g1": _effectiveness(f, x_init, u_init),
-                "scales": scales,
-            }
-        )
+    models, f_run = _run_and_twins(vehicle, spec, h, n, d_alpha, d_omega, x_init, u_init)
     travel = math.radians(
         spec.delta_limit_deg if spec.delta_limit_deg else math.degrees(vehicle.elevator_limit_rad)
     )
