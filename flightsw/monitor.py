@@ -184,6 +184,10 @@ class Monitor:
                 node.event("failsafe", self.latched)
         elif stale:
             self._fresh_ticks = 0
+            # a late or missing frame means the plant did not fly the commands on time (a
+            # starved plant applies them late): its elevator leaves the model, which assumes
+            # it did; the actuator monitor judges again once the inputs are fresh for a while
+            self._act_armed_from = k + self._rearm_ticks
             if node.mode == pr.NODE_RUN:
                 self._stale_since = k
                 node.mode = pr.NODE_DEGRADED

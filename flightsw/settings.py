@@ -51,8 +51,9 @@ class FswSettings(NodeSettings):
     # jammed (the model saturates at the vehicle file's travel, which a vehicle may not reach).
     actuator_stop_deg: float = 15.0
     # After the law is re-initialised (back to RUN from FAILSAFE) the servo is still on its way
-    # to the failsafe's trim while the model restarts at rest at the measured deflection: the
-    # monitor re-arms this long after (some 4 of the servo's time constants at 80 rad/s).
+    # to the failsafe's trim while the model restarts at rest at the measured deflection, and
+    # after stale inputs the plant flew the commands late: the actuator monitor re-arms this
+    # long after either (some 4 of the servo's time constants at 80 rad/s).
     actuator_rearm_s: float = 0.1
 
     def check(self) -> "FswSettings":
