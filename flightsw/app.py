@@ -36,6 +36,7 @@ from link.runtime.frames import tx_frames
 from link.runtime.frames import warm_up as warm_up_frames
 from link.wire import protocol as pr
 from link.wire.frames import RxTable
+from link.wire.packed import Unpacker
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import FSW_STATUS as STATUS
@@ -69,6 +70,8 @@ class FswNode(rn.Node):
         self.air, self.imu, self.act, self._sim = (
             self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
         )
+        self._unpack = Unpacker() if s.can_dbc == "fd" else None  # FD DBC: the packed frame's sections
+        self._packed_id = self._unpack.frame_id if self._unpack is not None else -1
         self.tx_elev, self.tx_morph, self.tx_status = tx_frames(
             ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
         )  # encoded in place by one compiled call each (link.runtime.frames)
@@ -116,6 +119,9 @@ class FswNode(rn.Node):
 
     # --- frames in ----------------------------------------------------------------------------
     def take(self, msg) -> None:
+        if msg.arbitration_id == self._packed_id:  # FD DBC: each section as its classic frame
+            self._unpack.feed(msg, self.take)
+            return
         f = self.rx.feed(msg)
         if f is None:
             return
@@ -370,6 +376,11 @@ class FswNode(rn.Node):
                 # frames sent with a value beyond its DBC range (as the range end): a codec event
                 "tx_saturated": self.tx_elev.saturated + self.tx_morph.saturated + self.tx_status.saturated,
                 **self.rx.counts(),
+                **(
+                    {"packed": {"frames": self._unpack.frames, "refused": self._unpack.bad}}
+                    if self._unpack is not None
+                    else {}
+                ),
             },
         }
 

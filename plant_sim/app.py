@@ -30,6 +30,7 @@ from link.runtime.frames import TableTxFrame, tx_frames
 from link.runtime.frames import warm_up as warm_up_frames
 from link.wire import protocol as pr
 from link.wire.frames import RxTable
+from link.wire.packed import Packer
 from link.wire.signals import FSW_ELEVATOR_CMD as ELEV
 from link.wire.signals import FSW_MORPH_CMD as MORPH
 from link.wire.signals import PLANT_ACTUATORS as ACT
@@ -90,6 +91,7 @@ class PlantNode(rn.Node):
         self._fsw_silent = 0
         names = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
         self.tx = dict(zip(names, tx_frames(names)))  # encoded in place, compiled (link.runtime.frames)
+        self._pack = Packer() if s.can_dbc == "fd" else None  # FD DBC: packed (link.wire.packed)
         self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
         self._elev, self._morph, self._fsw_status = (
             self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
@@ -132,6 +134,7 @@ class PlantNode(rn.Node):
 
     def send_sensors(self) -> None:
         p, k, cfg, faults = self.plant, self.tick, self._sens, self.faults
+        out = self.bus if self._pack is None else self._pack  # the sensor frames' way out
         p.measure(k)
         m = p.meas
         faults.sensors(m)
@@ -147,7 +150,7 @@ class PlantNode(rn.Node):
                 m[M_V],
                 0.5 * self._rho * m[M_V] ** 2,
             )
-            faults.send(f, self.bus)
+            faults.send(f, out)
             if f.last_saturated:  # log what went out: the range end (link.wire.codec)
                 sent[M_ALPHA], sent[M_V] = v[AIR.alpha] / DEG, v[AIR.airspeed]
                 self._saturated(f)
@@ -155,7 +158,7 @@ class PlantNode(rn.Node):
             f = self.tx["PLANT_INERTIAL"]
             v = f.values
             v[IMU.omega_z], v[IMU.theta], v[IMU.tick] = m[M_OMEGA] * DEG, m[M_THETA] * DEG, pr.wire_tick(k)
-            faults.send(f, self.bus)
+            faults.send(f, out)
             if f.last_saturated:
                 sent[M_OMEGA], sent[M_THETA] = v[IMU.omega_z] / DEG, v[IMU.theta] / DEG
                 self._saturated(f)
@@ -164,7 +167,7 @@ class PlantNode(rn.Node):
             v = f.values
             v[ACT.delta], v[ACT.chi_left], v[ACT.chi_right] = m[M_DELTA] * DEG, m[M_CHI1], m[M_CHI2]
             v[ACT.status] = self._actuator_status()
-            faults.send(f, self.bus)
+            faults.send(f, out)
             if f.last_saturated:
                 sent[M_DELTA], sent[M_CHI1], sent[M_CHI2] = (
                     v[ACT.delta] / DEG,
@@ -238,7 +241,9 @@ class PlantNode(rn.Node):
                 f.values[SIM_TICK.tick] = pr.wire_tick(k)
                 if self.bus.timed:  # the burst's last: nothing more before t_k+1
                     self.bus.promise_next((k + 1) * self.period_ns)
-                f.send(self.bus)
+                f.send(self.bus if self._pack is None else self._pack)
+            if self._pack is not None:
+                self._pack.flush(self.bus)
 
     def dynamics(self, k: int) -> None:
         if k >= self.n_ticks:  # the last sample is out: the flight is flown

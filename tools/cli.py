@@ -293,6 +293,7 @@ def _flight_args(p: argparse.ArgumentParser, node: str | None) -> None:
 
 def _flight_common_args(p: argparse.ArgumentParser) -> None:
     from flightsw.settings import FswSettings as F
+    from link.wire.protocol import DBCS
 
     p.add_argument(
         "--scenario",
@@ -347,6 +348,13 @@ def _flight_common_args(p: argparse.ArgumentParser) -> None:
         default=5e6,
         metavar="BIT_S",
         help="with --fd: the data phase's bitrate (default: 5e6)",
+    )
+    p.add_argument(
+        "--dbc",
+        choices=DBCS,
+        default=F.can_dbc,
+        help="the CAN database: classic (link/data/hmw.dbc) or fd (link/data/hmw_fd.dbc, with --fd: a "
+        f"tick's plant frames packed into one 32-byte FD frame; link.wire.packed) (default: {F.can_dbc})",
     )
     p.add_argument(
         "--no-rt",
@@ -519,8 +527,10 @@ def _node_settings_of_command(node: str, args):
         extra.update(sensor_wait_us=args.sensor_wait_us, **_fsw_own(args))
     from tools.system.node_records import node_settings
 
+    if args.dbc == "fd" and not args.fd:
+        raise HmwError("--dbc fd: the FD DBC's 32-byte frame needs CAN FD (--fd)")
     return node_settings(node, flight_case(args), mode=args.mode, out=extra["out"], rt=not args.no_rt,
-                         inject=args.inject, bitrate=args.bitrate, own=extra)
+                         inject=args.inject, bitrate=args.bitrate, dbc=args.dbc, own=extra)
 
 
 def _fault_spec(text: str) -> str:
@@ -770,7 +780,9 @@ def cmd_bus_schedule(args) -> int:
     from link.wire.can_db import schedule
     from link.wire.can_timing import format_schedule
 
-    s = schedule(args.bitrate, args.fd, args.data_bitrate, args.mode == "lockstep", args.rate)
+    if args.dbc == "fd" and not args.fd:
+        raise HmwError("--dbc fd: the FD DBC's 32-byte frame needs CAN FD (--fd)")
+    s = schedule(args.bitrate, args.fd, args.data_bitrate, args.mode == "lockstep", args.rate, dbc=args.dbc)
     phase = None if args.mode == "lockstep" else FswSettings().phase_us * 1e-6
     print("\n".join(format_schedule(s, phase)))
     return 0
@@ -815,6 +827,7 @@ def flight_spec(args, out: Path, **kw):
         fsw=fsw,
         bitrate=args.bitrate,
         fd_data_bitrate=args.data_bitrate if getattr(args, "fd", False) else 0.0,
+        dbc=getattr(args, "dbc", "classic"),
         **kw,
     )
 
@@ -1201,6 +1214,12 @@ def _parser_bus_schedule(sub) -> None:
         default=5e6,
         metavar="BIT_S",
         help="with --fd: the data-phase bit rate (default: 5e6)",
+    )
+    bs.add_argument(
+        "--dbc",
+        choices=("classic", "fd"),
+        default="classic",
+        help="with --fd: fd, the FD DBC's frames (link/data/hmw_fd.dbc; default: classic)",
     )
     bs.add_argument(
         "--mode",

@@ -17,7 +17,7 @@ from pathlib import Path
 from link.errors import HmwError, SettingsError
 from link.model.scenarios import DURATION_S
 from link.records import Record
-from link.wire.protocol import DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
+from link.wire.protocol import DBCS, DEFAULT_HUB_PORT, DEFAULT_RATE_HZ, MODES, period_steps
 
 
 @dataclass
@@ -35,6 +35,7 @@ class NodeSettings(Record):
     )
     hub_port: int = DEFAULT_HUB_PORT
     bus_bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; hmw_ipc; link.wire.bus_model)
+    can_dbc: str = "classic"  # classic: link/data/hmw.dbc; fd: link/data/hmw_fd.dbc (link.wire.packed)
     realtime_priority: int | None = None  # SCHED_FIFO priority (realtime mode), None: default scheduler
     cpus: list[int] | None = None
     ready_file: Path | None = None  # the launcher's start gate
@@ -75,6 +76,8 @@ class NodeSettings(Record):
             raise SettingsError(
                 f"bus_bitrate: expected 0 (no bus timing) or 10000 to 1e7 bit/s, got {self.bus_bitrate!r}"
             )
+        if self.can_dbc not in DBCS:
+            raise SettingsError(f"can_dbc: expected one of {', '.join(DBCS)}, got {self.can_dbc!r}")
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
             raise SettingsError(f"realtime_priority: expected 1-99 or None, got {self.realtime_priority!r}")
         for spec in self.inject:

@@ -1,4 +1,5 @@
-"""The CAN database (link/data/hmw.dbc): the single source of truth for every frame."""
+"""The CAN database (link/data/hmw.dbc): the single source of truth for every frame; its CAN FD
+variant (link/data/hmw_fd.dbc, link.wire.packed) packs a tick's plant frames into one."""
 
 from functools import lru_cache
 from importlib import resources
@@ -10,6 +11,7 @@ from link.wire.can_timing import Frame, fd_worst_case_bits, response_times, wors
 from link.wire.protocol import DEFAULT_RATE_HZ
 
 DBC_FILE = Path(str(resources.files("link") / "data" / "hmw.dbc"))
+FD_DBC_FILE = Path(str(resources.files("link") / "data" / "hmw_fd.dbc"))
 
 
 @lru_cache(maxsize=1)
@@ -18,15 +20,25 @@ def database() -> cantools.database.can.Database:
 
 
 @lru_cache(maxsize=1)
+def fd_database() -> cantools.database.can.Database:
+    return cantools.database.load_file(str(FD_DBC_FILE))
+
+
+def _all_messages():
+    """Every frame of both DBCs (their ids are the same frame or distinct)."""
+    return {m.frame_id: m for db in (fd_database(), database()) for m in db.messages}.values()
+
+
+@lru_cache(maxsize=1)
 def frame_names() -> dict[int, str]:
-    """Frame id -> the DBC's name."""
-    return {m.frame_id: m.name for m in database().messages}
+    """Frame id -> the DBCs' name (the classic DBC's frames and the FD DBC's packed one)."""
+    return {m.frame_id: m.name for m in _all_messages()}
 
 
 @lru_cache(maxsize=1)
 def frame_transmitters() -> dict[int, str]:
-    """Frame id -> the node that sends it (the DBC's transmitter: FSW, PLANT)."""
-    return {m.frame_id: m.senders[0] for m in database().messages if m.senders}
+    """Frame id -> the node that sends it (the DBCs' transmitter: FSW, PLANT)."""
+    return {m.frame_id: m.senders[0] for m in _all_messages() if m.senders}
 
 
 def signal_resolution(frame: str, signal: str) -> float:
@@ -64,6 +76,12 @@ def bus_load(control_rate_hz: float = DEFAULT_RATE_HZ, lockstep: bool = True, bi
 
 
 SENSOR_FRAMES = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS")  # the FSW's inputs of a tick
+PACKED_SENSORS = "PLANT_SENSORS_FD"  # the FD DBC's frame holding them (link.wire.packed)
+
+
+def dbc_database(dbc: str = "classic") -> cantools.database.can.Database:
+    """The CAN database of ``dbc``: classic (link/data/hmw.dbc) or fd (link/data/hmw_fd.dbc)."""
+    return fd_database() if dbc == "fd" else database()
 
 
 def schedule(
@@ -72,13 +90,15 @@ def schedule(
     data_bitrate: float = 5e6,
     lockstep: bool = False,
     control_rate_hz: float = DEFAULT_RATE_HZ,
+    dbc: str = "classic",
 ) -> dict:
     """The DBC's frames at their rates (GenMsgCycleTime; the 1 ms frames at the control
     rate; SIM_TICK only in lockstep): worst-case transmission time, response time against
     the period as deadline, utilisation, and the smallest FSW phase offset after the plant's
-    tick at which every sensor frame of the tick has arrived (their worst-case response)."""
+    tick at which every sensor frame of the tick has arrived (their worst-case response).
+    ``dbc``: the classic DBC's frames, or the FD DBC's (its packed frame holds the sensors)."""
     frames = []
-    for m in sorted(database().messages, key=lambda m: m.frame_id):
+    for m in sorted(dbc_database(dbc).messages, key=lambda m: m.frame_id):
         if m.name == "SIM_TICK" and not lockstep:
             continue
         period = 1.0 / control_rate_hz if m.cycle_time == 1 else m.cycle_time * 1e-3
@@ -89,8 +109,9 @@ def schedule(
             c = worst_case_bits(m.length) / bitrate
         frames.append(Frame(m.name, m.frame_id, period, c, period, 0.0, (m.senders or [""])[0]))
     r = response_times(frames, 1.0 / bitrate)
-    sensors = [r[f.name] for f in frames if f.name in SENSOR_FRAMES]
-    burst = sum(f.c_s for f in frames if f.name in SENSOR_FRAMES)  # the tick's own sensor frames alone
+    inputs = (*SENSOR_FRAMES, PACKED_SENSORS)
+    sensors = [r[f.name] for f in frames if f.name in inputs]
+    burst = sum(f.c_s for f in frames if f.name in inputs)  # the tick's own sensor frames alone
     rows = [
         {
             "name": f.name,
@@ -107,6 +128,7 @@ def schedule(
     return {
         "bitrate": bitrate,
         "fd": fd,
+        "dbc": dbc,
         "data_bitrate": data_bitrate if fd else None,
         "lockstep": lockstep,
         "control_rate_hz": control_rate_hz,

@@ -182,6 +182,7 @@ def format_schedule(s: dict, fsw_phase_s: float | None = None) -> list[str]:
     """The analysis as the lines `hmw bus-schedule` prints."""
     kind = (
         f"CAN FD {s['bitrate'] / 1e6:g}/{s['data_bitrate'] / 1e6:g} Mbit/s"
+        + (", the FD DBC (a tick's plant frames packed)" if s.get("dbc") == "fd" else "")
         if s["fd"]
         else f"classic CAN {s['bitrate'] / 1e6:g} Mbit/s"
     )

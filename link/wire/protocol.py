@@ -12,6 +12,7 @@ In both, a command computed from the sample of tick k acts on the plant from t_k
 from __future__ import annotations
 
 MODES = ("lockstep", "realtime")
+DBCS = ("classic", "fd")  # the CAN database: link/data/hmw.dbc, its FD variant link/data/hmw_fd.dbc
 DEFAULT_RATE_HZ = 1000.0
 DEFAULT_HUB_PORT = 54701       # the hub's TCP port on 127.0.0.1 when none is given
 PLANT_STEP_S = 1e-4            # the truth model's RK4 step (10 kHz)

@@ -70,6 +70,7 @@ class FlightSpec(FlightCase):
     inject: list[str] = field(default_factory=list)  # link.runtime.faults specs, to both nodes
     bitrate: float = 0.0  # CAN's timing on the bus, bit/s (0: none; link.wire.bus_model)
     fd_data_bitrate: float = 0.0  # CAN FD's data phase, bit/s (0: classic CAN; with bitrate only)
+    dbc: str = NodeSettings.can_dbc  # the CAN database: classic, fd (link.wire.packed; with FD only)
 
     def hub_settings(self, out: Path, interface: str, bus_log: str) -> HubSettings:
         """The hub of this flight: its CAN log and counts in ``out``; on hmw_ipc the log tap of
@@ -91,7 +92,7 @@ class FlightSpec(FlightCase):
         """The checked record of ``node`` ("fsw" or "plant") for this flight, ``fields`` on top."""
         own = self.plant if node == "plant" else self.fsw
         return node_settings(node, self, mode=self.mode, out=self.out, rt=self.rt, inject=self.inject,
-                             bitrate=self.bitrate, own={**own, **fields})
+                             bitrate=self.bitrate, dbc=self.dbc, own={**own, **fields})
 
     @classmethod
     def of(cls, case: FlightCase, **process) -> FlightSpec:
@@ -109,6 +110,8 @@ class Flight:
         self.bus_errors = bus_errors_text(spec)  # likewise (HmwError)
         if spec.fd_data_bitrate and (not spec.bitrate or TOPOLOGY.interface != "hmw_ipc"):
             raise HmwError("--fd: CAN FD needs CAN's timing on the bus (--bitrate, hmw_ipc)")
+        if spec.dbc == "fd" and not spec.fd_data_bitrate:
+            raise HmwError("--dbc fd: the FD DBC's 32-byte frame needs CAN FD (--fd)")
         self.out = spec.out
         self.procs: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -634,13 +637,14 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
     handed over: in realtime the receiver's wake-up included)."""
     if not spec.bitrate:
         return None
-    from link.wire.can_db import database, schedule
+    from link.wire.can_db import dbc_database, schedule
 
     fd = spec.fd_data_bitrate
     sch = schedule(
-        spec.bitrate, bool(fd), fd or 5e6, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz
+        spec.bitrate, bool(fd), fd or 5e6, lockstep=spec.mode == "lockstep", control_rate_hz=spec.rate_hz,
+        dbc=spec.dbc,
     )
-    dlc = {m.name: m.length for m in database().messages}
+    dlc = {m.name: m.length for m in dbc_database(spec.dbc).messages}
 
     def best_s(n: int) -> float:  # its bits with no dynamic stuff bit, alone on the bus
         if not fd:
@@ -675,6 +679,7 @@ def bus_timing(spec: FlightSpec, hub_timing: dict | None, fsw: dict, plant: dict
     return {
         "bitrate": spec.bitrate,
         "fd_data_bitrate": fd or None,
+        "dbc": spec.dbc,
         "utilisation": model.get("utilisation"),
         "analysis_utilisation": round(sch["utilisation"], 4),
         "analysis_missing": sch["missing"],

@@ -27,11 +27,13 @@ def node_settings(
     rt: bool = True,
     inject=(),
     bitrate: float = 0.0,
+    dbc: str = NodeSettings.can_dbc,
     own: dict | None = None,
 ) -> NodeSettings:
     """The checked settings record of ``node`` ("fsw" or "plant") flying the case ``spec``
     in ``mode`` with its output in ``out`` (``rt`` False: realtime without SCHED_FIFO),
-    ``inject`` (link.runtime.faults specs) and CAN's timing at ``bitrate``; ``own``: the
+    ``inject`` (link.runtime.faults specs), CAN's timing at ``bitrate`` and the CAN database
+    ``dbc`` (classic, fd: link.wire.packed); ``own``: the
     node's own settings on top (field -> value). The one place a flight's description
     becomes a node's settings."""
     common = dict(
@@ -43,6 +45,7 @@ def node_settings(
         out=Path(out),
         inject=list(inject),
         bus_bitrate=bitrate,
+        can_dbc=dbc,
         **placement(node, mode, rt),
     )
     if spec.dispersion or spec.provenance:
