@@ -39,11 +39,18 @@ def test_the_rows_set_a_flights_tick_against_its_limit(tmp_path):
         "fsw_tick_p99_vs_limit",
         "plant_tick_vs_limit",
         "plant_tick_p99_vs_limit",
+        "fsw_tick_floor_vs_limit",
+        "plant_tick_floor_vs_limit",
     }
     for name, r in rows.items():
         assert REQUIRED <= set(r)
-        assert r["project"] == (180.0 if "p99" in name else 120.0)
         assert r["reference"] > 0 and math.isclose(r["ratio"], r["project"] / r["reference"])
+        if "floor" in name:  # the frames through a do-nothing python-can bus: measured, not the flight's
+            assert 0 < r["project"] != 120.0 and "do-nothing can.BusABC" in r["note"]
+        else:
+            assert r["project"] == (180.0 if "p99" in name else 120.0)
+    # one limit per node: the floor is set against the same limit as the flight's tick
+    assert rows["fsw_tick_floor_vs_limit"]["reference"] == rows["fsw_tick_vs_limit"]["reference"]
     assert (
         "2 receivers" in rows["fsw_tick_vs_limit"]["note"]
         and "1.10 frames sent" in rows["fsw_tick_vs_limit"]["note"]

@@ -182,6 +182,12 @@ def linear_loop(vehicle: VehicleData, params: ParameterSet, chi: float, uncertai
     F_y = _jacobian(lambda y: law.step(z0, y)[0], y0, ys)
     G_z = _jacobian(lambda z: law.step(z, y0)[1], z0, zs)
     G_y = _jacobian(lambda y: law.step(z0, y)[1], y0, ys)
+    # States the loop never moves (a filter of a switched-off part, e.g. F11's low-pass with
+    # FLT_CONF_T = 0): z+ = z and nothing drives them, an eigenvalue at exactly 1 that no input
+    # excites. Not part of the loop as it flies; left out.
+    still = (np.abs(F_z - np.eye(len(z0))).max(axis=1) < 1e-12) & (np.abs(F_y).max(axis=1) < 1e-12)
+    keep = ~still
+    F_z, F_y, G_z = F_z[np.ix_(keep, keep)], F_y[keep], G_z[:, keep]
     ctrl = control.ss(F_z, F_y, G_z, G_y, dt)
     open_loop = control.series(delay, plant, ctrl)          # applied -> ... -> command
     L = -open_loop
