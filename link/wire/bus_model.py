@@ -116,6 +116,7 @@ class BusModel:
         self.overwritten: dict[int, int] = {}  # can_id -> frames replaced before they could start
         self.errors = errors  # bit errors and bus-off (link.wire.bus_errors); None: an error-free bus
         self._bit_ns = 1e9 / self.bitrate
+        self._dirty = False  # pending or free_ns changed since the last _purge
 
     def add(
         self,
@@ -139,6 +140,7 @@ class BusModel:
         if queue_ns <= self._last_start:
             self.late_knowledge += 1  # it would have competed for a frame already decided
         self._n += 1
+        self._dirty = True
         insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload))
         if len(self.pending) > self.max_pending:
             self.max_pending = len(self.pending)
@@ -178,24 +180,38 @@ class BusModel:
         (queue_ns, end_ns, can_id, payload), the bus then busy until its end; or None.
         With ``errors``: the attempts destroyed by then, and the bus-off nodes' recoveries,
         are decided on the way (``_pop_errors``)."""
+        known = until_ns if known_ns is None else known_ns
         if self.errors is not None:
-            return self._pop_errors(until_ns, until_ns if known_ns is None else known_ns)
-        self._purge()
-        while True:
-            nxt = self.peek()
-            if nxt is None:
+            return self._pop_errors(until_ns, known)
+        p = self.pending
+        if self._dirty:  # nothing to purge unless a frame came or one crossed
+            self._purge()
+        while p:  # peek's rule, inline (the hot path: every frame, on every member)
+            q = p[0][1]
+            for e in p:
+                if e[1] < q:
+                    q = e[1]
+            start = q if q > self.free_ns else self.free_ns
+            i = 0
+            for e in p:  # by priority: the first queued by then wins (the earliest always is)
+                if e[1] <= start:
+                    break
+                i += 1
+            end = start + e[2]
+            if end > until_ns or start > known:
                 return None
-            start, end, e = nxt
-            if end > until_ns or start > (until_ns if known_ns is None else known_ns):
-                return None
-            if not self._overwritten(e, start):
-                break
-        return self._cross(e, start, end)
+            if not self._replaced(i, start):
+                return self._cross(e, start, end, i)
+        return None
 
-    def _cross(self, e: tuple, start: int, end: int) -> tuple[int, int, int, object]:
-        """``e`` has crossed the bus, from ``start`` to ``end``."""
-        self.pending.remove(e)
+    def _cross(self, e: tuple, start: int, end: int, i: int | None = None) -> tuple[int, int, int, object]:
+        """``e`` (at ``i`` in pending, when known) has crossed the bus, from ``start`` to ``end``."""
+        if i is None:
+            self.pending.remove(e)
+        else:
+            del self.pending[i]
         self.free_ns = end
+        self._dirty = True
         self._last_start = start
         self.frames += 1
         self.busy_ns += e[2]
@@ -290,6 +306,7 @@ class BusModel:
         whose successor was queued while the bus was still busy with decided frames
         (before ``free_ns``) never started before it, and is replaced (``_overwritten``'s
         rule, for any frame, not only the next winner: the pending list stays bounded)."""
+        self._dirty = False
         p, free = self.pending, self.free_ns
         i = 0
         while i + 1 < len(p):
@@ -305,14 +322,20 @@ class BusModel:
         frame of the same identifier from the same sender, queued before this one could
         start, replaces it. Then it is dropped (counted in ``overwritten``; its receivers
         see the gap in its counter) and True."""
+        return self._replaced(self.pending.index(e), start)
+
+    def _replaced(self, i: int, start: int) -> bool:
+        """``_overwritten`` for the frame at ``i`` in pending."""
         p = self.pending
-        i = p.index(e)
-        can_id, sender = e[0][0], e[0][2]
-        for f in p[i + 1 :]:
+        key = p[i][0]
+        can_id, sender = key[0], key[2]
+        for j in range(i + 1, len(p)):
+            f = p[j]
             if f[0][0] != can_id:
                 break
             if f[0][2] == sender and f[1] <= start:
-                p.pop(i)
+                del p[i]
+                self._dirty = True
                 self.overwritten[can_id] = self.overwritten.get(can_id, 0) + 1
                 return True
         return False

@@ -257,6 +257,7 @@ class IpcBus(can.BusABC):
         self._carry = NEVER  # sim: the promise the next frame carries (promise_next)
         self._horizon: dict[int, int] = {}  # sim: each other member's promise (sender id -> ns)
         self._horizon_moved = False
+        self._known = NEVER  # sim: min(_horizon.values()), kept by _promise
         self._lat: dict[int, list] = {}  # can_id -> [n, sum, min, max] ns, queued to handed over
         self._write_marker()
         self._scan(time.monotonic(), force=True)
@@ -531,7 +532,7 @@ class IpcBus(can.BusABC):
     def known_ns(self) -> int:
         """Sim: how far every other member has promised (NEVER while none has been heard): it
         queues nothing before that instant, but may still queue frames at it."""
-        return min(self._horizon.values()) if self._horizon else NEVER
+        return self._known
 
     def reached(self, t_ns: int) -> bool:
         """Sim: every frame crossing by ``t_ns`` is known (the others promised that far)."""
@@ -579,6 +580,7 @@ class IpcBus(can.BusABC):
         if t_ns > self._horizon.get(sender, NEVER):
             self._horizon[sender] = t_ns
             self._horizon_moved = True
+            self._known = min(self._horizon.values())
 
     def _recv_timed(self, deadline: float | None) -> can.Message | None:
         """recv on the timed bus: the next frame whose last bit has crossed by now (the
