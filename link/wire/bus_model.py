@@ -184,8 +184,11 @@ class BusModel:
         if self.errors is not None:
             return self._pop_errors(until_ns, known)
         p = self.pending
-        if self._dirty:  # nothing to purge unless a frame came or one crossed
-            self._purge()
+        if self._dirty:  # nothing to purge unless a frame came or one crossed, nor in one frame
+            if len(p) > 1:
+                self._purge()
+            else:
+                self._dirty = False
         while p:  # peek's rule, inline (the hot path: every frame, on every member)
             q = p[0][1]
             for e in p:
