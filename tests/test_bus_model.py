@@ -263,3 +263,17 @@ def test_a_can_fd_frame_s_exact_length_is_worked_out_bit_by_bit_and_within_the_w
         nom, dat = fd_frame_bits(fid, data)
         wn, wd = fd_worst_case_bits(n)
         assert nom + dat <= wn + wd and dat >= 5 + 8 * fd_payload(n) + 4 + 17 + 6, (fid, data)
+
+
+def test_bus_exchange_cost_study_flies_every_frame():
+    """tools.studies.bus_exchange_cost: both members' lockstep ticks run to the end, timed
+    and untimed, every frame copied to the tap (3 burst frames + SIM_TICK + the command a
+    tick, the actuators every 4th), and a finite CPU cost comes out."""
+    import math
+
+    from tools.studies.bus_exchange_cost import cpu_us_per_tick
+
+    for rate in (0.0, 1e6):
+        cost, logged = cpu_us_per_tick(rate, 100)
+        assert math.isfinite(cost) and cost > 0
+        assert logged == 150 * 4 + 150 // 4 + (150 % 4 > 0), (rate, logged)

@@ -75,7 +75,8 @@ def _tick_untimed(plant: IpcBus, fsw: IpcBus, msgs: dict, k: int) -> None:
     _drain(plant)
 
 
-def cpu_us_per_tick(bitrate: float, ticks: int) -> float:
+def cpu_us_per_tick(bitrate: float, ticks: int) -> tuple[float, int]:
+    """CPU time a tick, us, of ``ticks`` ticks (after 50 to warm), and the frames the tap logged."""
     channel = tempfile.mkdtemp(prefix="hmw-buscost-")
     sim = bool(bitrate)
     tap = IpcTap(channel, bitrate=bitrate or None, sim=sim)
@@ -102,10 +103,11 @@ def cpu_us_per_tick(bitrate: float, ticks: int) -> float:
             tap.poll()
     cost = (time.process_time() - t0) / ticks * 1e6
     tap.poll(final=True)
+    logged = tap.frames  # every frame sent, copied to the log
     for b in (plant, fsw):
         b.shutdown()
     tap.close()
-    return cost
+    return cost, logged
 
 
 def main(argv=None) -> int:
@@ -114,7 +116,7 @@ def main(argv=None) -> int:
     best = {0.0: [], 1e6: []}
     for _ in range(REPEATS):
         for rate in best:
-            best[rate].append(cpu_us_per_tick(rate, ticks))
+            best[rate].append(cpu_us_per_tick(rate, ticks)[0])
     off, on = min(best[0.0]), min(best[1e6])
     print(f"untimed   {off:7.1f} us CPU a tick (bus layer, both nodes and the tap)")
     print(f"1 Mbit/s  {on:7.1f} us CPU a tick; the model's share {on - off:+.1f} us")
