@@ -417,26 +417,14 @@ def run_hub(s: HubSettings) -> int:
     With a bitrate (hmw_ipc only), the log is in the order the frames' last bits left the
     bus, each stamped with that instant."""
     s.check()
+    log = dict(channel=s.channel, log_path=s.log, sim_rate_hz=s.sim_rate_hz, append=s.append,
+               sim_start_s=s.sim_start_s)
     if s.transport == "ipc":
-        hub = IpcHub(
-            channel=s.channel,
-            log_path=s.log,
-            sim_rate_hz=s.sim_rate_hz,
-            append=s.append,
-            sim_start_s=s.sim_start_s,
-            bitrate=s.bitrate or None,
-        )
+        hub = IpcHub(**log, bitrate=s.bitrate or None)
         where = f"hmw_ipc channel {hub.channel} (Unix datagrams, no relay)"
         counts = hub.counts
     else:
-        hub = Hub(
-            port=s.port,
-            channel=s.channel,
-            log_path=s.log,
-            sim_rate_hz=s.sim_rate_hz,
-            append=s.append,
-            sim_start_s=s.sim_start_s,
-        )
+        hub = Hub(port=s.port, **log)
         where = f"{hub.url} (python-can-remote, virtual channel {s.channel!r})"
         counts = lambda: {"frames": stats["frames"], "dropped": stats["dropped"], "logged": hub.log.logged}  # noqa: E731
     for sig in (signal.SIGTERM, signal.SIGINT):
