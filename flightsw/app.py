@@ -368,6 +368,7 @@ class FswNode(rn.Node):
             "law_held_ticks": self.law_held_ticks,
             "dt_clamped": self.dt_clamped,
             "law_fault_ticks": self.law_fault_ticks,
+            "planner": planner_report(self.ctl.state[0]),
             "params": self.params.as_dict(),
             "actuator_monitor": self.monitor.actuator_report(),
             "telemetry": self.telemetry_counts,
@@ -383,6 +384,15 @@ class FswNode(rn.Node):
                 ),
             },
         }
+
+
+def planner_report(st) -> dict:
+    """F10's counters from the law's state at the end of the flight: solutions started,
+    refused while an older plan flew on (stale) or with none to fly (fallbacks, each a
+    return to the 1 kHz law), hand-overs to it, the last solve's iterations and residual."""
+    return {"solves": int(st["mpc_solves"]), "stale": int(st["mpc_stale"]),
+            "fallbacks": int(st["mpc_fallbacks"]), "handovers": int(st["mpc_handovers"]),
+            "last_iterations": int(st["mpc_iters"]), "last_residual": float(st["mpc_resid"])}
 
 
 def main(settings: FswSettings) -> int:

@@ -53,6 +53,7 @@ MPC_N = 25            # horizon, samples of FLT_MPC_H
 MPC_NX = 6            # prediction state: alpha, omega, delta, delta', time, one
 MPC_NC = 3 * MPC_N    # constraint rows: command, deflection, deflection rate
 MPC_PLAN_MAX_AGE_S = 0.04   # s a plan may fly on when its successors are refused
+MPC_MAX_SLICES = 50   # ticks a solution's iterations may be spread over (FLT_MPC_LAT / dt)
 MPC_REST_S = 0.1      # s off after a refused solution before it may engage again
 MPC_TOL = 5e-3        # rad, rad/s: largest primal residual a plan is flown with
 ADMM_SIGMA = 1e-6
@@ -77,6 +78,13 @@ MPC_STATE_FIELDS = [
     ("mpc_acd_prev", "f8"), ("mpc_acdd", "f8"),   # the reference's rate, previous, and its rate
     ("mpc_since", "f8"),           # s since the last (re)start (the model spread narrows with it)
     ("mpc_excursion", "f8"),       # rad: the excursion the 1 kHz law is predicted to fly (the gate)
+    # The solve in progress, spread over the ticks of FLT_MPC_LAT (its rate group's slices):
+    # 1 while a solve is in progress, s since the last snapshot and since the solve's own
+    # snapshot, the snapshot (deflection, pitch rate, alpha error), iterations per slice,
+    # the iterations done, the ADMM step, whether K must be refactored, a failed factor.
+    ("mpc_phase", "i8"), ("mpc_snap", "f8"), ("mpc_s_age", "f8"), ("mpc_chunk", "i8"),
+    ("mpc_s_delta0", "f8"), ("mpc_s_omega", "f8"), ("mpc_s_err", "f8"),
+    ("mpc_it", "i8"), ("mpc_rho_a", "f8"), ("mpc_refac", "i8"), ("mpc_fbad", "i8"),
     ("mpc_u", "f8", (MPC_N,)),      # the plan's commands (rad)
     ("mpc_w", "f8", (MPC_N + 1,)),  # the plan's pitch rate at the samples (rad/s)
     ("mpc_e", "f8", (MPC_N + 1,)),  # the plan's alpha error at the samples (rad)
@@ -467,33 +475,45 @@ def admm_step_ratio(st):
 
 
 @njit(cache=True, error_model="numpy")
-def admm_solve(p, st):
-    """FLT_MPC_ITER ADMM iterations from the warm start, K refactored when the step
-    changes; the solution x back in deflections (rad) and the solve's status into the
-    state. True if it converged (primal residual below MPC_TOL, every command finite)."""
-    n = MPC_N
-    x, D = st.mpc_x, st.mpc_D
-    rho_a = p.mpc_admm_rho
-    resid = 0.0
-    iters = 0
-    refactor = True
-    for it in range(p.mpc_iter):
-        if refactor:
+def admm_run(p, st, n_max):
+    """Up to ``n_max`` of the solve's FLT_MPC_ITER ADMM iterations, resumed where the last
+    call stopped (the iterate, the step and its factor are in the state), K refactored when
+    the step changes. Returns True once all FLT_MPC_ITER have run (or the factor failed,
+    ``st.mpc_fbad``)."""
+    rho_a = st.mpc_rho_a
+    for _ in range(n_max):
+        if st.mpc_it >= p.mpc_iter:
+            break
+        if st.mpc_refac == 1:
             if not admm_factor(st, rho_a):
-                return False
-            refactor = False
-        iters = it + 1
-        resid = admm_iteration(st, rho_a)
-        if (it + 1) % RHO_UPDATE_EVERY == 0 and it + 1 < p.mpc_iter:
+                st.mpc_fbad = 1
+                return True
+            st.mpc_refac = 0
+        st.mpc_it += 1
+        it = st.mpc_it
+        st.mpc_resid = admm_iteration(st, rho_a)
+        if it % RHO_UPDATE_EVERY == 0 and it < p.mpc_iter:
             ratio = admm_step_ratio(st)
             if ratio > 5.0 or ratio < 0.2:
                 rho_a = min(max(rho_a * ratio, 1e-6), 1e6)
-                refactor = True
-    st.mpc_rho = rho_a
+                st.mpc_refac = 1
+    st.mpc_rho_a = rho_a
+    return st.mpc_it >= p.mpc_iter
+
+
+@njit(cache=True, error_model="numpy")
+def admm_finish(st):
+    """The solution x back in deflections (rad) and the solve's status into the state.
+    True if it converged (primal residual below MPC_TOL, every command finite)."""
+    if st.mpc_fbad == 1:
+        return False
+    n = MPC_N
+    x, D = st.mpc_x, st.mpc_D
+    st.mpc_rho = st.mpc_rho_a
     for j in range(n):        # back to deflections (rad)
         x[j] *= D[j]
-    st.mpc_iters = iters
-    st.mpc_resid = resid
+    st.mpc_iters = st.mpc_it
+    resid = st.mpc_resid
     ok = math.isfinite(resid) and resid < MPC_TOL
     for j in range(n):
         ok = ok and math.isfinite(x[j])
@@ -501,39 +521,64 @@ def admm_solve(p, st):
 
 
 @njit(cache=True, error_model="numpy")
-def store_plan(st, inp, delta0):
-    """The plan: its commands, pitch rate and alpha error at the samples."""
+def store_plan(st):
+    """The plan: its commands, pitch rate and alpha error at the samples, from the solve's
+    snapshot."""
     n = MPC_N
     x = st.mpc_x
+    delta0, omega0 = st.mpc_s_delta0, st.mpc_s_omega
     for j in range(n):
         st.mpc_u[j] = delta0 + x[j]
-    st.mpc_w[0] = inp.omega
-    st.mpc_e[0] = inp.alpha - inp.alpha_c
+    st.mpc_w[0] = omega0
+    st.mpc_e[0] = st.mpc_s_err
     for k in range(n):
         sw, se = st.mpc_fw[k + 1], st.mpc_t[k]
         for j in range(k + 1):
             sw += st.mpc_pw[k - j] * x[j]
             se += st.mpc_pa[k - j] * x[j]
-        st.mpc_w[k + 1] = inp.omega + sw
+        st.mpc_w[k + 1] = omega0 + sw
         st.mpc_e[k + 1] = se
 
 
 @njit(cache=True, error_model="numpy")
-def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
-    """Solve the planner's QP at the present measurement; the plan (its commands, pitch
-    rate and alpha error at the samples) into the state. Returns True if it converged.
+def plan_setup(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
+    """A solve's first slice: the snapshot of the present measurement, the QP built on it
+    (cost, constraints, equilibration) and the warm start; no iteration yet.
     With ``spread`` > 0 the tracking cost is the mean over three models, the pitching
     moment's slopes times 1 - spread, 1 + spread and 1 (a scenario QP: one plan for all
     three; the deflection's rows do not depend on the aerodynamics)."""
     delta0 = inp.delta
+    st.mpc_s_delta0, st.mpc_s_omega, st.mpc_s_err = delta0, inp.omega, inp.alpha - inp.alpha_c
+    st.mpc_s_age = 0.0
     qp_cost(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread)
     qp_constraints(p, st, delta0)
     qp_equilibrate(st)
     admm_warm_start(st, delta0)
-    if not admm_solve(p, st):
+    st.mpc_it = 0
+    st.mpc_rho_a = p.mpc_admm_rho
+    st.mpc_refac = 1
+    st.mpc_fbad = 0
+    st.mpc_resid = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def plan_complete(st):
+    """A solve's last slice: the solution checked and, if it converged, the plan stored
+    from the solve's snapshot. Returns True if it converged."""
+    if not admm_finish(st):
         return False
-    store_plan(st, inp, delta0)
+    store_plan(st)
     return True
+
+
+@njit(cache=True, error_model="numpy")
+def plan(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread=0.0):
+    """Solve the planner's QP at the present measurement in one call (every slice of
+    ``plan_setup``, ``admm_run`` and ``plan_complete``); the plan (its commands, pitch rate
+    and alpha error at the samples) into the state. Returns True if it converged."""
+    plan_setup(p, veh, st, inp, g1, d_alpha, r_alpha, d_omega, r_omega, srv_rate, u_prev, spread)
+    admm_run(p, st, p.mpc_iter)
+    return plan_complete(st)
 
 
 @njit(cache=True, error_model="numpy")

@@ -26,13 +26,16 @@ import math
 import numpy as np
 
 from flightsw.engagement_mpc import (
+    MPC_MAX_SLICES,
     MPC_PLAN_MAX_AGE_S,
     MPC_REST_S,
     MPC_STATE_FIELDS,
-    plan,
+    admm_run,
     plan_command,
+    plan_complete,
     plan_error_bound,
     plan_pitch_rate,
+    plan_setup,
 )
 from flightsw.onboard_model import onboard_terms
 from link.runtime.jit import njit
@@ -456,6 +459,8 @@ def flight_reset(p, state, inp):
     state.mpc_valid = 0
     state.mpc_age = 0.0
     state.mpc_clock = 0.0
+    state.mpc_phase = 0
+    state.mpc_snap = 0.0
     state.mpc_acd_prev = inp.alpha_c_dot
     state.mpc_acdd = 0.0
     state.initialized = 0
@@ -515,6 +520,50 @@ def flight_model_terms(p, veh, state, inp, first):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def planner_slice(p, veh, state, inp, first, g1_hat_model, d_alpha_hat, d_omega_hat, dt):
+    """F10's rate group, one tick's slice of it. A solution is due every FLT_MPC_DT (at once
+    while no plan flies); its work is spread over the ticks of FLT_MPC_LAT: the first tick
+    builds the QP on a snapshot of the measurement, the next n = round(FLT_MPC_LAT / dt)
+    run FLT_MPC_ITER / n iterations each (rounded up), and the last of them publishes the
+    plan, its clock at the snapshot's age, so the plan flies from where it was computed for
+    (FLT_MPC_LAT = 0: the whole solve in one tick). A refused solution is counted (the last
+    plan flies on while it is young, else the 1 kHz law alone)."""
+    if state.mpc_phase == 0 and (state.mpc_valid == 0 or state.mpc_snap >= p.mpc_dt - 1e-9):
+        state.mpc_solves += 1
+        state.mpc_snap = 0.0
+        u_prev = inp.delta if first else state.last_good_delta    # at engagement: the held deflection
+        spread = p.mpc_spread * max(0.0, 1.0 - state.mpc_since / p.mpc_narrow)
+        plan_setup(p, veh, state, inp, g1_hat_model, d_alpha_hat, state.r_alpha_hat, d_omega_hat,
+                   clip(state.r_omega_hat, p.mpc_rwmax), state.srv_rate, u_prev, spread)
+        state.mpc_phase = 1
+        slices = min(int(round(p.mpc_lat / dt)), MPC_MAX_SLICES) if dt > 0.0 else 0
+        state.mpc_chunk = -(-p.mpc_iter // slices) if slices > 0 else p.mpc_iter
+        if slices > 0:
+            state.mpc_snap += dt
+            return
+    elif state.mpc_phase >= 1:
+        state.mpc_s_age += dt
+    if state.mpc_phase >= 1:
+        if admm_run(p, state, state.mpc_chunk):
+            state.mpc_phase = 0
+            had_plan = state.mpc_valid == 1 and state.mpc_plan_age < MPC_PLAN_MAX_AGE_S
+            if plan_complete(state):
+                state.mpc_valid = 1
+                state.mpc_clock = state.mpc_s_age
+                state.mpc_plan_age = state.mpc_s_age
+            elif had_plan:        # not converged: the last plan flies on while it is young
+                state.mpc_stale += 1
+                state.mpc_snap = p.mpc_dt          # and the next solve starts now
+            else:                 # no plan to fly: the 1 kHz law alone, counted
+                state.mpc_valid = 0
+                state.mpc_fallbacks += 1
+                state.mpc_on = 0
+                state.mpc_rest = MPC_REST_S
+                return
+    state.mpc_snap += dt
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def engagement_step(p, veh, state, inp, first, s1, f_alpha, g1_hat_model, d_alpha_hat, d_omega_hat, dt):
     """F10: the engagement planner, a 100 Hz rate group of the flight law's step: its clocks,
     the engagement (the gate or FLT_MPC_EON), while engaged a solution every FLT_MPC_DT, and
@@ -535,25 +584,9 @@ def engagement_step(p, veh, state, inp, first, s1, f_alpha, g1_hat_model, d_alph
         state.mpc_on = 1
         state.mpc_valid = 0
         state.mpc_age = 0.0
+        state.mpc_phase = 0
     if state.mpc_on == 1:
-        if state.mpc_valid == 0 or state.mpc_clock >= p.mpc_dt - 1e-9:
-            state.mpc_solves += 1
-            state.mpc_clock = 0.0
-            had_plan = state.mpc_valid == 1 and state.mpc_plan_age < MPC_PLAN_MAX_AGE_S
-            u_prev = inp.delta if first else state.last_good_delta    # at engagement: the held deflection
-            spread = p.mpc_spread * max(0.0, 1.0 - state.mpc_since / p.mpc_narrow)
-            if plan(p, veh, state, inp, g1_hat_model, d_alpha_hat, state.r_alpha_hat, d_omega_hat,
-                    clip(state.r_omega_hat, p.mpc_rwmax), state.srv_rate, u_prev, spread):
-                state.mpc_valid = 1
-                state.mpc_plan_age = 0.0
-            elif had_plan:        # not converged: the last plan flies on while it is young
-                state.mpc_stale += 1
-                state.mpc_clock = state.mpc_plan_age
-            else:                 # no plan to fly: the 1 kHz law alone, counted
-                state.mpc_valid = 0
-                state.mpc_fallbacks += 1
-                state.mpc_on = 0
-                state.mpc_rest = MPC_REST_S
+        planner_slice(p, veh, state, inp, first, g1_hat_model, d_alpha_hat, d_omega_hat, dt)
         if state.mpc_valid == 1:
             w_plan, w_plan_dot = plan_pitch_rate(p, state)
             return True, w_plan, w_plan_dot
@@ -589,9 +622,14 @@ def elevator_command(p, state, inp, f_omega, omega_zd, omega_zd_dot, v1, xi2, w2
     probe, probe_phase_next = probe_signal(p, state, dt)
     delta_cmd = clip(delta_f + p.lead * lag_s * delta_f_dot + probe, p.srv_limit)
     cmd_unlimited = dfu + p.lead * lag_s * dfu_dot + probe
-    if mpc_active:     # F10: the plan's command, the pitch rate held to the plan at the loop's gain
+    if mpc_active:     # F10: the plan's command, the pitch rate held to the plan at the loop's gain,
         delta_demand = plan_command(p, state) + p.k2f * (w_plan - inp.omega) / g1
-        delta_cmd = clip(delta_demand + probe, p.srv_limit)
+        # with FLT_MPC_RLIM moved at most at the command filter's rate (F5), so that neither the servo nor
+        # its onboard model (F6) saturates in rate at the plan's steps (at its own rate,
+        # a servo faster than the model's would lead it: the actuator monitor's mismatch)
+        step = dt * p.srv_rate if p.mpc_rate_limited == 1 else UNLIMITED
+        held = state.delta_f + clip(clip(delta_demand, p.srv_limit) - state.delta_f, step)
+        delta_cmd = clip(held + probe, p.srv_limit)
         cmd_unlimited = delta_cmd
         delta_f, delta_f_dot, dfu, dfu_dot = delta_cmd - probe, 0.0, delta_cmd - probe, 0.0
     return (s2, fault, delta_demand, delta_f, delta_f_dot, dfu, dfu_dot, probe_phase_next, delta_cmd,
@@ -642,6 +680,7 @@ def command_filters_and_compensation(p, state, s1, omega_zc, omega_zd, omega_zd_
         if state.mpc_age >= p.mpc_tmin and abs(s1) < p.mpc_eoff and plan_error_bound(state) < p.mpc_eoff:
             state.mpc_on = 0          # hand over to the backstepping law, bumpless
             state.mpc_valid = 0
+            state.mpc_phase = 0       # a solve in progress is dropped
             state.mpc_handovers += 1
     return wzd_next, wzd_dot_next, wzu_next, wzu_dot_next, xi1l, xi1s, xi2l, xi2s
 

@@ -144,12 +144,12 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("FLT_EST_INIT", 1.0, "1", 0.1, 5.0, "effectiveness estimate at start (and the frozen value)"),
     # Flight law, F11: the confidence schedule (docs/control.md): before F9 has learnt, the
     # pitch disturbance estimate reaches the command through a low-pass.
-    ParamSpec("FLT_CONF_T", 0.0, "s", 0.0, 60.0, "confidence schedule: learning time to full (0: off)"),
-    ParamSpec("FLT_CONF_C0", 0.0, "1", 0.0, 1.0, "confidence schedule: share of d_omega_hat passed at start"),
-    ParamSpec("FLT_CONF_W", 10.0, "rad/s", 0.5, 1000.0, "confidence schedule: d_omega_hat low-pass at start"),
+    ParamSpec("FLT_CONF_T", 2.0, "s", 0.0, 60.0, "confidence schedule: learning time to full (0: off)"),
+    ParamSpec("FLT_CONF_C0", 0.3, "1", 0.0, 1.0, "confidence schedule: share of d_omega_hat passed at start"),
+    ParamSpec("FLT_CONF_W", 8.0, "rad/s", 0.5, 1000.0, "confidence schedule: d_omega_hat low-pass at start"),
     # Flight law, F10: the engagement planner (flightsw/engagement_mpc.py, docs/control.md).
     ParamSpec(
-        "FLT_MPC", 0.0, "bool", 0.0, 1.0, "engagement planner: 1 on (a QP over the elevator at engagement)"
+        "FLT_MPC", 1.0, "bool", 0.0, 1.0, "engagement planner: 1 on (a QP over the elevator at engagement)"
     ),
     ParamSpec(
         "FLT_MPC_DT", 0.01, "s", 1e-3, 0.1, "engagement planner: period of its solutions (its rate group)"
@@ -170,6 +170,14 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "FLT_MPC_ITER", 200.0, "count", 1.0, 500.0, "engagement planner: ADMM iterations per solution (fixed)"
     ),
+    ParamSpec(
+        "FLT_MPC_LAT", 0.002, "s", 0.0, 0.05,
+        "engagement planner: a solution's iterations spread over the ticks of this time (0: one tick)",
+    ),
+    ParamSpec(
+        "FLT_MPC_RLIM", 1.0, "bool", 0.0, 1.0,
+        "engagement planner: 1 moves its command at most at the command filter's rate",
+    ),
     ParamSpec("FLT_MPC_EON", 0.035, "rad", 1e-3, 1.0, "engagement planner: alpha error that engages it"),
     ParamSpec(
         "FLT_MPC_EOFF", 0.01, "rad", 1e-4, 1.0, "engagement planner: error bound below which it hands over"
@@ -179,15 +187,15 @@ PARAMS: tuple[ParamSpec, ...] = (
         "FLT_MPC_AUTH", 0.9, "1", 0.1, 1.0, "engagement planner: share of travel and rate it plans with"
     ),
     ParamSpec(
-        "FLT_MPC_GATE", 0.0, "rad", 0.0, 1.0,
+        "FLT_MPC_GATE", 0.04, "rad", 0.0, 1.0,
         "engagement planner: engage only when the law's predicted excursion exceeds it (0: always)",
     ),
     ParamSpec(
-        "FLT_MPC_SPRD", 0.0, "1", 0.0, 0.6,
+        "FLT_MPC_SPRD", 0.5, "1", 0.0, 0.6,
         "engagement planner: +- share of the pitching moment its models span (0: one model)",
     ),
     ParamSpec(
-        "FLT_MPC_RWMX", 1e3, "rad/s^3", 0.0, 1e3,
+        "FLT_MPC_RWMX", 4.0, "rad/s^3", 0.0, 1e3,
         "engagement planner: bound on the pitch disturbance's rate it extrapolates",
     ),
     ParamSpec(
@@ -270,6 +278,7 @@ LAW_PARAMS_DTYPE = np.dtype([
     ("mpc_enable", "i8"), ("mpc_dt", "f8"), ("mpc_h", "f8"), ("mpc_q", "f8"), ("mpc_rho", "f8"),
     ("mpc_admm_rho", "f8"), ("mpc_iter", "i8"), ("mpc_eon", "f8"), ("mpc_eoff", "f8"), ("mpc_tmin", "f8"),
     ("mpc_auth", "f8"), ("mpc_gate", "f8"), ("mpc_spread", "f8"), ("mpc_narrow", "f8"), ("mpc_rwmax", "f8"),
+    ("mpc_lat", "f8"), ("mpc_rate_limited", "i8"),
 ])
 
 _RECORD_MAP = {
@@ -332,6 +341,7 @@ _RECORD_MAP = {
     "mpc_spread": "FLT_MPC_SPRD",
     "mpc_narrow": "FLT_MPC_NARW",
     "mpc_rwmax": "FLT_MPC_RWMX",
+    "mpc_lat": "FLT_MPC_LAT",
 }
 LAW_MODES = {"paper": 0, "flight": 1}
 
@@ -353,6 +363,7 @@ def write_law_record(
     r["mpc_enable"] = int(params["FLT_MPC"])
     r["obs_wq"] = params["FLT_OBS_WQ"] if params["FLT_OBS_WQ"] > 0.0 else params["FLT_OBS_W"]
     r["mpc_iter"] = int(params["FLT_MPC_ITER"])
+    r["mpc_rate_limited"] = int(params["FLT_MPC_RLIM"])
     r["prb_amp"] = math.radians(params["FLT_PRB_AMP"])
     r["srv_wn"] = vehicle.elevator_wn_rad_s
     r["srv_zeta"] = vehicle.elevator_zeta

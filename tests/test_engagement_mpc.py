@@ -16,10 +16,17 @@ from link.model.vehicle import load_vehicle
 from tests.retained import retained_bytes
 
 VEH = load_vehicle()
+LAW_ALONE = {"FLT_MPC": 0}
+# The planner as first built (issue 22): engaged at every (re)start, one model, the pitch
+# disturbance's rate unbounded, a solution in one tick, its command unlimited in rate, on
+# the law without F11. Each option below adds one part.
+PLANNER_ALONE = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.0, "FLT_MPC_SPRD": 0.0, "FLT_MPC_RWMX": 1e3,
+                 "FLT_MPC_LAT": 0.0, "FLT_MPC_RLIM": 0, "FLT_CONF_T": 0.0}
+GATED = {**PLANNER_ALONE, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
 
 
 def _controller(alpha_deg=9.0, **overrides):
-    params = {"CTL_MODE": LAW_MODES["flight"], "FLT_MPC": 1, **overrides}
+    params = {"CTL_MODE": LAW_MODES["flight"], **PLANNER_ALONE, **overrides}
     c = AttitudeController(VEH, ParameterSet.for_variant("fixed-time", params))
     i = c.inputs[0]
     i["alpha"], i["omega"], i["theta"], i["v"] = math.radians(alpha_deg), 0.0, math.radians(alpha_deg), 2400.0
@@ -80,6 +87,31 @@ def test_the_planner_solves_its_qp_as_a_reference_solver_does(alpha_deg):
     assert abs(st["mpc_e"][-1]) < 0.5 * abs(st["mpc_e"][0])
 
 
+def test_a_solve_spread_over_ticks_publishes_the_plan_of_its_snapshot():
+    """FLT_MPC_LAT = 3 ms at 1 kHz: the first tick builds the QP on its snapshot, the next
+    three run a third of the iterations each (rounded up), and the third publishes exactly
+    the plan an inline solve (FLT_MPC_LAT = 0) finds at the same snapshot, its clock at the
+    snapshot's age; the 1 kHz law flies until then."""
+    inline, spread = _controller(), _controller(FLT_MPC_LAT=0.003)
+    inline.step()
+    iters, dt = int(inline._p[0]["mpc_iter"]), float(inline.inputs[0]["dt"])
+    done = []
+    for _ in range(4):
+        spread.step()
+        st = spread.state[0]
+        done.append(int(st["mpc_it"]))
+        if len(done) < 4:
+            assert st["mpc_valid"] == 0 and spread.outputs[0]["mpc_on"] == 0
+    assert done == [0, -(-iters // 3), 2 * -(-iters // 3), iters]
+    st = spread.state[0]
+    assert st["mpc_valid"] == 1 and st["mpc_solves"] == 1 and spread.outputs[0]["mpc_on"] == 1
+    for field in ("mpc_u", "mpc_w", "mpc_e"):
+        assert np.array_equal(st[field], inline.state[0][field]), field
+    # published at the snapshot's age (3 ticks), then advanced by the tick that flew it
+    assert st["mpc_plan_age"] == pytest.approx(4 * dt)
+    assert inline.state[0]["mpc_plan_age"] == pytest.approx(dt)
+
+
 def test_a_refused_solution_is_counted_and_the_law_flies_on():
     """One ADMM iteration cannot reach the residual the planner flies with: every solution
     is refused, counted, and the 1 kHz law alone commands (finite, within the travel)."""
@@ -99,15 +131,22 @@ def test_the_planner_allocates_nothing():
     assert grown < 64 * 1024, f"{grown} bytes retained over 5000 steps"
 
 
-def test_the_planner_is_off_by_default_and_then_changes_nothing():
+def test_the_default_is_the_gated_planner_and_it_stays_out_of_a_run_it_is_not_needed_in():
+    """The flight law's default F10 is the best candidate of docs/results.md (gated at
+    0.04 rad, three models 0.5, the disturbance's rate bounded at 4 rad/s^3, a solution spread over 2 ms,
+    its command moved at most at the command filter's rate). A dispersed run whose
+    engagement the 1 kHz law flies (run 1 of seed 7) never engages it: the log equals the
+    law's without the planner, step for step."""
     from tools.analysis.campaign import DISPERSIONS, draw
     from tools.system.offline import run
 
-    assert ParameterSet()["FLT_MPC"] == 0
-    spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
-    default, off = run(spec), run(spec.__class__(**{**spec.__dict__, "params": {"FLT_MPC": 0}}))
-    assert np.array_equal(default.log, off.log, equal_nan=True)
+    d = ParameterSet()
+    assert (d["FLT_MPC"], d["FLT_MPC_GATE"], d["FLT_MPC_SPRD"], d["FLT_MPC_RWMX"], d["FLT_MPC_LAT"],
+            d["FLT_MPC_RLIM"]) == (1, 0.04, 0.5, 4.0, 0.002, 1)
+    spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 1, "fixed-time", 3.0)
+    default, off = run(spec), run(spec.__class__(**{**spec.__dict__, "params": LAW_ALONE}))
     assert default.law_state["mpc_solves"] == 0
+    assert np.array_equal(default.log, off.log, equal_nan=True)
 
 
 def test_the_planner_recovers_an_engagement_the_backstepping_rings_through():
@@ -119,8 +158,8 @@ def test_the_planner_recovers_an_engagement_the_backstepping_rings_through():
     from tools.system.offline import run
 
     spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
-    alone = run(spec).metrics["max_abs_err_deg"]
-    planned = run(replace(spec, params={"FLT_MPC": 1}))
+    alone = run(replace(spec, params={**PLANNER_ALONE, **LAW_ALONE})).metrics["max_abs_err_deg"]
+    planned = run(replace(spec, params=PLANNER_ALONE))
     assert alone > 5.0
     assert planned.metrics["max_abs_err_deg"] < 1.0
     assert planned.law_state["mpc_handovers"] >= 1 and not planned.metrics["lost"]
@@ -171,10 +210,10 @@ def test_the_gated_planner_stays_out_of_a_scenario_the_law_flies_and_into_one_it
     from tools.analysis.campaign import DISPERSIONS, draw
     from tools.system.offline import RunSpec, run
 
-    gated = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
+    gated = GATED
     s3 = RunSpec(scenario=3, case="s", controller="fixed-time", uncertainty=-0.4, alpha0_deg=0.0,
                  realistic=True, duration_s=3.0)
-    alone, with_gate = run(s3), run(replace(s3, params=gated))
+    alone, with_gate = run(replace(s3, params={**gated, **LAW_ALONE})), run(replace(s3, params=gated))
     assert with_gate.law_state["mpc_solves"] == 0
     assert np.array_equal(alone.log, with_gate.log, equal_nan=True)
     spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 7, 162, "fixed-time", 3.0)
@@ -196,7 +235,7 @@ def test_a_bounded_disturbance_rate_stops_the_plans_ringing_on_a_weak_moment():
     from tools.system.offline import run
 
     spec = draw({k: dict(v) for k, v in DISPERSIONS.items()}, 11, 106, "fixed-time", 3.0)
-    gated = {"FLT_MPC": 1, "FLT_MPC_GATE": 0.03, "FLT_MPC_SPRD": 0.4}
+    gated = GATED
     ringing = run(replace(spec, params=gated)).metrics["max_abs_err_deg"]
     bounded = run(replace(spec, params={**gated, "FLT_MPC_RWMX": 4.0}))
     assert ringing > 5.0

@@ -17,12 +17,12 @@ def _meets_targets(m):
 def test_margins_at_nominal_conditions_meet_the_budget():
     """Loop broken at the elevator command, chi = 0 and 1, nominal aerodynamics: gain
     >= 6 dB, phase >= 45 deg, delay >= 20 ms; at +-40 % the closed loop stays stable.
-    With the effectiveness estimate frozen at the nominal model (what the law holds before
-    it has learnt anything) the +-40 % conditions miss the gain-margin target: the estimate
-    (F9) is what meets it (next test)."""
+    Without F11 (FLT_CONF_T = 0), the effectiveness estimate frozen at the nominal model
+    (what the law holds before it has learnt anything), the +-40 % conditions miss the
+    gain-margin target: the estimate (F9) or F11 is what meets it (tests below)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows, _ = margins_table("fixed-time", estimate="nominal")
+        rows, _ = margins_table("fixed-time", F11_OFF, estimate="nominal")
     for m in rows:
         assert m.closed_loop_stable, m
         assert m.theta_hat == 1.0
@@ -37,18 +37,19 @@ def test_margins_at_nominal_conditions_meet_the_budget():
 # and margins"), floors a little under the measured minima: (GM dB, PM deg, DM ms) at u = 0
 # and at +-40 %. A margin that drops below them fails.
 FROZEN_FLOOR = {0.0: (18.5, 57.0, 50.0), 0.4: (3.3, 52.0, 12.5), -0.4: (2.8, 31.5, 33.0)}
-# F11, the confidence schedule (FLT_CONF_T = 2 s, FLT_CONF_W = 8 rad/s, FLT_CONF_C0 = 0.3),
-# frozen at its start (theta_hat = 1, confidence 0): every target at all six conditions
-# (measured minima 8.2 dB, 46.4 deg, 41.6 ms).
+# F11, the confidence schedule (the default: FLT_CONF_T = 2 s, FLT_CONF_W = 8 rad/s,
+# FLT_CONF_C0 = 0.3), frozen at its start (theta_hat = 1, confidence 0): every target at all
+# six conditions (measured minima 8.2 dB, 46.4 deg, 41.6 ms). F11_OFF: the law without it.
 F11 = {"FLT_CONF_T": 2.0, "FLT_CONF_W": 8.0, "FLT_CONF_C0": 0.3}
+F11_OFF = {"FLT_CONF_T": 0.0}
 
 
 def test_frozen_margins_table_holds_what_was_reached():
-    """The default law, every estimate at its start value: no margin below the floor of the
-    table reached (the gain margin at +-40 % is short of 6 dB: docs/control.md)."""
+    """The law without F11, every estimate at its start value: no margin below the floor of
+    the table reached (the gain margin at +-40 % is short of 6 dB: docs/control.md)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows, _ = margins_table("fixed-time", estimate="nominal")
+        rows, _ = margins_table("fixed-time", F11_OFF, estimate="nominal")
     assert len(rows) == 6
     for m in rows:
         gm, pm, dm = FROZEN_FLOOR[m.uncertainty]
@@ -56,25 +57,29 @@ def test_frozen_margins_table_holds_what_was_reached():
 
 
 def test_confidence_schedule_meets_the_margin_targets_before_it_has_learnt():
-    """F11 frozen at its start (theta_hat = FLT_EST_INIT, confidence 0): GM >= 6 dB,
-    PM >= 45 deg, DM >= 20 ms at chi = 0 and 1, u = 0 and +-40 %."""
+    """The default law (F11 on) frozen at its start (theta_hat = FLT_EST_INIT, confidence
+    0): GM >= 6 dB, PM >= 45 deg, DM >= 20 ms at chi = 0 and 1, u = 0 and +-40 %."""
+    from flightsw.params import ParameterSet
+
+    assert all(ParameterSet()[k] == v for k, v in F11.items())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows, _ = margins_table("fixed-time", F11, estimate="nominal")
+        rows, _ = margins_table("fixed-time", estimate="nominal")
     for m in rows:
         assert m.closed_loop_stable and _meets_targets(m), m
 
 
 def test_confidence_schedule_off_and_on():
-    """FLT_CONF_T = 0 (the default) and FLT_OBS_WQ = 0 leave the law as it was, to the bit;
-    with F11 on, the confidence reaches 1 after the estimator's hold and FLT_CONF_T, and
-    stays at 0 with the estimator off."""
+    """FLT_CONF_T = 0 and FLT_OBS_WQ = 0 leave the law as it was before F11, to the bit
+    (whatever FLT_CONF_W and FLT_CONF_C0 say); with F11 on (the default), the confidence
+    reaches 1 after the estimator's hold and FLT_CONF_T, and stays at 0 with the estimator off."""
     spec = dict(scenario=2, case="s", controller="fixed-time", uncertainty=-0.4, realistic=True,
                 duration_s=3.0)
-    base = run(RunSpec(**spec))
-    same = run(RunSpec(**spec, params={"FLT_OBS_WQ": 120.0, "FLT_CONF_W": 3.0, "FLT_CONF_C0": 0.5}))
+    base = run(RunSpec(**spec, params=F11_OFF))
+    same = run(RunSpec(**spec, params={**F11_OFF, "FLT_OBS_WQ": 120.0, "FLT_CONF_W": 3.0,
+                                       "FLT_CONF_C0": 0.5}))
     assert (base.log == same.log)[~np.isnan(base.log)].all() and base.metrics == same.metrics
-    on = run(RunSpec(**spec, params=F11))
+    on = run(RunSpec(**spec))
     assert on.law_state["est_conf"] == 1.0 and on.log[-1, 3] != base.log[-1, 3]
     part = run(RunSpec(**{**spec, "duration_s": 1.5}, params=F11))
     assert 0.4 < part.law_state["est_conf"] < 0.6          # (1.5 - 0.5 hold) / 2
@@ -147,7 +152,9 @@ def test_flight_law_recovers_from_initial_errors_at_minus_40_percent(alpha0):
                 uncertainty=-0.4,
                 alpha0_deg=0.0,
                 realistic=True,
-                params={"FLT_LAM1": 6.0, "FLT_LAM2": 12.0, "FLT_QD_MAX": 8.0},
+                # the 1 kHz law alone, as it was when this was measured (the planner F10
+                # recovers it: rms 0.53 deg)
+                params={"FLT_LAM1": 6.0, "FLT_LAM2": 12.0, "FLT_QD_MAX": 8.0, **F11_OFF, "FLT_MPC": 0},
             )
         ).metrics
         assert farrell["rms_err_deg"] > 5.0, farrell

@@ -98,26 +98,40 @@ def bench_steps(n: int) -> list[dict]:
     return rows
 
 
-def bench_planner(n: int, params: dict | None = None) -> list[dict]:
-    """F10's cost: the flight-law step that solves the engagement planner's QP (every 10th
-    step while engaged, FLT_MPC_ITER iterations), against the control period and against
-    the planner's own period (its rate group). The planner held engaged on a 15 deg error;
-    ``params`` on top (e.g. FLT_MPC_SPRD and a long FLT_MPC_NARW: its three models)."""
-    veh = load_vehicle()
+def _engaged_controller(params: dict) -> AttitudeController:
+    """A flight-law controller with the planner held engaged on a 15 deg error (engaged at
+    start, the gate open; it never hands over), warmed up over 100 steps."""
     ctrl = AttitudeController(
-        veh, ParameterSet.for_variant("fixed-time", {"FLT_MPC": 1, "FLT_MPC_EOFF": 1e-4, **(params or {})})
+        load_vehicle(),
+        ParameterSet.for_variant(
+            "fixed-time", {"FLT_MPC": 1, "FLT_MPC_GATE": 0.0, "FLT_MPC_EOFF": 1e-4, **params}
+        ),
     )
     i = ctrl.inputs[0]
     i["alpha"], i["omega"], i["theta"], i["v"], i["delta"], i["dt"] = -0.17, 0.0, -0.17, 2400.0, 0.1, 1e-3
     i["alpha_c"] = 0.087
     for _ in range(100):
         ctrl.step()
-    solves_before = int(ctrl.state[0]["mpc_solves"])
-    calls = np.asarray(_per_call(ctrl.step, max(n // 10, 200)))
-    solved = int(ctrl.state[0]["mpc_solves"]) - solves_before
+    return ctrl
+
+
+def bench_planner(n: int, params: dict | None = None) -> list[dict]:
+    """F10's cost, held engaged (``params`` on top of the default law, e.g. FLT_MPC_SPRD and
+    a long FLT_MPC_NARW: its three models): a whole solution in one step (FLT_MPC_LAT = 0),
+    its share of the planner's period (its rate group); and, as flown (the default
+    FLT_MPC_LAT), every step while engaged, each carrying one slice of a solution, against
+    the control period."""
+    params = params or {}
+    whole = _engaged_controller({**params, "FLT_MPC_LAT": 0.0})
+    solves_before = int(whole.state[0]["mpc_solves"])
+    calls = np.asarray(_per_call(whole.step, max(n // 10, 200)))
+    solved = int(whole.state[0]["mpc_solves"]) - solves_before
     solving = calls[np.argsort(calls)[-solved:]] if solved else calls[:0]  # the slowest steps: the solves
-    period_us = 1e6 * float(ctrl.params["FLT_MPC_DT"])
-    iters = int(ctrl.params["FLT_MPC_ITER"])
+    period_us = 1e6 * float(whole.params["FLT_MPC_DT"])
+    iters = int(whole.params["FLT_MPC_ITER"])
+    flown = _engaged_controller(params)
+    lat_ms = 1e3 * float(flown.params["FLT_MPC_LAT"])
+    sliced = np.asarray(_per_call(flown.step, max(n // 10, 200)))
     return [
         _row(
             "planner_solve_p50",
@@ -125,10 +139,13 @@ def bench_planner(n: int, params: dict | None = None) -> list[dict]:
             float(np.median(solving)),
             "control period",
             1000.0,
-            f"{solved} solves of {iters} ADMM iterations; share of the planner's {period_us:.0f} us period: "
-            f"{np.median(solving) / period_us:.1%}",
+            f"{solved} solves of {iters} ADMM iterations in one step; share of the planner's "
+            f"{period_us:.0f} us period: {np.median(solving) / period_us:.1%}",
         ),
         _row("planner_solve_max", "us", float(solving.max()), "control period", 1000.0),
+        _row("planner_tick_p99", "us", float(np.percentile(sliced, 99)), "control period", 1000.0,
+             f"every 1 kHz step while engaged, a solution spread over FLT_MPC_LAT = {lat_ms:g} ms"),
+        _row("planner_tick_max", "us", float(sliced.max()), "control period", 1000.0),
     ]
 
 
