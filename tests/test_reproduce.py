@@ -178,3 +178,12 @@ def test_param_override_is_checked_and_applied(capsys, tmp_path):
                  "--param", "FLT_K1=3", "--out", str(out)]) == 0
     runs = json.loads((out / "results.json").read_text())["scenarios"]["1"]
     assert all(r["params"]["FLT_K1"] == 3.0 and r["law"] == "flight" for r in runs)
+
+
+def test_the_rate_study_flies_every_run_at_its_rate():
+    from tools.studies.rate_study import RATES, specs_at
+
+    for rate in RATES:
+        specs = specs_at(rate, None, 40.0)
+        assert specs and all(sp.control_rate_hz == rate and sp.realistic for sp in specs)
+        assert {sp.scenario for sp in specs} == {1, 2}

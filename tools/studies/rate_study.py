@@ -29,16 +29,16 @@ def meets_targets(row: dict) -> bool:
     return not row["lost"] and all(row.get(k) is not None and row[k] <= v for k, v in TARGETS.items())
 
 
+def specs_at(rate: float, servo_wn: float | None, servo_rate: float | None, law: str = "flight") -> list:
+    """Scenarios 1 and 2, realistic, at one control rate (Hz): the study's runs."""
+    servo = {"servo_wn_rad_s": servo_wn, "servo_rate_deg_s": servo_rate, "rate_hz": rate, "law": law}
+    return build_specs([1, 2], True, servo=servo)
+
+
 def study(servo_wn: float | None, servo_rate: float | None, jobs: int, law: str = "flight") -> dict:
     out = {}
     for rate in RATES:
-        servo = {
-            "servo_wn_rad_s": servo_wn,
-            "servo_rate_deg_s": servo_rate,
-            "control_rate_hz": rate,
-            "law": law,
-        }
-        scenarios, _, wall = run_all(build_specs([1, 2], True, servo=servo), jobs=jobs, progress=True)
+        scenarios, _, wall = run_all(specs_at(rate, servo_wn, servo_rate, law), jobs=jobs, progress=True)
         claims = evaluate_claims(scenarios)
         rows = [
             {"scenario": sid, "controller": r["controller"], "uncertainty": r["uncertainty"], **r["metrics"]}
