@@ -66,7 +66,9 @@ class FswNode(rn.Node):
         self.params = ParameterSet.for_variant(s.controller, overrides)
         self.vehicle = load_vehicle()
         self.ctl = AttitudeController(self.vehicle, self.params)
-        self.rx = RxTable(["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"])
+        self.rx = RxTable(
+            ["PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS"], s.rate_hz
+        )
         self.air, self.imu, self.act, self._sim = (
             self.rx.by_name[n] for n in ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK")
         )
@@ -122,7 +124,7 @@ class FswNode(rn.Node):
         if msg.arbitration_id == self._packed_id:  # FD DBC: each section as its classic frame
             self._unpack.feed(msg, self.take)
             return
-        f = self.rx.feed(msg)
+        f = self.rx.feed(msg, self.exec.tick)
         if f is None:
             return
         f.rx_tick = self.exec.tick

@@ -92,7 +92,7 @@ class PlantNode(rn.Node):
         names = ("PLANT_AIR_DATA", "PLANT_INERTIAL", "PLANT_ACTUATORS", "SIM_TICK", "PLANT_STATUS")
         self.tx = dict(zip(names, tx_frames(names)))  # encoded in place, compiled (link.runtime.frames)
         self._pack = Packer() if s.can_dbc == "fd" else None  # FD DBC: packed (link.wire.packed)
-        self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"])
+        self.rx = RxTable(["FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS"], s.rate_hz)
         self._elev, self._morph, self._fsw_status = (
             self.rx.by_name[n] for n in ("FSW_ELEVATOR_CMD", "FSW_MORPH_CMD", "FSW_STATUS")
         )
@@ -118,7 +118,7 @@ class PlantNode(rn.Node):
 
     # --- frames -------------------------------------------------------------------------------
     def take(self, msg) -> None:
-        f = self.rx.feed(msg)
+        f = self.rx.feed(msg, self.tick)
         if f is self._morph:
             self.plant.commands[1] = f.values[MORPH.chi_left_cmd]
             self.plant.commands[2] = f.values[MORPH.chi_right_cmd]

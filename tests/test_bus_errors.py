@@ -250,6 +250,15 @@ def test_a_forced_bus_off_in_flight_degrades_the_fsw_recovers_and_loses_nothing_
     in_log = {n: sum(c for i, c in ids.items() if (i in plant_ids) == (n == "plant")) for n in node}
     assert node["plant"] == in_log["plant"] + e["discarded"]["PLANT"] and e["discarded"]["PLANT"] > 40
     assert node["fsw"] == in_log["fsw"] and "FSW" not in e["discarded"]
+    # and the receivers count exactly that: the FSW, each plant frame discarded, as lost (the
+    # 250 Hz actuator frame's 13-frame gap, a counter step of 14, not as a step back); the
+    # plant, each FSW frame that crossed while it was bus-off
+    reasons = s["frames"]["reasons"]
+    assert reasons["fsw"]["backward"] == reasons["plant"]["backward"] == 0
+    assert reasons["fsw"]["lost"] == e["discarded"]["PLANT"]
+    fsw_ids = {i for i, n in NODES.items() if n == "FSW"}
+    crossed_off = [m for m in log if m.arbitration_id in fsw_ids and t_off < m.timestamp <= t_on]
+    assert reasons["plant"]["lost"] == len(crossed_off) > 40
     for n in ("fsw", "plant"):
         assert read_table(str(out / f"{n}.arrows")).num_rows == 401
     tlog = mavutil.mavlink_connection(str(out / "telemetry.tlog"))

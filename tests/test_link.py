@@ -215,6 +215,47 @@ def test_counter_monitor_wraps():
     assert mon.lost == 1 and mon.repeats == 0
 
 
+def test_counter_monitor_counts_an_outage_longer_than_half_the_counter_as_lost_not_backward():
+    """A 4-bit counter alone takes a gap of 13 frames (a step of 14) for a step back; with the
+    periods elapsed on the receiver's clock it is 13 frames lost (the bus-off of issue 25: the
+    250 Hz actuator frame silent 56 ms), a 52-frame gap is 52 lost, not 4, and a tick or two of
+    jitter changes nothing; within 8 periods the counter decides, as before."""
+    alone, timed = CounterMonitor(), CounterMonitor()
+    for mon, periods in ((alone, 0.0), (timed, 14.0)):
+        mon.update(9)
+        mon.update((9 + 14) & 15, periods)
+    assert (alone.backward, alone.lost) == (1, 0)
+    assert (timed.backward, timed.lost) == (0, 13)
+    for periods in (51.0, 53.0, 54.5):
+        mon = CounterMonitor()
+        mon.update(7)
+        assert mon.update((7 + 53) & 15, periods) and (mon.lost, mon.backward) == (52, 0)
+    mon = CounterMonitor()
+    mon.update(3)
+    assert not mon.update(3, 40.0) and mon.repeats == 1 and mon.lost == 0  # a resent burst: a repeat
+    mon.update(1, 2.0)  # a step back within 8 periods: backward, as before
+    assert mon.backward == 1
+
+
+def test_rx_table_gives_the_monitor_the_periods_elapsed_from_the_receiver_s_ticks():
+    tx = TxFrame("PLANT_ACTUATORS")
+    rx = RxTable(["PLANT_ACTUATORS"], rate_hz=1000.0)  # a 4 ms frame: 4 ticks a period
+
+    class Bus:
+        def send(self, msg):
+            rx.feed(msg, self.tick)
+
+    bus = Bus()
+    for k in range(0, 1000, 4):
+        if 500 <= k < 556:  # 14 frames never reach the receiver (its counter still advances)
+            tx.counter = (tx.counter + 1) & 15
+            continue
+        bus.tick = k
+        tx.send(bus)
+    f = rx.by_name["PLANT_ACTUATORS"]
+    assert (f.monitor.lost, f.monitor.backward) == (14, 0) and f.received == 250 - 14
+
+
 def test_bus_load_budget_is_under_half_at_1khz():
     assert worst_case_bits(8) == 135 and worst_case_bits(0) == 55
     for lockstep in (True, False):

@@ -175,9 +175,18 @@ class FrameCodec:
 class CounterMonitor:
     """Rolling-counter check of one received frame: counts repeats and frames lost, and
     backward steps (a step of more than half the counter's range), which a single sender
-    never makes and two senders on one id make about every other frame."""
+    never makes and two senders on one id make about every other frame.
+
+    A 4-bit counter alone cannot tell a gap of more than 8 frames from a step back (a gap
+    of 13 frames is a step of 14, i.e. -2). ``update``'s ``periods``, the frame's periods
+    elapsed on the receiver's clock since its last copy, resolves it: after more than
+    ``HALF`` periods of silence (an outage: a bus-off, a hub restart, a stalled sender) the
+    frames lost are the count the counter's step allows that is nearest the time elapsed,
+    and no step is backward. A repeat (step 0) stays a repeat (a lockstep node's resend
+    after a reconnection repeats its burst, counters included)."""
 
     __slots__ = ("last", "repeats", "lost", "backward")
+    HALF = 8  # periods: up to here the counter's step alone says what was lost
 
     def __init__(self):
         self.last = -1
@@ -185,8 +194,9 @@ class CounterMonitor:
         self.lost = 0
         self.backward = 0
 
-    def update(self, counter: int) -> bool:
-        """Record a received counter; False if it repeats the previous one."""
+    def update(self, counter: int, periods: float = 0.0) -> bool:
+        """Record a received counter (``periods``: as in the class docstring; 0: unknown);
+        False if it repeats the previous one."""
         last, self.last = self.last, counter
         if last < 0:
             return True
@@ -194,6 +204,9 @@ class CounterMonitor:
         if step == 0:
             self.repeats += 1
             return False
+        if periods > self.HALF:  # an outage: the step modulo 16 nearest the time elapsed
+            self.lost += step - 1 + 16 * max(0, round((periods - step) / 16))
+            return True
         if step > 8:
             self.backward += 1
             return True

@@ -67,9 +67,11 @@ class RxFrame:
         "saturated",
         "saturated_mask",
         "reported_mask",
+        "period_ticks",
+        "seen_tick",
     )
 
-    def __init__(self, name: str):
+    def __init__(self, name: str, rate_hz: float = 0.0):
         self.codec = codec(name)
         self.values = [0.0] * len(self.codec.signals)
         self.monitor = CounterMonitor()
@@ -80,15 +82,20 @@ class RxFrame:
         self.saturated = [0] * len(self.codec.signals)  # frames with signal i at a range end
         self.saturated_mask = 0  # ... in the newest frame (bit i: signal i)
         self.reported_mask = 0  # signals the node has reported (its business)
+        self.period_ticks = self.codec.cycle_time_s * rate_hz  # its period in receiver ticks (0: unknown)
+        self.seen_tick = -1  # the receiver's tick of its last copy the counter monitor saw
 
 
 class RxTable:
-    """Dispatch of received frames by id, with validation and counters."""
+    """Dispatch of received frames by id, with validation and counters. ``rate_hz``: the
+    receiver's tick rate, so that ``feed``'s ``tick`` tells the counter monitor how many of a
+    frame's periods passed since its last copy (link.wire.codec.CounterMonitor: a gap of more
+    than 8 frames is then counted as lost, not as a step back)."""
 
-    def __init__(self, names: list[str]):
+    def __init__(self, names: list[str], rate_hz: float = 0.0):
         self.frames = {}
         for n in names:
-            f = RxFrame(n)
+            f = RxFrame(n, rate_hz)
             self.frames[f.codec.frame_id] = f
         self.by_name = {f.codec.name: f for f in self.frames.values()}
         self.rx = 0
@@ -97,8 +104,9 @@ class RxTable:
         self.saturated_frames = 0  # valid frames with a signal at a range end (link.wire.codec)
         self._scratch = {fid: [0.0] * len(f.values) for fid, f in self.frames.items()}
 
-    def feed(self, msg: can.Message) -> RxFrame | None:
-        """Validate and store one frame; the RxFrame updated, or None (ignored, counted)."""
+    def feed(self, msg: can.Message, tick: int = -1) -> RxFrame | None:
+        """Validate and store one frame (``tick``: the receiver's, -1: unknown); the RxFrame
+        updated, or None (ignored, counted)."""
         self.rx += 1
         f = self.frames.get(msg.arbitration_id)
         if f is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -110,7 +118,12 @@ class RxTable:
             self.invalid[DECODE_ERRORS[counter]] += 1
             return None
         sat = counter >> SATURATED_SHIFT
-        if not f.monitor.update(counter & 15):
+        periods = 0.0
+        if tick >= 0:
+            if f.seen_tick >= 0 and f.period_ticks > 0:
+                periods = (tick - f.seen_tick) / f.period_ticks
+            f.seen_tick = tick
+        if not f.monitor.update(counter & 15, periods):
             return None  # a repeat: counted by the monitor, not used
         f.saturated_mask = sat
         if sat:
