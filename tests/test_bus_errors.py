@@ -20,9 +20,9 @@ from link.errors import HmwError  # noqa: E402
 from link.runtime.faults import for_node, parse_fault  # noqa: E402
 from link.runtime.logstream import read_table  # noqa: E402
 from link.wire.bus_errors import BusErrors, spec_text, uniform  # noqa: E402
-from link.wire.bus_model import BusModel  # noqa: E402
+from link.wire.bus_model import BusModel, attempt_ns, fd_phases  # noqa: E402
 from link.wire.can_db import frame_names, frame_transmitters  # noqa: E402
-from link.wire.can_timing import frame_bits  # noqa: E402
+from link.wire.can_timing import fd_frame_bits, frame_bits  # noqa: E402
 
 US = 1000  # ns at 1 Mbit/s: one bit
 NODES = frame_transmitters()
@@ -80,6 +80,46 @@ def test_an_error_costs_its_bits_an_error_frame_and_a_retransmission_that_re_arb
     assert r["nodes"]["PLANT"] == {"tec_max": 8, "rec_max": 0, "state": "error-active", "bus_off_s": 0.0}
     assert err.nodes["PLANT"].tec == 7 and r["nodes"]["FSW"]["rec_max"] == 1
     assert m.report()["latency_us"]["0x100"]["max"] == air_end / US
+
+
+def test_an_error_in_an_fd_frame_s_data_phase_costs_its_bits_at_each_phase_s_rate():
+    """CAN FD at 1 / 5 Mbit/s: the plant's 12-byte FD frame 0x100 (0x55 x 12) destroyed in its
+    data phase. Its bits, by hand: SOF 0, id 00100000000, RRS 0, IDE 0 (ten 0s in a row: two
+    stuff bits), FDF 1, res 0, BRS 1: 19 bits at 1 us; ESI 0, DLC 1001, 96 alternating data
+    bits (no stuff bit), stuff count 4, CRC-17, 6 fixed stuff bits: 128 bits at 0.2 us; CRC
+    delimiter, ACK slot, ACK delimiter, 7 EOF: 10 bits at 1 us; IFS 3 at 1 us. Every one of
+    the 157 frame bits can be in error; destroyed at bit k, the attempt lasts its first k + 1
+    bits, each at its phase's rate, then a 17-bit error frame at the nominal rate; then the
+    frame re-arbitrates and crosses whole."""
+    frame = (0x100, b"\x55" * 12)
+    head, fast, tail, ifs = 19, 1 + 4 + 96 + 4 + 17 + 6, 1 + 1 + 1 + 7, 3
+    nbits = head + fast + tail
+    assert fd_frame_bits(*frame) == (head + tail + ifs, fast)  # the hand count, as the code has it
+    whole = (head + tail + ifs) * US + fast * US // 5
+    ber = 0.005
+    seed = next(
+        s for s in range(100_000)
+        if 60 <= (_first_bad_bit(ber, s, frame[0], 0, 0, nbits) or -1) < head + fast
+        and _first_bad_bit(ber, s, frame[0], 0, 1, nbits) is None
+    )
+    k = _first_bad_bit(ber, seed, frame[0], 0, 0, nbits)
+    err = BusErrors(ber, seed, [], NODES)
+    m = BusModel(1e6, 5e6, errors=err)
+    assert m.add(0, *frame, sender=1, seq=0, payload="fd", fd=True, brs=True) == whole
+    error_end = (head + 17) * US + (k + 1 - head) * US // 5  # its bits to k, then the error frame
+    assert m.next_end_ns() == error_end
+    assert m.pop(error_end + whole - 1) is None
+    assert m.pop(error_end + whole)[1:] == (error_end + whole, frame[0], "fd")
+    r = m.report()
+    assert (r["errors"]["error_frames"], r["errors"]["retransmissions"]) == (1, 1)
+    assert r["utilisation"] == 1.0 and m.busy_ns == error_end + whole  # the bus's occupancy
+    assert err.nodes["PLANT"].tec_max == 8 and err.nodes["FSW"].rec_max == 1
+    # an error in each phase: the nominal head, the data phase, the nominal tail
+    phases = (head, fast, tail)
+    assert attempt_ns(4, phases, US, US / 5) == (5 + 17) * US
+    assert attempt_ns(head + 9, phases, US, US / 5) == (head + 17) * US + 10 * US // 5
+    assert attempt_ns(nbits - 1, phases, US, US / 5) == (head + tail + 17) * US + fast * US // 5
+    assert fd_phases(*frame) == phases
 
 
 def test_a_node_that_keeps_failing_goes_error_passive_then_bus_off_then_recovers():

@@ -20,7 +20,12 @@ The rules (each a simplification where it says so):
   (``ERROR_FRAME_BITS``). Simplification: every node detects the error at the errored bit
   (the transmitter by its bit monitoring; a CRC error found only after the ACK delimiter,
   and flags superposed up to 12 bits, are not modelled). Then the frame re-arbitrates
-  (automatic retransmission): it stays in its sender's mailbox.
+  (automatic retransmission): it stays in its sender's mailbox. A CAN FD frame with BRS
+  (link.wire.bus_model.fd_phases, attempt_ns): every bit of each phase can be in error
+  (SOF..BRS and CRC delimiter..EOF at the nominal rate, ESI..CRC with the stuff count and
+  the fixed stuff bits at the data rate), the bits up to the errored one each last their
+  phase's bit time, and the error frame is at the nominal rate (ISO 11898-1:2015: a
+  controller switches back on an error).
 - Counters (ISO 11898-1 rules 1-8, those this bus can produce): an error: TEC + 8 at the
   transmitter, REC + 1 at every receiver; a frame sent: TEC - 1 (if > 0); a frame received:
   REC - 1 (if 1-127; above 127 it is set to 127, the top of the standard's 119-127).

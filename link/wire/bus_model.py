@@ -36,7 +36,13 @@ import math
 from bisect import insort
 
 from link.wire.bus_errors import ERROR_FRAME_BITS, IFS_BITS, RECESSIVE_RUN_BITS, BusErrors
-from link.wire.can_timing import fd_frame_bits, fd_worst_case_bits, frame_bits_fast, worst_case_bits
+from link.wire.can_timing import (
+    TAIL_BITS,
+    fd_frame_bits,
+    fd_worst_case_bits,
+    frame_bits_fast,
+    worst_case_bits,
+)
 
 EXT_EXTRA_BITS = 20  # a 29-bit identifier: SRR, IDE and 18 more identifier bits
 
@@ -63,6 +69,27 @@ def transmission_ns(
     if extended or can_id >= 2048 or len(data) > 8:
         return round((worst_case_bits(min(len(data), 8)) + EXT_EXTRA_BITS) * bit_ns)
     return round(frame_bits_fast(can_id, data) * bit_ns)
+
+
+def fd_phases(can_id: int, data, extended: bool = False) -> tuple[int, int, int]:
+    """The bits of a CAN FD frame with BRS by phase, for its errors: (SOF..BRS at the nominal
+    rate, its stuff bits and a 29-bit identifier's 20 more included; ESI..CRC with the stuff
+    count and fixed stuff bits at the data rate; CRC delimiter, ACK and EOF at the nominal
+    rate), the interframe space left out (not a frame bit). As ``transmission_ns`` counts
+    them: exact for an 11-bit identifier, else the worst case."""
+    exact = not extended and can_id < 2048 and len(data) <= 64
+    nominal, data_bits = fd_frame_bits(can_id, data, True) if exact else fd_worst_case_bits(len(data))
+    return nominal - TAIL_BITS + (EXT_EXTRA_BITS if extended else 0), data_bits, TAIL_BITS - IFS_BITS
+
+
+def attempt_ns(k: int, phases: tuple[int, int, int], bit_ns: float, data_bit_ns: float) -> int:
+    """An attempt destroyed at its bit ``k`` (0-based): its bits up to ``k``, those of the
+    data phase (``phases[1]``, after ``phases[0]``) at the data rate, the others at the
+    nominal rate, then the error frame, at the nominal rate (a controller switches back to it
+    on an error, ISO 11898-1:2015). Classic frames: ``phases`` (n, 0, 0)."""
+    n = k + 1
+    fast = min(max(n - phases[0], 0), phases[1])
+    return round((n - fast + ERROR_FRAME_BITS) * bit_ns + fast * data_bit_ns)
 
 
 def count_latency(table: dict[int, list], can_id: int, lat_ns: int) -> None:
@@ -104,7 +131,7 @@ class BusModel:
         self.data_bitrate = float(data_bitrate) if data_bitrate else None
         self.free_ns = -(1 << 62)  # the bus is idle from this instant
         self._last_start = -(1 << 62)  # the start of the last frame decided
-        self.pending: list[tuple] = []  # (key, queue_ns, duration_ns, payload), by key: priority order
+        self.pending: list[tuple] = []  # (key, queue_ns, duration_ns, payload, fd_phases), by key
         self._n = 0  # key: (can_id, queue_ns, sender, seq, n)
         self.frames = 0  # frames that crossed
         self.busy_ns = 0  # their total time on the bus
@@ -116,6 +143,7 @@ class BusModel:
         self.overwritten: dict[int, int] = {}  # can_id -> frames replaced before they could start
         self.errors = errors  # bit errors and bus-off (link.wire.bus_errors); None: an error-free bus
         self._bit_ns = 1e9 / self.bitrate
+        self._data_bit_ns = 1e9 / self.data_bitrate if self.data_bitrate else self._bit_ns
         self._dirty = False  # pending or free_ns changed since the last _purge
 
     def add(
@@ -141,7 +169,11 @@ class BusModel:
             self.late_knowledge += 1  # it would have competed for a frame already decided
         self._n += 1
         self._dirty = True
-        insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload))
+        # errors on an FD frame with BRS: its bits by phase (fd_phases); else None: every bit nominal
+        phases = None
+        if fd and brs and self.data_bitrate and self.errors is not None:
+            phases = fd_phases(can_id, data, extended)
+        insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload, phases))
         if len(self.pending) > self.max_pending:
             self.max_pending = len(self.pending)
         return dur
@@ -170,9 +202,11 @@ class BusModel:
         return None if nxt is None else nxt[1]
 
     def _attempt(self, e: tuple, start: int) -> tuple[int | None, int]:
-        """The attempt of ``e`` starting at ``start``: its errored bit (None: it crosses) and end."""
-        k = self.errors.error_bit(e[0][0], e[1], e[0], round(e[2] / self._bit_ns) - IFS_BITS)
-        return k, start + (e[2] if k is None else round((k + 1 + ERROR_FRAME_BITS) * self._bit_ns))
+        """The attempt of ``e`` starting at ``start``: its errored bit (None: it crosses) and end
+        (destroyed: ``attempt_ns``; an FD frame's bits by phase, ``e[4]``)."""
+        phases = e[4] or (round(e[2] / self._bit_ns) - IFS_BITS, 0, 0)
+        k = self.errors.error_bit(e[0][0], e[1], e[0], phases[0] + phases[1] + phases[2])
+        return k, start + (e[2] if k is None else attempt_ns(k, phases, self._bit_ns, self._data_bit_ns))
 
     def pop(self, until_ns: int, known_ns: int | None = None) -> tuple[int, int, int, object] | None:
         """The next frame whose last bit has crossed by ``until_ns`` and whose start is no later
@@ -263,6 +297,8 @@ class BusModel:
                 return self._cross(e, start, end)
             self.free_ns, self._last_start = end, start  # the error frame's bus time
             self.busy_ns += end - start
+            if self.first_ns is None:  # the utilisation's span starts with the first attempt
+                self.first_ns = start
             err.on_error(e[0], can_id, end)
 
     def _peek_alive(self) -> tuple[int, int, tuple] | None:
