@@ -33,7 +33,7 @@ identifiers at their worst-case length.
 from __future__ import annotations
 
 import math
-from bisect import insort
+from bisect import bisect_left
 
 from link.wire.bus_errors import ERROR_FRAME_BITS, IFS_BITS, RECESSIVE_RUN_BITS, BusErrors
 from link.wire.can_timing import (
@@ -145,6 +145,9 @@ class BusModel:
         self._bit_ns = 1e9 / self.bitrate
         self._data_bit_ns = 1e9 / self.data_bitrate if self.data_bitrate else self._bit_ns
         self._dirty = False  # pending or free_ns changed since the last _purge
+        # _purge removes nothing while free_ns is before this: a lower bound of the queue instant of
+        # every waiting frame that follows one of its identifier and sender (1 << 62: none waits)
+        self._purge_ns = 1 << 62
 
     def add(
         self,
@@ -173,7 +176,11 @@ class BusModel:
         phases = None
         if fd and brs and self.data_bitrate and self.errors is not None:
             phases = fd_phases(can_id, data, extended)
-        insort(self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload, phases))
+        p, entry = self.pending, ((can_id, queue_ns, sender, seq, self._n), queue_ns, dur, payload, phases)
+        i = bisect_left(p, entry)
+        p.insert(i, entry)
+        if (i > 0 and p[i - 1][0][0] == can_id) or (i + 1 < len(p) and p[i + 1][0][0] == can_id):
+            self._purge_ns = min(self._purge_ns, queue_ns)  # a neighbour of its id: queued at or after it
         if len(self.pending) > self.max_pending:
             self.max_pending = len(self.pending)
         return dur
@@ -218,8 +225,8 @@ class BusModel:
         if self.errors is not None:
             return self._pop_errors(until_ns, known)
         p = self.pending
-        if self._dirty:  # nothing to purge unless a frame came or one crossed, nor in one frame
-            if len(p) > 1:
+        if self._dirty:  # nothing to purge unless a frame came or one crossed, nor in one frame,
+            if self.free_ns >= self._purge_ns and len(p) > 1:  # nor before a successor was queued
                 self._purge()
             else:
                 self._dirty = False
@@ -237,16 +244,19 @@ class BusModel:
             end = start + e[2]
             if end > until_ns or start > known:
                 return None
-            if not self._replaced(i, start):
-                return self._cross(e, start, end, i)
+            if i + 1 == len(p) or p[i + 1][0][0] != e[0][0] or not self._replaced(i, start):
+                return self._cross(e, start, end, i)  # (no successor of its id: nothing replaces it)
         return None
 
     def _cross(self, e: tuple, start: int, end: int, i: int | None = None) -> tuple[int, int, int, object]:
         """``e`` (at ``i`` in pending, when known) has crossed the bus, from ``start`` to ``end``."""
+        p = self.pending
         if i is None:
-            self.pending.remove(e)
+            p.remove(e)
         else:
-            del self.pending[i]
+            del p[i]
+            if 0 < i < len(p) and p[i - 1][0][0] == p[i][0][0]:  # two of one id now side by side
+                self._purge_ns = min(self._purge_ns, p[i][1])
         self.free_ns = end
         self._dirty = True
         self._last_start = start
@@ -346,15 +356,20 @@ class BusModel:
         (before ``free_ns``) never started before it, and is replaced (``_overwritten``'s
         rule, for any frame, not only the next winner: the pending list stays bounded)."""
         self._dirty = False
+        low = 1 << 62
         p, free = self.pending, self.free_ns
         i = 0
         while i + 1 < len(p):
             e, f = p[i], p[i + 1]
-            if e[0][0] == f[0][0] and e[0][2] == f[0][2] and f[1] <= free:
-                p.pop(i)
-                self.overwritten[e[0][0]] = self.overwritten.get(e[0][0], 0) + 1
-                continue
+            if e[0][0] == f[0][0]:
+                if e[0][2] == f[0][2] and f[1] <= free:
+                    p.pop(i)
+                    self.overwritten[e[0][0]] = self.overwritten.get(e[0][0], 0) + 1
+                    continue
+                if e[0][2] == f[0][2]:
+                    low = min(low, f[1])
             i += 1
+        self._purge_ns = low
 
     def _overwritten(self, e: tuple, start: int) -> bool:
         """A sender's controller holds one frame per identifier (a transmit mailbox): a newer
@@ -374,6 +389,8 @@ class BusModel:
                 break
             if f[0][2] == sender and f[1] <= start:
                 del p[i]
+                if 0 < i < len(p) and p[i - 1][0][0] == p[i][0][0]:
+                    self._purge_ns = min(self._purge_ns, p[i][1])
                 self._dirty = True
                 self.overwritten[can_id] = self.overwritten.get(can_id, 0) + 1
                 return True

@@ -473,7 +473,7 @@ class IpcBus(can.BusABC):
         if self._require_tap:  # a node waiting on its peer learns the log is gone, too
             self._look(False)
         if self._model is not None:
-            return self._recv_timed(deadline)
+            return self._recv_timed(deadline, timeout == 0.0)
         while True:
             try:
                 n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)
@@ -536,20 +536,27 @@ class IpcBus(can.BusABC):
 
     def reached(self, t_ns: int) -> bool:
         """Sim: every frame crossing by ``t_ns`` is known (the others promised that far)."""
-        if self.known_ns() >= t_ns:
+        if self._known >= t_ns:
             return True
-        self._read_all()
-        return self.known_ns() >= t_ns
+        self._read_all(t_ns)
+        return self._known >= t_ns
 
     def next_crossing_ns(self) -> int | None:
-        """The instant the next frame known finishes crossing the bus (None: none pending)."""
+        """The instant the next frame known finishes crossing the bus (None: none pending).
+        Sim: the socket is read only when a frame in it could cross first (the others have
+        not promised past that instant: ``_recv_timed``'s rule)."""
+        nxt = self._model.next_end_ns()
+        if nxt is not None and self._sim and self._known > nxt:
+            return nxt
         self._read_all()
         return self._model.next_end_ns()
 
-    def _read_all(self) -> int:
-        """Every datagram waiting, into the model (frames) or the promises (TIME); how many."""
+    def _read_all(self, known_ns: int | None = None) -> int:
+        """Every datagram waiting, into the model (frames) or the promises (TIME), or (sim,
+        ``known_ns``) those up to the one that makes the others' promises reach it (no
+        empty read then: the rest is read at the next need); how many."""
         count = 0
-        while True:
+        while known_ns is None or self._known < known_ns:
             try:
                 n = self._sock.recv_into(self._rx, 0, socket.MSG_DONTWAIT)
             except BlockingIOError:
@@ -575,6 +582,7 @@ class IpcBus(can.BusABC):
                     _duration(fields[10]),
                 )
                 self._promise(sender, max(bus_ns, fields[11]))
+        return count
 
     def _promise(self, sender: int, t_ns: int) -> None:
         if t_ns > self._horizon.get(sender, NEVER):
@@ -582,11 +590,14 @@ class IpcBus(can.BusABC):
             self._horizon_moved = True
             self._known = min(self._horizon.values())
 
-    def _recv_timed(self, deadline: float | None) -> can.Message | None:
+    def _recv_timed(self, deadline: float | None, now_only: bool = False) -> can.Message | None:
         """recv on the timed bus: the next frame whose last bit has crossed by now (the
         simulated clock, within the others' promises; or the monotonic clock), else wait for
         a datagram (realtime: or the next crossing); sim returns None early when a promise
-        moved, so a node waiting for one sees it."""
+        moved, so a node waiting for one sees it. ``now_only`` (a zero timeout, a drain's):
+        sim reads no socket once the others have promised up to now (``_known`` >= now: a
+        frame still in the socket was queued at or after that promise, so it cannot have
+        crossed by now nor have competed with one that has; it is read at the next need)."""
         model = self._model
         # sim: what is known already first (a syscall only when that is spent: the promises keep
         # it exact); realtime: the socket first, so that what was queued before now is known
@@ -595,7 +606,9 @@ class IpcBus(can.BusABC):
             self._read_all()
         while True:
             now = self.time_ns if self._sim else time.monotonic_ns()
-            got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
+            if now_only and self._sim and self._known >= now:
+                read = True
+            got = model.pop(now, min(now, self._known - 1) if self._sim else now)
             while got is not None:
                 queued, end, arb, payload = got
                 if payload is not None and not (self._errors is not None and self._errors.is_off(self._node)):
@@ -604,7 +617,7 @@ class IpcBus(can.BusABC):
                         self._took(arb, queued, end)
                         msg.timestamp = end * 1e-9 if self._sim else msg.timestamp + (end - queued) * 1e-9
                         return msg
-                got = model.pop(now, min(now, self.known_ns() - 1) if self._sim else now)
+                got = model.pop(now, min(now, self._known - 1) if self._sim else now)
             if not read:
                 read = True
                 if self._read_all():
