@@ -477,3 +477,49 @@ def test_a_lockstep_log_keeps_its_order_when_a_sender_is_held_up(tmp_path, monke
     finally:
         a.shutdown()
         b.shutdown()
+
+
+class _CountingSocket:
+    """A member's socket, its reads counted (every other call passed on)."""
+
+    def __init__(self, sock):
+        self.sock, self.reads = sock, 0
+
+    def recv_into(self, *args):
+        self.reads += 1
+        return self.sock.recv_into(*args)
+
+    def __getattr__(self, name):
+        return getattr(self.sock, name)
+
+
+def test_a_lockstep_member_reads_its_socket_only_when_a_datagram_in_it_could_matter(tmp_path):
+    """Lockstep on CAN's timing: the plant queues air data and SIM_TICK at 0, SIM_TICK carrying
+    its promise of 1 ms. The FSW at its 250 us phase reads the two datagrams (up to the one
+    whose promise reaches 250 us) and takes both frames in bus order with their last bits'
+    instants; then its drain ends without a read (nothing the plant has not yet sent can
+    have crossed by 250 us: it promised 1 ms). Before, each ended on an empty read that
+    raised: 4 reads instead of 2."""
+    kw = {"bitrate": 1e6, "bus_clock": "sim"}
+    plant, fsw = IpcBus(str(tmp_path / "c"), **kw), IpcBus(str(tmp_path / "c"), **kw)
+    try:
+        plant.recv(0.05)  # the FSW's hello: the plant's next send finds it
+        fsw.advance(250_000)
+        plant.set_time_ns(0)
+        air = bytes.fromhex("841384bb471bc6")
+        plant.send(can.Message(arbitration_id=0x100, data=air, is_extended_id=False))
+        plant.promise_next(1_000_000)
+        plant.send(can.Message(arbitration_id=0x020, data=b"\x01\x02\x03", is_extended_id=False))
+        fsw._sock = counted = _CountingSocket(fsw._sock)
+        assert fsw.reached(250_000) and fsw.known_ns() == 1_000_000
+        fsw.set_time_ns(250_000)
+        got = []
+        while (m := fsw.recv(0.0)) is not None:
+            got.append(m)
+        assert [m.arbitration_id for m in got] == [0x020, 0x100]  # SIM_TICK wins the bus first
+        assert got[0].timestamp < got[1].timestamp <= 250e-6
+        assert counted.reads == 2
+    finally:
+        fsw._sock = getattr(fsw._sock, "sock", fsw._sock)
+        plant.shutdown()
+        fsw.shutdown()
