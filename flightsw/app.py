@@ -22,6 +22,7 @@ import numpy as np
 
 from flightsw import schema as sc
 from flightsw.control import AttitudeController, warm_up_loop
+from flightsw.engagement_mpc import planner_report
 from flightsw.guidance import alpha_reference, morph_command
 from flightsw.laws import FAULT_LOW_G1, FAULT_NON_FINITE, FAULT_NONE
 from flightsw.monitor import Monitor
@@ -386,15 +387,6 @@ class FswNode(rn.Node):
                 ),
             },
         }
-
-
-def planner_report(st) -> dict:
-    """F10's counters from the law's state at the end of the flight: solutions started,
-    refused while an older plan flew on (stale) or with none to fly (fallbacks, each a
-    return to the 1 kHz law), hand-overs to it, the last solve's iterations and residual."""
-    return {"solves": int(st["mpc_solves"]), "stale": int(st["mpc_stale"]),
-            "fallbacks": int(st["mpc_fallbacks"]), "handovers": int(st["mpc_handovers"]),
-            "last_iterations": int(st["mpc_iters"]), "last_residual": float(st["mpc_resid"])}
 
 
 def main(settings: FswSettings) -> int:

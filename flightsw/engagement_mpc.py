@@ -613,3 +613,12 @@ def plan_error_bound(st):
 def plan_workspace_bytes() -> int:
     """The planner's share of the law's state record (bytes), for docs and tests."""
     return int(sum(np.dtype([f]).itemsize for f in MPC_STATE_FIELDS))
+
+
+def planner_report(st) -> dict:
+    """F10's counters from the law's state at the end of the flight: solutions started,
+    refused while an older plan flew on (stale) or with none to fly (fallbacks, each a
+    return to the 1 kHz law), hand-overs to it, the last solve's iterations and residual."""
+    return {"solves": int(st["mpc_solves"]), "stale": int(st["mpc_stale"]),
+            "fallbacks": int(st["mpc_fallbacks"]), "handovers": int(st["mpc_handovers"]),
+            "last_iterations": int(st["mpc_iters"]), "last_residual": float(st["mpc_resid"])}
