@@ -202,3 +202,14 @@ def test_realtime_flight_against_cyclictest(tmp_path):
     assert lateness["ratio"] is None or math.isclose(
         lateness["ratio"], lateness["project"] / lateness["reference"]
     )
+
+
+def test_the_planner_bench_sees_its_slices_as_the_law_spreads_them():
+    """Held engaged at 1 kHz, FLT_MPC_LAT = 2 ms: every 10 ms one step builds the QP and the
+    next two run its iterations (the rest fly the plan): the bench's kinds count exactly that."""
+    from tools.studies.bench import _engaged_controller, _slices
+
+    ctrl = _engaged_controller({})
+    ts, kind = _slices(ctrl, 200)
+    assert (ts > 0).all()
+    assert int((kind == 1).sum()) == 20 and int((kind == 2).sum()) == 40

@@ -131,7 +131,7 @@ def bench_planner(n: int, params: dict | None = None) -> list[dict]:
     iters = int(whole.params["FLT_MPC_ITER"])
     flown = _engaged_controller(params)
     lat_ms = 1e3 * float(flown.params["FLT_MPC_LAT"])
-    sliced = np.asarray(_per_call(flown.step, max(n // 10, 200)))
+    sliced, kind = _slices(flown, max(n // 10, 200))
     return [
         _row(
             "planner_solve_p50",
@@ -143,10 +143,29 @@ def bench_planner(n: int, params: dict | None = None) -> list[dict]:
             f"{period_us:.0f} us period: {np.median(solving) / period_us:.1%}",
         ),
         _row("planner_solve_max", "us", float(solving.max()), "control period", 1000.0),
+        _row("planner_slice_p50", "us", float(np.median(sliced[kind == 2])), "control period", 1000.0,
+             f"a 1 kHz step that runs one slice of ADMM iterations, a solution spread over "
+             f"FLT_MPC_LAT = {lat_ms:g} ms; the step that builds the QP: "
+             f"{np.median(sliced[kind == 1]):.0f} us p50, a step between solutions "
+             f"{np.median(sliced[kind == 0]):.0f} us"),
         _row("planner_tick_p99", "us", float(np.percentile(sliced, 99)), "control period", 1000.0,
-             f"every 1 kHz step while engaged, a solution spread over FLT_MPC_LAT = {lat_ms:g} ms"),
+             "every 1 kHz step while engaged"),
         _row("planner_tick_max", "us", float(sliced.max()), "control period", 1000.0),
     ]
+
+
+def _slices(ctrl: AttitudeController, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Microseconds of each of ``n`` steps, and what each carried of the planner: 0 nothing,
+    1 a solve's setup (a new snapshot), 2 a slice of its iterations."""
+    ts, kind = np.empty(n), np.zeros(n, dtype=np.int8)
+    st, clock = ctrl.state[0], time.perf_counter_ns
+    for k in range(n):
+        solves, it = int(st["mpc_solves"]), int(st["mpc_it"])
+        t0 = clock()
+        ctrl.step()
+        ts[k] = clock() - t0
+        kind[k] = 1 if int(st["mpc_solves"]) != solves else (2 if int(st["mpc_it"]) != it else 0)
+    return ts / 1e3, kind
 
 
 def _timed(fn) -> float:
