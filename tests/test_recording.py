@@ -160,6 +160,27 @@ def test_saving_sends_each_entity_in_chunks_of_fixed_size_whatever_the_read_cade
     assert len(counts) == 1
 
 
+def test_the_recorder_loads_rerun_with_its_allocator_returning_freed_pages_at_once():
+    """rerun's mimalloc kept the pages the recorder's chunks freed resident with its delayed
+    purge (docs/performance.md, "Long flights"): the recorder's process loads rerun with
+    MIMALLOC_PURGE_DELAY=0, as rerun's mimalloc itself reports (MIMALLOC_VERBOSE), a user's
+    own value kept, and the environment given back for the processes it starts (a viewer)."""
+    import os
+
+    code = (
+        "import os, sys; import tools.cli; from tools.system.recorder import import_rerun; "
+        "assert 'rerun' not in sys.modules; import_rerun(); print(os.environ.get('MIMALLOC_PURGE_DELAY'))"
+    )
+    base = {k: v for k, v in os.environ.items() if not k.startswith("MIMALLOC_")}
+    for given, want in ((None, "0"), ("250", "250")):
+        env = {**base, "MIMALLOC_VERBOSE": "1", **({"MIMALLOC_PURGE_DELAY": given} if given else {})}
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                           cwd=Path(__file__).resolve().parents[1])
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert f"mimalloc: option 'purge_delay': {want} " in r.stderr, given   # rerun's ("mimalloc: ")
+        assert r.stdout.strip() == str(given), given
+
+
 def _listening(port: int) -> set[str]:
     """The local addresses (hex, as /proc/net/tcp* writes them) listening on ``port``."""
     found = set()

@@ -1,7 +1,8 @@
 """Where the recorder's memory goes, measured in one process (no flight):
 
-    python -m tools.studies.recorder_memory footer [--rounds 1500] [--points 10]
+    python -m tools.studies.recorder_memory footer [--rounds 1500] [--points 10] [--purge-delay MS]
     python -m tools.studies.recorder_memory feed [--from DIR] [--minutes 5] [--speed 10] [--no-release]
+                                                 [--purge-delay MS]
 
 ``footer``: sends ``rounds`` chunks of ``points`` points for each of the recorder's 33
 entities (its timelines) to a file sink, with rerun's default footer and without
@@ -15,8 +16,13 @@ loop does in a flight, with the rows of a flown flight (--from DIR, repeated) or
 ones (slow sines), with or without giving glibc's free heap pages back after sending
 (link.runtime.rt.release_free_heap); prints the resident memory every 30 s of wall time, and
 after the first 600 simulated seconds: the growth per simulated hour (least squares, samples
-every 5 s) and glibc's heap (mallinfo2: bytes in use, bytes free) at the start and at the end.
-docs/performance.md (60-minute soak) has the figures.
+every 5 s), the same through the lowest sample of each 600 simulated seconds (robust to the
+few MB a send holds for a moment), and glibc's heap (mallinfo2: bytes in use, bytes free)
+at the start and at the end.
+
+``--purge-delay MS``: the purge delay of rerun's allocator (mimalloc), in both; by default
+the recorder's (tools.system.recorder.RERUN_ALLOCATOR_ENV: 0, at once); mimalloc's own
+default is 1000. docs/performance.md ("Long flights") has the figures.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -36,6 +43,7 @@ import numpy as np
 
 WARM_UP_ROUNDS = 100
 WARM_UP_SIM_S = 600.0
+MINIMA_SIM_S = 600.0      # the feed's second slope: through the lowest sample of each such window
 
 
 def _rss_mb() -> float:
@@ -63,9 +71,9 @@ def _heap_mb() -> tuple[float, float]:
 
 def footer_cost(path: Path, footer: bool, rounds: int, points: int) -> dict:
     """In this process: the resident memory per chunk sent to a file sink at ``path``."""
-    import rerun as rr
+    from tools.system.recorder import APPLICATION_ID, FSW_SERIES, JOINED_SERIES, PLANT_SERIES, import_rerun
 
-    from tools.system.recorder import APPLICATION_ID, FSW_SERIES, JOINED_SERIES, PLANT_SERIES
+    rr = import_rerun()
 
     rec = rr.RecordingStream(APPLICATION_ID, recording_id="footer-cost")
     rec.save(path, write_footer=footer)
@@ -222,6 +230,11 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
     s = np.array(samples)
     late = s[:, 0] >= WARM_UP_SIM_S
     slope = float(np.polyfit(s[late, 0] / 3600.0, s[late, 1], 1)[0]) if np.count_nonzero(late) >= 3 else None
+    window = (s[late, 0] // MINIMA_SIM_S).astype(np.int64)
+    lows = [(s[late][window == w, 1].min(), (w + 0.5) * MINIMA_SIM_S) for w in np.unique(window)[:-1]]
+    slope_lows = None
+    if len(lows) >= 3:
+        slope_lows = float(np.polyfit([t / 3600.0 for _, t in lows], [m for m, _ in lows], 1)[0])
     first = s[late][0] if late.any() else s[0]
     return {
         "release": release,
@@ -233,6 +246,7 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
         "heap_used_mb": (float(first[2]), float(s[-1, 2])),
         "heap_free_mb": (float(first[3]), float(s[-1, 3])),
         "growth_mb_per_sim_h": slope,
+        "growth_of_minima_mb_per_sim_h": slope_lows,
     }
 
 
@@ -244,6 +258,8 @@ def main(argv=None) -> int:
     f.add_argument("--rounds", type=int, default=1500, help="chunks per entity (default 1500)")
     f.add_argument("--points", type=int, default=10, help="points per chunk (default 10)")
     f.add_argument("--one", choices=("footer", "no-footer"), help=argparse.SUPPRESS)   # the child's part
+    purge_help = "rerun's mimalloc purge delay (default: the recorder's, 0; mimalloc's own default is 1000)"
+    f.add_argument("--purge-delay", type=int, default=None, metavar="MS", help=purge_help)
     d = sub.add_parser("feed", help="the recorder against rings filled faster than real time")
     d.add_argument("--minutes", type=float, default=5.0, help="wall minutes (default 5)")
     d.add_argument("--speed", type=float, default=10.0, help="simulated seconds per wall second (default 10)")
@@ -251,7 +267,13 @@ def main(argv=None) -> int:
     d.add_argument("--from", dest="flight", type=Path, default=None, metavar="DIR",
                    help="repeat the rows of the flight in DIR (its fsw.arrows, plant.arrows; e.g. `hmw run "
                         "--duration 6 --out DIR`) instead of synthetic ones")
+    d.add_argument("--purge-delay", type=int, default=None, metavar="MS", help=purge_help)
     a = p.parse_args(argv)
+    if a.purge_delay is not None:
+        if a.purge_delay < 0:
+            print("recorder_memory: --purge-delay must be 0 or more (ms)", file=sys.stderr)
+            return 2
+        os.environ["MIMALLOC_PURGE_DELAY"] = str(a.purge_delay)  # before rerun loads; the children inherit it
     from link.runtime.logstream import log_path
 
     if a.what == "footer":
@@ -299,6 +321,8 @@ def main(argv=None) -> int:
         f"{r['heap_used_mb'][1]:.1f} MB, "
         f"free {r['heap_free_mb'][0]:.1f} -> {r['heap_free_mb'][1]:.1f} MB; growth "
         + ("-" if growth is None else f"{growth:+.2f} MB per simulated hour")
+        + ("" if r["growth_of_minima_mb_per_sim_h"] is None
+           else f" ({r['growth_of_minima_mb_per_sim_h']:+.2f} through the {MINIMA_SIM_S:g} s minima)")
     )
     return 0
 

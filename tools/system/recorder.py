@@ -25,7 +25,12 @@ the partly filled buffers; a SIGKILL loses them (up to one chunk per entity; the
 every row). Streaming to a viewer (spawn, connect) it sends every FLUSH_S, as the rows come.
 The small blocks each read allocates and frees leave holes in glibc's heap that it keeps:
 after sending, the recorder gives the free pages back (link.runtime.rt.release_free_heap,
-at most every RELEASE_S).
+at most every RELEASE_S). Rerun's own side (its Rust code: the chunks, their encoding, the
+file sink) allocates with the mimalloc linked into rerun-sdk (v3.1.5 in rerun 0.41), whose
+delayed purge of freed pages does not run here: its freed pages stayed resident, +11 MB per
+simulated hour in this process, more with larger chunks. The recorder imports rerun with
+mimalloc purging at once (import_rerun: MIMALLOC_PURGE_DELAY=0, read when the library
+loads); docs/performance.md "Long flights" has the measurements.
 """
 
 from __future__ import annotations
@@ -56,6 +61,8 @@ FULL_RATE = ("alpha/measured_deg", "alpha/reference_deg", "alpha/truth_deg", "er
              "elevator/command_deg", "elevator/position_deg")
 PEAK = ("timing/",)           # decimated as the worst of the DECIMATE ticks
 DEG = 180.0 / math.pi
+# rerun's allocator (mimalloc) as the recorder loads it: freed pages returned at once (a user's setting kept)
+RERUN_ALLOCATOR_ENV = {"MIMALLOC_PURGE_DELAY": "0"}
 
 # entity -> (node, column or function of the joined rows)
 FSW_SERIES = {
@@ -131,6 +138,23 @@ SERIES_COLORS = {
 }
 
 
+def import_rerun():
+    """The rerun module, loaded with RERUN_ALLOCATOR_ENV (unless the environment sets those
+    variables already); the environment is restored once it is loaded, so the processes this
+    one starts (a spawned viewer) keep mimalloc's defaults. mimalloc reads its options when
+    the library loads: in a process that imported rerun before, this changes nothing."""
+    saved = {k: os.environ.get(k) for k in RERUN_ALLOCATOR_ENV}
+    for k, v in RERUN_ALLOCATOR_ENV.items():
+        os.environ.setdefault(k, v)
+    try:
+        import rerun
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+    return rerun
+
+
 def blueprint():
     import rerun.blueprint as rrb
 
@@ -200,8 +224,7 @@ class PendingPoints:
 
 class Recorder:
     def __init__(self, out: Path, mode: str, url: str | None = None):
-        import rerun as rr
-
+        rr = import_rerun()
         self.rr = rr
         self.out = out
         self.mode = mode
