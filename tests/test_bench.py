@@ -38,6 +38,20 @@ def test_soak_growth_is_the_slope_after_the_first_minute():
     assert growth_per_hour(t[:10], mb[:10]) is None                      # nothing after the first minute
 
 
+def test_a_soak_held_up_by_a_loaded_machine_goes_on_and_a_still_flight_stops_it():
+    """A 30-minute soak stopped itself at 5.7 minutes, the flight running: its sampler, held
+    up 155 s, took its missed samples back to back, each seeing the same simulated time."""
+    from tools.studies.soak import SAMPLE_S, STALLED_SAMPLES, SimWatch, next_period
+
+    watch = SimWatch()
+    assert not any(watch.stalled(t, 2.0 * t) for t in (0.0, 5.0, 10.0, 185.0))  # held up, flight on
+    assert not any(watch.stalled(185.0 + dt, 370.0) for dt in (0.01, 0.02, 0.03, 0.04))
+    assert next_period(37, 340.0) == 68            # the next period to come, not period 38 at once
+    assert next_period(37, 184.0) == 38
+    limit = STALLED_SAMPLES * SAMPLE_S
+    assert not watch.stalled(185.0 + limit - 0.1, 370.0) and watch.stalled(185.0 + limit, 370.0)
+
+
 def test_realtime_soak_reports_each_nodes_lateness_over_the_whole_flight(tmp_path):
     """A realtime soak's soak.json ``realtime``: per node its misses and lateness (the
     window's percentiles, the whole flight's from the histogram as the upper edge of the

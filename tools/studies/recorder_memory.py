@@ -2,7 +2,8 @@
 
     python -m tools.studies.recorder_memory footer [--rounds 1500] [--points 10] [--purge-delay MS]
     python -m tools.studies.recorder_memory feed [--from DIR] [--minutes 5] [--speed 10] [--no-release]
-                                                 [--purge-delay MS]
+                                                 [--purge-delay MS] [--variant no-footer|no-send]
+                                                 [--chunk-points N]
 
 ``footer``: sends ``rounds`` chunks of ``points`` points for each of the recorder's 33
 entities (its timelines) to a file sink, with rerun's default footer and without
@@ -20,9 +21,12 @@ every 5 s), the same through the lowest sample of each 600 simulated seconds (ro
 few MB a send holds for a moment), and glibc's heap (mallinfo2: bytes in use, bytes free)
 at the start and at the end.
 
-``--purge-delay MS``: the purge delay of rerun's allocator (mimalloc), in both; by default
-the recorder's (tools.system.recorder.RERUN_ALLOCATOR_ENV: 0, at once); mimalloc's own
-default is 1000. docs/performance.md ("Long flights") has the figures.
+``--variant no-footer``: the file sink without its footer index; ``no-send``: the chunks
+counted, never sent to rerun (the recorder's own Python side); ``--chunk-points N``: points
+per chunk in place of the recorder's. ``--purge-delay MS``: the purge delay of rerun's
+allocator (mimalloc), in both; by default the recorder's (0, at once:
+tools.system.recorder.RERUN_ALLOCATOR_ENV); mimalloc's own default is 1000.
+docs/performance.md ("Long flights") has the figures.
 """
 
 from __future__ import annotations
@@ -191,17 +195,26 @@ def _flight_rows(flight: Path):
     return rows
 
 
-def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | None = None) -> dict:
+def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | None = None,
+         variant: str | None = None, chunk_points: int | None = None) -> dict:
     """In this process: the recorder against rings filled at ``speed`` times real time, with
-    a flown flight's rows (``flight``) or synthetic ones."""
+    a flown flight's rows (``flight``) or synthetic ones; ``variant`` "no-footer" (the file
+    sink without its footer index) or "no-send" (the chunks counted, not sent to rerun);
+    ``chunk_points`` in place of recorder.CHUNK_POINTS."""
     from link.runtime.logstream import ring_capacity
     from link.runtime.rt import release_free_heap, return_large_allocations
     from tools.system import recorder
 
     rows = _flight_rows(flight) if flight is not None else synthetic_rows
+    if chunk_points is not None:
+        recorder.CHUNK_POINTS = chunk_points
     with node_rings(out, ring_capacity(1000.0, 10**9)) as rings:
         return_large_allocations()              # as tools.system.recorder.main
         rec = recorder.Recorder(out, "save")
+        if variant == "no-footer":
+            rec.rec.save(out / "no-footer.rrd", write_footer=False)
+        elif variant == "no-send":
+            rec._send = lambda *_: setattr(rec, "chunks", rec.chunks + 1)
         step = int(round(speed * 1000.0 * recorder.FLUSH_S))
         n, samples = 0, []
         t0 = time.monotonic()
@@ -238,6 +251,8 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
     first = s[late][0] if late.any() else s[0]
     return {
         "release": release,
+        "variant": variant,
+        "chunk_points": recorder.CHUNK_POINTS,
         "speed": speed,
         "sim_s": n / 1000.0,
         "chunks": rec.chunks,
@@ -262,7 +277,12 @@ def main(argv=None) -> int:
     f.add_argument("--purge-delay", type=int, default=None, metavar="MS", help=purge_help)
     d = sub.add_parser("feed", help="the recorder against rings filled faster than real time")
     d.add_argument("--minutes", type=float, default=5.0, help="wall minutes (default 5)")
-    d.add_argument("--speed", type=float, default=10.0, help="simulated seconds per wall second (default 10)")
+    d.add_argument("--speed", type=float, default=10.0,
+                   help="simulated seconds per wall second, at most 200 (default 10)")
+    d.add_argument("--variant", choices=("no-footer", "no-send"), default=None,
+                   help="the file sink without its footer, or the chunks not sent to rerun at all")
+    d.add_argument("--chunk-points", type=int, default=None, metavar="N",
+                   help="points per chunk (default the recorder's CHUNK_POINTS)")
     d.add_argument("--no-release", action="store_true", help="never give glibc's free heap pages back")
     d.add_argument("--from", dest="flight", type=Path, default=None, metavar="DIR",
                    help="repeat the rows of the flight in DIR (its fsw.arrows, plant.arrows; e.g. `hmw run "
@@ -299,22 +319,25 @@ def main(argv=None) -> int:
                 "bytes per chunk"
             )
         return 0
-    if not (a.minutes > 0 and 0 < a.speed <= 50):
-        print("recorder_memory: --minutes must be positive and --speed in (0, 50]", file=sys.stderr)
+    if not (a.minutes > 0 and 0 < a.speed <= 200) or (a.chunk_points is not None and a.chunk_points < 1):
+        print("recorder_memory: --minutes must be positive, --speed in (0, 200], --chunk-points at least 1",
+              file=sys.stderr)
         return 2
     if a.flight is not None and not all(log_path(a.flight, n).is_file() for n in ("fsw", "plant")):
         print(f"recorder_memory: --from: no fsw.arrows and plant.arrows in {a.flight}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            r = feed(Path(tmp), a.minutes, a.speed, not a.no_release, a.flight)
+            r = feed(Path(tmp), a.minutes, a.speed, not a.no_release, a.flight, a.variant, a.chunk_points)
         except ValueError as e:
             print(f"recorder_memory: --from: {e}", file=sys.stderr)
             return 2
     growth = r["growth_mb_per_sim_h"]
     print(
-        f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x): {r['sim_s']:.0f} sim s, "
-        f"{r['chunks']} chunks; "
+        f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x, {r['variant'] or 'as flown'},"
+        " "
+        f"rerun's purge delay {os.environ.get('MIMALLOC_PURGE_DELAY', '0')} ms): {r['sim_s']:.0f} sim s, "
+        f"{r['chunks']} chunks of {r['chunk_points']} points; "
         f"{f'after {WARM_UP_SIM_S:g} sim s' if growth is not None else 'from the start'}: "
         f"RSS {r['rss_after_warm_up_mb']:.1f} -> "
         f"{r['rss_end_mb']:.1f} MB, glibc heap in use {r['heap_used_mb'][0]:.1f} -> "

@@ -37,7 +37,8 @@ import numpy as np
 
 SAMPLE_S = 5.0
 WARM_UP_S = 60.0         # growth is measured after the first minute
-STALLED_SAMPLES = 3      # simulated time still (lockstep) or a node gone this many samples in a row
+STALLED_SAMPLES = 3      # a node gone this many samples in a row, or (lockstep) simulated time still
+                         # this many sample periods of wall time: the flight stopped by itself
 
 
 def _children() -> dict[int, list[int]]:
@@ -105,6 +106,26 @@ def growth_per_hour(t_s: np.ndarray, mb: np.ndarray) -> float | None:
     return float(np.polyfit(t_s[late] / 3600.0, mb[late], 1)[0])
 
 
+class SimWatch:
+    """A lockstep flight has stopped by itself when its simulated time has not moved for
+    STALLED_SAMPLES sample periods of wall time (not samples: a sampler held up by a loaded
+    machine takes its next ones close together, the flight running all along)."""
+
+    def __init__(self):
+        self.t_sim, self.since = 0.0, 0.0
+
+    def stalled(self, t_wall: float, t_sim: float) -> bool:
+        if t_sim > self.t_sim:
+            self.t_sim, self.since = t_sim, t_wall
+        return t_wall - self.since >= STALLED_SAMPLES * SAMPLE_S
+
+
+def next_period(done: int, elapsed_s: float) -> int:
+    """The sample period to sleep until after ``done``: a sampler held up skips the periods it
+    missed rather than taking them back to back."""
+    return max(done + 1, math.ceil(elapsed_s / SAMPLE_S))
+
+
 def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep") -> dict:
     from tools.system.flight import _lockstep_progress
 
@@ -119,7 +140,8 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
     t_end = None
     next_print = 0.0
     samples = 0
-    stalled = gone = 0
+    gone = 0
+    watch = SimWatch()
     try:
         while proc.poll() is None:
             now = time.monotonic()
@@ -134,9 +156,9 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
             t = now - t_start
             t_sim = _lockstep_progress(flight / "can.log", 1000.0) if mode == "lockstep" else t
             procs = processes(proc.pid)
-            stalled = stalled + 1 if mode == "lockstep" and rows and t_sim <= rows[-1]["t_sim_s"] else 0
+            stalled = watch.stalled(t, t_sim) and mode == "lockstep"
             gone = 0 if {"plant", "fsw"} <= set(procs) else gone + 1
-            if stalled >= STALLED_SAMPLES or gone >= STALLED_SAMPLES:
+            if stalled or gone >= STALLED_SAMPLES:
                 break  # the flight stopped by itself: what follows is its collection, not a soak
             for name, pid in sorted(procs.items()):
                 m = memory_mb(pid)
@@ -153,7 +175,7 @@ def soak(minutes: float, out: Path, progress: bool = True, mode: str = "lockstep
             if progress and now >= next_print:
                 print(f"soak: {t / 60:5.1f}/{minutes:g} min, sim {t_sim:7.1f} s", flush=True)
                 next_print = now + 60.0
-            samples += 1
+            samples = next_period(samples, time.monotonic() - t_start)
             time.sleep(max(0.0, t_start + samples * SAMPLE_S - time.monotonic()))
     finally:
         if proc.poll() is None:
