@@ -265,6 +265,25 @@ def feed(out: Path, minutes: float, speed: float, release: bool, flight: Path | 
     }
 
 
+def feed_line(r: dict) -> str:
+    """The feed's result in one line."""
+    growth = r["growth_mb_per_sim_h"]
+    return (
+        f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x, {r['variant'] or 'as flown'},"
+        " "
+        f"rerun's purge delay {os.environ.get('MIMALLOC_PURGE_DELAY', '0')} ms): {r['sim_s']:.0f} sim s, "
+        f"{r['chunks']} chunks of {r['chunk_points']} points; "
+        f"{f'after {WARM_UP_SIM_S:g} sim s' if growth is not None else 'from the start'}: "
+        f"RSS {r['rss_after_warm_up_mb']:.1f} -> "
+        f"{r['rss_end_mb']:.1f} MB, glibc heap in use {r['heap_used_mb'][0]:.1f} -> "
+        f"{r['heap_used_mb'][1]:.1f} MB, "
+        f"free {r['heap_free_mb'][0]:.1f} -> {r['heap_free_mb'][1]:.1f} MB; growth "
+        + ("-" if growth is None else f"{growth:+.2f} MB per simulated hour")
+        + ("" if r["growth_of_minima_mb_per_sim_h"] is None
+           else f" ({r['growth_of_minima_mb_per_sim_h']:+.2f} through the {MINIMA_SIM_S:g} s minima)")
+    )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.studies.recorder_memory", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -332,21 +351,7 @@ def main(argv=None) -> int:
         except ValueError as e:
             print(f"recorder_memory: --from: {e}", file=sys.stderr)
             return 2
-    growth = r["growth_mb_per_sim_h"]
-    print(
-        f"feed ({'release' if r['release'] else 'no release'}, {r['speed']:g}x, {r['variant'] or 'as flown'},"
-        " "
-        f"rerun's purge delay {os.environ.get('MIMALLOC_PURGE_DELAY', '0')} ms): {r['sim_s']:.0f} sim s, "
-        f"{r['chunks']} chunks of {r['chunk_points']} points; "
-        f"{f'after {WARM_UP_SIM_S:g} sim s' if growth is not None else 'from the start'}: "
-        f"RSS {r['rss_after_warm_up_mb']:.1f} -> "
-        f"{r['rss_end_mb']:.1f} MB, glibc heap in use {r['heap_used_mb'][0]:.1f} -> "
-        f"{r['heap_used_mb'][1]:.1f} MB, "
-        f"free {r['heap_free_mb'][0]:.1f} -> {r['heap_free_mb'][1]:.1f} MB; growth "
-        + ("-" if growth is None else f"{growth:+.2f} MB per simulated hour")
-        + ("" if r["growth_of_minima_mb_per_sim_h"] is None
-           else f" ({r['growth_of_minima_mb_per_sim_h']:+.2f} through the {MINIMA_SIM_S:g} s minima)")
-    )
+    print(feed_line(r))
     return 0
 
 
