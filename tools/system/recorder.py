@@ -14,7 +14,7 @@ FULL_RATE) go at every tick; every other entity at one point per DECIMATE ticks 
 The full-rate data of every channel is in the logs (DIR/fsw.arrows, DIR/plant.arrows).
 
 Memory: a file sink keeps an index entry per chunk for the .rrd footer, in memory until the
-file is closed (rerun's file sink, `write_footer`: about 300-420 bytes a chunk measured), and
+file is closed (rerun's file sink, `write_footer`: about 260 bytes a chunk measured), and
 every send_columns call is a chunk. Saving, the recorder therefore holds each entity's points
 in a preallocated buffer of CHUNK_POINTS (touched at start) and sends the buffer as one chunk
 when it is full: 30 s of flight for the FULL_RATE entities, 300 s for the decimated ones,
