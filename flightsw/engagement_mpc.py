@@ -325,6 +325,26 @@ def qp_constraints(p, st, delta0):
             lo[r], hi[r] = mid, mid
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def row_span(r):
+    """The columns row r of A can hold (every other entry is zero by construction): the
+    command rows one, the deflection and rate rows a lower triangle. Returns [first, end)."""
+    n = MPC_N
+    if r < n:
+        return r, r + 1
+    return 0, (r - n if r < 2 * n else r - 2 * n) + 1
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def column_rows(j, b):
+    """The rows of A's column j that can be nonzero, block b (0: the command row j, 1: the
+    deflection rows, 2: the rate rows). Returns [first, end); ascending over b, r."""
+    n = MPC_N
+    if b == 0:
+        return j, j + 1
+    return b * n + j, (b + 1) * n
+
+
 @njit(cache=True, error_model="numpy")
 def ruiz_pass(st):
     """One pass of Ruiz equilibration: D P D, E A D, scaled in place (D in ``st.mpc_D``, E
@@ -336,18 +356,21 @@ def ruiz_pass(st):
         c = 0.0
         for i in range(n):
             c = max(c, abs(P[i, j]))
-        for r in range(MPC_NC):
-            c = max(c, abs(A[r, j]))
+        for b in range(3):
+            r0, r1 = column_rows(j, b)
+            for r in range(r0, r1):
+                c = max(c, abs(A[r, j]))
         rs[j] = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
     for r in range(MPC_NC):
+        j0, j1 = row_span(r)
         c = 0.0
-        for j in range(n):
+        for j in range(j0, j1):
             c = max(c, abs(A[r, j]))
         er = 1.0 / math.sqrt(c) if c > 1e-12 else 1.0
         Er[r] *= er
         lo[r] *= er
         hi[r] *= er
-        for j in range(n):
+        for j in range(j0, j1):
             A[r, j] *= er * rs[j]
     for i in range(n):
         D[i] *= rs[i]
@@ -385,10 +408,12 @@ def qp_equilibrate(st):
             P[i, j] *= c
     AtA = st.mpc_AtA
     for i in range(n):
-        for j in range(i + 1):
+        for j in range(i + 1):       # rows holding both columns: j <= i, ascending
             s = 0.0
-            for r in range(MPC_NC):
-                s += A[r, i] * A[r, j]
+            for b in range(3):
+                r0, r1 = column_rows(i, b)
+                for r in range(r0 if b > 0 or i == j else r1, r1):
+                    s += A[r, i] * A[r, j]
             AtA[i, j] = s
             AtA[j, i] = s
 
@@ -433,14 +458,17 @@ def admm_iteration(st, rho_a):
     x, z, y, rhs, ax = st.mpc_x, st.mpc_z, st.mpc_y, st.mpc_r, st.mpc_Ax
     for j in range(n):
         s = ADMM_SIGMA * x[j] - q[j]
-        for r in range(MPC_NC):
-            s += A[r, j] * (rho_a * z[r] - y[r])
+        for b in range(3):
+            r0, r1 = column_rows(j, b)
+            for r in range(r0, r1):
+                s += A[r, j] * (rho_a * z[r] - y[r])
         rhs[j] = s
     cholesky_solve(K, rhs)
     resid = 0.0
     for r in range(MPC_NC):
+        j0, j1 = row_span(r)
         s = 0.0
-        for j in range(n):
+        for j in range(j0, j1):
             s += A[r, j] * rhs[j]
         ax[r] = s
         zr = ADMM_ALPHA * s + (1.0 - ADMM_ALPHA) * z[r]
@@ -467,8 +495,10 @@ def admm_step_ratio(st):
         px, aty = 0.0, 0.0
         for j in range(n):
             px += P[i, j] * x[j]
-        for r in range(MPC_NC):
-            aty += A[r, i] * y[r]
+        for b in range(3):
+            r0, r1 = column_rows(i, b)
+            for r in range(r0, r1):
+                aty += A[r, i] * y[r]
         rd = max(rd, abs(px + q[i] + aty))
         rd_n = max(rd_n, abs(px), abs(aty), abs(q[i]))
     return math.sqrt((rp / rp_n) / max(rd / rd_n, 1e-12))
