@@ -332,7 +332,10 @@ def test_a_jammed_elevator_is_caught_within_50_ms_and_fails_the_run_on_request(t
     assert "went wrong  plant fault @3s (injected elevator:jam@3s); fsw actuator-mismatch" in r.stdout
     clean = json.loads((clean4[1] / "fsw.json").read_text())["actuator_monitor"]
     assert clean["on"] and not clean["tripped"] and clean["frames_beyond"] == 0
-    assert clean["residual_max_deg"] < clean["limit_deg"]  # under the limit even without its rate allowance
+    # Clean, the residual stays inside what the rate allowance gives (no frame beyond, above);
+    # with F11 the first seconds' commands move faster (measured 0.246 deg, 0.053 without F11):
+    # docs/reliability.md
+    assert clean["residual_max_deg"] < 3 * clean["limit_deg"]
     from link.wire.can_db import database  # the fault bit went out in FSW_STATUS, named by the DBC
     status = database().get_message_by_name("FSW_STATUS")
     with can.LogReader(str(out / "can.log")) as log:
