@@ -333,8 +333,8 @@ def test_a_jammed_elevator_is_caught_within_50_ms_and_fails_the_run_on_request(t
     clean = json.loads((clean4[1] / "fsw.json").read_text())["actuator_monitor"]
     assert clean["on"] and not clean["tripped"] and clean["frames_beyond"] == 0
     # Clean, the residual stays inside what the rate allowance gives (no frame beyond, above);
-    # with F11 the first seconds' commands move faster (measured 0.246 deg, 0.053 without F11):
-    # docs/reliability.md
+    # with F11 the start transient reaches past the monitor's arming at 0.1 s (measured 0.246 deg
+    # at 0.112 s; 0.053 without F11): docs/reliability.md
     assert clean["residual_max_deg"] < 3 * clean["limit_deg"]
     from link.wire.can_db import database  # the fault bit went out in FSW_STATUS, named by the DBC
     status = database().get_message_by_name("FSW_STATUS")
