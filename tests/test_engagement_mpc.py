@@ -124,8 +124,10 @@ def test_a_refused_solution_is_counted_and_the_law_flies_on():
     assert math.isfinite(out["delta_cmd"]) and abs(out["delta_cmd"]) <= c._p[0]["srv_limit"] + 1e-12
 
 
-def test_the_planner_allocates_nothing():
-    c = _controller(FLT_MPC_ITER=20, FLT_MPC_EOFF=1e-4)      # never hands over: solves every 10 steps
+@pytest.mark.parametrize("lat", [0.0, 0.002])    # a solve in one step, and in the default's slices
+def test_the_planner_allocates_nothing(lat):
+    c = _controller(FLT_MPC_ITER=20, FLT_MPC_EOFF=1e-4, FLT_MPC_LAT=lat)   # never hands over:
+    # a solve every 10 steps
     grown = retained_bytes(c.step, warm=500, n=5000)
     assert c.state[0]["mpc_solves"] >= 500
     assert grown < 64 * 1024, f"{grown} bytes retained over 5000 steps"
